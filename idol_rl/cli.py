@@ -1,0 +1,79 @@
+"""The ``idol-rl`` command: ``idol-rl SUBCOMMAND [key=value ...]``.
+
+Each sub-command has a hydra configuration ``configs/<name>.yaml``; overrides are strict
+(an unknown key is an error, as hydra's struct mode makes it). Sub-commands are looked up
+in :data:`COMMANDS`, which maps a name to ``"module:function"``; the function takes the
+composed ``DictConfig`` and returns an exit code (or None).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+#: sub-command -> (implementation, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "generate": ("idol_rl.worlds.commands:generate", "generate scenes of a world into an on-disk dataset"),
+}
+
+
+def config_dir() -> Path:
+    """The ``configs/`` folder of this checkout."""
+    here = Path(__file__).resolve().parent.parent / "configs"
+    if not here.is_dir():
+        raise FileNotFoundError(f"idol-rl configuration folder not found at '{here}' (install with `pip install -e .`)")
+    return here
+
+
+def compose(name: str, overrides: list[str] | None = None) -> DictConfig:
+    """Compose ``configs/<name>.yaml`` with hydra ``key=value`` overrides (strict)."""
+    from hydra import compose as hydra_compose
+    from hydra import initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
+        cfg = hydra_compose(config_name=name, overrides=list(overrides or []))
+    OmegaConf.set_struct(cfg, True)
+    return cfg
+
+
+def _usage() -> str:
+    width = max(len(n) for n in COMMANDS)
+    lines = ["usage: idol-rl SUBCOMMAND [key=value ...]", "", "sub-commands:"]
+    lines += [f"  {n.ljust(width)}  {h}" for n, (_, h) in COMMANDS.items()]
+    lines += ["", "`idol-rl SUBCOMMAND --cfg` prints the configuration that would run."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, overrides = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"idol-rl: unknown sub-command '{name}'\n\n{_usage()}", file=sys.stderr)
+        return 2
+    show = "--cfg" in overrides
+    overrides = [o for o in overrides if o != "--cfg"]
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    try:
+        cfg = compose(name, overrides)
+    except (HydraException, OmegaConfBaseException) as err:
+        print(f"idol-rl {name}: bad configuration: {err}", file=sys.stderr)
+        return 2
+    if show:
+        print(OmegaConf.to_yaml(cfg))
+        return 0
+    target, _ = COMMANDS[name]
+    module, func = target.split(":")
+    code = getattr(importlib.import_module(module), func)(cfg)
+    return int(code or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
