@@ -18,6 +18,28 @@ Conventions
 * Padding: variable-length sets (objects, lane segments, polygons, lights) are padded to a
   fixed size per dataset and come with a boolean mask; padded entries hold zeros.
 
+Map semantics (how the scorer reads ``world.map``; SCORER.md "Our world")
+-------------------------------------------------------------------------
+* A lane segment's *corridor* is the set of points within ``lane_width / 2`` of its valid
+  centreline polyline, with flat ends at the first and last point and round joins at the
+  interior points: exactly ``shapely.LineString(pts).buffer(w / 2, cap_style="flat",
+  join_style="round")``. Consecutive segments of one lane share their last / first *two*
+  points, so the union of a lane's segment corridors is the corridor of the whole lane.
+* A *lane polygon* (for ``multiple_lanes``) is the union of the corridors of all segments
+  with one ``lane_id``, of either kind (lanes and connectors).
+* The *drivable area* is the union of the corridors of ``LaneKind.LANE`` segments and of
+  every valid ``area_polygon`` (intersections, roundabout sectors, car parks); connector
+  corridors alone do not count.
+* *On-route* lane polygons are the corridors of segments with ``lane_on_route``; a centre
+  in none of them is ``oncoming``.
+* *In an intersection* means inside an area polygon of kind INTERSECTION or ROUNDABOUT.
+* A *red-light polygon* at log step t (t = 0..40, 10 Hz) is ``lights.polygon`` of a valid,
+  on-route light whose ``red[t // 5]`` is set (2 Hz states held for 5 steps).
+* Progress is measured along ``route.centerline``: the arc length of a point's nearest
+  point on the polyline. Lane keeping uses the distance to the same polyline.
+* Objects: ``pose`` is the box centre; a padded / absent object has ``valid`` False and is
+  ignored. An object is an agent iff ``is_agent``; static objects have ``is_agent`` False.
+
 Shapes are written with symbolic sizes (``"M"`` objects, ``"S"`` lane segments, ...).
 :func:`idol_rl.data.validate` checks that each symbol takes one value throughout a
 TensorDict.
