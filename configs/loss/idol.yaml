@@ -1,0 +1,56 @@
+# The IDOL objective (MODEL_AND_LOSSES.md, "Objective"), read by idol_rl.objectives.IDOLLoss.from_config:
+#   L = w_off L_off + w_off_im L_off-im + w_im L_im + w_sim L_sim + w_map L_map (+ w_policy L_policy)
+# Every key is read (tests/objectives/test_idol.py proves it); an unknown key is an error.
+# A term of weight 0 is not computed and its input keys are not read.
+
+# Reduction over scenes of every term: mean | sum | none.
+reduction: mean
+
+# WoTE's weights; the selection-policy term is for reward fine-tuning (off in pretraining).
+weights:
+  off: 1.0
+  off_im: 0.1
+  im: 1.0
+  sim: 1.0
+  map: 1.0
+  policy: 0.0
+
+# L_off: winner-take-all offset L1. winner: nearest_anchor (24-D Euclidean) | best_score (simulator score).
+off:
+  winner: nearest_anchor
+
+# L_off-im: soft-target CE of the offset branch's score head; target softmax(-d / tau).
+# WoTE: squared false, tau 1.0; Hydra-MDP: squared true, tau 0.5. candidates: anchor | plan (what d is measured on).
+off_im:
+  tau: 1.0
+  squared: false
+  candidates: anchor
+
+# L_im: soft-target CE of the imitation reward head; same options.
+im:
+  tau: 1.0
+  squared: false
+  candidates: anchor
+
+# L_sim: BCE of the sigmoid metric heads vs the simulator's sub-scores (soft targets).
+# candidates: anchor (metric cache of the vocabulary) | plan (online labels of the planner's own candidates).
+# metrics: v1 | v2 | an explicit list. metric_weights: null (1.0 each) or per metric,
+#   e.g. Hydra-MDP {nc: 3, dac: 3, ttc: 4, ep: 2, ddc: 1, lk: 2, tlc: 3}.
+# match_atol: max |candidates.trajectory - the scored trajectories| (m, rad); null skips the check.
+sim:
+  candidates: anchor
+  metrics: v1
+  metric_weights: null
+  match_atol: 1.0e-3
+
+# L_map: BEV semantic CE (focal_gamma 0) or focal loss (focal_gamma 2); WoTE weights current 10, future 0.1.
+map:
+  focal_gamma: 0.0
+  current_weight: 10.0
+  future_weight: 0.1
+  ignore_index: -100
+
+# Selection policy: softmax(score / temperature) over the K candidates, advantages = PDMS normalised per scene.
+policy:
+  temperature: 1.0
+  eps: 1.0e-6
