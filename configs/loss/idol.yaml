@@ -2,13 +2,14 @@
 #   L = w_off L_off + w_off_im L_off-im + w_im L_im + w_sim L_sim + w_map L_map (+ w_policy L_policy)
 # Every key is read (tests/objectives/test_idol.py proves it); an unknown key is an error.
 # A term of weight 0 is not computed and its input keys are not read.
+# "off" is quoted: YAML 1.1 reads a bare off as the boolean false.
 
 # Reduction over scenes of every term: mean | sum | none.
 reduction: mean
 
 # WoTE's weights; the selection-policy term is for reward fine-tuning (off in pretraining).
 weights:
-  off: 1.0
+  "off": 1.0
   off_im: 0.1
   im: 1.0
   sim: 1.0
@@ -16,7 +17,7 @@ weights:
   policy: 0.0
 
 # L_off: winner-take-all offset L1. winner: nearest_anchor (24-D Euclidean) | best_score (simulator score).
-off:
+"off":
   winner: nearest_anchor
 
 # L_off-im: soft-target CE of the offset branch's score head; target softmax(-d / tau).

@@ -224,4 +224,6 @@ def as_plain_dict(config: Mapping | None, where: str) -> dict:
         config = OmegaConf.to_container(config, resolve=True)
     if not isinstance(config, Mapping):
         raise TypeError(f"{where}: expected a mapping, got {type(config).__name__}")
+    if any(isinstance(key, bool) for key in config):
+        raise ValueError(f"{where}: a key is the boolean {sorted(k for k in config if isinstance(k, bool))}; YAML 1.1 reads a bare off / on / no / yes as a boolean: quote the key (\"off\":)")
     return dict(config)
