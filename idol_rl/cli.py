@@ -35,8 +35,26 @@ def compose(name: str, overrides: list[str] | None = None) -> DictConfig:
 
     with initialize_config_dir(config_dir=str(config_dir()), version_base=None):
         cfg = hydra_compose(config_name=name, overrides=list(overrides or []))
+        if any(o.lstrip().startswith("+") for o in overrides or []):
+            # hydra's `+key=value` appends keys; nothing would read them, so refuse them too
+            base = hydra_compose(config_name=name, overrides=[o for o in overrides if "/" in o.split("=")[0] and not o.startswith("+")])
+            extra = sorted(_leaf_keys(cfg) - _leaf_keys(base))
+            if extra:
+                raise ConfigKeyError(f"unknown configuration key(s) {extra} for `idol-rl {name}`")
     OmegaConf.set_struct(cfg, True)
     return cfg
+
+
+class ConfigKeyError(KeyError):
+    """A configuration names a key that no code reads."""
+
+
+def _leaf_keys(cfg, prefix: str = "") -> set[str]:
+    out = set()
+    for k, v in cfg.items():
+        name = f"{prefix}{k}"
+        out |= _leaf_keys(v, name + ".") if isinstance(v, DictConfig) else {name}
+    return out
 
 
 def _usage() -> str:
@@ -63,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         cfg = compose(name, overrides)
-    except (HydraException, OmegaConfBaseException) as err:
+    except (HydraException, OmegaConfBaseException, ConfigKeyError) as err:
         print(f"idol-rl {name}: bad configuration: {err}", file=sys.stderr)
         return 2
     if show:

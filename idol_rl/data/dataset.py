@@ -48,6 +48,18 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         raise
 
 
+def publish_folder(tmp: Path, out: Path) -> None:
+    """Move a completed temporary folder to ``out``, replacing what is there, by renames only."""
+    if out.exists():
+        trash = out.with_name(f".{out.name}.old")
+        shutil.rmtree(trash, ignore_errors=True)
+        os.replace(out, trash)
+        os.replace(tmp, out)
+        shutil.rmtree(trash, ignore_errors=True)
+    else:
+        os.replace(tmp, out)
+
+
 def save_scenes(scenes: TensorDictBase, out: str | os.PathLike, manifest: dict[str, Any], *, overwrite: bool = False) -> Path:
     """Validate ``scenes`` ([N]) and write them with ``manifest`` to ``out``, atomically.
 
@@ -66,14 +78,7 @@ def save_scenes(scenes: TensorDictBase, out: str | os.PathLike, manifest: dict[s
         scenes.memmap_(tmp / SCENES)
         full = {"format_version": FORMAT_VERSION, "num_scenes": int(scenes.shape[0]), **manifest}
         (tmp / MANIFEST).write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
-        if out.exists():
-            trash = out.with_name(f".{out.name}.old")
-            shutil.rmtree(trash, ignore_errors=True)
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        publish_folder(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

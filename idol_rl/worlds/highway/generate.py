@@ -1,0 +1,191 @@
+"""Datasets of the embedded highway world: seeds per split, families, parallel workers, and
+an atomic, streaming write to a memory-mapped TensorDict."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm import tqdm
+
+from idol_rl.data import dataset as D
+from idol_rl.data.keys import SCENE_KEYS, Family, Split
+from idol_rl.data.validate import validate
+from idol_rl.worlds.highway.quality import expert_quality
+from idol_rl.worlds.highway.scene import (
+    DEFAULT_CONFIG,
+    WORLD_VERSION,
+    SceneConfig,
+    SceneGenerationError,
+    simulate_scene,
+)
+
+#: Family mix per split. The hard split (navhard-like) favours junctions and dense traffic
+#: and doubles the rate of rare events (closures, crossings, parked cars).
+FAMILY_WEIGHTS: dict[Split, dict[Family, float]] = {
+    s: {Family.HIGHWAY_DENSE: 0.2, Family.HIGHWAY_SPARSE: 0.15, Family.MERGE: 0.15, Family.INTERSECTION: 0.2,
+        Family.ROUNDABOUT: 0.15, Family.CURVED: 0.15}
+    for s in (Split.TRAIN, Split.VAL, Split.TEST)
+}
+FAMILY_WEIGHTS[Split.HARD] = {Family.HIGHWAY_DENSE: 0.2, Family.HIGHWAY_SPARSE: 0.0, Family.MERGE: 0.2,
+                              Family.INTERSECTION: 0.3, Family.ROUNDABOUT: 0.2, Family.CURVED: 0.1}
+
+MAX_ATTEMPTS = 5
+
+
+def scene_seed(seed: int, split: Split, index: int, attempt: int = 0) -> int:
+    """Seed of scene ``index`` of ``split``: distinct entropy per (seed, split, index), so
+    splits are disjoint by construction and a scene never depends on the dataset size."""
+    state = np.random.SeedSequence([int(seed), int(split), int(index), int(attempt)]).generate_state(2, np.uint32)
+    return int(state[0]) << 31 | int(state[1]) >> 1  # a non-negative int64
+
+
+def scene_family(seed: int, split: Split, index: int, families: list[Family] | None = None) -> Family:
+    weights = FAMILY_WEIGHTS[Split(split)]
+    if families:
+        weights = {f: (weights.get(f, 0.0) or 1.0) for f in families}
+    fams = [f for f, w in weights.items() if w > 0]
+    p = np.array([weights[f] for f in fams])
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), int(split), int(index), 7919]))
+    return fams[int(rng.choice(len(fams), p=p / p.sum()))]
+
+
+def _scene_task(args) -> tuple[int, dict[str, np.ndarray], dict]:
+    index, seed, split, families, cfg = args
+    family = scene_family(seed, split, index, families)
+    last = None
+    for attempt in range(MAX_ATTEMPTS):
+        s = scene_seed(seed, split, index, attempt)
+        try:
+            arrays = simulate_scene(s, family, split, cfg)
+        except SceneGenerationError as err:
+            last = err
+            continue
+        arrays["meta.scene_id"] = np.int64(index)
+        info = {"family": int(family), "attempts": attempt + 1, **expert_quality(arrays),
+                "crashed": bool(arrays.pop("diag.ego_crashed")), "entities": int(arrays.pop("diag.num_entities"))}
+        return index, arrays, info
+    raise SceneGenerationError(f"scene {index} of split {Split(split).name.lower()} failed {MAX_ATTEMPTS} times: {last}")
+
+
+def to_tensordict(arrays: dict[str, np.ndarray]) -> TensorDict:
+    """One scene's arrays (dotted keys) as a TensorDict with batch size []."""
+    td = TensorDict({}, batch_size=[])
+    for name, value in arrays.items():
+        td.set(tuple(name.split(".")), torch.as_tensor(np.asarray(value)))
+    return td
+
+
+def generate_scene(index: int, split: Split = Split.TRAIN, seed: int = 0, families: list[Family] | None = None,
+                   config: SceneConfig = DEFAULT_CONFIG) -> TensorDict:
+    """Scene ``index`` of a split, as a validated TensorDict with batch size []."""
+    _, arrays, _ = _scene_task((index, seed, Split(split), families, config))
+    return validate(to_tensordict(arrays))
+
+
+def _iter_scenes(indices, seed, split, families, cfg, workers):
+    tasks = [(i, seed, split, families, cfg) for i in indices]
+    if workers <= 1:
+        yield from map(_scene_task, tasks)
+        return
+    # spawn: highway-env and torch are not fork-safe together, and torchrl sets spawn anyway
+    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
+        yield from pool.map(_scene_task, tasks, chunksize=4)
+
+
+def generate_scenes(num_scenes: int, split: Split = Split.TRAIN, seed: int = 0, workers: int = 1,
+                    families: list[Family] | None = None, config: SceneConfig = DEFAULT_CONFIG,
+                    progress: bool = False) -> tuple[TensorDictBase, list[dict]]:
+    """Generate scenes in memory: a TensorDict [N] and per-scene generation info."""
+    scenes, infos = [], []
+    it = _iter_scenes(range(num_scenes), seed, Split(split), families, config, workers)
+    for _, arrays, info in tqdm(it, total=num_scenes, disable=not progress, desc="scenes"):
+        scenes.append(to_tensordict(arrays))
+        infos.append(info)
+    return validate(torch.stack(scenes)), infos
+
+
+def summarize(infos: list[dict]) -> dict:
+    """Counts and expert off-road / contact rates per family."""
+    rows = {}
+    for fam in Family:
+        sel = [i for i in infos if i["family"] == int(fam)]
+        if not sel:
+            continue
+        rows[fam.name.lower()] = {
+            "scenes": len(sel),
+            "offroad_rate": float(np.mean([i["offroad"] for i in sel])),
+            "collision_rate": float(np.mean([i["collision"] for i in sel])),
+            "mean_entities": float(np.mean([i["entities"] for i in sel])),
+        }
+    rows["all"] = {
+        "scenes": len(infos),
+        "offroad_rate": float(np.mean([i["offroad"] for i in infos])) if infos else 0.0,
+        "collision_rate": float(np.mean([i["collision"] for i in infos])) if infos else 0.0,
+        "mean_entities": float(np.mean([i["entities"] for i in infos])) if infos else 0.0,
+    }
+    return rows
+
+
+def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Split.TRAIN, seed: int = 0,
+                     workers: int = 1, families: list[Family] | None = None, config: SceneConfig = DEFAULT_CONFIG,
+                     overwrite: bool = False, progress: bool = True) -> tuple[Path, dict]:
+    """Generate ``num_scenes`` scenes of ``split`` into the dataset folder ``out``.
+
+    Scenes stream into a memory-mapped TensorDict in a temporary sibling folder, which is
+    renamed to ``out`` once complete (never half a dataset under the final name). Returns the
+    folder and the manifest written with it.
+    """
+    if num_scenes <= 0:
+        raise ValueError(f"num_scenes must be positive, got {num_scenes}")
+    split = Split(split)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"dataset folder '{out}' exists; pass overwrite=true to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    start = time.perf_counter()
+    infos: list[dict] = [None] * num_scenes  # type: ignore[list-item]
+    try:
+        storage = None
+        it = _iter_scenes(range(num_scenes), seed, split, families, config, workers)
+        for index, arrays, info in tqdm(it, total=num_scenes, disable=not progress, desc=f"generate {split.name.lower()}"):
+            td = validate(to_tensordict(arrays))
+            if storage is None:
+                storage = td.unsqueeze(0).expand(num_scenes).memmap_like(tmp / D.SCENES)
+            storage[index] = td
+            infos[index] = info
+        elapsed = time.perf_counter() - start
+        summary = summarize(infos)
+        manifest = {
+            "format_version": D.FORMAT_VERSION,
+            "world": "highway",
+            "world_version": WORLD_VERSION,
+            "split": split.name.lower(),
+            "seed": int(seed),
+            "num_scenes": num_scenes,
+            "scene_seeds": [scene_seed(seed, split, i, infos[i]["attempts"] - 1) for i in range(num_scenes)],
+            "families": {k: v["scenes"] for k, v in summary.items() if k != "all"},
+            "quality": summary,
+            "config": asdict(config),
+            "keys": [s.name for s in SCENE_KEYS],
+            "generation_seconds": elapsed,
+            "workers": workers,
+        }
+        (tmp / D.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        del storage
+        D.publish_folder(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out, manifest
