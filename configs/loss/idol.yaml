@@ -21,7 +21,7 @@ weights:
   winner: nearest_anchor
 
 # L_off-im: soft-target CE of the offset branch's score head; target softmax(-d / tau).
-# WoTE: squared false, tau 1.0; Hydra-MDP: squared true, tau 0.5. candidates: anchor | plan (what d is measured on).
+# WoTE: squared false, tau 1.0; Hydra-MDP: squared true, tau 0.5. candidates: anchor | candidate (anchor + offset; what d is measured on).
 off_im:
   tau: 1.0
   squared: false
@@ -34,7 +34,8 @@ im:
   candidates: anchor
 
 # L_sim: BCE of the sigmoid metric heads vs the simulator's sub-scores (soft targets).
-# candidates: anchor (metric cache of the vocabulary) | plan (online labels of the planner's own candidates).
+# candidates: anchor (metric cache of the vocabulary) | candidate (online labels of anchor + offset, the planner's own candidates;
+#   match the planner's reward_candidates).
 # metrics: v1 | v2 | an explicit list. metric_weights: null (1.0 each) or per metric,
 #   e.g. Hydra-MDP {nc: 3, dac: 3, ttc: 4, ep: 2, ddc: 1, lk: 2, tlc: 3}.
 # match_atol: max |candidates.trajectory - the scored trajectories| (m, rad); null skips the check.

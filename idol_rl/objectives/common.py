@@ -127,15 +127,14 @@ class InputReader:
         return value
 
     def anchors(self, key: NestedKey) -> torch.Tensor:
-        """Anchors ``[K, 8, 3]`` (one vocabulary for the batch) or ``[B, K, 8, 3]``, detached.
+        """Anchors ``[K, 8, 3]`` or ``[1, K, 8, 3]`` (one vocabulary for the batch) or ``[B, K, 8, 3]``, detached.
 
         Returned as ``[B, K, 8, 3]`` (a broadcast view when the vocabulary is shared); ``B``
         must already be bound by an earlier entry.
         """
-        value = self.get(key, [("K", PLAN_STEPS, POSE_DIM), ("B", "K", PLAN_STEPS, POSE_DIM)]).detach()
-        if value.ndim == 3:
-            value = value.expand(self.sizes["B"], *value.shape)
-        return value
+        shapes = [("K", PLAN_STEPS, POSE_DIM), ("B", "K", PLAN_STEPS, POSE_DIM), (1, "K", PLAN_STEPS, POSE_DIM)]
+        value = self.get(key, shapes).detach()
+        return value.expand(self.sizes["B"], *value.shape[-3:])
 
 
 def flat_distance(a: torch.Tensor, b: torch.Tensor, *, squared: bool = False) -> torch.Tensor:

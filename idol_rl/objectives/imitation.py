@@ -21,7 +21,7 @@ from idol_rl.objectives.common import (
     soft_cross_entropy,
 )
 
-CANDIDATE_SOURCES: tuple[str, ...] = ("anchor", "plan")
+CANDIDATE_SOURCES: tuple[str, ...] = ("anchor", "candidate")
 
 
 class ImitationRewardLoss(IDOLLossModule):
@@ -38,7 +38,8 @@ class ImitationRewardLoss(IDOLLossModule):
         squared (bool): use ``d_k^2`` instead of ``d_k`` (default False).
         candidates (str): which trajectories the logits score, i.e. what ``d_k`` is measured
             on: ``"anchor"`` (default; the frozen vocabulary ``("plan", "anchor")``) or
-            ``"plan"`` (the planner's own candidates ``("plan", "trajectory")``, detached).
+            ``"candidate"`` (the planner's own candidates anchor + offset, ``("plan", "trajectory")``,
+            detached). The names match the planner's ``reward_candidates``.
         reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"`` over scenes.
 
     Output entries: ``loss_im``; diagnostics ``im_accuracy`` (fraction of scenes whose
@@ -67,8 +68,8 @@ class ImitationRewardLoss(IDOLLossModule):
 
         Attributes:
             imitation_logit: imitation logit per candidate, ``[B, K]``.
-            anchor: the anchor vocabulary, ``[K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"``).
-            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="plan"``).
+            anchor: the anchor vocabulary, ``[K, 8, 3]``, ``[1, K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"``).
+            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="candidate"``).
             expert_trajectory: expert poses, ``[B, 8, 3]``.
         """
 
@@ -89,7 +90,7 @@ class ImitationRewardLoss(IDOLLossModule):
         *,
         tau: float = 1.0,
         squared: bool = False,
-        candidates: Literal["anchor", "plan"] = "anchor",
+        candidates: Literal["anchor", "candidate"] = "anchor",
         reduction: Reduction | None = None,
     ) -> None:
         super().__init__(reduction=reduction)
@@ -164,8 +165,8 @@ class OffsetImitationLoss(ImitationRewardLoss):
 
         Attributes:
             offset_imitation_logit: offset-branch imitation logit per anchor, ``[B, K]``.
-            anchor: the anchor vocabulary, ``[K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"``).
-            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="plan"``).
+            anchor: the anchor vocabulary, ``[K, 8, 3]``, ``[1, K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"``).
+            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="candidate"``).
             expert_trajectory: expert poses, ``[B, 8, 3]``.
         """
 

@@ -72,7 +72,7 @@ class OffsetWTALoss(IDOLLossModule):
 
         Attributes:
             offset: predicted offset per anchor, ``[B, K, 8, 3]``.
-            anchor: the anchor vocabulary, ``[K, 8, 3]`` or ``[B, K, 8, 3]`` (detached).
+            anchor: the anchor vocabulary, ``[K, 8, 3]``, ``[1, K, 8, 3]`` or ``[B, K, 8, 3]`` (detached).
             expert_trajectory: expert poses, ``[B, 8, 3]`` (detached).
             candidate_score: simulator score per candidate, ``[B, K]`` (``winner="best_score"`` only).
             label_valid: the candidate's labels exist, ``[B, K]`` bool (``winner="best_score"`` only).

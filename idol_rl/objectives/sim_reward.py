@@ -63,9 +63,10 @@ class SimRewardLoss(IDOLLossModule):
 
     Keyword Args:
         candidates (str): required. ``"anchor"``: the labels are the metric cache of the
-            frozen vocabulary ``("plan", "anchor")`` (imitation pretraining). ``"plan"``: the
-            labels are online scores of the planner's own candidates
-            ``("plan", "trajectory")`` (reward fine-tuning).
+            frozen vocabulary ``("plan", "anchor")`` (imitation pretraining). ``"candidate"``:
+            the labels are online scores of the planner's own candidates anchor + offset,
+            ``("plan", "trajectory")`` (reward fine-tuning). The names match the planner's
+            ``reward_candidates``, which must agree with this choice.
         metrics (str or list of str): ``"v1"`` (default: nc, dac, ep, ttc, comfort), ``"v2"``
             (nc, dac, ddc, tlc, ep, ttc, lk, hc, ec) or an explicit list of metric names.
         metric_weights (mapping, optional): weight per metric (default 1.0 each; Hydra-MDP:
@@ -107,8 +108,8 @@ class SimRewardLoss(IDOLLossModule):
             metric_label: prefix of the simulator sub-scores; metric m at ``(*prefix, m)``, ``[B, K]`` in [0, 1].
             label_valid: the candidate's labels exist, ``[B, K]`` bool.
             candidate_trajectory: the trajectories the labels were computed for, ``[B, K, 8, 3]`` (match check).
-            anchor: the anchor vocabulary, ``[K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"`` check).
-            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="plan"`` check).
+            anchor: the anchor vocabulary, ``[K, 8, 3]``, ``[1, K, 8, 3]`` or ``[B, K, 8, 3]`` (``candidates="anchor"`` check).
+            trajectory: the planner's candidates, ``[B, K, 8, 3]`` (``candidates="candidate"`` check).
         """
 
         metric_logit: NestedKey = ("plan", "metric_logit")
@@ -124,7 +125,7 @@ class SimRewardLoss(IDOLLossModule):
     def __init__(
         self,
         *,
-        candidates: Literal["anchor", "plan"],
+        candidates: Literal["anchor", "candidate"],
         metrics: str | Sequence[str] = "v1",
         metric_weights: Mapping[str, float] | None = None,
         match_atol: float | None = 1e-3,
@@ -177,7 +178,7 @@ class SimRewardLoss(IDOLLossModule):
         gap = (labelled - reference).abs().amax(dim=(-2, -1))  # [B, K]
         worst = torch.where(valid, gap, torch.zeros_like(gap)).max()
         if not worst <= self.match_atol:
-            other = "plan" if self.candidates == "anchor" else "anchor"
+            other = "candidate" if self.candidates == "anchor" else "anchor"
             raise ValueError(
                 f"'{key_name(k.candidate_trajectory)}' differs from '{key_name(self._reference_key())}' by up to "
                 f"{worst.item():.4g} (> match_atol={self.match_atol:g}): the simulator labels were computed for other "

@@ -38,7 +38,7 @@ class TestIDOLLossFineTuning(LossContract):
     loss_kwargs = {
         "weights": {"policy": 1.0},
         "off": {"winner": "best_score"},
-        "sim": {"candidates": "plan"},
+        "sim": {"candidates": "candidate"},
     }
     default_keys = TestIDOLLoss.default_keys
     predicted = (*PRETRAIN_PREDICTED, ("plan", "score"))
@@ -154,11 +154,11 @@ ALTERNATIVES = {
     ("off", "winner"): "best_score",
     ("off_im", "tau"): 0.5,
     ("off_im", "squared"): True,
-    ("off_im", "candidates"): "plan",
+    ("off_im", "candidates"): "candidate",
     ("im", "tau"): 0.5,
     ("im", "squared"): True,
-    ("im", "candidates"): "plan",
-    ("sim", "candidates"): "plan",
+    ("im", "candidates"): "candidate",
+    ("sim", "candidates"): "candidate",
     ("sim", "metrics"): "v2",
     ("sim", "metric_weights"): {"nc": 3.0, "dac": 3.0},
     ("sim", "match_atol"): 1e-5,

@@ -25,7 +25,7 @@ class TestImitationRewardLossHydraMDP(LossContract):
     """Hydra-MDP's target (squared distances, tau 0.5) on the planner's own candidates."""
 
     loss_cls = ImitationRewardLoss
-    loss_kwargs = {"squared": True, "tau": 0.5, "candidates": "plan"}
+    loss_kwargs = {"squared": True, "tau": 0.5, "candidates": "candidate"}
     default_keys = KEYS
     predicted = (("plan", "imitation_logit"),)
 
@@ -79,11 +79,11 @@ def test_far_candidates_do_not_make_nan():
 
 def test_candidates_plan_measures_distance_on_the_planner_trajectories():
     batch = make_batch()
-    on_plan = ImitationRewardLoss(candidates="plan")(batch)
+    on_plan = ImitationRewardLoss(candidates="candidate")(batch)
     moved = batch.clone()
     moved["plan", "anchor"] = batch["plan", "trajectory"][0]  # only the broadcast form is an anchor
     moved["plan", "trajectory"] = batch["plan", "trajectory"][:1].expand(3, -1, -1, -1).clone()
-    torch.testing.assert_close(ImitationRewardLoss(candidates="plan")(moved), ImitationRewardLoss()(moved))
+    torch.testing.assert_close(ImitationRewardLoss(candidates="candidate")(moved), ImitationRewardLoss()(moved))
     assert not torch.allclose(on_plan["loss_im"], ImitationRewardLoss()(batch)["loss_im"])
 
 

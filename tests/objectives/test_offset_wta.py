@@ -88,11 +88,12 @@ def test_only_the_winner_offset_gets_gradient():
     assert torch.equal(touched, expected)
 
 
-def test_batched_anchors_equal_broadcast_anchors():
+@pytest.mark.parametrize("lead", [(1,), (3,)])
+def test_batched_anchors_equal_broadcast_anchors(lead):
     batch = make_batch()
     batched = batch.clone()
-    batched["plan", "anchor"] = batch["plan", "anchor"].expand(3, -1, -1, -1).clone()
-    torch.testing.assert_close(OffsetWTALoss()(batch)["loss_off"], OffsetWTALoss()(batched)["loss_off"])
+    batched["plan", "anchor"] = batch["plan", "anchor"].expand(*lead, -1, -1, -1).clone()
+    torch.testing.assert_close(OffsetWTALoss()(batch), OffsetWTALoss()(batched))
 
 
 def test_mismatched_candidate_count_names_the_key():

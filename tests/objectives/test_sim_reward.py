@@ -29,7 +29,7 @@ class TestSimRewardLossV2Online(LossContract):
 
     loss_cls = SimRewardLoss
     loss_kwargs = {
-        "candidates": "plan",
+        "candidates": "candidate",
         "metrics": "v2",
         "metric_weights": {"nc": 3, "dac": 3, "ttc": 4, "ep": 2, "ddc": 1, "lk": 2, "tlc": 3},
     }
@@ -150,10 +150,10 @@ def test_labels_must_belong_to_the_scored_candidates():
     batch = make_batch()  # labels of the anchors (metric cache)
     SimRewardLoss(candidates="anchor")(batch)
     with pytest.raises(ValueError, match=r"candidates\.trajectory.*plan\.trajectory.*candidates='anchor'"):
-        SimRewardLoss(candidates="plan")(batch)
+        SimRewardLoss(candidates="candidate")(batch)
     online = batch.clone()
     online["candidates", "trajectory"] = batch["plan", "trajectory"] + 5e-4  # within match_atol
-    SimRewardLoss(candidates="plan")(online)
+    SimRewardLoss(candidates="candidate")(online)
     with pytest.raises(ValueError, match=r"plan\.anchor.*match_atol"):
         SimRewardLoss(candidates="anchor")(online)
     SimRewardLoss(candidates="anchor", match_atol=None)(online)  # the check is off
