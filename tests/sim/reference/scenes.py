@@ -110,6 +110,8 @@ def make_scene(
     ego_pose: np.ndarray | None = None,
     ego_velocity: np.ndarray | None = None,
     ego_acceleration: np.ndarray | None = None,
+    ego_yaw_rate: np.ndarray | None = None,
+    ego_steering: np.ndarray | None = None,
     expert: np.ndarray | None = None,
     family: int = keys.Family.HIGHWAY_SPARSE,
 ) -> TensorDict:
@@ -133,10 +135,10 @@ def make_scene(
 
     p_max = max(len(lane.points) for lane in lanes)
     centre, point_valid = _pad([lane.points for lane in lanes], p_max, (2,))
-    n_area_v = max([len(a.vertices) for a in areas] + [3])
-    area_poly, area_vv = _pad([a.vertices for a in areas], n_area_v, (2,))
-    n_light_v = max([len(li.vertices) for li in lights] + [3])
-    light_poly, light_vv = _pad([li.vertices for li in lights], n_light_v, (2,))
+    # Area and light polygons share the vertex-count symbol "V" of the contract.
+    n_vertices = max([len(a.vertices) for a in areas] + [len(li.vertices) for li in lights] + [3])
+    area_poly, area_vv = _pad([a.vertices for a in areas], n_vertices, (2,))
+    light_poly, light_vv = _pad([li.vertices for li in lights], n_vertices, (2,))
     n_obj = max(1, len(objects))
     obj_pose = np.zeros((n_obj, keys.NUM_LOG, 3))
     obj_vel = np.zeros((n_obj, keys.NUM_LOG, 2))
@@ -173,8 +175,8 @@ def make_scene(
                 "pose": f(ego_pose),
                 "velocity": f(ego_velocity),
                 "acceleration": f(ego_acceleration),
-                "yaw_rate": f(np.zeros(keys.NUM_LOG)),
-                "steering_angle": f(np.zeros(keys.NUM_LOG)),
+                "yaw_rate": f(np.zeros(keys.NUM_LOG) if ego_yaw_rate is None else ego_yaw_rate),
+                "steering_angle": f(np.zeros(keys.NUM_LOG) if ego_steering is None else ego_steering),
             },
             "objects": {
                 "pose": f(obj_pose),

@@ -121,10 +121,14 @@ def _first_appearance(geo: SceneGeometry, obj: int) -> int:
 # ----------------------------------------------------------------------------------------
 # Sub-metrics
 # ----------------------------------------------------------------------------------------
-def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, set[int]]:
-    """NC and the set of objects found not at fault (ignored for the rest of the proposal)."""
+def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, dict[int, int]]:
+    """NC, and the objects found not at fault mapped to the step they were found at.
+
+    Such an object is ignored for the rest of the proposal: by NC from the next check on and by
+    TTC from that ego step on.
+    """
     ego_polys = shapely.polygons(corners)  # [41]
-    ignored: set[int] = set()
+    ignored: dict[int, int] = {}
     score = 1.0
     for t in range(NUM_STATES):
         idx, polys = geo.objects_at(t)
@@ -153,7 +157,7 @@ def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, set[int]]
                 value = 0.0 if int(geo.obj_class[obj]) in keys.AGENT_CLASSES else 0.5
                 score = min(score, value)
             else:
-                ignored.add(obj)
+                ignored[obj] = t
     return score, ignored
 
 
@@ -189,10 +193,9 @@ def raw_progress(geo: SceneGeometry, centres: np.ndarray) -> float:
     return max(end - start, 0.0)
 
 
-def time_to_collision(geo, states, corners, areas, ignored: set[int], version: str) -> float:
-    """TTC in {0, 1}; objects NC found not at fault are skipped, and so are objects TTC itself
-    finds not at fault for the rest of the proposal (NAVSIM keeps one such list per proposal)."""
-    ignored = set(ignored)
+def time_to_collision(geo, states, corners, areas, ignored: dict[int, int], version: str) -> float:
+    """TTC in {0, 1}. At ego step t an object is skipped when NC found it not at fault at a step
+    <= t (SCORER.md: "ignored for the rest of that proposal (also by TTC)")."""
     speeds = np.hypot(states[:, VX], states[:, VY])
     direction = np.stack([np.cos(states[:, HEADING]), np.sin(states[:, HEADING])], axis=-1)  # [41, 2]
     for t in range(TTC_LAST_STEP[version] + 1):
@@ -209,13 +212,12 @@ def time_to_collision(geo, states, corners, areas, ignored: set[int], version: s
             hits = np.flatnonzero(shapely.intersects(shapely.polygons(shifted), polys))
             for h in hits:
                 obj = int(idx[h])
-                if obj in ignored:
+                if ignored.get(obj, NUM_STATES) <= t:
                     continue
                 centroid = geo.obj_pose[obj, keys.CURRENT_INDEX + t + k, :2]
                 angle = _relative_angle(states[t, :3], centroid)
                 if angle < AHEAD_ANGLE or (ego_in_risky_area and angle <= BEHIND_ANGLE):
                     return 0.0
-                ignored.add(obj)
     return 1.0
 
 
