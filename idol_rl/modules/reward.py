@@ -1,0 +1,130 @@
+"""Step 7: the reward model (imitation and simulator sub-metric heads) and the fused score."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import dispatch
+from torch import nn
+
+from idol_rl.modules.common import LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY, StepModule, mlp
+
+IMITATION_KEY = ("plan", "imitation_logit")
+SCORE_KEY = ("plan", "score")
+SELECTED_KEY = ("plan", "selected")
+
+
+def metric_key(name: str) -> tuple[str, str, str]:
+    """("plan", "metric_logit", <metric>): the logit of the sigmoid head of one sub-metric."""
+    return ("plan", "metric_logit", name)
+
+
+class BEVFeatureNet(nn.Module):
+    """Small conv net on a G x G x d latent BEV (1x1 reduction, ``layers`` 3x3 convs),
+    mean-pooled to one d-vector."""
+
+    def __init__(self, d_model: int, channels: int, layers: int, grid: int) -> None:
+        super().__init__()
+        self.grid = grid
+        convs: list[nn.Module] = [nn.Conv2d(d_model, channels, 1), nn.GELU()]
+        for _ in range(layers):
+            convs += [nn.Conv2d(channels, channels, 3, padding=1), nn.GELU()]
+        self.net = nn.Sequential(*convs)
+        self.out = nn.Linear(channels, d_model)
+
+    def forward(self, tokens: torch.Tensor) -> torch.Tensor:
+        """[M, N, d] -> [M, d]."""
+        m, n, d = tokens.shape
+        x = tokens.transpose(1, 2).reshape(m, d, self.grid, self.grid)
+        return self.out(self.net(x).mean(dim=(-2, -1)))
+
+
+class RewardModel(StepModule):
+    """Per-candidate reward features and heads (WoTE's design).
+
+    Features of candidate k: the pooled conv features of the current BEV B^(0) and of the
+    last imagined state B_k^(U) of the candidate's rollout, its ego query e_k (the query
+    the rollout started from) and the rollout's final ego query e_k^(U), concatenated and
+    fused by an MLP. Heads (one MLP each): the imitation logit (softmax over K) and one
+    sigmoid logit per simulator sub-metric of ``metrics``.
+
+    in_keys: ("latent", "bev_tokens") [B, N, d], ("latent", "rollout_bev")
+    [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d].
+    out_keys: ("plan", "imitation_logit") [B, K], ("plan", "metric_logit", m) [B, K] for m in
+    ``metrics``.
+    """
+
+    def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
+                 in_keys=(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY), out_keys=None) -> None:
+        self.metrics = tuple(metrics)
+        super().__init__(in_keys, out_keys if out_keys is not None else [IMITATION_KEY] + [metric_key(m) for m in self.metrics])
+        self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
+        self.fuse = mlp(4 * d_model, hidden, d_model)
+        self.imitation_head = mlp(d_model, hidden, 1)
+        self.metric_heads = nn.ModuleDict({m: mlp(d_model, hidden, 1) for m in self.metrics})
+
+    def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor):
+        b, k = rollout_query.shape[:2]
+        current = self.bev_net(bev).unsqueeze(1).expand(b, k, -1)  # [B, K, d]
+        future = self.bev_net(rollout_bev[:, :, -1].flatten(0, 1)).reshape(b, k, -1)  # [B, K, d]
+        h = self.fuse(torch.cat([current, future, rollout_query[:, :, 0], rollout_query[:, :, -1]], dim=-1))  # [B, K, d]
+        imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
+        metric_logits = {m: head(h).squeeze(-1) for m, head in self.metric_heads.items()}  # each [B, K]
+        return imitation, metric_logits
+
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        imitation, metric_logits = self.score_features(*(tensordict.get(k) for k in self.in_keys))
+        tensordict.set(self.out_keys[0], imitation)
+        for m, key in zip(self.metrics, self.out_keys[1:], strict=True):
+            tensordict.set(key, metric_logits[m])
+        return tensordict
+
+
+class ScoreFusion(StepModule):
+    """Fused selection score and the selected trajectory (no parameters).
+
+    score_k = imitation * log softmax_k(imitation_logit) + sum_m log_weights[m] * log s_m
+    + sum_weight * log(sum_m sum_coefficients[m] * s_m), s_m = sigmoid(metric logit m).
+    WoTE's v1 form: imitation 0.1, log {nc: 0.5, dac: 0.5}, sum_weight 1, sum {ttc: 5,
+    comfort: 2, ep: 5}; Hydra-MDP's v2 form: 0.03, {tlc: 0.1, nc: 0.1, dac: 0.9, ddc: 0.2},
+    6, {ttc: 7, ep: 7, lk: 3}. The selected trajectory is the candidate of highest score.
+
+    in_keys: ("plan", "imitation_logit"), ("plan", "metric_logit", m) for the metrics the
+    weights name, ("plan", "trajectory") [B, K, 8, 3].
+    out_keys: ("plan", "score") [B, K], ("plan", "selected") [B, 8, 3].
+    """
+
+    def __init__(self, imitation: float, log_weights: Mapping[str, float], sum_weight: float,
+                 sum_coefficients: Mapping[str, float], *, trajectory_key=("plan", "trajectory")) -> None:
+        self.imitation = float(imitation)
+        self.log_weights = {m: float(w) for m, w in log_weights.items()}
+        self.sum_weight = float(sum_weight)
+        self.sum_coefficients = {m: float(c) for m, c in sum_coefficients.items()}
+        names = sorted(set(self.log_weights) | set(self.sum_coefficients))
+        super().__init__([IMITATION_KEY, *(metric_key(m) for m in names), trajectory_key], [SCORE_KEY, SELECTED_KEY])
+        self._names = names
+
+    def fuse(self, imitation_logit: torch.Tensor, metric_logits: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        score = self.imitation * F.log_softmax(imitation_logit, dim=-1)  # [B, K]
+        for m, w in self.log_weights.items():
+            score = score + w * F.logsigmoid(metric_logits[m])
+        if self.sum_coefficients:
+            total = sum(c * torch.sigmoid(metric_logits[m]) for m, c in self.sum_coefficients.items())
+            score = score + self.sum_weight * torch.log(total.clamp_min(1e-6))
+        return score
+
+    @staticmethod
+    def select(score: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        best = score.argmax(dim=-1)  # [B]
+        return trajectory[torch.arange(trajectory.shape[0], device=trajectory.device), best]  # [B, 8, 3]
+
+    @dispatch(auto_batch_size=False)
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        score = self.fuse(tensordict.get(IMITATION_KEY), {m: tensordict.get(metric_key(m)) for m in self._names})
+        tensordict.set(SCORE_KEY, score)
+        tensordict.set(SELECTED_KEY, self.select(score, tensordict.get(self.in_keys[-1])))
+        return tensordict
