@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
@@ -119,15 +120,18 @@ class BEVSemanticLoss(IDOLLossModule):
                 f"{self.ignore_index}, got {target[bad][:4].tolist()}"
             )
         safe = torch.where(supervised, target, torch.zeros_like(target))  # [B, P]
-        log_p = logits.log_softmax(1).gather(1, safe[:, None]).squeeze(1)  # [B, P]
-        pixel = -log_p
+        pixel = F.cross_entropy(logits, safe, reduction="none")  # [B, P], -log p_t (fused kernel)
         if self.focal_gamma > 0:
-            pixel = (1 - log_p.exp()).pow(self.focal_gamma) * pixel
+            pixel = (1 - (-pixel).exp()).pow(self.focal_gamma) * pixel
         pixel = torch.where(supervised, pixel, torch.zeros_like(pixel))
         count = supervised.sum(-1)  # [B]
         per_scene = pixel.sum(-1) / count.clamp_min(1)
-        accuracy = masked_mean((logits.argmax(1) == target).float(), supervised)
-        return per_scene, count, accuracy
+        # Hit = the target's logit is the largest (ties count); amax is ~100x faster than
+        # argmax over the class dimension of a [B, C, P] tensor on CPU.
+        with torch.no_grad():
+            target_logit = logits.gather(1, safe[:, None]).squeeze(1)  # [B, P]
+            hit = (target_logit >= logits.amax(1)).float()
+        return per_scene, count, masked_mean(hit, supervised)
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

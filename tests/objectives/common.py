@@ -251,6 +251,16 @@ class LossContract:
         for key, value in zip(loss.out_keys, result, strict=True):
             torch.testing.assert_close(value, expected[key])
 
+    def test_select_out_keys(self):
+        batch = self.make_batch()
+        loss = self.make_loss()
+        first = loss_entries(loss(batch))[0]
+        expected = loss(batch)[first]
+        loss.select_out_keys(first)
+        assert list(loss(batch).keys()) == [first]
+        kwargs = {"_".join(as_tuple(key)): batch.get(key) for key in loss.in_keys}
+        torch.testing.assert_close(loss(**kwargs), expected)
+
     def test_docstring_example_runs(self):
         tests = [t for t in doctest.DocTestFinder().find(self.loss_cls, globs={}) if t.examples]
         assert tests, "the docstring has a runnable example"
