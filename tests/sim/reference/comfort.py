@@ -73,23 +73,19 @@ def comfort_v1(states: np.ndarray) -> float:
     return float(within_bounds(f))
 
 
-def past_ego_series(ego: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def past_ego_series(ego: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Logged ego at t = -1.5 .. -0.2 s (14 samples): heading, a_x, a_y, yaw rate, yaw acceleration.
 
-    The yaw acceleration is not logged; it is the backward difference of the logged yaw rate
-    (the bicycle model defines it the same way), forward at the first sample of the log.
+    The yaw acceleration is not logged: it is 0, as for the initial state of the tracker
+    (one rule for every field the log lacks).
     """
-    lo, hi = keys.CURRENT_INDEX - 15, keys.CURRENT_INDEX - 1  # log indices 0 .. 13
-    yaw_rate_all = ego["yaw_rate"]
-    yaw_acc_all = np.zeros_like(yaw_rate_all)
-    yaw_acc_all[1:] = np.diff(yaw_rate_all) / DELTA
-    yaw_acc_all[0] = yaw_acc_all[1] if len(yaw_acc_all) > 1 else 0.0
+    lo, hi = keys.CURRENT_INDEX - 15, keys.CURRENT_INDEX - 1  # log indices of -1.5 s and -0.1 s
     return (
         ego["pose"][lo:hi, 2],
         ego["acceleration"][lo:hi, 0],
         ego["acceleration"][lo:hi, 1],
-        yaw_rate_all[lo:hi],
-        yaw_acc_all[lo:hi],
+        ego["yaw_rate"][lo:hi],
+        np.zeros(hi - lo),
     )
 
 

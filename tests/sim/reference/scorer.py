@@ -236,8 +236,13 @@ def lane_keeping(geo: SceneGeometry, centres: np.ndarray, areas: EgoAreas) -> fl
 # ----------------------------------------------------------------------------------------
 # One proposal, two proposals, aggregation
 # ----------------------------------------------------------------------------------------
-def _proposal_metrics(geo, arrays, states, version, previous_states=None) -> tuple[dict[str, float], float]:
-    """Every sub-metric except EP, and the raw progress [m]."""
+def _proposal_metrics(
+    geo, arrays, states, version, previous_states=None, normaliser_only: bool = False
+) -> tuple[dict[str, float], float]:
+    """Every sub-metric except EP, and the raw progress [m].
+
+    ``normaliser_only``: just the multiplicative metrics (what PDM-Closed contributes to EP).
+    """
     corners, centres = ego_geometry(states)
     areas = ego_areas(geo, corners, centres, states[:, [X, Y]])
     nc, ignored = no_at_fault_collision(geo, states, corners, areas)
@@ -245,6 +250,8 @@ def _proposal_metrics(geo, arrays, states, version, previous_states=None) -> tup
     if version == "v2":
         m["ddc"] = driving_direction(centres, areas, version)
         m["tlc"] = traffic_light(geo, corners)
+    if normaliser_only:
+        return m, raw_progress(geo, centres)
     m["ttc"] = time_to_collision(geo, states, corners, areas, ignored, version)
     if version == "v1":
         m["comfort"] = comfort_v1(states)
@@ -302,7 +309,7 @@ def _score_pair(arrays, geo, plan, pdm_plan, version, previous=None):
         prev_states = track(initial_state(ego, keys.CURRENT_INDEX - keys.PLAN_STRIDE), previous)
     m, raw = _proposal_metrics(geo, arrays, states, version, prev_states)
     pdm_states = track(initial_state(ego, keys.CURRENT_INDEX), pdm_plan)
-    m_pdm, raw_pdm = _proposal_metrics(geo, arrays, pdm_states, version)
+    m_pdm, raw_pdm = _proposal_metrics(geo, arrays, pdm_states, version, normaliser_only=True)
     product = _product(m, version)
     normaliser = max(raw * product, raw_pdm * _product(m_pdm, version))
     m["ep"] = _ego_progress(raw, product, normaliser, version)

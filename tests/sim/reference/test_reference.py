@@ -437,6 +437,19 @@ def test_hc_sees_the_logged_past():
     assert score(make_scene(), constant_speed_plan(10.0), version="v2")["hc"] == 1.0
 
 
+def test_hc_shifts_accelerations_to_the_box_centre():
+    # A logged yaw rate of 1.4 rad/s before t = 0 (rear-axle acceleration 0): at the box centre
+    # a_x = 1.461 * 1.4^2 = 2.86 m/s^2 > 2.40 for several samples, so HC fails; v1 comfort
+    # (no past, rear axle) does not see it.
+    yaw_rate = np.zeros(keys.NUM_LOG)
+    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.4
+    scene = make_scene(ego_yaw_rate=yaw_rate)
+    assert score(scene, constant_speed_plan(10.0), version="v2")["hc"] == 0.0
+    assert score(scene, constant_speed_plan(10.0), version="v1")["comfort"] == 1.0
+    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.0  # 1.46 m/s^2: within bounds
+    assert score(make_scene(ego_yaw_rate=yaw_rate), constant_speed_plan(10.0), version="v2")["hc"] == 1.0
+
+
 def test_lane_offset_held_fails_lane_keeping():
     lanes = [straight_lane(0.0, width=5.0)]
     held = make_scene(lanes=lanes, ego_pose=straight_log(10.0, 1.0))
