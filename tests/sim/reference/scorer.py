@@ -7,6 +7,23 @@ implementations of one spec that must agree.
 
 Conventions: poses are rear-axle (x, y, heading) in the current rear-axle frame of the scene;
 "step" t = 0 .. 40 is a 0.1 s simulation step, i.e. log index ``CURRENT_INDEX + t``.
+
+Readings of the spec where it leaves a choice (a disagreement with the batched scorer on one
+of these is a question for the spec, not a bug of either side):
+
+* An object NC finds not at fault at step s is skipped by NC after that check and by TTC at
+  ego steps t >= s; TTC does not add objects to the list itself.
+* "Stopped" objects: speed at the first valid step in t = 0 .. 40; centroid = box centre at
+  the step tested.
+* Point tests (corners, centre, rear axle) are strict interior (``shapely.contains_xy``);
+  polygon tests (collisions, red lights, the front bumper) are ``intersects`` (touching counts).
+* "In an intersection": the box centre for DDC (v2) and LK, the rear axle for TTC.
+* State fields the log lacks (steering rate, yaw acceleration) are 0, at the tracker's initial
+  state and in the logged past of HC.
+* HC moves the acceleration to the box centre along x only, a_x + 1.461 (w^2 + alpha) (nuPlan's
+  convention); a_y is unchanged. EC uses the rear-axle accelerations of the states.
+* EC features are filtered over each plan's own 41 states, then compared on the overlap.
+* PDM-Closed contributes only its multiplicative product and raw progress (EP normaliser).
 """
 
 from __future__ import annotations
