@@ -73,8 +73,6 @@ class InputReader:
     shape seen.
     """
 
-    _KINDS = ("float", "int", "bool")
-
     def __init__(self, tensordict: TensorDictBase) -> None:
         self.tensordict = tensordict
         self.sizes: dict[str, int] = {}

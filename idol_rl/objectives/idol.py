@@ -5,6 +5,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
+from types import MappingProxyType
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -136,12 +137,14 @@ class IDOLLoss(IDOLLossModule):
         unknown = sorted(set(given) - set(TERMS))
         if unknown:
             raise ValueError(f"loss.weights: unknown term(s) {unknown}; the terms are {list(TERMS)}")
-        self.weights: dict[str, float] = {}
+        resolved: dict[str, float] = {}
         for name in TERMS:
             value = float(given.get(name, DEFAULT_WEIGHTS[name]))
             if not value >= 0:
                 raise ValueError(f"loss.weights.{name} must be >= 0, got {value!r}")
-            self.weights[name] = value
+            resolved[name] = value
+        # Read-only: which terms run (and so in_keys / out_keys) is fixed at construction.
+        self.weights: Mapping[str, float] = MappingProxyType(resolved)
         sections = {"off": off, "off_im": off_im, "im": im, "sim": sim, "map": map, "policy": policy}
         self.terms = nn.ModuleDict({name: self._build_term(name, sections[name]) for name in TERMS})
         out_keys: list[str] = []

@@ -97,6 +97,12 @@ def test_zero_weight_removes_the_term_and_its_gradient():
     assert "loss_map" not in IDOLLoss(weights={"map": 0.0})(no_bev).keys()
 
 
+def test_weights_are_fixed_at_construction():
+    loss = IDOLLoss()
+    with pytest.raises(TypeError):
+        loss.weights["policy"] = 1.0  # would silently desynchronise in_keys / out_keys
+
+
 def test_policy_term_is_off_by_default():
     assert DEFAULT_WEIGHTS["policy"] == 0.0
     loss = IDOLLoss()

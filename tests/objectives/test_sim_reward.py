@@ -104,7 +104,12 @@ def test_metric_weights_scale_terms_and_zero_weight_removes_the_metric():
     base = SimRewardLoss(candidates="anchor")(batch)
     weighted = SimRewardLoss(candidates="anchor", metric_weights={"nc": 3.0, "ttc": 0.0})
     assert ("plan", "metric_logit", "ttc") not in weighted.in_keys
-    out = weighted(batch.exclude(("plan", "metric_logit", "ttc")))
+    heads = {m: batch["plan", "metric_logit", m].clone().requires_grad_(True) for m in ("nc", "ttc")}
+    for m, head in heads.items():
+        batch["plan", "metric_logit", m] = head
+    out = weighted(batch)
+    out["loss_sim"].backward()
+    assert heads["ttc"].grad is None and heads["nc"].grad is not None  # a zero-weight head gets no gradient
     # with every scene having the same number of valid candidates the weights act linearly
     expected = base["loss_sim"] + 2.0 * base["sim_bce_nc"] - base["sim_bce_ttc"]
     assert out["loss_sim"].item() == pytest.approx(expected.item(), rel=1e-5)
