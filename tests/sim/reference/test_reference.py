@@ -159,6 +159,29 @@ def test_speed_curvature_fit_recovers_constant_motion():
     np.testing.assert_allclose(curvatures, 1 / radius * v / chord_speed, rtol=1e-3)
 
 
+def test_speed_fit_follows_constant_acceleration():
+    t = np.arange(41) * 0.1
+    s = 3.0 * t + 0.5 * 1.5 * t**2  # 3 m/s, accelerating at 1.5 m/s^2
+    poses = np.stack([s, np.zeros_like(t), np.zeros_like(t)], axis=-1)
+    speeds, curvatures = fit_speed_and_curvature(poses)
+    np.testing.assert_allclose(speeds, np.diff(s) / 0.1, atol=1e-3)  # step-average speeds
+    np.testing.assert_allclose(curvatures, 0.0, atol=1e-9)
+
+
+def test_tracker_changes_lane():
+    # A smooth 3 s lane change to y = 3.5 m at 10 m/s: the one-shot LQR (1 s lookahead) follows
+    # it with some overshoot, and the ego ends up in the target lane.
+    t = np.arange(1, 9) * 0.5
+    phase = np.pi * np.clip(t / 3.0, 0.0, 1.0)
+    y = 3.5 * (1 - np.cos(phase)) / 2
+    heading = np.arctan2(3.5 * np.pi / 6 * np.sin(phase), 10.0)
+    plan = np.stack([10.0 * t, y, heading], axis=-1)
+    states = simulate_reference(make_scene(ego_speed=10.0), plan)
+    assert np.all(np.abs(states[30:, 1] - 3.5) < 1.0)
+    assert abs(states[-1, 1] - 3.5) < 0.7 and abs(states[-1, 2]) < 0.1
+    assert np.abs(states[:, 3] - 10.0).max() < 0.2
+
+
 # ----------------------------------------------------------------------------------------
 # Ego areas
 # ----------------------------------------------------------------------------------------
@@ -198,6 +221,9 @@ def test_multiple_lanes_flag():
     scene = make_scene(lanes=TWO_LANES)
     assert not _areas_for(scene, _static_states(0.0, 0.0, 0.0)).multiple_lanes.any()
     assert _areas_for(scene, _static_states(0.0, 1.75, 0.0)).multiple_lanes.all()
+    # A connector corridor is a lane polygon too (of either kind).
+    connector = straight_lane(2.5, lane_id=7, kind=keys.LaneKind.CONNECTOR)
+    assert _areas_for(make_scene(lanes=[straight_lane(0.0), connector]), _static_states(0.0, 1.0, 0.0)).multiple_lanes.all()
     # Two segments of one lane id count as one lane polygon.
     same_lane = [straight_lane(0.0, x1=10.5, lane_id=3), straight_lane(0.0, x0=10.0, lane_id=3)]
     assert not _areas_for(make_scene(lanes=same_lane), _static_states(8.0, 0.0, 0.0)).multiple_lanes.any()
