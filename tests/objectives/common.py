@@ -236,6 +236,14 @@ class LossContract:
             with pytest.raises(ValueError, match=re.escape(key_name(key)) + ".*expected shape"):
                 loss(bad)
 
+    def test_batch_sized_tensordict(self):
+        """A replay-buffer sample has batch size [B] and per-scene anchors: same result."""
+        batch = self.make_batch()
+        sample = batch.clone()
+        sample["plan", "anchor"] = batch["plan", "anchor"].expand(B, -1, -1, -1).clone()
+        sample.batch_size = [B]
+        assert_outputs_close(self.make_loss()(sample), self.make_loss()(batch))
+
     # --- determinism, tensor calls, documentation ---------------------------------------
     def test_deterministic(self):
         assert_outputs_close(self.make_loss()(self.make_batch()), self.make_loss()(self.make_batch()), rtol=0, atol=0)
