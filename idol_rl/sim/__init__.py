@@ -1,1 +1,31 @@
-"""idol_rl.sim"""
+"""idol_rl.sim: batched tracker (LQR + kinematic bicycle), PDM metrics, PDM-Closed, aggregation.
+
+Public names: :class:`PDMScorer` (NAVSIM v1 PDMS / v2 EPDMS), :class:`PDMClosedPlanner` and
+:func:`pdm_closed_proposals` (PDM-Closed), :func:`simulate` (the tracker), the aggregation
+functions and the Savitzky-Golay operators.
+"""
+
+from idol_rl.sim.aggregate import aggregate, ego_progress, human_filter, two_stage_score, two_stage_weights
+from idol_rl.sim.map_index import MapIndex
+from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
+from idol_rl.sim.savgol import savgol_matrix
+from idol_rl.sim.scorer import METRIC_KEYS, PDMClosedPlanner, PDMScorer
+from idol_rl.sim.tracker import StateIndex, TrackerConfig, simulate
+
+__all__ = [
+    "METRIC_KEYS",
+    "IDMConfig",
+    "MapIndex",
+    "PDMClosedPlanner",
+    "PDMScorer",
+    "StateIndex",
+    "TrackerConfig",
+    "aggregate",
+    "ego_progress",
+    "human_filter",
+    "pdm_closed_proposals",
+    "savgol_matrix",
+    "simulate",
+    "two_stage_score",
+    "two_stage_weights",
+]

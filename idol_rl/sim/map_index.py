@@ -1,0 +1,352 @@
+"""A uniform-grid index of a batch of scene maps, for exact point queries.
+
+The map semantics are those of :mod:`idol_rl.data.keys` (module docstring): a lane segment
+covers the points within ``lane_width / 2`` of its centreline polyline, with flat ends and
+round joins (shapely's ``buffer(w / 2, cap_style="flat", join_style="round")``), i.e. the
+union of one rectangle per polyline edge and, at every turning interior vertex, the round
+join: the sector of the disc on the outer side between the two edge normals (no full disc,
+which would poke out past the flat end of a lane made of short edges). Area polygons (intersections, roundabout sectors, car parks) are simple polygons.
+
+Testing every query point against every edge would cost ``points x edges``; instead each
+scene gets a grid of ``cell`` metre cells and every cell lists the few edges whose covered
+region can reach it. A point then tests only the edges of its cell (exactly, no
+rasterisation). Polygons use the same grid: each cell stores whether its centre lies in
+each polygon, and a point's membership flips once per polygon edge crossed by the segment
+from the cell centre to the point (that segment stays inside the cell, so only edges that
+touch the cell matter).
+
+Besides lane segments, the route centreline is indexed as a corridor of radius
+``route_radius`` with round ends (distance to the polyline <= radius), for lane keeping.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from idol_rl.data.keys import AreaKind, LaneKind
+
+# Edge feature columns: start point, unit direction, length, radius, full disc at the start
+# (route), full disc at the end (route's last edge), round-join sector at the start (lanes),
+# unit direction of the previous edge (for the sector).
+_AX, _AY, _UX, _UY, _LEN, _R, _DISC_A, _DISC_B, _WEDGE, _PX, _PY = range(11)
+_NF = 11
+
+
+@dataclass
+class PointQuery:
+    """Answers for a set of query points [Q]."""
+
+    lane: torch.Tensor | None  # [Q, L + 1] bool: inside lane polygon l (last column: padding)
+    drivable: torch.Tensor  # [Q] inside the drivable area (LANE corridors or area polygons)
+    on_route: torch.Tensor  # [Q] inside an on-route corridor
+    near_route: torch.Tensor  # [Q] within route_radius of the route centreline
+    intersection: torch.Tensor  # [Q] inside an INTERSECTION / ROUNDABOUT polygon
+
+
+class MapIndex:
+    """Grid index of the maps of a scene batch (``world.map`` and ``world.route`` of a
+    TensorDict [B]).
+
+    Args:
+        scenes: TensorDict [B] following the scene contract.
+        cell: grid cell size (m).
+        route_radius: radius of the route corridor used for lane keeping (m).
+        dtype: floating dtype of the stored geometry.
+    """
+
+    def __init__(self, scenes: TensorDictBase, *, cell: float = 1.0, route_radius: float = 0.5, dtype=torch.float32):
+        self.cell = float(cell)
+        self.dtype = dtype
+        mp = scenes["world", "map"]
+        device = mp["lane_centerline"].device
+        self.device = device
+        b = scenes.batch_size[0]
+        self.batch = b
+
+        # ---------------- corridor edges: lane segments ------------------------------
+        pts = mp["lane_centerline"].to(dtype)  # [B, S, P, 2]
+        pvalid = mp["lane_point_valid"]  # [B, S, P]
+        lvalid = mp["lane_valid"]  # [B, S]
+        s_count, p_count = pts.shape[1], pts.shape[2]
+        edge_valid = pvalid[..., 1:] & pvalid[..., :-1] & lvalid[..., None]  # [B, S, P-1]
+        a = pts[..., :-1, :]
+        bpt = pts[..., 1:, :]
+        radius = (mp["lane_width"].to(dtype) / 2)[..., None].expand(edge_valid.shape)
+        seg_d = bpt - a
+        seg_u = seg_d / torch.linalg.vector_norm(seg_d, dim=-1, keepdim=True).clamp_min(1e-12)
+        prev_u = torch.cat([seg_u[..., :1, :], seg_u[..., :-1, :]], dim=-2)  # [B, S, P-1, 2]
+        turn = (seg_u[..., 0] * prev_u[..., 1] - seg_u[..., 1] * prev_u[..., 0]).abs() > 1e-9
+        turn |= (seg_u * prev_u).sum(-1) < 0
+        wedge = torch.zeros_like(edge_valid)
+        wedge[..., 1:] = edge_valid[..., :-1] & turn[..., 1:]  # round joins at turning interior vertices
+        disc_a = torch.zeros_like(edge_valid)
+        disc_b = torch.zeros_like(edge_valid)
+        # Lane ids -> dense per-scene indices for the multiple-lanes test.
+        lane_id = torch.where(lvalid, mp["lane_id"], torch.full_like(mp["lane_id"], -1))  # [B, S]
+        dense = torch.full_like(lane_id, -1)
+        num_lanes = 0
+        for i in range(b):
+            ids = lane_id[i]
+            uniq, inv = torch.unique(ids[ids >= 0], return_inverse=True)
+            dense[i, ids >= 0] = inv
+            num_lanes = max(num_lanes, int(uniq.numel()))
+        self.num_lanes = num_lanes
+        lane_kind = mp["lane_kind"]
+        flag_lane = (lane_kind == int(LaneKind.LANE)) & lvalid
+        flag_route = mp["lane_on_route"] & lvalid
+        seg_lane = torch.where(dense >= 0, dense, torch.full_like(dense, num_lanes))  # padding -> L
+        per_edge = lambda x: x[..., None].expand(edge_valid.shape)  # noqa: E731
+
+        # ---------------- corridor edges: route centreline ----------------------------
+        route = scenes["world", "route", "centerline"].to(dtype)  # [B, R, 2]
+        rvalid = scenes["world", "route", "valid"]  # [B, R]
+        r_edge_valid = rvalid[:, 1:] & rvalid[:, :-1]  # [B, R-1]
+        r_count = rvalid.long().sum(1)
+        r_idx = torch.arange(route.shape[1] - 1, device=device)
+        r_last = r_idx[None] == (r_count[:, None] - 2)
+
+        # Flatten both kinds into one edge table per scene: [B, E0, ...].
+        fa = torch.cat([a.flatten(1, 2), route[:, :-1]], dim=1)
+        fb = torch.cat([bpt.flatten(1, 2), route[:, 1:]], dim=1)
+        fvalid = torch.cat([edge_valid.flatten(1, 2), r_edge_valid], dim=1)
+        frad = torch.cat([radius.flatten(1, 2), torch.full_like(route[:, 1:, 0], route_radius)], dim=1)
+        fdisc_a = torch.cat([disc_a.flatten(1, 2), torch.ones_like(r_edge_valid)], dim=1)
+        fdisc_b = torch.cat([disc_b.flatten(1, 2), r_last], dim=1)
+        fwedge = torch.cat([wedge.flatten(1, 2), torch.zeros_like(r_edge_valid)], dim=1)
+        fprev = torch.cat([prev_u.flatten(1, 2), torch.zeros_like(route[:, 1:])], dim=1)
+        zeros_r = torch.zeros_like(r_edge_valid)
+        self_lane = torch.cat([per_edge(seg_lane).flatten(1, 2), torch.full_like(r_idx[None].expand_as(r_edge_valid), num_lanes)], dim=1)
+        fl_lane = torch.cat([per_edge(flag_lane).flatten(1, 2), zeros_r], dim=1)
+        fl_onroute = torch.cat([per_edge(flag_route).flatten(1, 2), zeros_r], dim=1)
+        fl_route = torch.cat([torch.zeros_like(edge_valid).flatten(1, 2), r_edge_valid], dim=1)
+        fl_lanepoly = torch.cat([per_edge(dense >= 0).flatten(1, 2), zeros_r], dim=1)
+        del s_count, p_count
+
+        # ---------------- area polygons ---------------------------------------------
+        verts = mp["area_polygon"].to(dtype)  # [B, G, V, 2]
+        vvalid = mp["area_vertex_valid"] & mp["area_valid"][..., None]  # [B, G, V]
+        self.num_polygons = verts.shape[1]
+        area_kind = mp["area_kind"]
+        self.poly_intersection = ((area_kind == int(AreaKind.INTERSECTION)) | (area_kind == int(AreaKind.ROUNDABOUT))) & mp["area_valid"]  # [B, G]
+        self.poly_valid = mp["area_valid"] & (vvalid.long().sum(-1) >= 3)
+        nxt = _next_index(vvalid)
+        pe_start = verts
+        pe_end = torch.gather(verts, 2, nxt[..., None].expand_as(verts))
+        pe_valid = vvalid & self.poly_valid[..., None]
+
+        # ---------------- grid extents per scene ------------------------------------
+        big = torch.finfo(dtype).max
+        lo_e = torch.minimum(fa, fb) - frad[..., None]
+        hi_e = torch.maximum(fa, fb) + frad[..., None]
+        lo_e = torch.where(fvalid[..., None], lo_e, torch.full_like(lo_e, big))
+        hi_e = torch.where(fvalid[..., None], hi_e, torch.full_like(hi_e, -big))
+        lo_p = torch.where(pe_valid[..., None], verts, torch.full_like(verts, big)).flatten(1, 2)
+        hi_p = torch.where(pe_valid[..., None], verts, torch.full_like(verts, -big)).flatten(1, 2)
+        lo = torch.minimum(lo_e.amin(1), lo_p.amin(1) if lo_p.shape[1] else lo_e.amin(1))  # [B, 2]
+        hi = torch.maximum(hi_e.amax(1), hi_p.amax(1) if hi_p.shape[1] else hi_e.amax(1))
+        empty = (lo > hi).any(-1)
+        lo = torch.where(empty[:, None], torch.zeros_like(lo), lo) - self.cell
+        hi = torch.where(empty[:, None], torch.zeros_like(hi), hi) + self.cell
+        dims = torch.ceil((hi - lo) / self.cell).long().clamp_min(1)  # [B, 2] (nx, ny)
+        self.origin = lo  # [B, 2]
+        self.dims = dims
+        counts = dims[:, 0] * dims[:, 1]
+        self.cell_offset = torch.cumsum(counts, 0) - counts  # [B]
+        self.num_cells = int(counts.sum())  # sentinel cell = num_cells (empty)
+
+        # ---------------- edge table + cell lists -----------------------------------
+        d = fb - fa
+        length = torch.linalg.vector_norm(d, dim=-1)
+        unit = d / length.clamp_min(1e-12)[..., None]
+        feat = torch.stack(
+            [fa[..., 0], fa[..., 1], unit[..., 0], unit[..., 1], length, frad, fdisc_a.to(dtype), fdisc_b.to(dtype),
+             fwedge.to(dtype), fprev[..., 0], fprev[..., 1]], dim=-1
+        )  # [B, E0, 11]
+        scene_of = torch.arange(b, device=device)[:, None].expand(fvalid.shape)
+        keep = fvalid
+        e_feat = torch.cat([feat[keep], torch.zeros(1, _NF, dtype=dtype, device=device)])  # [E + 1, 11]
+        table = self._cells_near_edges(e_feat[:-1], scene_of[keep], pad_value=e_feat.shape[0] - 1)  # [cells + 1, W]
+        pad = lambda x, v: torch.cat([x[keep], torch.tensor([v], device=device)])  # noqa: E731
+        # Per-cell dense blocks: a query gathers one contiguous row per point.
+        self.cell_feat = e_feat[table]  # [cells + 1, W, 11]
+        self.cell_lane = pad(self_lane, num_lanes)[table]  # [cells + 1, W]
+        self.cell_is_lane = pad(fl_lane, False)[table]
+        self.cell_on_route = pad(fl_onroute, False)[table]
+        self.cell_route = pad(fl_route, False)[table]
+        self.cell_lanepoly = pad(fl_lanepoly, False)[table]
+
+        # polygon edges
+        p_keep = pe_valid
+        p_scene = torch.arange(b, device=device)[:, None, None].expand(pe_valid.shape)[p_keep]
+        p_poly = torch.arange(verts.shape[1], device=device)[None, :, None].expand(pe_valid.shape)[p_keep]
+        s0, s1 = pe_start[p_keep], pe_end[p_keep]
+        self.pedge_start = torch.cat([s0, torch.zeros(1, 2, dtype=dtype, device=device)])
+        self.pedge_end = torch.cat([s1, torch.zeros(1, 2, dtype=dtype, device=device)])
+        self.pedge_poly = torch.cat([p_poly, torch.tensor([max(self.num_polygons, 1) - 1], device=device)])
+        self.pedge_real = torch.cat([torch.ones_like(p_poly, dtype=torch.bool), torch.tensor([False], device=device)])
+        pd = s1 - s0
+        plen = torch.linalg.vector_norm(pd, dim=-1)
+        pu = pd / plen.clamp_min(1e-12)[:, None]
+        z = torch.zeros_like(plen)
+        p_feat = torch.stack([s0[:, 0], s0[:, 1], pu[:, 0], pu[:, 1], plen, z, z, z, z, z, z], -1)
+        self.pedge_cells = self._cells_near_edges(p_feat, p_scene, pad_value=self.pedge_start.shape[0] - 1)
+        # centre of every cell inside each polygon of its scene: [num_cells + 1, G]
+        centres, c_scene = self._cell_centres()
+        g = self.num_polygons
+        if g:
+            from idol_rl.sim.geometry import points_in_polygons
+
+            inside = torch.zeros(self.num_cells + 1, g, dtype=torch.bool, device=device)
+            chunk = 65536
+            for start in range(0, self.num_cells, chunk):
+                sl = slice(start, min(start + chunk, self.num_cells))
+                sc = c_scene[sl]
+                inside[sl] = points_in_polygons(centres[sl][:, None, :], verts[sc], vvalid[sc]) & self.poly_valid[sc]
+            self.cell_in_poly = inside
+        else:
+            self.cell_in_poly = torch.zeros(self.num_cells + 1, 0, dtype=torch.bool, device=device)
+        self.cell_centres = torch.cat([centres, torch.zeros(1, 2, dtype=dtype, device=device)])
+
+    # ------------------------------------------------------------------------------
+    def _cell_centres(self) -> tuple[torch.Tensor, torch.Tensor]:
+        counts = self.dims[:, 0] * self.dims[:, 1]
+        scene = torch.repeat_interleave(torch.arange(self.batch, device=self.device), counts)
+        local = torch.arange(self.num_cells, device=self.device) - self.cell_offset[scene]
+        nx = self.dims[scene, 0]
+        ix, iy = local % nx, local // nx
+        xy = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + self.origin[scene]
+        return xy, scene
+
+    def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> torch.Tensor:
+        """Padded [num_cells + 1, W] lists of the edges (rows of ``feat``) whose covered
+        region can reach a point of each cell (a superset: exact tests follow)."""
+        device = self.device
+        n = feat.shape[0]
+        if n == 0:
+            return torch.full((self.num_cells + 1, 1), pad_value, dtype=torch.long, device=device)
+        half = self.cell * math.sqrt(0.5)  # cell centre -> corner
+        p = feat[:, [_AX, _AY]]
+        q = p + feat[:, [_UX, _UY]] * feat[:, _LEN, None]
+        r = feat[:, _R]
+        org = self.origin[scene]
+        lo = torch.floor((torch.minimum(p, q) - r[:, None] - half - org) / self.cell).long()
+        hi = torch.floor((torch.maximum(p, q) + r[:, None] + half - org) / self.cell).long()
+        dims = self.dims[scene]
+        lo = torch.maximum(lo, torch.zeros_like(lo))
+        hi = torch.minimum(hi, dims - 1)
+        span = (hi - lo + 1).clamp_min(0)  # [n, 2]
+        # Every (edge, cell) pair of the bounding boxes, without padding to the largest box.
+        sizes = span[:, 0] * span[:, 1]
+        seg = torch.repeat_interleave(torch.arange(n, device=device), sizes)
+        first = torch.cumsum(sizes, 0) - sizes
+        k = torch.arange(seg.numel(), device=device) - first[seg]
+        ix = lo[seg, 0] + k % span[seg, 0]
+        iy = lo[seg, 1] + k // span[seg, 0]
+        centre = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + org[seg]
+        f = feat[seg]
+        rel = centre - f[:, [_AX, _AY]]
+        along = (rel * f[:, [_UX, _UY]]).sum(-1)
+        perp = (rel[:, 0] * f[:, _UY] - rel[:, 1] * f[:, _UX]).abs()
+        rr = f[:, _R] + half
+        ok = (along >= -half) & (along <= f[:, _LEN] + half) & (perp <= rr)
+        ok |= ((f[:, _DISC_A] > 0) | (f[:, _WEDGE] > 0)) & (torch.linalg.vector_norm(rel, dim=-1) <= rr)
+        end = rel - f[:, [_UX, _UY]] * f[:, _LEN, None]
+        ok |= (f[:, _DISC_B] > 0) & (torch.linalg.vector_norm(end, dim=-1) <= rr)
+        seg, ix, iy = seg[ok], ix[ok], iy[ok]
+        cell = self.cell_offset[scene[seg]] + iy * dims[seg, 0] + ix
+        order = torch.argsort(cell * (n + 1) + seg)
+        cell, seg = cell[order], seg[order]
+        per_cell = torch.bincount(cell, minlength=self.num_cells + 1)
+        width = max(int(per_cell.max()) if per_cell.numel() else 1, 1)
+        start = torch.cumsum(per_cell, 0) - per_cell
+        rank = torch.arange(cell.numel(), device=device) - start[cell]
+        table = torch.full((self.num_cells + 1, width), pad_value, dtype=torch.long, device=device)
+        table[cell, rank] = seg
+        return table
+
+    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        rel = (points - self.origin[scene]) / self.cell
+        idx = torch.floor(rel)
+        dims = self.dims[scene]
+        inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
+        idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
+        cell = self.cell_offset[scene] + idx[:, 1] * dims[:, 0] + idx[:, 0]
+        return torch.where(inside, cell, torch.full_like(cell, self.num_cells))
+
+    # ------------------------------------------------------------------------------
+    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False) -> PointQuery:
+        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q]."""
+        points = points.to(self.dtype)
+        cell = self._cell_of(points, scene)  # [Q]
+        # corridors
+        f = self.cell_feat[cell]  # [Q, W, 11]
+        rx = points[:, None, 0] - f[..., _AX]
+        ry = points[:, None, 1] - f[..., _AY]
+        ux, uy, length, r = f[..., _UX], f[..., _UY], f[..., _LEN], f[..., _R]
+        along = rx * ux + ry * uy
+        perp = (rx * uy - ry * ux).abs()
+        covered = (along >= 0) & (along <= length) & (perp <= r) & (length > 0)
+        r2 = r * r
+        da = rx * rx + ry * ry <= r2
+        covered |= (f[..., _DISC_A] > 0) & da
+        # round join: the disc sector beyond the previous edge and before this one
+        covered |= (f[..., _WEDGE] > 0) & da & (along <= 0) & (rx * f[..., _PX] + ry * f[..., _PY] >= 0)
+        bx = rx - ux * length
+        by = ry - uy * length
+        covered |= (f[..., _DISC_B] > 0) & (bx * bx + by * by <= r2)  # [Q, W]
+        drivable = (covered & self.cell_is_lane[cell]).any(-1)
+        on_route = (covered & self.cell_on_route[cell]).any(-1)
+        near_route = (covered & self.cell_route[cell]).any(-1)
+        lane = None
+        if lanes:
+            lane = torch.zeros(points.shape[0], self.num_lanes + 1, dtype=torch.bool, device=self.device)
+            lane.scatter_reduce_(1, self.cell_lane[cell], covered & self.cell_lanepoly[cell], reduce="amax")
+        # polygons
+        g = self.num_polygons
+        if g:
+            pe = self.pedge_cells[cell]  # [Q, W2]
+            c = self.cell_centres[cell]  # [Q, 2]
+            s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [Q, W2, 2]
+            flip = _crosses(c[:, None, :], points[:, None, :], s0, s1) & self.pedge_real[pe]
+            parity = torch.zeros(points.shape[0], g, dtype=torch.long, device=self.device)
+            parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
+            in_poly = self.cell_in_poly[cell] ^ (parity % 2 == 1)  # [Q, G]
+            in_poly &= self.poly_valid[scene]
+            drivable = drivable | in_poly.any(-1)
+            intersection = (in_poly & self.poly_intersection[scene]).any(-1)
+        else:
+            intersection = torch.zeros_like(drivable)
+        return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
+
+
+def _next_index(valid: torch.Tensor) -> torch.Tensor:
+    v = valid.shape[-1]
+    idx = torch.arange(v, device=valid.device)
+    count = valid.long().sum(-1, keepdim=True)
+    nxt = idx + 1
+    return torch.where(nxt >= count, torch.zeros_like(nxt), nxt).expand(valid.shape)
+
+
+def _point_segment_distance(x: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    d = q - p
+    den = (d * d).sum(-1).clamp_min(1e-24)
+    t = (((x - p) * d).sum(-1) / den).clamp(0, 1)
+    return torch.linalg.vector_norm(x - (p + t[..., None] * d), dim=-1)
+
+
+def _crosses(c: torch.Tensor, p: torch.Tensor, s0: torch.Tensor, s1: torch.Tensor) -> torch.Tensor:
+    """Segment c-p crosses edge s0-s1, with a half-open rule at the edge's end points so
+    that a vertex on c-p is counted once for the two edges meeting there."""
+
+    def orient(a, b, x):
+        return (b[..., 0] - a[..., 0]) * (x[..., 1] - a[..., 1]) - (b[..., 1] - a[..., 1]) * (x[..., 0] - a[..., 0])
+
+    o_s0 = orient(c, p, s0) > 0
+    o_s1 = orient(c, p, s1) > 0
+    o_c = orient(s0, s1, c)
+    o_p = orient(s0, s1, p)
+    return (o_s0 != o_s1) & ((o_c > 0) != (o_p > 0)) & (o_c != 0)

@@ -1,0 +1,283 @@
+"""Per-proposal sub-metrics of simulated ego states (SCORER.md sections 1 and 2).
+
+:func:`measure` takes the simulated states of P proposals per scene and returns every raw
+sub-metric (before EP normalisation and aggregation) as [B, P] tensors. Each proposal is
+measured on its own (its own ignore list of not-at-fault objects), so metrics of a
+candidate never depend on the other candidates of the batch (SCORER.md section 2b).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from tensordict import TensorDictBase
+
+from idol_rl.data.keys import (
+    AGENT_CLASSES,
+    CURRENT_INDEX,
+    EGO_LENGTH,
+    EGO_WIDTH,
+    NUM_LOG,
+    NUM_PAST,
+)
+from idol_rl.sim.comfort import comfort_v1, extended_comfort, history_comfort
+from idol_rl.sim.geometry import (
+    angle_to,
+    box_corners,
+    box_intersects_polygon,
+    boxes_intersect_u,
+    segment_intersects_box,
+)
+from idol_rl.sim.map_index import MapIndex
+from idol_rl.sim.tracker import StateIndex, box_centre
+
+EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault
+TRACK_STOPPED_SPEED = 5e-3  # NC: an agent at or below this speed is static
+TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped
+BEHIND_ANGLE = math.radians(150.0)
+AHEAD_ANGLE = math.radians(20.0)
+TTC_OFFSETS = (0, 3, 6, 9)  # 0, 0.3, 0.6, 0.9 s
+DDC_HORIZON = 10  # window [t - 10, t] of 0.1 s steps
+DDC_COMPLIANCE = 2.0
+DDC_VIOLATION = 6.0
+LK_COUNTER = 20
+PROGRESS_THRESHOLD = 5.0
+NUM_HISTORY_COMFORT = 14  # logged past samples prepended for HC (t = -1.5 .. -0.2 s)
+
+
+def ego_boxes(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Centre [..., 2], heading [...] and corners [..., 4, 2] of the ego box of states."""
+    centre = box_centre(states)
+    heading = states[..., StateIndex.HEADING]
+    return centre, heading, box_corners(centre, heading, EGO_LENGTH, EGO_WIDTH)
+
+
+def route_arclength(points: torch.Tensor, route: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Arc length (m) of each point's nearest point on the route polyline.
+
+    points [B, Q, 2]; route [B, R, 2] with valid prefix [B, R] -> [B, Q].
+    """
+    a, b = route[:, :-1], route[:, 1:]  # [B, R-1, 2]
+    seg_ok = valid[:, 1:] & valid[:, :-1]
+    d = b - a
+    seg_len = torch.linalg.vector_norm(d, dim=-1)
+    start = torch.cat([torch.zeros_like(seg_len[:, :1]), torch.cumsum(torch.where(seg_ok, seg_len, 0.0), 1)[:, :-1]], 1)
+    rel = points[:, :, None, :] - a[:, None]  # [B, Q, R-1, 2]
+    t = ((rel * d[:, None]).sum(-1) / (seg_len**2).clamp_min(1e-18)[:, None]).clamp(0, 1)
+    nearest = a[:, None] + t[..., None] * d[:, None]
+    dist = torch.linalg.vector_norm(points[:, :, None, :] - nearest, dim=-1)
+    dist = torch.where(seg_ok[:, None], dist, torch.full_like(dist, float("inf")))
+    idx = dist.argmin(-1)  # first minimum, as a left-to-right scan
+    arc = torch.gather(start, 1, idx) + torch.gather(t * seg_len[:, None], 2, idx[..., None])[..., 0]
+    return arc
+
+
+def measure(
+    version: str,
+    scenes: TensorDictBase,
+    index: MapIndex,
+    states: torch.Tensor,
+    *,
+    previous_states: torch.Tensor | None = None,
+) -> dict[str, torch.Tensor]:
+    """Raw sub-metrics of simulated proposals.
+
+    Args:
+        version: "v1" or "v2".
+        scenes: TensorDict [B] (scene contract).
+        index: :class:`MapIndex` of the same scenes.
+        states: [B, P, 41, 11] simulated states (current rear-axle frame).
+        previous_states: v2 only, [B, P, 41, 11] states of the plan made 0.5 s earlier
+            (t = -0.5 .. 3.5 s); EC is computed when given.
+
+    Returns:
+        dict of [B, P] float tensors: nc, dac, ttc, progress (raw, m), and comfort (v1) or
+        ddc, tlc, lk, hc and, with ``previous_states``, ec (v2).
+    """
+    b, p, t_len, _ = states.shape
+    dtype, device = states.dtype, states.device
+    full = states
+    # Geometry in float32 (cm-level decisions need no more); comfort keeps the full dtype.
+    states = states.float()
+    gdtype = torch.float32
+    centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
+    scene_idx = torch.arange(b, device=device)[:, None, None].expand(b, p, t_len)
+    speed = torch.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])  # [B, P, T]
+    ego_u = torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # [B, P, T, 2]
+    rear = states[..., :2]
+
+    # ---------------- ego-area flags (section 1) ------------------------------------
+    qc = index.query(corners.reshape(-1, 2), scene_idx[..., None].expand(b, p, t_len, 4).reshape(-1), lanes=True)
+    lane = qc.lane.reshape(b, p, t_len, 4, -1)[..., :-1]  # [B, P, T, 4, L]
+    per_lane = lane.sum(-2)  # corners inside each lane polygon
+    multiple_lanes = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)  # [B, P, T]
+    non_drivable = qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4
+    pts = torch.stack([centre, rear], dim=3)  # [B, P, T, 2, 2]
+    qp = index.query(pts.reshape(-1, 2), scene_idx[..., None].expand(b, p, t_len, 2).reshape(-1))
+    on_route = qp.on_route.reshape(b, p, t_len, 2)[..., 0]
+    near_route = qp.near_route.reshape(b, p, t_len, 2)[..., 0]
+    centre_in_intersection = qp.intersection.reshape(b, p, t_len, 2)[..., 0]
+    rear_in_intersection = qp.intersection.reshape(b, p, t_len, 2)[..., 1]
+    oncoming = ~on_route
+
+    out: dict[str, torch.Tensor] = {}
+
+    # ---------------- objects ---------------------------------------------------------
+    ttc_steps = t_len if version == "v1" else t_len - TTC_OFFSETS[-1]
+    obj = scenes["world", "objects"]
+    m = obj["pose"].shape[1]
+    last_log = CURRENT_INDEX + max(t_len - 1, ttc_steps - 1 + TTC_OFFSETS[-1])
+    if last_log >= NUM_LOG:
+        raise ValueError(f"the object log ends at index {NUM_LOG - 1}; TTC needs index {last_log}")
+    nc = torch.ones(b, p, dtype=gdtype, device=device)
+    ttc = torch.ones(b, p, dtype=gdtype, device=device)
+    if m:
+        o_pose = obj["pose"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H, 3]
+        o_valid = obj["valid"][:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H]
+        o_size = obj["size"].to(gdtype)  # [B, M, 3]
+        o_vel = obj["velocity"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]
+        o_u = torch.stack([torch.cos(o_pose[..., 2]), torch.sin(o_pose[..., 2])], -1)  # [B, M, H, 2]
+        seen = o_valid.any(-1)
+        first = torch.where(seen, o_valid.float().argmax(-1), torch.zeros_like(o_valid[..., 0], dtype=torch.long))  # [B, M]
+        first_speed = torch.linalg.vector_norm(torch.gather(o_vel, 2, first[..., None, None].expand(b, m, 1, 2))[:, :, 0], dim=-1)
+        # "Stopped" is decided once, at the object's first appearance in the horizon (NAVSIM
+        # keeps the first-seen tracked object per token); geometry uses the current box.
+        is_static = ~obj["is_agent"] | (first_speed <= TRACK_STOPPED_SPEED)  # [B, M]
+        agent_class = torch.zeros_like(obj["is_agent"])
+        for c in AGENT_CLASSES:
+            agent_class |= obj["class"] == int(c)
+        penalty = torch.where(agent_class, torch.zeros_like(nc[:, :1]), torch.full_like(nc[:, :1], 0.5))  # [B, M]
+        o_len, o_wid = o_size[..., 0], o_size[..., 1]
+
+        # Circumscribed-circle screening: only pairs that can touch get the exact tests.
+        ego_radius = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2)
+        reach = ego_radius + torch.hypot(o_len, o_wid) / 2 + 1e-3  # [B, M]
+
+        def candidate_pairs(ego_xy, t0, steps):
+            """(b, p, t, m) index lists of ego boxes at ``ego_xy`` [B, P, steps, 2] near
+            objects at log steps t0 .. t0 + steps - 1."""
+            oc = o_pose[:, :, t0 : t0 + steps, :2]  # [B, M, steps, 2]
+            d2 = ((ego_xy[:, :, :, None, :] - oc.transpose(1, 2)[:, None]) ** 2).sum(-1)  # [B, P, steps, M]
+            near = (d2 <= (reach**2)[:, None, None, :]) & o_valid[:, None, :, t0 : t0 + steps].transpose(2, 3)
+            return near.nonzero(as_tuple=True)
+
+        # NC over steps 0..T-1: the ego box against the object boxes of the same step.
+        ib, ip, it, im = candidate_pairs(centre, 0, t_len)
+        o_xy = o_pose[ib, im, it, :2]
+        o_h = o_pose[ib, im, it, 2]
+        lw = (o_len[ib, im], o_wid[ib, im])
+        e_c, e_h = centre[ib, ip, it], heading[ib, ip, it]
+        touch = boxes_intersect_u(e_c, ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it], *lw)
+        ego_stopped = speed[ib, ip, it] <= EGO_STOPPED_SPEED
+        behind = angle_to(rear[ib, ip, it], e_h, o_xy) > BEHIND_ANGLE
+        front = segment_intersects_box(corners[ib, ip, it, 0], corners[ib, ip, it, 3], o_xy, o_h, *lw)
+        lateral_fault = multiple_lanes[ib, ip, it] | non_drivable[ib, ip, it]
+        fault = ~ego_stopped & (is_static[ib, im] | (~behind & (front | lateral_fault)))
+        shape = (b, p, t_len, m)
+        at_fault = torch.zeros(shape, dtype=torch.bool, device=device)
+        not_fault = torch.zeros(shape, dtype=torch.bool, device=device)
+        at_fault[ib, ip, it, im] = touch & fault
+        not_fault[ib, ip, it, im] = touch & ~fault
+        steps = torch.arange(t_len, device=device)[None, None, :, None]
+        first_nf = torch.where(not_fault, steps, torch.full_like(steps, t_len)).amin(2, keepdim=True)  # [B, P, 1, M]
+        counted = (at_fault & (steps < first_nf)).any(2)  # [B, P, M]
+        cost = torch.where(counted, penalty[:, None, :].expand_as(counted), torch.ones_like(counted, dtype=penalty.dtype))
+        nc = cost.amin(-1)
+        ignored = not_fault.any(2)  # [B, P, M]; NAVSIM's final per-proposal ignore list
+
+        # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k.
+        fault_area = multiple_lanes | non_drivable | rear_in_intersection  # [B, P, T]
+        direction = ego_u[:, :, :ttc_steps]  # [B, P, Tt, 2]
+        hit = torch.zeros(b, p, dtype=torch.bool, device=device)
+        for k in TTC_OFFSETS:
+            shift = centre[:, :, :ttc_steps] + direction * (speed[:, :, :ttc_steps, None] * (k * 0.1))
+            ib, ip, it, im = candidate_pairs(shift, k, ttc_steps)
+            o_xy = o_pose[ib, im, it + k, :2]
+            e_h = heading[ib, ip, it]
+            inter = boxes_intersect_u(shift[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it + k], o_len[ib, im], o_wid[ib, im])
+            ang = angle_to(rear[ib, ip, it], e_h, o_xy)
+            fault = (ang < AHEAD_ANGLE) | (fault_area[ib, ip, it] & (ang <= BEHIND_ANGLE))
+            ok = inter & fault & (speed[ib, ip, it] >= TTC_STOPPED_SPEED) & ~ignored[ib, ip, im]
+            hit[ib[ok], ip[ok]] = True
+        ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
+    out["nc"] = nc.to(dtype)
+    out["ttc"] = ttc.to(dtype)
+    out["dac"] = (~non_drivable.any(-1)).to(dtype)
+
+    # ---------------- progress ---------------------------------------------------------
+    route = scenes["world", "route", "centerline"].to(dtype)
+    rvalid = scenes["world", "route", "valid"]
+    centre_full = ego_boxes(full[:, :, [0, -1]])[0]  # progress in full precision
+    ends = centre_full.reshape(b, p * 2, 2)
+    arc = route_arclength(ends, route, rvalid).reshape(b, p, 2)
+    out["progress"] = (arc[..., 1] - arc[..., 0]).clamp_min(0.0)
+
+    if version == "v1":
+        out["comfort"] = comfort_v1(full).to(dtype)
+        return out
+
+    # ---------------- v2: DDC, TLC, LK, HC, EC -----------------------------------------
+    step = torch.linalg.vector_norm(torch.diff(centre, dim=2), dim=-1)  # [B, P, T-1]
+    step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
+    step = torch.where(oncoming & ~centre_in_intersection, step, torch.zeros_like(step))
+    csum = torch.cumsum(step, -1)
+    lagged = torch.cat([torch.zeros_like(csum[..., : DDC_HORIZON + 1]), csum[..., : -(DDC_HORIZON + 1)]], -1)
+    window = (csum - lagged).amax(-1)
+    out["ddc"] = torch.where(
+        window < DDC_COMPLIANCE, torch.ones_like(window), torch.where(window < DDC_VIOLATION, torch.full_like(window, 0.5), torch.zeros_like(window))
+    )
+
+    lights = scenes["world", "lights"]
+    tlc = torch.ones(b, p, dtype=dtype, device=device)
+    if lights["polygon"].shape[1]:
+        active = lights["valid"] & lights["on_route"] & (lights["vertex_valid"].long().sum(-1) >= 3)  # [B, C]
+        red_step = lights["red"][:, :, torch.arange(t_len, device=device) // 5]  # [B, C, T]
+        red = red_step & active[..., None]
+        if bool(red.any()):
+            verts = lights["polygon"].to(gdtype)[:, None, None]  # [B, 1, 1, C, V, 2]
+            vval = lights["vertex_valid"][:, None, None]
+            touch = box_intersects_polygon(
+                corners[:, :, :, None], centre[:, :, :, None], heading[:, :, :, None], EGO_LENGTH, EGO_WIDTH, verts, vval
+            )  # [B, P, T, C]
+            bad = (touch & red.transpose(1, 2)[:, None]).flatten(2).any(-1)
+            tlc = torch.where(bad, torch.zeros_like(tlc), tlc)
+    out["tlc"] = tlc
+
+    counter = torch.zeros(b, p, dtype=torch.long, device=device)
+    failed = torch.zeros(b, p, dtype=torch.bool, device=device)
+    for t in range(t_len):
+        skip = centre_in_intersection[..., t]
+        far = ~near_route[..., t]
+        counter = torch.where(skip, counter, torch.where(far, counter + 1, torch.zeros_like(counter)))
+        failed |= counter >= LK_COUNTER
+    out["lk"] = (~failed).to(dtype)
+
+    past = past_states(scenes, dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11]
+    out["hc"] = history_comfort(torch.cat([past, full], dim=2)).to(dtype)
+    if previous_states is not None:
+        shift = 5  # 0.5 s between the plans
+        out["ec"] = extended_comfort(full[:, :, :-shift], previous_states[:, :, shift:]).to(dtype)
+    return out
+
+
+def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
+    """Logged ego states at t = -1.5 .. -0.2 s ([B, 14, 11]) for history comfort.
+
+    Yaw acceleration is not logged: backward difference of the logged yaw rate (0 for
+    the first sample).
+    """
+    ego = scenes["world", "ego"]
+    sl = slice(0, NUM_HISTORY_COMFORT)
+    pose = ego["pose"].to(dtype)[:, sl]
+    b, n = pose.shape[:2]
+    s = torch.zeros(b, n, len(StateIndex), dtype=dtype, device=pose.device)
+    s[..., 0:3] = pose
+    s[..., 3:5] = ego["velocity"].to(dtype)[:, sl]
+    s[..., 5:7] = ego["acceleration"].to(dtype)[:, sl]
+    s[..., StateIndex.STEERING_ANGLE] = ego["steering_angle"].to(dtype)[:, sl]
+    yaw = ego["yaw_rate"].to(dtype)[:, : NUM_HISTORY_COMFORT]
+    s[..., StateIndex.YAW_RATE] = yaw
+    s[..., 1:, StateIndex.YAW_ACCELERATION] = torch.diff(yaw, dim=1) / 0.1
+    assert NUM_PAST >= NUM_HISTORY_COMFORT
+    return s

@@ -1,0 +1,170 @@
+"""PDM-Closed for the embedded world: the EP normaliser and a privileged baseline planner.
+
+NAVSIM's PDM-Closed (Dauner et al., "Parting with misconceptions about learning-based
+vehicle motion planning") forms proposals by following the route centreline and its
++/- 1 m lateral offsets with IDM policies at 0.2, 0.4, 0.6, 0.8 and 1.0 of the speed limit,
+simulates and scores all of them with the PDM scorer and keeps the best. Ours does the same
+on the scene tensors: 3 paths x 5 IDM targets = 15 proposals per scene, IDM parameters as
+NAVSIM's configuration (min gap 1.0 m, headway 1.5 s, a_max 1.5, b 3.0 m/s^2, exponent 10,
+fallback target 15 m/s). Leading obstacles are the logged objects (privileged: their true
+future) whose boxes overlap the ego's swept width along the path, and red on-route lights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+
+from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_WIDTH, PLAN_STEPS, PLAN_STRIDE
+from idol_rl.sim.metrics import route_arclength
+
+
+@dataclass(frozen=True)
+class IDMConfig:
+    """IDM parameters of NAVSIM's PDM-Closed configuration."""
+
+    speed_limit_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
+    lateral_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)  # centreline first, as NAVSIM
+    fallback_target_velocity: float = 15.0
+    min_gap_to_lead_agent: float = 1.0
+    headway_time: float = 1.5
+    accel_max: float = 1.5
+    decel_max: float = 3.0
+    exponent: float = 10.0
+    dt: float = 0.1
+    steps: int = 40
+
+
+def _polyline_frames(route: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Arc length [B, R], unit tangent [B, R, 2] and left normal of a valid-prefix polyline
+    (invalid tail points repeat the last valid point)."""
+    count = valid.long().sum(1).clamp_min(1)
+    idx = torch.minimum(torch.arange(route.shape[1], device=route.device)[None], count[:, None] - 1)
+    pts = torch.gather(route, 1, idx[..., None].expand(-1, -1, 2))
+    seg = torch.diff(pts, dim=1)
+    seg_len = torch.linalg.vector_norm(seg, dim=-1)
+    arc = torch.cat([torch.zeros_like(seg_len[:, :1]), torch.cumsum(seg_len, 1)], 1)
+    tangent = seg / seg_len.clamp_min(1e-9)[..., None]
+    # Tangent at a vertex: the outgoing edge (the last vertex keeps the incoming one);
+    # degenerate (repeated) points take the previous tangent.
+    tangent = torch.cat([tangent, tangent[:, -1:]], 1)
+    good = torch.cat([seg_len > 1e-9, torch.zeros_like(seg_len[:, :1], dtype=torch.bool)], 1)
+    for _ in range(2):  # fill isolated degenerate tangents from the left
+        shifted = torch.cat([tangent[:, :1], tangent[:, :-1]], 1)
+        tangent = torch.where(good[..., None], tangent, shifted)
+        good = good | torch.cat([good[:, :1], good[:, :-1]], 1)
+    normal = torch.stack([-tangent[..., 1], tangent[..., 0]], -1)
+    return pts, arc, tangent, normal
+
+
+def _sample(arc: torch.Tensor, values: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    """Linear interpolation of ``values`` [B, R, D] at arc lengths ``s`` [B, Q] -> [B, Q, D]."""
+    r = arc.shape[1]
+    i = torch.searchsorted(arc.contiguous(), s.contiguous(), right=True).clamp(1, r - 1)
+    a0, a1 = torch.gather(arc, 1, i - 1), torch.gather(arc, 1, i)
+    w = ((s - a0) / (a1 - a0).clamp_min(1e-9)).clamp(0, 1)[..., None]
+    v0 = torch.gather(values, 1, (i - 1)[..., None].expand(-1, -1, values.shape[-1]))
+    v1 = torch.gather(values, 1, i[..., None].expand(-1, -1, values.shape[-1]))
+    return v0 + w * (v1 - v0)
+
+
+def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, dtype=torch.float64) -> torch.Tensor:
+    """The PDM-Closed proposals of each scene: [B, 15, 8, 3] rear-axle poses at 0.5 .. 4.0 s
+    (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0)."""
+    cfg = cfg or IDMConfig()
+    route = scenes["world", "route", "centerline"].to(dtype)
+    rvalid = scenes["world", "route", "valid"]
+    b = route.shape[0]
+    device = route.device
+    pts, arc, tangent, normal = _polyline_frames(route, rvalid)
+    end = arc.gather(1, (rvalid.long().sum(1).clamp_min(1) - 1)[:, None])[:, 0]  # [B]
+
+    ego = scenes["world", "ego"]
+    pose0 = ego["pose"].to(dtype)[:, CURRENT_INDEX]  # [B, 3]
+    v_start = ego["velocity"].to(dtype)[:, CURRENT_INDEX, 0].clamp_min(0.0)
+    s0 = route_arclength(pose0[:, None, :2], route, rvalid)[:, 0]  # [B]
+    # Speed limit at the ego's place along the route.
+    limits = scenes["world", "route", "speed_limit"].to(dtype)
+    near = torch.searchsorted(arc.contiguous(), s0[:, None].contiguous()).clamp(0, arc.shape[1] - 1)[:, 0]
+    limit = limits.gather(1, near[:, None])[:, 0]
+    limit = torch.where(limit > 0, limit, torch.full_like(limit, cfg.fallback_target_velocity))
+
+    offsets = torch.tensor(cfg.lateral_offsets, dtype=dtype, device=device)  # [O]
+    fractions = torch.tensor(cfg.speed_limit_fractions, dtype=dtype, device=device)  # [F]
+    n_o, n_f = offsets.numel(), fractions.numel()
+    target_v = (fractions[None] * limit[:, None])[:, None, :].expand(b, n_o, n_f)  # [B, O, F]
+
+    # Obstacles along the path: objects (their logged future) and red on-route lights.
+    obj = scenes["world", "objects"]
+    steps = cfg.steps
+    sl = slice(CURRENT_INDEX, CURRENT_INDEX + steps + 1)
+    o_pose = obj["pose"].to(dtype)[:, :, sl]  # [B, M, T, 3]
+    o_valid = obj["valid"][:, :, sl]
+    o_vel = obj["velocity"].to(dtype)[:, :, sl]
+    o_size = obj["size"].to(dtype)
+    m = o_pose.shape[1]
+    if m:
+        flat = o_pose[..., :2].reshape(b, -1, 2)
+        s_obj = route_arclength(flat, route, rvalid).reshape(b, m, steps + 1)
+        foot = _sample(arc, pts, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
+        tan = _sample(arc, tangent, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
+        nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
+        lat = ((o_pose[..., :2] - foot) * nrm).sum(-1)  # signed lateral offset [B, M, T]
+        rel_h = o_pose[..., 2] - torch.atan2(tan[..., 1], tan[..., 0])
+        hl, hw = o_size[..., 0, None] / 2, o_size[..., 1, None] / 2
+        along_ext = hl * torch.cos(rel_h).abs() + hw * torch.sin(rel_h).abs()
+        lat_ext = hl * torch.sin(rel_h).abs() + hw * torch.cos(rel_h).abs()
+        v_along = (o_vel * tan).sum(-1)
+    lights = scenes["world", "lights"]
+    c = lights["polygon"].shape[1]
+    if c:
+        lverts = lights["polygon"].to(dtype)
+        lvalid = lights["vertex_valid"]
+        s_l = route_arclength(lverts.reshape(b, -1, 2), route, rvalid).reshape(b, c, -1)
+        s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length
+        active = lights["valid"] & lights["on_route"]
+        red = lights["red"][:, :, torch.arange(steps + 1, device=device) // 5] & active[..., None]  # [B, C, T]
+
+    s = s0[:, None, None].expand(b, n_o, n_f).clone()
+    v = v_start[:, None, None].expand(b, n_o, n_f).clone()
+    progress = [s]
+    big = torch.full_like(s, 1e6)
+    for t in range(steps):
+        lead_s = big
+        lead_v = torch.zeros_like(s)
+        front = s + EGO_FRONT_LENGTH
+        if m:
+            blocking = o_valid[:, :, t, None] & (
+                (lat[:, :, t, None] - offsets[None, None]).abs() < lat_ext[:, :, t, None] + EGO_WIDTH / 2
+            )  # [B, M, O]
+            rear_s = (s_obj[:, :, t] - along_ext[:, :, t])[:, :, None, None]  # [B, M, 1, 1]
+            ahead = blocking[..., None] & (s_obj[:, :, t, None, None] > s[:, None])  # [B, M, O, F]
+            cand = torch.where(ahead, rear_s.expand_as(ahead), torch.full_like(ahead, 1e6, dtype=dtype))
+            lead_s, arg = cand.min(1)
+            lead_v = torch.gather(v_along[:, :, t, None, None].expand_as(cand), 1, arg[:, None])[:, 0]
+            lead_v = torch.where(lead_s < 1e6, lead_v, torch.zeros_like(lead_v))
+        if c:
+            stop = torch.where(red[:, :, t], s_l, torch.full_like(s_l, float("inf")))[:, :, None, None]  # [B, C, 1, 1]
+            stop = torch.where(stop > front[:, None], stop, torch.full_like(stop.expand(-1, -1, n_o, n_f), float("inf")))
+            stop_s = stop.amin(1)
+            use = stop_s < lead_s
+            lead_s = torch.where(use, stop_s, lead_s)
+            lead_v = torch.where(use, torch.zeros_like(lead_v), lead_v)
+        gap = (lead_s - front).clamp_min(cfg.min_gap_to_lead_agent)
+        s_star = cfg.min_gap_to_lead_agent + v * cfg.headway_time + v * (v - lead_v) / (2 * (cfg.accel_max * cfg.decel_max) ** 0.5)
+        acc = cfg.accel_max * (1 - (v / target_v.clamp_min(1e-6)) ** cfg.exponent - (s_star / gap) ** 2)
+        acc = acc.clamp(-cfg.decel_max, cfg.accel_max)
+        s = s + cfg.dt * v
+        v = (v + cfg.dt * acc).clamp_min(0.0)
+        progress.append(s)
+    prog = torch.stack(progress, -1)[..., PLAN_STRIDE::PLAN_STRIDE][..., :PLAN_STEPS]  # [B, O, F, 8]
+    prog = torch.minimum(prog, end[:, None, None, None])
+    flat = prog.reshape(b, -1)
+    base = _sample(arc, pts, flat).reshape(b, n_o, n_f, PLAN_STEPS, 2)
+    tan = _sample(arc, tangent, flat).reshape(b, n_o, n_f, PLAN_STEPS, 2)
+    nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
+    xy = base + offsets[None, :, None, None, None] * nrm
+    heading = torch.atan2(tan[..., 1], tan[..., 0])
+    return torch.cat([xy, heading[..., None]], -1).reshape(b, n_o * n_f, PLAN_STEPS, 3)

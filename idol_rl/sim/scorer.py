@@ -1,0 +1,231 @@
+"""The batched PDM scorer: NAVSIM's PDMS (v1) and EPDMS (v2) on scene TensorDicts.
+
+Usage::
+
+    scorer = PDMScorer("v2")
+    out = scorer(scenes, trajectories)          # scenes [B], trajectories [B, K, 8, 3]
+    out["epdms"], out["nc"], out["pdm_closed_trajectory"]   # [B, K], [B, K], [B, K, 8, 3]
+
+Each candidate is scored as NAVSIM scores one agent trajectory together with PDM-Closed
+(SCORER.md section 2b): it is simulated and measured on its own, and its EP is normalised by
+the larger of its own and PDM-Closed's progress x multiplier. Nothing of one candidate
+influences another, so B x K batching equals K separate two-proposal runs.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from idol_rl.data.keys import CURRENT_INDEX, PLAN_STEPS, PLAN_STRIDE, SCENE_KEYS
+from idol_rl.data.validate import validate
+from idol_rl.sim.aggregate import AGGREGATE_KEY, aggregate, ego_progress, human_filter, multiplier
+from idol_rl.sim.map_index import MapIndex
+from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure
+from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
+from idol_rl.sim.tracker import TrackerConfig, initial_state_from_log, simulate
+
+VERSIONS = ("v1", "v2")
+METRIC_KEYS = {
+    "v1": ("nc", "dac", "ep", "ttc", "comfort"),
+    "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
+}
+_NEEDED = tuple(s for s in SCENE_KEYS if s.key[0] in ("world", "expert"))
+
+
+def _check_trajectories(name: str, x, batch: int, ndim_plan: int = 4) -> torch.Tensor:
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"'{name}' must be a torch.Tensor, got {type(x).__name__}")
+    if not x.is_floating_point():
+        raise TypeError(f"'{name}' must be floating point, got {x.dtype}")
+    want = "[B, K, 8, 3]" if ndim_plan == 4 else "[B, 8, 3]"
+    if x.ndim != ndim_plan or x.shape[0] != batch or tuple(x.shape[-2:]) != (PLAN_STEPS, 3):
+        raise ValueError(f"'{name}': expected shape {want} with B={batch}, got {list(x.shape)}")
+    bad = ~torch.isfinite(x)
+    if bad.any():
+        where = bad.nonzero()[0].tolist()
+        raise ValueError(f"'{name}': {int(bad.sum())} non-finite values (NaN / inf), first at index {where}")
+    return x
+
+
+class PDMScorer:
+    """NAVSIM's PDM score, batched over scenes and candidates (pure torch, CPU or GPU).
+
+    Args:
+        version: "v1" (PDMS: nc, dac, ep, ttc, comfort) or "v2" (EPDMS: nc, dac, ddc, tlc,
+            ep, ttc, lk, hc, ec).
+        human_filter: v2 only; lift every sub-metric that is 0 for the logged human
+            trajectory (scored alone) to 1 before aggregation (SCORER.md section 3).
+        dtype: computation dtype (float64 matches NAVSIM's numpy code; outputs are float32).
+        cell: map-index grid cell (m); a speed knob, results do not depend on it.
+        tracker: LQR / bicycle parameters; idm: PDM-Closed parameters.
+
+    Call with ``scenes`` (TensorDict [B], scene contract of :mod:`idol_rl.data.keys`) and
+    ``trajectories`` [B, K, 8, 3] (rear-axle x, y, heading at t = 0.5 .. 4.0 s, current
+    rear-axle frame). Returns a TensorDict [B, K] with the version's sub-metrics, the
+    aggregate (``pdms`` or ``epdms``), ``progress`` (raw EP progress, m),
+    ``pdm_closed_trajectory`` [B, K, 8, 3] (the EP reference used, the same for every K)
+    and, with ``return_states``, ``states`` [B, K, 41, 11] (see ``tracker.StateIndex``).
+    """
+
+    def __init__(
+        self,
+        version: str = "v1",
+        *,
+        human_filter: bool = False,
+        dtype: torch.dtype = torch.float64,
+        cell: float = 1.0,
+        tracker: TrackerConfig | None = None,
+        idm: IDMConfig | None = None,
+    ):
+        if version not in VERSIONS:
+            raise ValueError(f"PDMScorer version must be one of {VERSIONS}, got {version!r}")
+        if human_filter and version != "v2":
+            raise ValueError("the human filter is part of EPDMS (version='v2')")
+        self.version = version
+        self.human_filter = human_filter
+        self.dtype = dtype
+        self.cell = cell
+        self.tracker = tracker or TrackerConfig()
+        self.idm = idm or IDMConfig()
+        self.metric_keys = METRIC_KEYS[version]
+        self.aggregate_key = AGGREGATE_KEY[version]
+
+    # ------------------------------------------------------------------------------
+    def _prepare(self, scenes: TensorDictBase) -> TensorDictBase:
+        if not isinstance(scenes, TensorDictBase):
+            raise TypeError(f"scenes must be a TensorDict, got {type(scenes).__name__}")
+        if scenes.batch_dims != 1:
+            raise ValueError(f"scenes must have batch size [B], got {list(scenes.batch_size)}")
+        validate(scenes, _NEEDED, required=_NEEDED)
+        return scenes
+
+    def simulate(self, scenes: TensorDictBase, trajectories: torch.Tensor, *, log_index: int = CURRENT_INDEX) -> torch.Tensor:
+        """Simulated states [B, K, 41, 11] of plans [B, K, 8, 3] tracked from the logged ego
+        state at ``log_index`` (the plan's start time)."""
+        ego = scenes["world", "ego"]
+        b, k = trajectories.shape[:2]
+        d = self.dtype
+        init = initial_state_from_log(
+            ego["pose"].to(d), ego["velocity"].to(d), ego["acceleration"].to(d), ego["yaw_rate"].to(d), ego["steering_angle"].to(d), log_index
+        )  # [B, 11]
+        init = init[:, None].expand(b, k, -1).reshape(b * k, -1)
+        states = simulate(init, trajectories.to(d).reshape(b * k, PLAN_STEPS, 3), self.tracker)
+        return states.reshape(b, k, *states.shape[1:])
+
+    def _raw(self, scenes, index, proposals, previous=None):
+        states = self.simulate(scenes, proposals)
+        prev_states = None
+        if previous is not None:
+            prev_states = self.simulate(scenes, previous, log_index=CURRENT_INDEX - PLAN_STRIDE)
+        raw = measure(self.version, scenes, index, states, previous_states=prev_states)
+        return raw, states
+
+    def _finish(self, raw: dict, ref_progress: torch.Tensor, ref_product: torch.Tensor) -> dict:
+        out = dict(raw)
+        out["ep"] = ego_progress(self.version, raw["progress"], multiplier(raw, self.version), ref_progress, ref_product, PROGRESS_THRESHOLD)
+        if self.version == "v2" and "ec" not in out:
+            out["ec"] = torch.ones_like(out["nc"])
+        return out
+
+    def pdm_closed(self, scenes: TensorDictBase, *, index: MapIndex | None = None) -> torch.Tensor:
+        """PDM-Closed's trajectory [B, 8, 3]: the best of its 15 proposals under this scorer
+        (EP normalised across the proposals, as PDM-Closed does)."""
+        scenes = self._prepare(scenes)
+        index = index or MapIndex(scenes, cell=self.cell)
+        proposals = pdm_closed_proposals(scenes, self.idm, self.dtype)  # [B, 15, 8, 3]
+        raw, _ = self._raw(scenes, index, proposals)
+        group = (raw["progress"] * multiplier(raw, self.version)).amax(1, keepdim=True)
+        metrics = self._finish(raw, group, torch.ones_like(group))
+        score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]
+        best = score.argmax(1)  # first best, proposals in NAVSIM's order
+        return proposals[torch.arange(proposals.shape[0]), best]
+
+    # ------------------------------------------------------------------------------
+    def __call__(
+        self,
+        scenes: TensorDictBase,
+        trajectories: torch.Tensor,
+        *,
+        pdm_closed: torch.Tensor | None = None,
+        previous_trajectory: torch.Tensor | None = None,
+        return_states: bool = False,
+    ) -> TensorDict:
+        """Score candidates; see the class docstring.
+
+        Args:
+            scenes: TensorDict [B].
+            trajectories: [B, K, 8, 3] candidates (K may be 0: empty result).
+            pdm_closed: optional precomputed PDM-Closed trajectory [B, 8, 3] (else computed).
+            previous_trajectory: v2 EC; the plan made at t = -0.5 s, [B, K, 8, 3] or
+                [B, 8, 3]: its poses for t = 0.0 .. 3.5 s in the current rear-axle frame,
+                simulated from the logged ego state at t = -0.5 s. Without it EC = 1 and its
+                weight drops out (divisor 14).
+            return_states: also return the simulated ``states`` [B, K, 41, 11].
+        """
+        scenes = self._prepare(scenes)
+        b = scenes.batch_size[0]
+        trajectories = _check_trajectories("trajectories", trajectories, b)
+        k = trajectories.shape[1]
+        device = trajectories.device
+        if previous_trajectory is not None:
+            if self.version != "v2":
+                raise ValueError("previous_trajectory (EC) is a v2 metric; this scorer is v1")
+            nd = 3 if previous_trajectory.ndim == 3 else 4
+            previous_trajectory = _check_trajectories("previous_trajectory", previous_trajectory, b, nd)
+            if nd == 3:
+                previous_trajectory = previous_trajectory[:, None].expand(b, k, PLAN_STEPS, 3)
+            elif previous_trajectory.shape[1] != k:
+                raise ValueError(f"'previous_trajectory': expected shape [B, K, 8, 3] with K={k}, got {list(previous_trajectory.shape)}")
+        index = MapIndex(scenes, cell=self.cell)
+        if pdm_closed is None:
+            pdm_closed = self.pdm_closed(scenes, index=index)
+        else:
+            pdm_closed = _check_trajectories("pdm_closed", pdm_closed, b, 3)
+        pdm_closed = pdm_closed.to(device)
+        keys = list(self.metric_keys) + [self.aggregate_key, "progress"]
+        if k == 0:
+            empty = {key: torch.zeros(b, 0, device=device) for key in keys}
+            empty["pdm_closed_trajectory"] = torch.zeros(b, 0, PLAN_STEPS, 3, device=device)
+            if return_states:
+                empty["states"] = torch.zeros(b, 0, 41, 11, device=device)
+            return TensorDict(empty, batch_size=[b, 0])
+
+        extra = [pdm_closed[:, None].to(trajectories.dtype)]
+        if self.human_filter:
+            extra.append(scenes["expert", "trajectory"][:, None].to(trajectories.dtype))
+        proposals = torch.cat([trajectories, *extra], 1)  # [B, K + 1 (+1), 8, 3]
+        previous = None
+        if previous_trajectory is not None:
+            previous = torch.cat([previous_trajectory, *[e for e in extra]], 1)
+        raw, states = self._raw(scenes, index, proposals, previous)
+        prod = multiplier(raw, self.version)
+        ref_p, ref_m = raw["progress"][:, k : k + 1], prod[:, k : k + 1]
+        metrics = self._finish({n: v[:, :k] for n, v in raw.items()}, ref_p, ref_m)
+        if self.human_filter:
+            human_raw = {n: v[:, k + 1 : k + 2] for n, v in raw.items()}
+            human = self._finish(human_raw, human_raw["progress"], multiplier(human_raw, self.version))
+            metrics = human_filter(metrics, human)
+        score = aggregate(metrics, self.version, with_ec=previous_trajectory is not None)
+        out = {key: metrics[key].float() for key in self.metric_keys}
+        out[self.aggregate_key] = score.float()
+        out["progress"] = metrics["progress"].float()
+        out["pdm_closed_trajectory"] = pdm_closed.float()[:, None].expand(b, k, PLAN_STEPS, 3)
+        if return_states:
+            out["states"] = states[:, :k].float()
+        return TensorDict(out, batch_size=[b, k])
+
+
+class PDMClosedPlanner:
+    """PDM-Closed as a privileged baseline planner: ``planner(scenes)`` -> [B, 8, 3].
+
+    Args:
+        version: scorer version that ranks its 15 proposals.
+        scorer: an existing :class:`PDMScorer` (overrides ``version``).
+    """
+
+    def __init__(self, version: str = "v1", *, scorer: PDMScorer | None = None):
+        self.scorer = scorer or PDMScorer(version)
+
+    def __call__(self, scenes: TensorDictBase) -> torch.Tensor:
+        return self.scorer.pdm_closed(scenes)
