@@ -139,7 +139,7 @@ class PDMScorer:
         metrics = self._finish(raw, group, torch.ones_like(group))
         score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]
         best = score.argmax(1)  # first best, proposals in NAVSIM's order
-        return proposals[torch.arange(proposals.shape[0]), best]
+        return proposals[torch.arange(proposals.shape[0]), best].float()
 
     # ------------------------------------------------------------------------------
     def __call__(
