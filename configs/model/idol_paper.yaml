@@ -1,5 +1,7 @@
 # IDOL planner at the paper's sizes (MODEL_AND_LOSSES.md): ResNet-34 x 2, camera 256 x 1024,
-# LiDAR 256 x 256, d 256, 8 x 8 BEV tokens, K 256, U imagined steps, L 2 refinement iterations.
+# LiDAR 256 x 256, d 256, 8 x 8 BEV tokens, K 256, U = 4 imagined steps (1, 2, 3, 4 s), L = 2.
+# Widths the paper does not state (IDM, reward conv net, BEV decoder, encoders' MLPs) are set so
+# the count lands at 68.42 M (paper 69.36 M, -1.4 %); benchmarks/bench_planner.py prints it.
 # Every key is read (idol_rl/modules/config.py documents each one); unknown keys are errors.
 # Ablations of the paper are overrides, e.g.
 #   idm.enabled=false refinement.iterations=0      no IDM (87.3)
@@ -19,7 +21,6 @@ geometry:
 backbone:
   architecture: resnet34
   channels: [64, 128, 256, 512]
-  stem_width: 64
   output_stride: 32
   camera_size: [256, 1024]
   lidar_size: [256, 256]

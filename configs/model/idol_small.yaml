@@ -13,7 +13,6 @@ geometry:
 backbone:
   architecture: resnet18
   channels: [16, 32, 64, 128]
-  stem_width: 16
   output_stride: 8
   camera_size: [32, 128]
   lidar_size: [64, 64]

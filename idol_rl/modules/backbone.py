@@ -89,12 +89,12 @@ class TransFuserBackbone(StepModule):
     [B, 1, H_lidar, W_lidar]. out_keys: ("latent", "bev_tokens") [B, G * G, d].
     """
 
-    def __init__(self, *, architecture: str, channels: list[int], stem_width: int, output_stride: int,
+    def __init__(self, *, architecture: str, channels: list[int], output_stride: int,
                  camera_anchors: list[int], lidar_anchors: list[int], fusion_layers: int, fusion_heads: int,
                  fusion_mlp_ratio: int, d_model: int, dropout: float, camera_weights: str | None = None,
                  lidar_weights: str | None = None, in_keys=(CAMERA_KEY, LIDAR_KEY), out_keys=(LATENT_BEV,)) -> None:
         super().__init__(in_keys, out_keys)
-        kwargs = dict(pretrained=False, num_classes=0, global_pool="", channels=tuple(channels), stem_width=stem_width,
+        kwargs = dict(pretrained=False, num_classes=0, global_pool="", channels=tuple(channels),
                       output_stride=output_stride)
         self.camera_encoder = timm.create_model(architecture, in_chans=3, **kwargs)
         self.lidar_encoder = timm.create_model(architecture, in_chans=1, **kwargs)

@@ -4,9 +4,8 @@ Every field below is read by :class:`idol_rl.modules.IDOLPlanner`; a YAML key th
 a field is an error (OmegaConf structured configs reject it), and so is a field the YAML
 leaves out (all fields are ``MISSING`` by default: a model file states every size).
 
-A model file may extend another one of the same folder with Hydra's ``defaults`` list
-(``defaults: [idol_paper, _self_]``); :func:`load_model_config` resolves that list the way
-Hydra does for a config group, so the same files work under ``idol-rl <cmd> model=...``.
+The files are plain YAML (no ``defaults`` list) so that they read the same through
+:func:`load_model_config` and as a Hydra config group (``idol-rl <cmd> model=idol_small``).
 """
 
 from __future__ import annotations
@@ -52,7 +51,6 @@ class BackboneConfig:
 
     architecture: str = MISSING  #: timm ResNet name for both branches (paper resnet34)
     channels: list[int] = MISSING  #: output channels of the 4 stages (resnet34: 64, 128, 256, 512)
-    stem_width: int = MISSING  #: channels of the stem convolution (resnet34: 64)
     output_stride: int = MISSING  #: 32, 16 or 8 (timm dilates the last stages below 32)
     camera_size: list[int] = MISSING  #: [H, W] of ("obs", "camera") (paper 256 x 1024)
     lidar_size: list[int] = MISSING  #: [H, W] of ("obs", "lidar") (paper 256 x 256)
@@ -169,30 +167,6 @@ def model_config_dir() -> Path:
     return Path(__file__).resolve().parents[2] / "configs" / "model"
 
 
-def _load_yaml(path: Path, seen: tuple[Path, ...] = ()) -> DictConfig:
-    if path in seen:
-        raise ModelConfigError(f"model config '{path}' extends itself through its defaults list")
-    raw = OmegaConf.load(path)
-    if not isinstance(raw, DictConfig):
-        raise ModelConfigError(f"model config '{path}' is not a mapping")
-    defaults = raw.pop("defaults", None)
-    if defaults is None:
-        return raw
-    merged = OmegaConf.create({})
-    self_seen = False
-    for entry in defaults:
-        if entry == "_self_":
-            merged = OmegaConf.merge(merged, raw)
-            self_seen = True
-            continue
-        if not isinstance(entry, str):
-            raise ModelConfigError(f"model config '{path}': defaults entry {entry!r} is not a config name")
-        merged = OmegaConf.merge(merged, _load_yaml(path.parent / f"{entry}.yaml", seen + (path,)))
-    if not self_seen:  # Hydra appends _self_ last when it is not listed
-        merged = OmegaConf.merge(merged, raw)
-    return merged
-
-
 def load_model_config(source: str | Path | Mapping[str, Any] | ModelConfig, overrides: list[str] | None = None) -> ModelConfig:
     """Read a model configuration strictly.
 
@@ -218,7 +192,7 @@ def load_model_config(source: str | Path | Mapping[str, Any] | ModelConfig, over
         if not path.is_file():
             known = sorted(p.stem for p in model_config_dir().glob("*.yaml"))
             raise FileNotFoundError(f"model config '{source}' not found (looked at '{path}'; known names: {known})")
-        data = _load_yaml(path)
+        data = OmegaConf.load(path)
     try:
         cfg = OmegaConf.merge(schema, data)
         if overrides:

@@ -35,19 +35,23 @@ class InverseDynamicsModel(StepModule):
     ``idm`` the T states concatenated on channels, ``latent_difference`` the T - 1
     consecutive differences B^(u+1) - B^(u), ``future_state_only`` the last state only.
 
+    ``global_output=False`` (the refinement's global branch is off) drops g and its head.
+
     in_keys: ("latent", "rollout_bev") [B, K, U + 1, N, d].
     out_keys: ("latent", "idm_spatial") [B, K, N, d], ("latent", "idm_global") [B, K, d].
     """
 
-    def __init__(self, d_model: int, frames: int, transition: str, hidden: int, residual_blocks: int, *,
-                 in_keys=(LATENT_ROLLOUT_BEV,), out_keys=(LATENT_IDM_SPATIAL, LATENT_IDM_GLOBAL)) -> None:
+    def __init__(self, d_model: int, frames: int, transition: str, hidden: int, residual_blocks: int,
+                 global_output: bool = True, *, in_keys=(LATENT_ROLLOUT_BEV,), out_keys=None) -> None:
+        if out_keys is None:
+            out_keys = (LATENT_IDM_SPATIAL, LATENT_IDM_GLOBAL) if global_output else (LATENT_IDM_SPATIAL,)
         super().__init__(in_keys, out_keys)
         self.frames = frames
         self.transition = transition
         in_dim = {"idm": frames, "latent_difference": frames - 1, "future_state_only": 1}[transition] * d_model
         self.fusion = mlp(in_dim, hidden, d_model)
         self.blocks = nn.Sequential(*(ResidualMLPBlock(d_model, hidden) for _ in range(residual_blocks)))
-        self.global_head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, d_model))
+        self.global_head = nn.Sequential(nn.LayerNorm(d_model), nn.Linear(d_model, d_model)) if global_output else None
 
     def transition_input(self, window: torch.Tensor) -> torch.Tensor:
         """[M, T, N, d] window of states -> [M, N, in_dim] MLP input."""
@@ -59,21 +63,23 @@ class InverseDynamicsModel(StepModule):
             parts = (window[:, -1],)
         return torch.cat(parts, dim=-1)
 
-    def infer(self, rollout_bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def infer(self, rollout_bev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         b, k, s, n, d = rollout_bev.shape
         states = rollout_bev.reshape(b * k, s, n, d)
         n_windows = s - self.frames + 1
         # All windows in one batch: [BK * W, T, N, d]
         windows = torch.stack([states[:, w : w + self.frames] for w in range(n_windows)], dim=1).flatten(0, 1)
         spatial = self.blocks(self.fusion(self.transition_input(windows)))  # [BK * W, N, d]
-        glob = self.global_head(spatial.mean(dim=1))  # [BK * W, d]
+        glob = None
+        if self.global_head is not None:
+            glob = self.global_head(spatial.mean(dim=1)).reshape(b, k, n_windows, d).mean(dim=2)  # [B, K, d]
         spatial = spatial.reshape(b, k, n_windows, n, d).mean(dim=2)  # [B, K, N, d]
-        glob = glob.reshape(b, k, n_windows, d).mean(dim=2)  # [B, K, d]
         return spatial, glob
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         spatial, glob = self.infer(tensordict.get(self.in_keys[0]))
         tensordict.set(self.out_keys[0], spatial)
-        tensordict.set(self.out_keys[1], glob)
+        if glob is not None:
+            tensordict.set(self.out_keys[1], glob)
         return tensordict

@@ -152,7 +152,7 @@ class IDOLPlanner(TensorDictModuleBase):
         self.future_times_s = future_times_s(c.world_model.steps)
 
         self.backbone = TransFuserBackbone(
-            architecture=b.architecture, channels=b.channels, stem_width=b.stem_width, output_stride=b.output_stride,
+            architecture=b.architecture, channels=b.channels, output_stride=b.output_stride,
             camera_anchors=b.camera_anchors, lidar_anchors=b.lidar_anchors, fusion_layers=b.fusion_layers,
             fusion_heads=b.fusion_heads, fusion_mlp_ratio=b.fusion_mlp_ratio, d_model=d, dropout=p,
             camera_weights=b.camera_weights, lidar_weights=b.lidar_weights)
@@ -163,7 +163,7 @@ class IDOLPlanner(TensorDictModuleBase):
         w = c.world_model
         self.world_model = LatentWorldModel(d, w.steps, w.layers, w.heads, w.ffn, self.grid, g.lidar_range_m, p)
         i, r = c.idm, c.refinement
-        self.idm = InverseDynamicsModel(d, i.frames, i.transition, i.hidden, i.residual_blocks) if i.enabled else None
+        self.idm = InverseDynamicsModel(d, i.frames, i.transition, i.hidden, i.residual_blocks, r.global_branch) if i.enabled else None
         self.refinement = nn.ModuleList(
             ClosedLoopRefinement(d, r.heads, r.spatial_branch, r.global_branch, r.global_fusion, p) for _ in range(r.iterations))
         self.reanchor = nn.ModuleList(ReAnchor(d) for _ in range(max(r.iterations - 1, 0)))

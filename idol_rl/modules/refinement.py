@@ -68,21 +68,22 @@ class ClosedLoopRefinement(StepModule):
     identity and has no parameters.
 
     in_keys: ("latent", "query_in") [B, K, d], ("latent", "idm_spatial") [B, K, N, d],
-    ("latent", "idm_global") [B, K, d].
+    ("latent", "idm_global") [B, K, d] (only with the global branch).
     out_keys: ("latent", "query_refined") [B, K, d], ("latent", "refinement_attention")
     [B, K, N] (cross-attention weights averaged over heads; zeros without the spatial
     branch).
     """
 
     def __init__(self, d_model: int, heads: int, spatial_branch: bool, global_branch: bool, global_fusion: str,
-                 dropout: float, *, in_keys=(LATENT_QUERY_IN, LATENT_IDM_SPATIAL, LATENT_IDM_GLOBAL),
-                 out_keys=(LATENT_QUERY_REFINED, LATENT_ATTENTION)) -> None:
+                 dropout: float, *, in_keys=None, out_keys=(LATENT_QUERY_REFINED, LATENT_ATTENTION)) -> None:
+        if in_keys is None:
+            in_keys = (LATENT_QUERY_IN, LATENT_IDM_SPATIAL) + ((LATENT_IDM_GLOBAL,) if global_branch else ())
         super().__init__(in_keys, out_keys)
         self.cross_attention = nn.MultiheadAttention(d_model, heads, dropout=dropout, batch_first=True) if spatial_branch else None
         self.norm = nn.LayerNorm(d_model) if spatial_branch else None
         self.global_fusion = GlobalFusion(d_model, global_fusion) if global_branch else None
 
-    def refine(self, query: torch.Tensor, spatial: torch.Tensor, glob: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def refine(self, query: torch.Tensor, spatial: torch.Tensor, glob: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         b, k, d = query.shape
         n = spatial.shape[2]
         e = query
