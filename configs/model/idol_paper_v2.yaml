@@ -1,0 +1,77 @@
+# idol_paper.yaml with the v2 (EPDMS) metric heads and Hydra-MDP's v2 score fusion:
+# 0.03 log p_im + 0.1 log TL + 0.1 log NC + 0.9 log DAC + 0.2 log DDC + 6 log(7 TTC + 7 EP + 3 LK).
+# Every key is read (idol_rl/modules/config.py documents each one); unknown keys are errors.
+# Ablations of the paper are overrides, e.g.
+#   idm.enabled=false refinement.iterations=0      no IDM (87.3)
+#   refinement.iterations=1                        IDM without closed loop (89.2); 3 -> 89.4
+#   idm.frames=4                                   IDM on 4 frames (89.6)
+#   refinement.spatial_branch=false / refinement.global_branch=false
+#   idm.transition=latent_difference | future_state_only
+#   refinement.global_fusion=additive | concat_mlp
+num_anchors: 256
+d_model: 256
+dropout: 0.1
+geometry:
+  lidar_range_m: 32.0
+  bev_x_range_m: [0.0, 32.0]
+  bev_y_range_m: [-32.0, 32.0]
+  bev_size: [128, 256]
+backbone:
+  architecture: resnet34
+  channels: [64, 128, 256, 512]
+  output_stride: 32
+  camera_size: [256, 1024]
+  lidar_size: [256, 256]
+  camera_anchors: [8, 32]
+  lidar_anchors: [8, 8]
+  fusion_layers: 2
+  fusion_heads: 4
+  fusion_mlp_ratio: 4
+  camera_weights: null
+  lidar_weights: null
+ego_encoder:
+  hidden: 512
+anchor_encoder:
+  hidden: 512
+  attention_layers: 2
+  heads: 8
+  ffn: 1024
+  position_scale_m: 32.0
+ego_query:
+  hidden: 512
+world_model:
+  steps: 4
+  layers: 2
+  heads: 8
+  ffn: 2048
+idm:
+  enabled: true
+  frames: 2
+  transition: idm
+  hidden: 1024
+  residual_blocks: 4
+refinement:
+  iterations: 2
+  heads: 8
+  spatial_branch: true
+  global_branch: true
+  global_fusion: mln
+planning:
+  layers: 3
+  heads: 8
+  ffn: 1024
+  hidden: 256
+reward:
+  candidates: anchor
+  eval_candidates: null
+  metric_set: v2
+  conv_channels: 256
+  conv_layers: 2
+  hidden: 512
+  score:
+    imitation: 0.03
+    log: {tlc: 0.1, nc: 0.1, dac: 0.9, ddc: 0.2}
+    sum_weight: 6.0
+    sum: {ttc: 7.0, ep: 7.0, lk: 3.0}
+bev_decoder:
+  channels: [256, 256, 128]
