@@ -75,7 +75,7 @@ def save_scenes(scenes: TensorDictBase, out: str | os.PathLike, manifest: dict[s
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     try:
-        scenes.memmap_(tmp / SCENES)
+        scenes.memmap(tmp / SCENES, copy_existing=True)  # not memmap_: the caller keeps its tensors
         full = {"format_version": FORMAT_VERSION, "num_scenes": int(scenes.shape[0]), **manifest}
         (tmp / MANIFEST).write_text(json.dumps(full, indent=2, sort_keys=True) + "\n")
         publish_folder(tmp, out)

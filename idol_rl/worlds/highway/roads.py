@@ -66,16 +66,20 @@ def lane_indices(network: RoadNetwork) -> list[LaneIndex]:
 
 
 def max_curvature(lane: AbstractLane, step: float = 1.0) -> float:
-    """Largest curvature [1/m] of a lane centreline, from sampled headings."""
-    if isinstance(lane, StraightLane) and type(lane) is StraightLane:
-        return 0.0
-    if isinstance(lane, CircularLane):
-        return 1.0 / lane.radius
-    s = np.arange(0.0, max(lane.length, step), step)
-    h = np.unwrap(np.array([lane.heading_at(x) for x in s]))
-    if len(h) < 2:
-        return 0.0
-    return float(np.max(np.abs(np.diff(h))) / step)
+    """Largest curvature [1/m] of a lane centreline, from sampled headings (cached on the lane)."""
+    cached = getattr(lane, "_idol_max_curvature", None)
+    if cached is not None:
+        return cached
+    if type(lane) is StraightLane:
+        kappa = 0.0
+    elif isinstance(lane, CircularLane):
+        kappa = 1.0 / lane.radius
+    else:
+        s = np.arange(0.0, max(lane.length, step), step)
+        h = np.unwrap(np.array([lane.heading_at(x) for x in s]))
+        kappa = float(np.max(np.abs(np.diff(h))) / step) if len(h) >= 2 else 0.0
+    lane._idol_max_curvature = kappa
+    return kappa
 
 
 def limit_speed_in_curves(network: RoadNetwork, scale: float = 1.0) -> None:
@@ -199,10 +203,33 @@ def roundabout(rng: np.random.Generator) -> RoadLayout:
     return layout
 
 
+def paved_shoulders(network: RoadNetwork, width: float, spacing: float = 2.0) -> list[np.ndarray]:
+    """Band polygons of ``width`` metres along the outer edges of every road: the paved
+    shoulder between the outermost lane line and the verge, drivable as in nuPlan's
+    roadblocks."""
+    bands = []
+    for f, tos in network.graph.items():
+        for t, lanes in tos.items():
+            for lane, side in ((lanes[0], -1.0), (lanes[-1], 1.0)):
+                n = max(int(math.ceil(lane.length / spacing)), 1)
+                s = np.linspace(0.0, lane.length, n + 1)
+                inner = np.array([lane.position(float(x), side * lane.width_at(float(x)) / 2) for x in s])
+                outer = np.array([lane.position(float(x), side * (lane.width_at(float(x)) / 2 + width)) for x in s])
+                bands.append(np.concatenate([inner, outer[::-1]]))
+    return bands
+
+
 def curved(rng: np.random.Generator) -> RoadLayout:
     network = _env_network(RacetrackEnv)
     limit_speed_in_curves(network, scale=float(rng.uniform(1.0, 1.5)))
+    # highway-env's racetrack places some adjacent lanes 5.08 m apart with 5 m widths and
+    # joins some edges with a 0.7 m offset: widen its lanes so the road has no cracks
+    for index in lane_indices(network):
+        lane = network.get_lane(index)
+        lane.width = lane.width_at(0.0) + 0.2
     layout = RoadLayout(Family.CURVED, network)
+    # a rural curvy road has a paved shoulder; the racetrack's 5 m lanes have none in highway-env
+    layout.areas += [(band, AreaKind.CARPARK) for band in paved_shoulders(network, width=1.0)]
     for index in lane_indices(network):
         length = network.get_lane(index).length
         layout.ego_starts.append((index, (0.0, length)))

@@ -254,24 +254,30 @@ def _resample_polygon(poly: np.ndarray, max_vertices: int) -> np.ndarray:
     return poly[np.unique(idx)]
 
 
-def _route_lanes(road: Road, ego: ExpertDriver, lane_history: list[tuple], length: float) -> list[tuple]:
-    """Lane sequence of the ego's route: its lane at t = 0 and the lanes its plan takes next."""
-    net = road.network
-    seq = [lane_history[K.CURRENT_INDEX]]
-    # lanes the expert actually drives after t = 0 define the route through junctions
-    for index in lane_history[K.CURRENT_INDEX:]:
-        if index[:2] != seq[-1][:2]:
+def _route_lanes(net, targets_before: list[tuple], current: tuple, route: list, length: float) -> list[tuple]:
+    """Lane sequence of the ego's route: the lane it followed before, the lane it follows at
+    t = 0 (highway-env's target lane, which does not flicker between overlapping connectors)
+    and the lanes its route plan takes next."""
+    seq = []
+    for index in reversed(targets_before):
+        if index[:2] != current[:2]:
             seq.append(index)
-    route = list(ego.route or [])
-    total = sum(net.get_lane(i).length for i in seq)
+            break
+    seq.append(current)
+    route = list(route)
+    total = net.get_lane(current).length
     while total < length and len(seq) < 40:
+        last = net.get_lane(seq[-1])
         try:
-            nxt = net.next_lane(seq[-1], route=route, position=net.get_lane(seq[-1]).position(net.get_lane(seq[-1]).length, 0),
+            nxt = net.next_lane(seq[-1], route=route, position=last.position(last.length, 0.0),
                                 np_random=np.random.default_rng(0))
         except (KeyError, IndexError, ValueError):
             break
-        if nxt is None or nxt[:2] == seq[-1][:2] or nxt[1] not in net.graph and nxt[0] not in net.graph:
+        if nxt is None or nxt[:2] == seq[-1][:2]:
             break
+        turn = net.get_lane(nxt).heading_at(0.0) - last.heading_at(last.length)
+        if abs(math.atan2(math.sin(turn), math.cos(turn))) > 2.0:
+            break  # the graph continues into the opposite lane at a dead end: the route ends here
         seq.append(nxt)
         total += net.get_lane(nxt).length
     return seq
@@ -309,6 +315,22 @@ def _command(route_xy: np.ndarray, family: Family) -> DrivingCommand:
 # ----------------------------------------------------------------------------------------
 def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = DEFAULT_CONFIG) -> dict[str, np.ndarray]:
     """Simulate one scene and return its arrays, keyed by dotted contract names."""
+    return simulate_scene_with_context(seed, family, split, cfg)[0]
+
+
+@dataclass
+class SceneContext:
+    """What a scene was exported from: the highway-env road and the world -> ego transform."""
+
+    road: Road
+    layout: RoadLayout
+    frame: Frame
+
+
+def simulate_scene_with_context(seed: int, family: Family, split: Split, cfg: SceneConfig = DEFAULT_CONFIG
+                                ) -> tuple[dict[str, np.ndarray], SceneContext]:
+    """:func:`simulate_scene`, also returning the road and frame (tests compare the export
+    with highway-env's own lane geometry)."""
     rng = np.random.default_rng(seed)
     family, split = Family(family), Split(split)
     layout = build_layout(family, rng)
@@ -331,7 +353,8 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
     pos = np.zeros((n, K.NUM_LOG, 2))
     head = np.zeros((n, K.NUM_LOG))
     vel = np.zeros((n, K.NUM_LOG, 2))
-    lane_history: list[tuple] = []
+    targets: list[tuple] = []  # the ego's followed lane at every simulation step
+    route_at_t0: list = []
     t0_time = (warm + K.CURRENT_INDEX) * dt
     ego_crashed = False
     for k in range(steps):
@@ -342,8 +365,11 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
                 pos[e, j] = ent.position
                 head[e, j] = ent.heading
                 vel[e, j] = ent.velocity
-            lane_history.append(ego.lane_index)
+            if j == K.CURRENT_INDEX:
+                route_at_t0 = list(ego.route or [])
             ego_crashed |= bool(ego.crashed)
+        if k <= warm + K.CURRENT_INDEX:
+            targets.append(ego.target_lane_index)
         if k == steps - 1:
             break
         road.act()
@@ -395,18 +421,20 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
 
     # --- route ---------------------------------------------------------------------------
     net = road.network
-    seq = _route_lanes(road, ego, lane_history, cfg.route_points * cfg.point_spacing)
-    first = net.get_lane(seq[0])
-    s_ego = first.local_coordinates(pos[0, c])[0]
-    pieces = [_lane_points(first, cfg.point_spacing, s_ego - cfg.route_behind, first.length)]
-    limits = [np.full(len(pieces[0]), first.speed_limit or 20.0)]
-    for index in seq[1:]:
+    seq = _route_lanes(net, targets[:-1], targets[-1], route_at_t0, cfg.route_points * cfg.point_spacing + 100.0)
+    pieces, limits = [], []
+    for n_piece, index in enumerate(seq):
         lane = net.get_lane(index)
-        pts = _lane_points(lane, cfg.point_spacing)[1:]
+        pts = _lane_points(lane, cfg.point_spacing)[(1 if n_piece else 0):]
         pieces.append(pts)
         limits.append(np.full(len(pts), lane.speed_limit or 20.0))
-    route_world = np.concatenate(pieces)[: cfg.route_points]
-    route_limit = np.concatenate(limits)[: cfg.route_points]
+    route_world = np.concatenate(pieces)
+    route_limit = np.concatenate(limits)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route_world, axis=0), axis=1))])
+    here = int(np.argmin(np.linalg.norm(route_world - rear[c], axis=1)))
+    first = int(np.searchsorted(arc, arc[here] - cfg.route_behind))
+    route_world = route_world[first: first + cfg.route_points]
+    route_limit = route_limit[first: first + cfg.route_points]
     route_xy = frame.points(route_world)
     R = cfg.route_points
     r_xy = np.zeros((R, 2))
@@ -415,7 +443,7 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
     r_xy[: len(route_xy)] = route_xy
     r_valid[: len(route_xy)] = True
     r_limit[: len(route_xy)] = route_limit
-    route_edges = {i[:2] for i in seq} | {i[:2] for i in lane_history}
+    route_edges = {i[:2] for i in seq}
 
     # --- lanes ---------------------------------------------------------------------------
     S, P = cfg.max_lane_segments, cfg.segment_points
@@ -430,7 +458,14 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
     n_seg = 0
     for lane_id, index in enumerate(lane_indices(net)):
         lane = net.get_lane(index)
-        pts = frame.points(_lane_points(lane, cfg.point_spacing))
+        world_pts = _lane_points(lane, cfg.point_spacing)
+        # continue one point into the lane's only successor: the joint becomes an interior
+        # point (round join), so a kink between two lanes leaves no gap in the corridor
+        nexts = [(index[1], n, index[2]) for n, ls in net.graph.get(index[1], {}).items() if index[2] < len(ls)]
+        if len(nexts) == 1:
+            succ = net.get_lane(nexts[0])
+            world_pts = np.concatenate([world_pts, succ.position(min(cfg.point_spacing, succ.length), 0.0)[None]])
+        pts = frame.points(world_pts)
         inside = (pts[:, 0] > -cfg.map_behind) & (pts[:, 0] < cfg.map_ahead) & (np.abs(pts[:, 1]) < cfg.map_side)
         # contiguous runs of points inside the crop
         edges = np.flatnonzero(np.diff(np.concatenate([[0], inside.astype(int), [0]])))
@@ -504,7 +539,7 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
     plan_idx = c + K.PLAN_STRIDE * np.arange(1, K.PLAN_STEPS + 1)
     hist_idx = c - K.PLAN_STRIDE * np.arange(K.HISTORY_STEPS - 1, -1, -1)
     f32 = np.float32
-    return {
+    arrays = {
         "meta.seed": np.int64(seed),
         "meta.family": np.int64(family),
         "meta.split": np.int64(split),
@@ -546,3 +581,4 @@ def simulate_scene(seed: int, family: Family, split: Split, cfg: SceneConfig = D
         "diag.ego_crashed": np.bool_(ego_crashed),
         "diag.num_entities": np.int64(n),
     }
+    return arrays, SceneContext(road, layout, frame)

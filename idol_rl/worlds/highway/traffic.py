@@ -19,7 +19,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import RoadObject
 
 from idol_rl.data.keys import EGO_LENGTH, EGO_WIDTH, ObjectClass
-from idol_rl.worlds.highway.roads import RoadLayout, Signal
+from idol_rl.worlds.highway.roads import RoadLayout, Signal, max_curvature
 
 GREEN, AMBER, RED = 0, 1, 2
 
@@ -187,6 +187,15 @@ class Driver(IDMVehicle):
         return False
 
     # -- highway-env hooks -------------------------------------------------------------
+    def change_lane_policy(self) -> None:
+        """MOBIL, but no new lane change in a tight curve or just before one (radius < 80 m):
+        tracking lags there and the car would swing wide over the outer edge."""
+        if self.lane_index == self.target_lane_index:
+            ahead = [self.lane_index] + [i for i, _ in self._next_lanes(horizon=max(self.speed, 0.0) * 3.0)]
+            if any(max_curvature(self.road.network.get_lane(i)) > 1 / 80.0 for i in ahead):
+                return
+        super().change_lane_policy()
+
     def act(self, action=None):
         if self.crashed:
             return
@@ -207,6 +216,9 @@ class ExpertDriver(Driver):
     """The ego: a Driver with nuPlan's Pacifica footprint; its log is the human trajectory."""
 
     height = 1.777
+    # tighter lateral tracking than highway-env's default traffic (tau 0.6 s): a careful
+    # driver holds the lane centre through the curvature jumps of the racetrack
+    KP_LATERAL = 1 / 0.35
     POLITENESS = 0.3
     LANE_CHANGE_MAX_BRAKING_IMPOSED = 1.5
 
