@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 #: sub-command -> (implementation, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("idol_rl.worlds.commands:generate", "generate scenes of a world into an on-disk dataset"),
+    "features": ("idol_rl.sensors.features:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
 }
 
 

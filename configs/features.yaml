@@ -1,0 +1,42 @@
+# idol-rl features: render camera, LiDAR and BEV targets of every scene of a dataset into
+# DATASET/features (memory-mapped), so that training never renders. Every key is read
+# (idol_rl/sensors/config.py documents each field); an unknown key is an error. Example:
+#   idol-rl features dataset=runs/datasets/highway_train
+# Sizes are the paper's (NAVSIM TransFuser); for model/idol_small use
+#   camera.size=[32,128] lidar.pixels_per_m=1.0 bev.resolution_m=1.0
+dataset: ???          # dataset folder written by `idol-rl generate`
+overwrite: false      # replace an existing DATASET/features
+progress: true        # tqdm progress bar
+
+lidar:
+  position: [1.461, 0.0, 1.9]     # roof, above the ego box centre (rear-axle frame, m)
+  azimuth_resolution_deg: 0.25
+  elevation_min_deg: -25.0
+  elevation_max_deg: 5.0
+  num_beams: 64
+  max_range_m: 80.0
+  kerb_height_m: 0.3              # kerb wall along the drivable-area outline
+  range_m: 32.0                   # histogram x, y in [-32, 32] m
+  pixels_per_m: 4.0               # 256 x 256
+  min_height_m: 0.2               # points above this count
+  max_count: 5                    # clip, then divide
+
+camera:
+  size: [256, 1024]               # [H, W] of the stitched image
+  horizontal_fov_deg: 150.0       # three stitched front views
+  num_views: 3
+  position: [1.5, 0.0, 1.6]
+  pitch_deg: 0.0
+  max_distance_m: 120.0
+  fog_distance_m: 60.0
+  map_resolution_m: 0.1
+  marking_width_m: 0.15
+
+bev:
+  x_range_m: [0.0, 32.0]          # rows: 32 m ahead
+  y_range_m: [-32.0, 32.0]        # columns: +/- 32 m sideways
+  resolution_m: 0.25              # 128 x 256
+  walkway_width_m: 3.0            # band outside the drivable area (our maps have no sidewalks)
+  centerline_width_m: 0.5
+  future_steps: 4                 # U, as model world_model.steps
+  object_classes: [5, 6, 5, 4, 4, 4, 4]   # BEV class of vehicle, pedestrian, bicycle, cone, barrier, czone sign, generic

@@ -1,0 +1,185 @@
+"""The feature cache: camera, LiDAR and BEV targets of every scene of a dataset, rendered
+once into a memory-mapped TensorDict so that training never renders.
+
+Layout, next to the scenes of a dataset folder (idol_rl.data.dataset)::
+
+    DIR/features/
+      manifest.json   sensor configuration, source dataset (world, split, seed), render rates
+      tensors/        TensorDict.memmap of the entries below, batch size [N], scene order of DIR
+
+Entries: ("obs", "camera") [N, 3, H_cam, W_cam] uint8, ("obs", "lidar") [N, 1, H, W] float32,
+("target", "bev_semantic") [N, H_bev, W_bev], ("target", "bev_semantic_future")
+[N, U, H_bev, W_bev] (expert ego box) and ("target", "bev_scene_future") [N, U, H_bev, W_bev]
+(the same scene layers without the ego, for :func:`idol_rl.sensors.bev.stamp_ego`), int64.
+The folder is written under a temporary name and renamed into place.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import asdict, fields
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+from tqdm import tqdm
+
+from idol_rl.data.dataset import DatasetError, load_manifest, load_scenes, publish_folder
+from idol_rl.data.keys import SENSOR_KEYS
+from idol_rl.data.validate import validate
+from idol_rl.sensors.bev import bev_targets
+from idol_rl.sensors.camera import render_camera
+from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
+from idol_rl.sensors.grid import check_single_scene
+from idol_rl.sensors.lidar import render_lidar
+
+FEATURES = "features"
+MANIFEST = "manifest.json"
+TENSORS = "tensors"
+FORMAT_VERSION = 1
+SENSORS = ("camera", "lidar", "bev")
+
+#: the cache's entries that the key contract (idol_rl.data.keys.SENSOR_KEYS) does not name yet
+EXTRA_KEYS = (("target", "bev_scene_future"),)
+
+
+def render_features(scene: TensorDictBase, cfg: SensorConfig | None = None, timings: dict[str, float] | None = None) -> TensorDict:
+    """Render every sensor entry of one scene (batch size []); ``timings`` (if given)
+    accumulates the seconds spent per sensor ("camera", "lidar", "bev")."""
+    cfg = (cfg or SensorConfig()).validate()
+    check_single_scene(scene, "render_features")
+    clock = {} if timings is None else timings
+    t0 = time.perf_counter()
+    camera = render_camera(scene, cfg.camera)
+    t1 = time.perf_counter()
+    lidar = render_lidar(scene, cfg.lidar)
+    t2 = time.perf_counter()
+    bev = bev_targets(scene, cfg.bev)
+    t3 = time.perf_counter()
+    for name, dt in zip(SENSORS, (t1 - t0, t2 - t1, t3 - t2), strict=True):
+        clock[name] = clock.get(name, 0.0) + dt
+    return TensorDict({
+        "obs": {"camera": camera, "lidar": lidar},
+        "target": {"bev_semantic": bev["bev_semantic"], "bev_semantic_future": bev["bev_semantic_future"],
+                   "bev_scene_future": bev["bev_scene_future"]},
+    }, batch_size=[])
+
+
+def features_path(dataset: str | os.PathLike) -> Path:
+    return Path(dataset) / FEATURES
+
+
+def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *, overwrite: bool = False,
+                        progress: bool = False) -> tuple[Path, dict[str, Any]]:
+    """Render the features of every scene of the dataset folder ``dataset`` into
+    ``dataset/features``, atomically (a temporary sibling folder, then a rename).
+
+    Returns the folder and its manifest, which holds the sensor configuration, the source
+    dataset's world, split, seed and scene count, and renders per second per sensor.
+    """
+    cfg = (cfg or SensorConfig()).validate()
+    dataset = Path(dataset)
+    source = load_manifest(dataset)
+    scenes = load_scenes(dataset)
+    out = features_path(dataset)
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"feature cache '{out}' exists; pass overwrite=true to replace it")
+    n = int(scenes.shape[0])
+    tmp = Path(tempfile.mkdtemp(prefix=f".{FEATURES}.", suffix=".tmp", dir=dataset))
+    timings: dict[str, float] = {}
+    try:
+        storage = None
+        start = time.perf_counter()
+        for i in tqdm(range(n), disable=not progress, desc="features"):
+            td = render_features(scenes[i], cfg, timings)
+            if storage is None:
+                storage = td.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
+            storage[i] = td
+        elapsed = time.perf_counter() - start
+        manifest = {
+            "format_version": FORMAT_VERSION,
+            "num_scenes": n,
+            "source": {k: source.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
+            "sensors": sensor_config_dict(cfg),
+            "keys": [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)],
+            "seconds": {**{k: round(v, 4) for k, v in timings.items()}, "total": round(elapsed, 4)},
+            "renders_per_second": {k: round(n / max(v, 1e-9), 3) for k, v in timings.items()},
+        }
+        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        del storage
+        publish_folder(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out, manifest
+
+
+def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None) -> TensorDictBase:
+    """The feature cache of a dataset folder as a memory-mapped TensorDict [N].
+
+    Checks that the cache is complete, matches the dataset's scene count and (when ``cfg``
+    is given) was rendered with that sensor configuration. Join it to the scenes with
+    ``scenes.update(features)``.
+
+    Raises:
+        DatasetError: naming the file that is missing or does not match.
+    """
+    folder = features_path(dataset)
+    file = folder / MANIFEST
+    if not file.is_file():
+        raise DatasetError(f"no feature cache for '{dataset}': '{file}' is missing (run `idol-rl features dataset={dataset}`)")
+    manifest = json.loads(file.read_text())
+    if manifest.get("format_version") != FORMAT_VERSION:
+        raise DatasetError(f"'{file}': format_version {manifest.get('format_version')!r}, this idol-rl reads {FORMAT_VERSION}")
+    expected = load_manifest(dataset)["num_scenes"]
+    if manifest["num_scenes"] != expected:
+        raise DatasetError(f"'{file}' holds {manifest['num_scenes']} scenes, the dataset '{dataset}' has {expected}")
+    if cfg is not None and manifest["sensors"] != sensor_config_dict(cfg):
+        raise DatasetError(f"'{file}' was rendered with other sensor settings than requested; rebuild it with overwrite=true")
+    td = TensorDict.load_memmap(folder / TENSORS)
+    if tuple(td.batch_size) != (expected,):
+        raise DatasetError(f"'{folder / TENSORS}' holds batch size {list(td.batch_size)}, expected [{expected}]")
+    validate(td, SENSOR_KEYS, required=SENSOR_KEYS, check_finite=False)
+    return td
+
+
+# ----------------------------------------------------------------------------------------
+# configuration and the `idol-rl features` command
+# ----------------------------------------------------------------------------------------
+def sensor_config_dict(cfg: SensorConfig) -> dict[str, Any]:
+    """The configuration as plain JSON values (tuples as lists)."""
+    return json.loads(json.dumps(asdict(cfg)))
+
+
+def _block(cls, given: dict, name: str):
+    names = {f.name for f in fields(cls)}
+    if set(given) != names:
+        raise SensorConfigError(f"{name}: keys {sorted(set(given) ^ names)} do not match {cls.__name__} fields")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in given.items()})
+
+
+def sensor_config(cfg: DictConfig | dict) -> SensorConfig:
+    """A SensorConfig from a mapping with ``lidar``, ``camera`` and ``bev`` blocks (every
+    field must be given: configs/features.yaml)."""
+    given = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
+    return SensorConfig(
+        lidar=_block(LidarConfig, given["lidar"], "lidar"),
+        camera=_block(CameraConfig, given["camera"], "camera"),
+        bev=_block(BEVConfig, given["bev"], "bev"),
+    ).validate()
+
+
+def features(cfg: DictConfig) -> int:
+    """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
+    sensors = sensor_config(cfg)
+    out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress))
+    n = manifest["num_scenes"]
+    rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
+    print(f"rendered {n} scenes in {manifest['seconds']['total']:.1f} s (renders per second: {rates}; one process)")
+    print(f"wrote {out}")
+    return 0
