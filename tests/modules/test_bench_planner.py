@@ -1,0 +1,26 @@
+"""Smoke test of benchmarks/bench_planner.py: it runs and its last line is the JSON of its figures."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+
+def test_bench_planner_prints_its_figures_as_json(capsys):
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_planner.py"
+    spec = importlib.util.spec_from_file_location("bench_planner", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    threads = torch.get_num_threads()
+    try:
+        result = bench.main(["--threads", "1", "--repeats", "1", "--warmup", "0", "--no-gpu"])
+    finally:
+        torch.set_num_threads(threads)
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    assert json.loads(last) == result
+    assert abs(result["idol_paper_vs_paper_69.36M"]) < 0.05
+    assert result["idol_paper_parameters"]["total"] == sum(v for k, v in result["idol_paper_parameters"].items() if k != "total")
+    assert result["idol_small_cpu_latency_b1_ms"] > 0 and result["idol_small_cpu_train_step_b8_s"] > 0
