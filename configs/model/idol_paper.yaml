@@ -1,7 +1,7 @@
 # IDOL planner at the paper's sizes (MODEL_AND_LOSSES.md): ResNet-34 x 2, camera 256 x 1024,
 # LiDAR 256 x 256, d 256, 8 x 8 BEV tokens, K 256, U = 4 imagined steps (1, 2, 3, 4 s), L = 2.
 # Widths the paper does not state (IDM, reward conv net, BEV decoder, encoders' MLPs) are set so
-# the count lands at 68.42 M (paper 69.36 M, -1.4 %); benchmarks/bench_planner.py prints it.
+# the count lands at 69.36 M (paper 69.36 M; 70.42 M with the v2 heads); bench_planner.py prints it.
 # Every key is read (idol_rl/modules/config.py documents each one); unknown keys are errors.
 # Ablations of the paper are overrides, e.g.
 #   idm.enabled=false refinement.iterations=0      no IDM (87.3)
@@ -37,7 +37,7 @@ anchor_encoder:
   hidden: 512
   attention_layers: 2
   heads: 8
-  ffn: 1024
+  ffn: 2048
   position_scale_m: 32.0
 ego_query:
   hidden: 512
@@ -50,8 +50,8 @@ idm:
   enabled: true
   frames: 2
   transition: idm
-  hidden: 1024
-  residual_blocks: 4
+  hidden: 512
+  residual_blocks: 2
 refinement:
   iterations: 2
   heads: 8
@@ -62,14 +62,14 @@ planning:
   layers: 3
   heads: 8
   ffn: 1024
-  hidden: 256
+  hidden: 1024
 reward:
   candidates: anchor
   eval_candidates: null
   metric_set: v1
   conv_channels: 256
   conv_layers: 2
-  hidden: 512
+  hidden: 1024
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

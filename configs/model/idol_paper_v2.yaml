@@ -35,7 +35,7 @@ anchor_encoder:
   hidden: 512
   attention_layers: 2
   heads: 8
-  ffn: 1024
+  ffn: 2048
   position_scale_m: 32.0
 ego_query:
   hidden: 512
@@ -48,8 +48,8 @@ idm:
   enabled: true
   frames: 2
   transition: idm
-  hidden: 1024
-  residual_blocks: 4
+  hidden: 512
+  residual_blocks: 2
 refinement:
   iterations: 2
   heads: 8
@@ -60,14 +60,14 @@ planning:
   layers: 3
   heads: 8
   ffn: 1024
-  hidden: 256
+  hidden: 1024
 reward:
   candidates: anchor
   eval_candidates: null
   metric_set: v2
   conv_channels: 256
   conv_layers: 2
-  hidden: 512
+  hidden: 1024
   score:
     imitation: 0.03
     log: {tlc: 0.1, nc: 0.1, dac: 0.9, ddc: 0.2}

@@ -219,8 +219,8 @@ class IDOLPlanner(TensorDictModuleBase):
             raise PlannerInputError(f"IDOLPlanner expects a TensorDict with batch_size [B], got {list(td.batch_size)}")
         bsz = td.batch_size[0]
         specs = ((CAMERA_KEY, (bsz, 3, *self.camera_size), (torch.uint8,)),
-                 (LIDAR_KEY, (bsz, 1, *self.lidar_size), (torch.float32, torch.float16, torch.bfloat16)),
-                 (EGO_STATUS_KEY, (bsz, EGO_STATUS_DIM), (torch.float32, torch.float16, torch.bfloat16)))
+                 (LIDAR_KEY, (bsz, 1, *self.lidar_size), (torch.float32,)),
+                 (EGO_STATUS_KEY, (bsz, EGO_STATUS_DIM), (torch.float32,)))
         keys = set(td.keys(include_nested=True, leaves_only=True))
         for key, shape, dtypes in specs:
             name = ".".join(key)
