@@ -1,7 +1,7 @@
 # IDOL planner at the paper's sizes (MODEL_AND_LOSSES.md): ResNet-34 x 2, camera 256 x 1024,
 # LiDAR 256 x 256, d 256, 8 x 8 BEV tokens, K 256, U = 4 imagined steps (1, 2, 3, 4 s), L = 2.
 # Widths the paper does not state (IDM, reward conv net, BEV decoder, encoders' MLPs) are set so
-# the count lands at 69.36 M (paper 69.36 M; 70.42 M with the v2 heads); bench_planner.py prints it.
+# the count lands at 69.39 M (paper 69.36 M; 70.45 M with the v2 heads); bench_planner.py prints it.
 # Every key is read (idol_rl/modules/config.py documents each one); unknown keys are errors.
 # Ablations of the paper are overrides, e.g.
 #   idm.enabled=false refinement.iterations=0      no IDM (87.3)

@@ -96,8 +96,11 @@ class TransFuserBackbone(StepModule):
         super().__init__(in_keys, out_keys)
         kwargs = dict(pretrained=False, num_classes=0, global_pool="", channels=tuple(channels),
                       output_stride=output_stride)
-        self.camera_encoder = timm.create_model(architecture, in_chans=3, **kwargs)
-        self.lidar_encoder = timm.create_model(architecture, in_chans=1, **kwargs)
+        try:
+            self.camera_encoder = timm.create_model(architecture, in_chans=3, **kwargs)
+            self.lidar_encoder = timm.create_model(architecture, in_chans=1, **kwargs)
+        except (TypeError, RuntimeError) as err:  # not a timm ResNet (no channels / output_stride)
+            raise ValueError(f"backbone.architecture='{architecture}' must be a timm ResNet (resnet18, resnet34, ...): {err}") from err
         if camera_weights:
             load_resnet_weights(self.camera_encoder, camera_weights)
         if lidar_weights:

@@ -165,7 +165,8 @@ class IDOLPlanner(TensorDictModuleBase):
         i, r = c.idm, c.refinement
         self.idm = InverseDynamicsModel(d, i.frames, i.transition, i.hidden, i.residual_blocks, r.global_branch) if i.enabled else None
         self.refinement = nn.ModuleList(
-            ClosedLoopRefinement(d, r.heads, r.spatial_branch, r.global_branch, r.global_fusion, p) for _ in range(r.iterations))
+            ClosedLoopRefinement(d, r.heads, r.spatial_branch, r.global_branch, r.global_fusion, n_tokens, p)
+            for _ in range(r.iterations))
         self.reanchor = nn.ModuleList(ReAnchor(d) for _ in range(max(r.iterations - 1, 0)))
         pl = c.planning
         self.planning = PlanningDecoder(d, pl.layers, pl.heads, pl.ffn, pl.hidden, n_tokens, p)

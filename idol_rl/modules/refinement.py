@@ -63,9 +63,10 @@ class GlobalFusion(nn.Module):
 
 
 class ClosedLoopRefinement(StepModule):
-    """One refinement iteration: e_tilde = LN(e_in + CrossAttn(e_in, S, S)) (spatial
-    branch), e_bar = fuse(e_tilde, g) (global branch); a branch switched off is the
-    identity and has no parameters.
+    """One refinement iteration: e_tilde = LN(e_in + CrossAttn(e_in, S + P, S)) (spatial
+    branch; P a learned embedding of the G x G cells, so the query can attend by place),
+    e_bar = fuse(e_tilde, g) (global branch); a branch switched off is the identity and
+    has no parameters.
 
     in_keys: ("latent", "query_in") [B, K, d], ("latent", "idm_spatial") [B, K, N, d],
     ("latent", "idm_global") [B, K, d] (only with the global branch).
@@ -75,12 +76,16 @@ class ClosedLoopRefinement(StepModule):
     """
 
     def __init__(self, d_model: int, heads: int, spatial_branch: bool, global_branch: bool, global_fusion: str,
-                 dropout: float, *, in_keys=None, out_keys=(LATENT_QUERY_REFINED, LATENT_ATTENTION)) -> None:
+                 n_tokens: int, dropout: float, *, in_keys=None, out_keys=(LATENT_QUERY_REFINED, LATENT_ATTENTION)) -> None:
         if in_keys is None:
             in_keys = (LATENT_QUERY_IN, LATENT_IDM_SPATIAL) + ((LATENT_IDM_GLOBAL,) if global_branch else ())
         super().__init__(in_keys, out_keys)
         self.cross_attention = nn.MultiheadAttention(d_model, heads, dropout=dropout, batch_first=True) if spatial_branch else None
         self.norm = nn.LayerNorm(d_model) if spatial_branch else None
+        self.key_pos = None
+        if spatial_branch:
+            self.key_pos = nn.Parameter(torch.zeros(1, n_tokens, d_model))
+            nn.init.trunc_normal_(self.key_pos, std=0.02)
         self.global_fusion = GlobalFusion(d_model, global_fusion) if global_branch else None
 
     def refine(self, query: torch.Tensor, spatial: torch.Tensor, glob: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -90,7 +95,7 @@ class ClosedLoopRefinement(StepModule):
         if self.cross_attention is not None:
             q = query.reshape(b * k, 1, d)
             mem = spatial.reshape(b * k, n, d)
-            attended, weights = self.cross_attention(q, mem, mem, need_weights=True, average_attn_weights=True)
+            attended, weights = self.cross_attention(q, mem + self.key_pos, mem, need_weights=True, average_attn_weights=True)
             e = self.norm(q + attended).reshape(b, k, d)
             attention = weights.reshape(b, k, n)
         else:

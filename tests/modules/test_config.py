@@ -175,6 +175,11 @@ def test_every_key_is_read(tmp_path):
     assert not unread, f"keys that change nothing: {unread}"
 
 
+def test_backbone_must_be_a_timm_resnet():
+    with pytest.raises(ValueError, match="backbone.architecture='convnext_tiny' must be a timm ResNet"):
+        IDOLPlanner.from_config("idol_small", anchors=arc_anchors(16), overrides=["backbone.architecture=convnext_tiny"])
+
+
 def test_v2_config_has_v2_heads_and_hydra_weights():
     cfg = load_model_config("idol_paper_v2")
     assert cfg.reward.metric_set == "v2"
