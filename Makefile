@@ -18,7 +18,7 @@ setup: $(STAMP)
 
 ## The main job on the embedded default world.
 run: $(STAMP)
-	WANDB_MODE=$${WANDB_MODE:-offline} $(BIN)/idol-rl generate
+	WANDB_MODE=$${WANDB_MODE:-offline} $(BIN)/idol-rl generate overwrite=true
 
 ## The test suite (slow checks excluded; see test-slow).
 test: $(STAMP)

@@ -18,6 +18,7 @@ from omegaconf import DictConfig, OmegaConf
 COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("idol_rl.worlds.commands:generate", "generate scenes of a world into an on-disk dataset"),
     "features": ("idol_rl.sensors.features:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
+    "anchors": ("idol_rl.data.anchors:anchors_command", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
 }
 
 
@@ -90,7 +91,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     target, _ = COMMANDS[name]
     module, func = target.split(":")
-    code = getattr(importlib.import_module(module), func)(cfg)
+    try:
+        code = getattr(importlib.import_module(module), func)(cfg)
+    except (ValueError, FileExistsError, FileNotFoundError) as err:
+        # bad input from the user: one clear line, no traceback
+        print(f"idol-rl {name}: error: {err}", file=sys.stderr)
+        return 1
     return int(code or 0)
 
 

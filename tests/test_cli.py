@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
-
 from idol_rl.cli import COMMANDS, compose, config_dir, main
 from idol_rl.data import load_scenes
 
@@ -49,12 +47,12 @@ def test_generate_writes_a_valid_dataset_and_prints_a_table(tmp_path, capsys):
     scenes = load_scenes(out)
     assert scenes.shape == (3,) and scenes["world", "objects", "pose"].shape[1] == 12
     assert (scenes["meta", "split"] == 1).all() and (scenes["meta", "family"] == 3).all()
-    with pytest.raises(FileExistsError):
-        main(["generate", "num_scenes=3", f"out={out}", "workers=1", "progress=false"])
+    assert main(["generate", "num_scenes=3", f"out={out}", "workers=1", "progress=false"]) == 1
+    assert "exists; pass overwrite=true" in capsys.readouterr().err
 
 
-def test_bad_values_name_the_key():
-    with pytest.raises(ValueError, match="split='nope'"):
-        main(["generate", "split=nope", "num_scenes=1", "progress=false"])
-    with pytest.raises(ValueError, match="world.families: 'swamp'"):
-        main(["generate", "world.families=[swamp]", "num_scenes=1", "progress=false"])
+def test_bad_values_name_the_key(capsys):
+    assert main(["generate", "split=nope", "num_scenes=1", "progress=false"]) == 1
+    assert "split='nope' is not one of" in capsys.readouterr().err
+    assert main(["generate", "world.families=[swamp]", "num_scenes=1", "progress=false"]) == 1
+    assert "world.families: 'swamp'" in capsys.readouterr().err
