@@ -104,7 +104,7 @@ def box_mask(centre: torch.Tensor, heading: torch.Tensor, length, width, grid: G
     length = torch.as_tensor(length, dtype=centre.dtype).expand(heading.shape)
     width = torch.as_tensor(width, dtype=centre.dtype).expand(heading.shape)
     e = (...,) + (None, None)
-    return _inside(x, y, centre[e], heading[e], length[e], width[e])
+    return _inside(x, y, centre[..., None, None, :], heading[e], length[e], width[e])
 
 
 def ego_box_centre(poses: torch.Tensor) -> torch.Tensor:

@@ -1,0 +1,100 @@
+"""Feature cache: round trip, atomic writes, manifest checks, and `idol-rl features`."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+
+from idol_rl.cli import main
+from idol_rl.data import DatasetError, save_scenes
+from idol_rl.sensors import BEVConfig, CameraConfig, LidarConfig, SensorConfig, build_feature_cache, load_features, render_features, stamp_ego
+from idol_rl.sensors import features as F
+from idol_rl.sensors.bev import future_steps
+
+SMALL = SensorConfig(
+    lidar=LidarConfig(azimuth_resolution_deg=1.0, num_beams=16, pixels_per_m=1.0),
+    camera=CameraConfig(size=(32, 128), map_resolution_m=0.25),
+    bev=BEVConfig(resolution_m=1.0),
+)
+OVERRIDES = ["lidar.azimuth_resolution_deg=1.0", "lidar.num_beams=16", "lidar.pixels_per_m=1.0", "camera.size=[32,128]",
+             "camera.map_resolution_m=0.25", "bev.resolution_m=1.0"]
+
+
+@pytest.fixture
+def dataset(tmp_path, scene, known_scene):
+    return save_scenes(torch.stack([scene, known_scene]), tmp_path / "ds", {"world": "highway", "split": "train", "seed": 5})
+
+
+def test_round_trip(dataset, scene, known_scene):
+    out, manifest = build_feature_cache(dataset, SMALL)
+    assert out == dataset / "features" and manifest["num_scenes"] == 2
+    assert manifest["source"]["split"] == "train" and manifest["source"]["seed"] == 5
+    assert set(manifest["renders_per_second"]) == {"camera", "lidar", "bev"}
+    assert json.loads((out / "manifest.json").read_text())["sensors"]["camera"]["size"] == [32, 128]
+    feats = load_features(dataset, SMALL)
+    assert feats.batch_size == (2,)
+    assert feats["obs", "camera"].shape == (2, 3, 32, 128) and feats["obs", "camera"].dtype == torch.uint8
+    assert feats["obs", "lidar"].shape == (2, 1, 64, 64) and feats["target", "bev_semantic_future"].shape == (2, 4, 32, 64)
+    for i, s in enumerate((scene, known_scene)):
+        ref = render_features(s, SMALL)
+        for key in ref.keys(include_nested=True, leaves_only=True):
+            assert torch.equal(feats[i][key], ref[key]), key
+    # the cached scene layers give back the cached future maps with the expert's ego box
+    plan_idx, _ = future_steps(4)
+    expert = torch.stack([scene["expert", "trajectory"], known_scene["expert", "trajectory"]])[:, plan_idx]  # [2, U, 3]
+    assert torch.equal(stamp_ego(feats["target", "bev_scene_future"].as_subclass(torch.Tensor), expert, SMALL.bev),
+                       feats["target", "bev_semantic_future"].as_subclass(torch.Tensor))
+
+
+def test_atomic_and_no_silent_overwrite(dataset, monkeypatch):
+    calls = {"n": 0}
+    real = F.render_features
+
+    def failing(scene, cfg, timings=None):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise RuntimeError("renderer died")
+        return real(scene, cfg, timings)
+
+    monkeypatch.setattr(F, "render_features", failing)
+    with pytest.raises(RuntimeError, match="renderer died"):
+        build_feature_cache(dataset, SMALL)
+    assert sorted(p.name for p in dataset.iterdir()) == ["manifest.json", "scenes"]  # nothing half written, no temp left
+    monkeypatch.setattr(F, "render_features", real)
+    build_feature_cache(dataset, SMALL)
+    with pytest.raises(FileExistsError, match="overwrite=true"):
+        build_feature_cache(dataset, SMALL)
+    build_feature_cache(dataset, SMALL, overwrite=True)
+    assert sorted(p.name for p in dataset.iterdir()) == ["features", "manifest.json", "scenes"]
+
+
+def test_load_errors_name_the_file(dataset):
+    with pytest.raises(DatasetError, match="features/manifest.json' is missing"):
+        load_features(dataset)
+    build_feature_cache(dataset, SMALL)
+    with pytest.raises(DatasetError, match="other sensor settings"):
+        load_features(dataset, SensorConfig())
+    file = dataset / "features" / "manifest.json"
+    m = json.loads(file.read_text())
+    file.write_text(json.dumps({**m, "num_scenes": 3}))
+    with pytest.raises(DatasetError, match="holds 3 scenes"):
+        load_features(dataset)
+
+
+def test_features_command(dataset, capsys):
+    assert main(["features", f"dataset={dataset}", "progress=false", *OVERRIDES]) == 0
+    text = capsys.readouterr().out
+    assert "renders per second" in text and f"wrote {dataset / 'features'}" in text
+    assert load_features(dataset, SMALL).batch_size == (2,)
+    assert main(["features", f"dataset={dataset}", "lidar.num_beamz=3"]) == 2
+    assert "num_beamz" in capsys.readouterr().err
+
+
+def test_every_config_key_is_read():
+    from idol_rl.cli import compose
+
+    cfg = compose("features", ["dataset=x"])
+    assert F.sensor_config(cfg) == SensorConfig()  # the YAML spells the defaults, every field
+    assert F.sensor_config(compose("features", ["dataset=x", *OVERRIDES])) == SMALL
