@@ -10,7 +10,16 @@ import pytest
 import torch
 
 from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_REAR_LENGTH, EGO_WIDTH, LaneKind
-from idol_rl.sensors import BEVConfig, SensorConfigError, SensorInputError, bev_grid, bev_targets, box_mask, future_steps, stamp_ego
+from idol_rl.sensors import (
+    BEVConfig,
+    SensorConfigError,
+    SensorInputError,
+    bev_grid,
+    bev_targets,
+    box_mask,
+    future_steps,
+    stamp_ego,
+)
 from idol_rl.sensors.bev import EGO, ROAD, VEHICLE, WALKWAY, ego_box_centre, map_layer
 
 SMALL = BEVConfig(resolution_m=0.5)  # 64 x 128

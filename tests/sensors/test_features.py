@@ -9,7 +9,16 @@ import torch
 
 from idol_rl.cli import main
 from idol_rl.data import DatasetError, save_scenes
-from idol_rl.sensors import BEVConfig, CameraConfig, LidarConfig, SensorConfig, build_feature_cache, load_features, render_features, stamp_ego
+from idol_rl.sensors import (
+    BEVConfig,
+    CameraConfig,
+    LidarConfig,
+    SensorConfig,
+    build_feature_cache,
+    load_features,
+    render_features,
+    stamp_ego,
+)
 from idol_rl.sensors import features as F
 from idol_rl.sensors.bev import future_steps
 

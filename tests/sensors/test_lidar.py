@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from idol_rl.data.keys import ObjectClass
-from idol_rl.sensors import LidarConfig, SensorConfigError, SensorInputError, lidar_histogram, render_lidar, simulate_lidar
+from idol_rl.sensors import (
+    LidarConfig,
+    SensorConfigError,
+    SensorInputError,
+    lidar_histogram,
+    render_lidar,
+    simulate_lidar,
+)
 from idol_rl.sensors.lidar import HIT_GROUND, HIT_KERB, HIT_NONE, HIT_OBJECT
 from tests.sensors.conftest import CAR_10M, with_objects
 
