@@ -33,3 +33,7 @@ __all__ = [
     "DrivingCommand", "Family", "KeySpec", "LaneKind", "ObjectClass", "SceneValidationError", "Split",
     "atomic_write_text", "describe", "load_manifest", "load_scenes", "save_scenes", "validate",
 ]
+
+from idol_rl.data.anchors import AnchorError, anchor_coverage, build_anchors, kmeans, load_anchors, save_anchors  # noqa: E402
+
+__all__ += ["AnchorError", "anchor_coverage", "build_anchors", "kmeans", "load_anchors", "save_anchors"]
