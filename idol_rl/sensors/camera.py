@@ -9,6 +9,7 @@ and rays that hit nothing within ``max_distance_m`` show the sky.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -47,7 +48,13 @@ SKY_ZENITH = torch.tensor([90, 140, 210], dtype=torch.float32)
 
 
 def camera_rays(cfg: CameraConfig) -> torch.Tensor:
-    """Unit ray directions [H, W, 3] of the stitched views in the rear-axle frame."""
+    """Unit ray directions [H, W, 3] (float64) of the stitched views in the rear-axle frame."""
+    return _camera_rays(cfg).clone()
+
+
+@functools.lru_cache(maxsize=8)
+def _camera_rays(cfg: CameraConfig) -> torch.Tensor:
+    # cached per (frozen, hashable) configuration: every scene of a cache shares the rays
     h = cfg.size[0]
     n = cfg.num_views
     fov_v = math.radians(cfg.horizontal_fov_deg / n)
@@ -102,7 +109,7 @@ def render_camera(scene: TensorDictBase, cfg: CameraConfig | None = None, index:
     check_single_scene(scene, "render_camera")
     h, w = cfg.size
     origin = torch.tensor(cfg.position, dtype=torch.float32)
-    dirs = camera_rays(cfg).reshape(-1, 3).float()  # [R, 3]
+    dirs = _camera_rays(cfg).reshape(-1, 3).float()  # [R, 3] (a copy: the cached rays stay float64)
 
     boxes = objects_at(scene, index)
     t_box, i_box, face = cast_boxes(origin, dirs, boxes, cfg.max_distance_m)  # [R]

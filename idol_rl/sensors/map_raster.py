@@ -79,12 +79,12 @@ def drivable_mask(m: SceneMap, grid: Grid) -> np.ndarray:
 
 def walkway_mask(drivable: np.ndarray, grid: Grid, width_m: float) -> np.ndarray:
     """[H, W] uint8: our maps have no sidewalks, so the walkway is the band of ``width_m``
-    just outside the drivable area (a disc dilation minus the drivable area)."""
-    r = int(round(width_m / grid.resolution))
-    if r <= 0:
+    just outside the drivable area (pixel centres within ``width_m`` of a drivable pixel
+    centre; an exact Euclidean distance transform, whose cost does not grow with the width)."""
+    if width_m <= 0 or not drivable.any():
         return np.zeros_like(drivable)
-    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-    return cv2.dilate(drivable, kernel) & (1 - drivable)
+    dist = cv2.distanceTransform((drivable == 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)  # [H, W] px
+    return ((dist <= width_m / grid.resolution) & (drivable == 0)).astype(np.uint8)
 
 
 def polylines_mask(lines: list[np.ndarray], grid: Grid, width_m: float) -> np.ndarray:
