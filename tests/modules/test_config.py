@@ -95,6 +95,8 @@ def test_paper_parameter_count_within_five_percent():
     assert abs(total / PAPER_PARAMETERS - 1) < 0.05
     assert planner.config.d_model == 256 and planner.anchors.shape == (256, 8, 3) and planner.grid == 8
     assert planner.config.refinement.iterations == 2 and planner.config.backbone.architecture == "resnet34"
+    v2 = IDOLPlanner.from_config("idol_paper_v2", anchors=arc_anchors(256)).parameter_counts()["total"]
+    assert abs(v2 / PAPER_PARAMETERS - 1) < 0.05  # four more sub-metric heads
 
 
 def _mutations(tmp_path) -> dict[str, object]:

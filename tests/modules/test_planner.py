@@ -74,11 +74,11 @@ def test_small_output_contract(small):
 
 def test_paper_forward_once():
     """idol_paper at its full sizes (256 x 1024 camera, 256 x 256 LiDAR, K 256), batch 1."""
-    planner = IDOLPlanner.from_config("idol_paper_v2", anchors=arc_anchors(256)).eval()
+    planner = IDOLPlanner.from_config("idol_paper", anchors=arc_anchors(256)).eval()
     with torch.no_grad():
         out = planner(make_obs(planner.config, 1))
     check_contract(planner, out, 1)
-    assert set(planner.metrics) == set(METRICS_V2)
+    assert set(planner.metrics) == set(METRICS_V1)
     assert out["plan", "bev_logits"].shape == (1, 8, 128, 256)
 
 
