@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from idol_rl.cli import main
-from idol_rl.data import DatasetError, save_scenes
+from idol_rl.data import SCENE_KEYS, SENSOR_KEYS, DatasetError, load_scenes, save_scenes, validate
 from idol_rl.sensors import (
     BEVConfig,
     CameraConfig,
@@ -50,6 +50,8 @@ def test_round_trip(dataset, scene, known_scene):
         ref = render_features(s, SMALL)
         for key in ref.keys(include_nested=True, leaves_only=True):
             assert torch.equal(feats[i][key], ref[key]), key
+    joined = load_scenes(dataset).update(feats)  # scenes + features: the full sensor contract
+    validate(joined, required=SCENE_KEYS + SENSOR_KEYS, check_finite=False)
     # the cached scene layers give back the cached future maps with the expert's ego box
     plan_idx, _ = future_steps(4)
     expert = torch.stack([scene["expert", "trajectory"], known_scene["expert", "trajectory"]])[:, plan_idx]  # [2, U, 3]
