@@ -218,6 +218,23 @@ def test_idm_transition_inputs():
     torch.testing.assert_close(seen[("future_state_only", 4)], seen[("idm", 4)][..., -d:])
 
 
+@pytest.mark.parametrize("mode", ["anchor", "candidate"])
+def test_reward_heads_score_the_trajectories_the_argument_names(mode, monkeypatch):
+    """The last world-model rollout before the reward heads runs along the anchors or along
+    anchor + offset, as ``reward_candidates`` says, in training and in evaluation alike."""
+    planner = build("idol_small", [f"reward.candidates={mode}"])
+    assert planner.reward_candidates == planner.eval_reward_candidates == mode
+    seen = []
+    rollout = planner.world_model.rollout
+    monkeypatch.setattr(planner.world_model, "rollout", lambda bev, q, traj: seen.append(traj) or rollout(bev, q, traj))
+    for train in (True, False):
+        seen.clear()
+        planner.train(train)
+        out = planner(make_obs(planner.config, 2))
+        expected = out["plan", "anchor"][:1] if mode == "anchor" else out["plan", "trajectory"]
+        torch.testing.assert_close(seen[-1].expand_as(expected), expected)
+
+
 def test_eval_candidates_switch_only_in_eval():
     planner = build("idol_small", ["reward.eval_candidates=candidate"])
     td = make_obs(planner.config, 2)
@@ -274,6 +291,8 @@ def test_checkpoint_round_trip_strict(tmp_path):
     a, b = planner(td.clone()), other(td.clone())
     for key in planner.out_keys:
         assert torch.equal(a.get(key), b.get(key)), key
+    rebuilt = IDOLPlanner.from_config(planner.config_dict(), anchors=planner.anchors)  # the config travels as plain data
+    rebuilt.load_state_dict(planner.state_dict(), strict=True)
     different = build("idol_small", ["refinement.iterations=3"])
     with pytest.raises(RuntimeError, match="reanchor.1"):
         different.load_state_dict(torch.load(path, weights_only=True), strict=True)
