@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -55,15 +56,18 @@ def time_forward(planner: IDOLPlanner, batch: int, device: str, repeats: int, wa
     return statistics.median(times)
 
 
-def time_train_step(planner: IDOLPlanner, batch: int, device: str, repeats: int, warmup: int) -> float:
-    """Median seconds of forward + backward + AdamW step on the loss outputs at ``batch``."""
+def time_train_step(planner: IDOLPlanner, batch: int, device: str, repeats: int, warmup: int) -> tuple[float, float]:
+    """Median wall seconds and median process CPU seconds of forward + backward + AdamW
+    step on the loss outputs at ``batch``. On a shared machine the CPU seconds are the
+    figure that does not depend on what else runs (with one thread they are the wall
+    time the step would take alone)."""
     planner.train()
     opt = torch.optim.AdamW(planner.parameters(), lr=2e-4, weight_decay=1e-4)
     td = make_obs(planner.config, batch).to(device)
-    times = []
+    times, cpu = [], []
     for i in range(warmup + repeats):
         _sync(device)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = planner(td.clone())
         loss = sum(x.float().square().mean() for x in loss_outputs(planner, out))
         opt.zero_grad(set_to_none=True)
@@ -72,7 +76,8 @@ def time_train_step(planner: IDOLPlanner, batch: int, device: str, repeats: int,
         _sync(device)
         if i >= warmup:
             times.append(time.perf_counter() - t)
-    return statistics.median(times)
+            cpu.append(time.process_time() - c)
+    return statistics.median(times), statistics.median(cpu)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -100,11 +105,13 @@ def main(argv: list[str] | None = None) -> dict:
     small = build("idol_small", "cpu")
     lat = time_forward(small, 1, "cpu", args.repeats, args.warmup)
     b8 = time_forward(small, 8, "cpu", args.repeats, args.warmup)
-    step = time_train_step(small, 8, "cpu", args.repeats, args.warmup)
+    step, step_cpu = time_train_step(small, 8, "cpu", args.repeats, args.warmup)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
     result.update(idol_small_cpu_latency_b1_ms=round(1e3 * lat, 2), idol_small_cpu_throughput_b8_scenes_per_s=round(8 / b8, 1),
-                  idol_small_cpu_train_step_b8_s=round(step, 3))
-    print(f"idol_small CPU ({args.threads} threads): batch-1 latency {1e3 * lat:.1f} ms, batch-8 throughput "
-          f"{8 / b8:.1f} scenes/s, training step (batch 8) {step:.3f} s")
+                  idol_small_cpu_train_step_b8_s=round(step, 3), idol_small_cpu_train_step_b8_cpu_s=round(step_cpu, 3),
+                  load_average_1min=load)
+    print(f"idol_small CPU ({args.threads} threads, load average {load}): batch-1 latency {1e3 * lat:.1f} ms, batch-8 "
+          f"throughput {8 / b8:.1f} scenes/s, training step (batch 8) {step:.3f} s wall, {step_cpu:.3f} CPU-s")
 
     if args.paper_cpu:
         paper = build("idol_paper", "cpu")
@@ -121,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
         lat_bf16 = time_forward(paper, 1, device, args.repeats, args.warmup, amp=True)
         b8 = time_forward(paper, 8, device, args.repeats, args.warmup)
         torch.cuda.reset_peak_memory_stats()
-        step = time_train_step(paper, 4, device, args.repeats, args.warmup)
+        step, _ = time_train_step(paper, 4, device, args.repeats, args.warmup)
         peak = torch.cuda.max_memory_allocated() / 2**30
         result.update(idol_paper_gpu_latency_b1_ms=round(1e3 * lat, 2), idol_paper_gpu_fps_b1=round(1 / lat, 2),
                       idol_paper_gpu_latency_b1_bf16_ms=round(1e3 * lat_bf16, 2),
