@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 from idol_rl.data.keys import CURRENT_INDEX, ObjectClass
 from idol_rl.sensors.config import CameraConfig
 from idol_rl.sensors.grid import Grid, check_single_scene, objects_at
-from idol_rl.sensors.map_raster import SceneMap, drivable_mask, lane_edges, polylines_mask, walkway_mask
+from idol_rl.sensors.map_raster import SceneMap, add_areas, drivable_mask, lane_markings, polylines_mask, walkway_mask
 from idol_rl.sensors.raycast import cast_boxes
 
 #: walkway band drawn beside the road in the camera (the BEV target's definition)
@@ -93,11 +93,12 @@ def ground_layers(scene: TensorDictBase, cfg: CameraConfig) -> tuple[Grid, torch
     """The ground raster the camera reads: [H_g, W_g] int64 of GROUND_* values."""
     grid = _ground_grid(cfg)
     m = SceneMap.of(scene)
-    drive = drivable_mask(m, grid)
+    lanes = drivable_mask(m, grid, areas=False)
+    drive = add_areas(lanes.copy(), m, grid)
     out = np.zeros(grid.shape, np.int64)
     out[walkway_mask(drive, grid, WALKWAY_WIDTH_M) > 0] = GROUND_WALKWAY
     out[drive > 0] = GROUND_ROAD
-    out[polylines_mask(lane_edges(m), grid, cfg.marking_width_m) > 0] = GROUND_MARKING
+    out[polylines_mask(lane_markings(m, lanes, grid), grid, cfg.marking_width_m) > 0] = GROUND_MARKING
     return grid, torch.from_numpy(out)
 
 

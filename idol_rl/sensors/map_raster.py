@@ -28,6 +28,21 @@ class SceneMap:
     widths: np.ndarray  #: [S'] corridor width of each piece
     kinds: np.ndarray  #: [S'] idol_rl.data.LaneKind of each piece
     areas: list[np.ndarray]  #: area polygons [V_i, 2]
+    arc_start: np.ndarray  #: [S'] arc length (m) along its lane at the first point of each piece
+
+    @staticmethod
+    def _arc_starts(lanes: list[np.ndarray], ids: np.ndarray) -> np.ndarray:
+        # consecutive pieces of one lane share their last / first two points (keys.py), so a
+        # piece starts where the previous one's second-to-last point lies
+        out = np.zeros(len(lanes))
+        last: dict[int, tuple[float, np.ndarray]] = {}
+        for i, (pts, lane) in enumerate(zip(lanes, ids, strict=True)):
+            prev = last.get(int(lane))
+            if prev is not None and np.allclose(prev[1], pts[:2], atol=1e-3):
+                out[i] = prev[0]
+            arc = out[i] + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+            last[int(lane)] = (float(arc[-2]), pts[-2:])
+        return out
 
     @staticmethod
     def of(scene: TensorDictBase) -> SceneMap:
@@ -42,10 +57,13 @@ class SceneMap:
         vv = _get(scene, ("world", "map", "area_vertex_valid"), (g, v)).numpy()
         av = _get(scene, ("world", "map", "area_valid"), (g,)).numpy()
         xy, poly = xy.double().numpy(), poly.double().numpy()
+        lane_id = _get(scene, ("world", "map", "lane_id"), (s,)).numpy()
         keep = [i for i in range(s) if valid[i] and pv[i].sum() >= 2]
+        lanes = [xy[i, pv[i]] for i in keep]
         return SceneMap(
-            lanes=[xy[i, pv[i]] for i in keep], widths=width[keep].astype(np.float64), kinds=kind[keep],
+            lanes=lanes, widths=width[keep].astype(np.float64), kinds=kind[keep],
             areas=[poly[i, vv[i]] for i in range(g) if av[i] and vv[i].sum() >= 3],
+            arc_start=SceneMap._arc_starts(lanes, lane_id[keep]),
         )
 
 
@@ -55,8 +73,8 @@ def _near(pts: np.ndarray, grid: Grid, margin: float) -> bool:
                 and hi[1] >= grid.y_min - margin and lo[1] <= grid.y_max + margin)
 
 
-def drivable_mask(m: SceneMap, grid: Grid) -> np.ndarray:
-    """[H, W] uint8, 1 on the drivable area (LANE corridors and area polygons)."""
+def drivable_mask(m: SceneMap, grid: Grid, *, areas: bool = True) -> np.ndarray:
+    """[H, W] uint8, 1 on the drivable area (LANE corridors and, with ``areas``, the area polygons)."""
     out = np.zeros(grid.shape, np.uint8)
     for pts, w, kind in zip(m.lanes, m.widths, m.kinds, strict=True):
         if kind != LaneKind.LANE or not _near(pts, grid, w):
@@ -71,10 +89,15 @@ def drivable_mask(m: SceneMap, grid: Grid) -> np.ndarray:
         radius = grid.cv_length(w / 2)
         for c in grid.cv_points(pts[1:-1]):  # round joins
             cv2.circle(out, (int(c[0]), int(c[1])), radius, 1, -1, cv2.LINE_8, CV_SHIFT)
+    return add_areas(out, m, grid) if areas else out
+
+
+def add_areas(mask: np.ndarray, m: SceneMap, grid: Grid) -> np.ndarray:
+    """Fill the scene's area polygons into ``mask`` (in place) and return it."""
     for poly in m.areas:
         if _near(poly, grid, 0.0):
-            cv2.fillPoly(out, [grid.cv_points(poly)], 1, cv2.LINE_8, CV_SHIFT)
-    return out
+            cv2.fillPoly(mask, [grid.cv_points(poly)], 1, cv2.LINE_8, CV_SHIFT)
+    return mask
 
 
 def walkway_mask(drivable: np.ndarray, grid: Grid, width_m: float) -> np.ndarray:
@@ -102,18 +125,36 @@ def centerlines(m: SceneMap) -> list[np.ndarray]:
     return list(m.lanes)
 
 
-def lane_edges(m: SceneMap) -> list[np.ndarray]:
-    """Left and right edges (offset by half the width) of every LANE piece: the painted lines.
+def lane_markings(m: SceneMap, lanes: np.ndarray, grid: Grid, dash_m: float = 3.0, period_m: float = 12.0) -> list[np.ndarray]:
+    """The painted lines of the road: the edges (offset by half the width) of every LANE piece,
+    dashed (``dash_m`` of paint every ``period_m`` along the lane) between two lanes, solid
+    where no lane lies beyond them (a shoulder, a junction, the road's end). Connectors
+    (inside junctions) carry none.
 
-    Connectors (inside junctions) carry no markings."""
+    ``lanes`` is the scene's LANE-corridor mask on ``grid`` (:func:`drivable_mask` with
+    ``areas=False``); returns polylines [n, 2]."""
     out = []
-    for pts, w, kind in zip(m.lanes, m.widths, m.kinds, strict=True):
-        if kind != LaneKind.LANE:
+    h, w = grid.shape
+    for pts, width, kind, s0 in zip(m.lanes, m.widths, m.kinds, m.arc_start, strict=True):
+        if kind != LaneKind.LANE or not _near(pts, grid, width):
             continue
         t = np.gradient(pts, axis=0)
         t = t / np.maximum(np.linalg.norm(t, axis=1, keepdims=True), 1e-9)
-        n = np.stack([-t[:, 1], t[:, 0]], -1) * (w / 2)
-        out += [pts + n, pts - n]
+        n = np.stack([-t[:, 1], t[:, 0]], -1)  # left normal [P, 2]
+        arc = s0 + np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        dash = np.remainder(arc, period_m) < dash_m
+        for side in (1.0, -1.0):
+            edge = pts + side * n * (width / 2)
+            probe = pts + side * n * (width / 2 + 0.5)  # half a metre beyond the edge
+            row = np.floor((probe[:, 0] - grid.x_min) / grid.resolution).astype(np.int64)
+            col = np.floor((probe[:, 1] - grid.y_min) / grid.resolution).astype(np.int64)
+            on = (row >= 0) & (row < h) & (col >= 0) & (col < w)
+            interior = np.zeros(len(pts), bool)
+            interior[on] = lanes[row[on], col[on]] > 0
+            paint = ~interior | dash
+            # runs of painted points become polylines
+            edges = np.flatnonzero(np.diff(np.concatenate([[0], paint.astype(np.int8), [0]])))
+            out += [edge[a:b] for a, b in zip(edges[::2], edges[1::2], strict=True) if b - a >= 2]
     return out
 
 
