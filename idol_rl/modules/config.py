@@ -121,9 +121,9 @@ class ScoreConfig:
     """score = imitation * log p_im + sum_m log[m] * log s_m + sum_weight * log(sum_m sum[m] * s_m)."""
 
     imitation: float = MISSING  #: weight of log softmax of the imitation logit
-    log: dict[str, float] = field(default_factory=dict)  #: metric -> weight of log sigmoid
+    log: dict[str, float] = MISSING  #: metric -> weight of log sigmoid ({} for none)
     sum_weight: float = MISSING  #: weight of the log of the weighted sum
-    sum: dict[str, float] = field(default_factory=dict)  #: metric -> coefficient inside the sum
+    sum: dict[str, float] = MISSING  #: metric -> coefficient inside the sum ({} for none)
 
 
 @dataclass

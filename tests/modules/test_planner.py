@@ -348,6 +348,17 @@ def test_steps_are_tensordict_modules_with_declared_keys(small):
     assert isinstance(small.world_model, LatentWorldModel)
 
 
+def test_composes_with_tensordict_sequential(small):
+    """The planner is a TensorDictModuleBase: it chains with other tensordict.nn modules."""
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    to_action = TensorDictModule(lambda x: x.clone(), in_keys=[("plan", "selected")], out_keys=["action"])
+    policy = TensorDictSequential(small, to_action).eval()
+    assert policy.in_keys == small.in_keys and "action" in policy.out_keys
+    out = policy(make_obs(small.config, 2))
+    assert torch.equal(out["action"], out["plan", "selected"])
+
+
 def test_configured_metric_set_v2():
     cfg = load_model_config("idol_small")
     cfg.reward.metric_set = "v2"
