@@ -86,3 +86,18 @@ def test_bad_input_gives_clear_errors(scene):
     broken = scene.exclude(("world", "map", "lane_width"))
     with pytest.raises(SensorInputError, match="'world.map.lane_width'"):
         render_camera(broken, SMALL)
+
+
+def test_lane_lines_are_dashed_between_lanes_and_solid_at_the_road_edge(scene):
+    import numpy as np
+
+    from idol_rl.sensors.grid import Grid
+    from idol_rl.sensors.map_raster import SceneMap, drivable_mask, lane_markings
+
+    m = SceneMap.of(scene)
+    grid = Grid(-20.0, 60.0, -30.0, 30.0, 0.1)
+    lines = lane_markings(m, drivable_mask(m, grid, areas=False), grid)
+    lengths = np.array([np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in lines])
+    dashes = (lengths > 1.5) & (lengths <= 3.0 + 1e-6)
+    assert dashes.sum() >= 5  # 3 m of paint every 12 m between lanes
+    assert lengths.max() > 15.0  # solid lines along the outer edges
