@@ -76,7 +76,7 @@ def _box_window(centre: torch.Tensor, heading: torch.Tensor, length: torch.Tenso
     and centre in the box), P = (2 k + 1)^2 window pixels.
     """
     k = int(math.ceil(max_half_diagonal / grid.resolution)) + 1
-    off = torch.arange(-k, k + 1)
+    off = torch.arange(-k, k + 1, device=centre.device)
     d_row, d_col = torch.meshgrid(off, off, indexing="ij")
     r0, c0 = grid.pixel_of(centre)  # [*]
     row = r0[..., None] + d_row.reshape(-1)  # [*, P]
@@ -124,8 +124,10 @@ def stamp_ego(layers: torch.Tensor, poses: torch.Tensor, cfg: BEVConfig | None =
             layers [B, 1, U, H, W] for one trajectory per scene.
         cfg: the grid the layers were rendered on (their H, W must match it).
 
+    Works on any device (layers and poses on the same one).
+
     Returns:
-        [*broadcast(L, P), H, W] int64: a new tensor, ``layers`` is not modified. The cost is
+        [*broadcast(L, P), H, W] of the layers' dtype: a new tensor, ``layers`` is not modified. The cost is
         one (2k + 1)^2 window per pose, k = ceil(2.83 m / resolution) + 1, plus the copy of
         the output.
     """
@@ -145,9 +147,11 @@ def stamp_ego(layers: torch.Tensor, poses: torch.Tensor, cfg: BEVConfig | None =
     poses = poses.expand(*batch, 3).reshape(-1, 3)  # [N, 3]
     diag = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2)
     dt = poses.dtype if poses.is_floating_point() else torch.float32
-    row, col, inside = _box_window(ego_box_centre(poses.to(dt)), poses[:, 2].to(dt), torch.tensor(EGO_LENGTH, dtype=dt),
-                                   torch.tensor(EGO_WIDTH, dtype=dt), grid, diag)  # [N, P]
-    n = torch.arange(poses.shape[0])[:, None]
+    if poses.device != layers.device:
+        raise SensorInputError(f"stamp_ego: layers are on {layers.device}, poses on {poses.device}")
+    size = torch.tensor([EGO_LENGTH, EGO_WIDTH], dtype=dt, device=poses.device)
+    row, col, inside = _box_window(ego_box_centre(poses.to(dt)), poses[:, 2].to(dt), size[0], size[1], grid, diag)  # [N, P]
+    n = torch.arange(poses.shape[0], device=poses.device)[:, None]
     flat = ((n * h + row) * w + col)[inside]
     out.view(-1)[flat] = EGO
     return out

@@ -136,6 +136,8 @@ def test_bad_input_gives_clear_errors(scene):
         stamp_ego(torch.zeros(2, 64, 128, dtype=torch.long), torch.zeros(2, 2), SMALL)
     with pytest.raises(SensorInputError, match="do not broadcast"):
         stamp_ego(torch.zeros(2, 64, 128, dtype=torch.long), torch.zeros(3, 3), SMALL)
+    with pytest.raises(SensorInputError, match="layers are on meta, poses on cpu"):
+        stamp_ego(torch.zeros(2, 64, 128, dtype=torch.long, device="meta"), torch.zeros(2, 3), SMALL)
     with pytest.raises(SensorInputError, match=r"trajectory must have shape \[8, 3\]"):
         bev_targets(scene, SMALL, trajectory=torch.zeros(4, 3))
     with pytest.raises(SensorConfigError, match="future_steps=3"):
