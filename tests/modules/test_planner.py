@@ -369,3 +369,46 @@ def test_configured_metric_set_v2():
     out = planner(make_obs(cfg, 2))
     assert {k[2] for k in out.keys(True, True) if k[:2] == ("plan", "metric_logit")} == set(METRICS_V2)
     check_contract(planner, out, 2)
+
+
+def test_a_few_steps_fit_a_fixed_batch():
+    """The planner learns: offset regression, imitation, sub-metric and BEV terms fall."""
+    import torch.nn.functional as F
+
+    planner = build("idol_small", seed=0).train()
+    td = make_obs(planner.config, 2, seed=1)
+    gen = torch.Generator().manual_seed(2)
+    winner = torch.tensor([3, 9])
+    expert = planner.anchors[winner] + 0.5 * torch.randn(2, 8, 3, generator=gen)
+    labels = {m: torch.rand(2, 16, generator=gen) for m in planner.metrics}
+    h, w = planner.config.geometry.bev_size
+    bev = torch.zeros(2, h, w, dtype=torch.long)
+    bev[:, :, w // 4 : 3 * w // 4] = 1  # a road ahead
+    bev[:, : h // 4, w // 2 - 2 : w // 2 + 2] = 7  # the ego box
+    opt = torch.optim.AdamW(planner.parameters(), lr=2e-3)
+
+    def loss_terms():
+        picked = td.clone()
+        picked.set(FUTURE_INDEX_KEY, winner)
+        out = planner(picked)
+        off = out["plan", "offset"][torch.arange(2), winner]
+        return {
+            "offset": F.l1_loss(off, expert - planner.anchors[winner]),
+            "imitation": F.cross_entropy(out["plan", "imitation_logit"], winner),
+            "offset_imitation": F.cross_entropy(out["plan", "offset_imitation_logit"], winner),
+            "metrics": sum(F.binary_cross_entropy_with_logits(out["plan", "metric_logit", m], y) for m, y in labels.items()),
+            "bev": F.cross_entropy(out["plan", "bev_logits"], bev),
+        }
+
+    first = {k: v.item() for k, v in loss_terms().items()}
+    for _ in range(15):
+        loss = sum(loss_terms().values())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    last = {k: v.item() for k, v in loss_terms().items()}
+    print({k: (round(first[k], 3), round(last[k], 3)) for k in first})
+    for k in first:
+        assert last[k] < first[k], (k, first[k], last[k])
+    # soft sub-metric labels have an entropy floor; offsets and the BEV map fit fast
+    assert last["offset"] < 0.5 * first["offset"] and last["bev"] < 0.5 * first["bev"]
