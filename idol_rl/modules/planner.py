@@ -33,7 +33,8 @@ current rear-axle frame):
   given by ("plan", "future_index"); ("plan", "decoded_future_index") [B] int64 is the index
   actually used (the input is never overwritten, so a second call sees the same input).
 
-Pictures (detached, not for losses):
+Pictures (detached, not for losses; G x G maps have rows along x and columns along y, both
+ascending, as the LiDAR grid):
 
 * ("plan", "latent_bev_change") [B, K, U, G, G]: per-cell L2 norm over channels of
   B^(u) - B^(u-1), u = 1..U, of the rollout the reward heads score.
