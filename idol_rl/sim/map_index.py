@@ -58,7 +58,9 @@ class MapIndex:
         dtype: floating dtype of the stored geometry.
     """
 
-    def __init__(self, scenes: TensorDictBase, *, cell: float = 1.0, route_radius: float = 0.5, dtype=torch.float32):
+    def __init__(
+        self, scenes: TensorDictBase, *, cell: float = 1.0, route_radius: float = 0.5, dtype=torch.float32, main_width: int = 16
+    ):
         self.cell = float(cell)
         self.dtype = dtype
         mp = scenes["world", "map"]
@@ -169,15 +171,21 @@ class MapIndex:
         scene_of = torch.arange(b, device=device)[:, None].expand(fvalid.shape)
         keep = fvalid
         e_feat = torch.cat([feat[keep], torch.zeros(1, _NF, dtype=dtype, device=device)])  # [E + 1, 11]
-        table = self._cells_near_edges(e_feat[:-1], scene_of[keep], pad_value=e_feat.shape[0] - 1)  # [cells + 1, W]
+        self.cell_row, table = self._cells_near_edges(e_feat[:-1], scene_of[keep], pad_value=e_feat.shape[0] - 1)  # [rows + 1, W]
         pad = lambda x, v: torch.cat([x[keep], torch.tensor([v], device=device)])  # noqa: E731
-        # Per-cell dense blocks: a query gathers one contiguous row per point.
-        self.cell_feat = e_feat[table]  # [cells + 1, W, 11]
-        self.cell_lane = pad(self_lane, num_lanes)[table]  # [cells + 1, W]
-        self.cell_is_lane = pad(fl_lane, False)[table]
-        self.cell_on_route = pad(fl_onroute, False)[table]
-        self.cell_route = pad(fl_route, False)[table]
-        self.cell_lanepoly = pad(fl_lanepoly, False)[table]
+        # Per-cell dense blocks: a query gathers one contiguous row per point. Most cells
+        # list few edges while junction cells can list dozens: the first ``main_width``
+        # entries live in the main block, the rest of the few crowded cells in an overflow
+        # block that only their points visit.
+        count = (table != e_feat.shape[0] - 1).sum(1)
+        main = min(table.shape[1], main_width)
+        crowded = (count > main).nonzero()[:, 0]
+        self.cell_overflow = torch.full((table.shape[0],), -1, dtype=torch.long, device=device)  # by row
+        self.cell_overflow[crowded] = torch.arange(crowded.numel(), device=device)
+        flags = (pad(self_lane, num_lanes), pad(fl_lane, False), pad(fl_onroute, False), pad(fl_route, False), pad(fl_lanepoly, False))
+        self.blocks = [_Block(e_feat, flags, table[:, :main])]
+        if crowded.numel():
+            self.blocks.append(_Block(e_feat, flags, table[crowded, main:]))
 
         # polygon edges
         p_keep = pe_valid
@@ -193,33 +201,36 @@ class MapIndex:
         pu = pd / plen.clamp_min(1e-12)[:, None]
         z = torch.zeros_like(plen)
         p_feat = torch.stack([s0[:, 0], s0[:, 1], pu[:, 0], pu[:, 1], plen, z, z, z, z, z, z], -1)
-        self.pedge_cells = self._cells_near_edges(p_feat, p_scene, pad_value=self.pedge_start.shape[0] - 1)
-        # centre of every cell inside each polygon of its scene: [num_cells + 1, G]
-        centres, c_scene = self._cell_centres()
+        self.pcell_row, self.pedge_cells = self._cells_near_edges(p_feat, p_scene, pad_value=self.pedge_start.shape[0] - 1)
+        # centre of every cell inside each polygon of its scene: [num_cells + 1, G]; only
+        # the cells of each polygon's bounding box can be inside.
         g = self.num_polygons
-        if g:
-            from idol_rl.sim.geometry import points_in_polygons
-
-            inside = torch.zeros(self.num_cells + 1, g, dtype=torch.bool, device=device)
-            chunk = 65536
-            for start in range(0, self.num_cells, chunk):
-                sl = slice(start, min(start + chunk, self.num_cells))
-                sc = c_scene[sl]
-                inside[sl] = points_in_polygons(centres[sl][:, None, :], verts[sc], vvalid[sc]) & self.poly_valid[sc]
-            self.cell_in_poly = inside
-        else:
-            self.cell_in_poly = torch.zeros(self.num_cells + 1, 0, dtype=torch.bool, device=device)
-        self.cell_centres = torch.cat([centres, torch.zeros(1, 2, dtype=dtype, device=device)])
+        self.cell_in_poly = torch.zeros(self.num_cells + 1, g, dtype=torch.bool, device=device)
+        for i, j in self.poly_valid.nonzero().tolist() if g else ():
+            self._fill_cell_in_polygon(i, j, verts[i, j][vvalid[i, j]])
 
     # ------------------------------------------------------------------------------
-    def _cell_centres(self) -> tuple[torch.Tensor, torch.Tensor]:
-        counts = self.dims[:, 0] * self.dims[:, 1]
-        scene = torch.repeat_interleave(torch.arange(self.batch, device=self.device), counts)
-        local = torch.arange(self.num_cells, device=self.device) - self.cell_offset[scene]
-        nx = self.dims[scene, 0]
-        ix, iy = local % nx, local // nx
-        xy = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + self.origin[scene]
-        return xy, scene
+    def _fill_cell_in_polygon(self, i: int, j: int, pv: torch.Tensor) -> None:
+        """Mark the cells of scene i whose centre is inside polygon j (vertices pv [V, 2]) by
+        scanlines: the crossings of each cell row with the polygon edges, sorted, and the
+        parity of the crossings left of each cell centre."""
+        lo_c = torch.floor((pv.amin(0) - self.origin[i]) / self.cell).long().clamp_min(0)
+        hi_c = torch.minimum(torch.floor((pv.amax(0) - self.origin[i]) / self.cell).long(), self.dims[i] - 1)
+        if (hi_c < lo_c).any():
+            return
+        device = self.device
+        ix = torch.arange(int(lo_c[0]), int(hi_c[0]) + 1, device=device)
+        iy = torch.arange(int(lo_c[1]), int(hi_c[1]) + 1, device=device)
+        xc = self.origin[i, 0] + (ix.to(self.dtype) + 0.5) * self.cell  # [X]
+        yc = self.origin[i, 1] + (iy.to(self.dtype) + 0.5) * self.cell  # [Y]
+        p0, p1 = pv, torch.roll(pv, -1, 0)
+        straddle = (p0[None, :, 1] > yc[:, None]) != (p1[None, :, 1] > yc[:, None])  # [Y, V]
+        dy = torch.where(p1[:, 1] == p0[:, 1], torch.ones_like(p0[:, 1]), p1[:, 1] - p0[:, 1])
+        x_cross = p0[None, :, 0] + (yc[:, None] - p0[None, :, 1]) * (p1[None, :, 0] - p0[None, :, 0]) / dy[None]
+        x_cross = torch.where(straddle, x_cross, torch.full_like(x_cross, float("inf"))).sort(-1).values
+        left = torch.searchsorted(x_cross.contiguous(), xc[None].expand(len(iy), -1).contiguous())  # crossings < x
+        cells = (self.cell_offset[i] + iy[:, None] * self.dims[i, 0] + ix[None, :]).flatten()
+        self.cell_in_poly[cells, j] = (left % 2 == 1).flatten()
 
     def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> torch.Tensor:
         """Padded [num_cells + 1, W] lists of the edges (rows of ``feat``) whose covered
@@ -227,26 +238,42 @@ class MapIndex:
         device = self.device
         n = feat.shape[0]
         if n == 0:
-            return torch.full((self.num_cells + 1, 1), pad_value, dtype=torch.long, device=device)
+            empty = torch.zeros(self.num_cells + 1, dtype=torch.long, device=device)
+            return empty, torch.full((1, 1), pad_value, dtype=torch.long, device=device)
         half = self.cell * math.sqrt(0.5)  # cell centre -> corner
-        p = feat[:, [_AX, _AY]]
-        q = p + feat[:, [_UX, _UY]] * feat[:, _LEN, None]
-        r = feat[:, _R]
-        org = self.origin[scene]
+        # Enumerate candidate cells piece by piece (pieces no longer than a cell), so that a
+        # long edge (a 4 km shoulder polygon side) visits the cells along it, not its box.
+        length = feat[:, _LEN]
+        pieces = torch.ceil(length / self.cell).long().clamp_min(1)
+        edge = torch.repeat_interleave(torch.arange(n, device=device), pieces)
+        k = torch.arange(edge.numel(), device=device) - (torch.cumsum(pieces, 0) - pieces)[edge]
+        t0 = (k / pieces[edge]).to(feat.dtype)[:, None]
+        t1 = ((k + 1) / pieces[edge]).to(feat.dtype)[:, None]
+        start = feat[edge][:, [_AX, _AY]]
+        vec = feat[edge][:, [_UX, _UY]] * length[edge, None]
+        p, q = start + t0 * vec, start + t1 * vec
+        r = feat[edge, _R]
+        org = self.origin[scene[edge]]
         lo = torch.floor((torch.minimum(p, q) - r[:, None] - half - org) / self.cell).long()
         hi = torch.floor((torch.maximum(p, q) + r[:, None] + half - org) / self.cell).long()
-        dims = self.dims[scene]
+        dims = self.dims[scene[edge]]
         lo = torch.maximum(lo, torch.zeros_like(lo))
         hi = torch.minimum(hi, dims - 1)
-        span = (hi - lo + 1).clamp_min(0)  # [n, 2]
-        # Every (edge, cell) pair of the bounding boxes, without padding to the largest box.
+        span = (hi - lo + 1).clamp_min(0)  # [pieces, 2]
         sizes = span[:, 0] * span[:, 1]
-        seg = torch.repeat_interleave(torch.arange(n, device=device), sizes)
-        first = torch.cumsum(sizes, 0) - sizes
-        k = torch.arange(seg.numel(), device=device) - first[seg]
-        ix = lo[seg, 0] + k % span[seg, 0]
-        iy = lo[seg, 1] + k // span[seg, 0]
-        centre = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + org[seg]
+        piece = torch.repeat_interleave(torch.arange(edge.numel(), device=device), sizes)
+        k = torch.arange(piece.numel(), device=device) - (torch.cumsum(sizes, 0) - sizes)[piece]
+        ix = lo[piece, 0] + k % span[piece, 0]
+        iy = lo[piece, 1] + k // span[piece, 0]
+        seg = edge[piece]
+        dims = self.dims[scene[seg]]
+        key = torch.unique((self.cell_offset[scene[seg]] + iy * dims[:, 0] + ix) * (n + 1) + seg)
+        seg = key % (n + 1)
+        local = key // (n + 1) - self.cell_offset[scene[seg]]
+        dims = self.dims[scene[seg]]
+        ix, iy = local % dims[:, 0], local // dims[:, 0]
+        org = self.origin[scene[seg]]
+        centre = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + org
         f = feat[seg]
         rel = centre - f[:, [_AX, _AY]]
         along = (rel * f[:, [_UX, _UY]]).sum(-1)
@@ -256,17 +283,21 @@ class MapIndex:
         ok |= ((f[:, _DISC_A] > 0) | (f[:, _WEDGE] > 0)) & (torch.linalg.vector_norm(rel, dim=-1) <= rr)
         end = rel - f[:, [_UX, _UY]] * f[:, _LEN, None]
         ok |= (f[:, _DISC_B] > 0) & (torch.linalg.vector_norm(end, dim=-1) <= rr)
-        seg, ix, iy = seg[ok], ix[ok], iy[ok]
-        cell = self.cell_offset[scene[seg]] + iy * dims[seg, 0] + ix
-        order = torch.argsort(cell * (n + 1) + seg)
-        cell, seg = cell[order], seg[order]
-        per_cell = torch.bincount(cell, minlength=self.num_cells + 1)
+        key = key[ok]  # sorted by (cell, edge) already
+        seg = key % (n + 1)
+        cell = key // (n + 1)
+        # Compressed rows: only cells that list an edge get one (the grid of a long map is
+        # mostly empty); the last row is the empty sentinel.
+        occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
+        row_of = torch.full((self.num_cells + 1,), occupied.numel(), dtype=torch.long, device=device)
+        row_of[occupied] = torch.arange(occupied.numel(), device=device)
         width = max(int(per_cell.max()) if per_cell.numel() else 1, 1)
         start = torch.cumsum(per_cell, 0) - per_cell
-        rank = torch.arange(cell.numel(), device=device) - start[cell]
-        table = torch.full((self.num_cells + 1, width), pad_value, dtype=torch.long, device=device)
-        table[cell, rank] = seg
-        return table
+        row = row_of[cell]
+        rank = torch.arange(cell.numel(), device=device) - start[row]
+        table = torch.full((occupied.numel() + 1, width), pad_value, dtype=torch.long, device=device)
+        table[row, rank] = seg
+        return row_of, table
 
     def _cell_of(self, points: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
         rel = (points - self.origin[scene]) / self.cell
@@ -275,15 +306,68 @@ class MapIndex:
         inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
         idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
         cell = self.cell_offset[scene] + idx[:, 1] * dims[:, 0] + idx[:, 0]
-        return torch.where(inside, cell, torch.full_like(cell, self.num_cells))
+        centre = self.origin[scene] + (idx.to(self.dtype) + 0.5) * self.cell
+        return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
 
     # ------------------------------------------------------------------------------
     def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False) -> PointQuery:
         """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q]."""
         points = points.to(self.dtype)
-        cell = self._cell_of(points, scene)  # [Q]
+        cell, cell_centre = self._cell_of(points, scene)  # [Q], [Q, 2]
         # corridors
-        f = self.cell_feat[cell]  # [Q, W, 11]
+        q = points.shape[0]
+        drivable = torch.zeros(q, dtype=torch.bool, device=self.device)
+        on_route = torch.zeros_like(drivable)
+        near_route = torch.zeros_like(drivable)
+        lane = torch.zeros(q, self.num_lanes + 1, dtype=torch.bool, device=self.device) if lanes else None
+        rows = torch.arange(q, device=self.device)
+        row = self.cell_row[cell]
+        for i, block in enumerate(self.blocks):
+            if i == 0:
+                sel, pts, r_cell = rows, points, row
+            else:  # overflow entries of crowded cells
+                r_cell = self.cell_overflow[row]
+                sel = (r_cell >= 0).nonzero()[:, 0]
+                if not sel.numel():
+                    continue
+                pts, r_cell = points[sel], r_cell[sel]
+            covered = block.covered(pts, r_cell)  # [q', W]
+            drivable[sel] |= (covered & block.is_lane[r_cell]).any(-1)
+            on_route[sel] |= (covered & block.on_route[r_cell]).any(-1)
+            near_route[sel] |= (covered & block.route[r_cell]).any(-1)
+            if lanes:
+                hit = torch.zeros(sel.numel(), self.num_lanes + 1, dtype=torch.bool, device=self.device)
+                hit.scatter_reduce_(1, block.lane[r_cell], covered & block.lanepoly[r_cell], reduce="amax")
+                lane[sel] |= hit
+        # polygons
+        g = self.num_polygons
+        if g:
+            pe = self.pedge_cells[self.pcell_row[cell]]  # [Q, W2]
+            c = cell_centre  # outside the grid: no edges and no polygon, any centre will do
+            s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [Q, W2, 2]
+            flip = _crosses(c[:, None, :], points[:, None, :], s0, s1) & self.pedge_real[pe]
+            parity = torch.zeros(points.shape[0], g, dtype=torch.long, device=self.device)
+            parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
+            in_poly = self.cell_in_poly[cell] ^ (parity % 2 == 1)  # [Q, G]
+            in_poly &= self.poly_valid[scene]
+            drivable = drivable | in_poly.any(-1)
+            intersection = (in_poly & self.poly_intersection[scene]).any(-1)
+        else:
+            intersection = torch.zeros_like(drivable)
+        return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
+
+
+class _Block:
+    """Edge features and flags gathered per row of a cell table ([rows, W])."""
+
+    def __init__(self, e_feat: torch.Tensor, flags: tuple[torch.Tensor, ...], table: torch.Tensor):
+        self.feat = e_feat[table]  # [rows, W, 11]
+        self.lane, self.is_lane, self.on_route, self.route, self.lanepoly = (f[table] for f in flags)
+
+    def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+        """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
+        join sector, route end discs)."""
+        f = self.feat[row]  # [Q, W, 11]
         rx = points[:, None, 0] - f[..., _AX]
         ry = points[:, None, 1] - f[..., _AY]
         ux, uy, length, r = f[..., _UX], f[..., _UY], f[..., _LEN], f[..., _R]
@@ -297,30 +381,8 @@ class MapIndex:
         covered |= (f[..., _WEDGE] > 0) & da & (along <= 0) & (rx * f[..., _PX] + ry * f[..., _PY] >= 0)
         bx = rx - ux * length
         by = ry - uy * length
-        covered |= (f[..., _DISC_B] > 0) & (bx * bx + by * by <= r2)  # [Q, W]
-        drivable = (covered & self.cell_is_lane[cell]).any(-1)
-        on_route = (covered & self.cell_on_route[cell]).any(-1)
-        near_route = (covered & self.cell_route[cell]).any(-1)
-        lane = None
-        if lanes:
-            lane = torch.zeros(points.shape[0], self.num_lanes + 1, dtype=torch.bool, device=self.device)
-            lane.scatter_reduce_(1, self.cell_lane[cell], covered & self.cell_lanepoly[cell], reduce="amax")
-        # polygons
-        g = self.num_polygons
-        if g:
-            pe = self.pedge_cells[cell]  # [Q, W2]
-            c = self.cell_centres[cell]  # [Q, 2]
-            s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [Q, W2, 2]
-            flip = _crosses(c[:, None, :], points[:, None, :], s0, s1) & self.pedge_real[pe]
-            parity = torch.zeros(points.shape[0], g, dtype=torch.long, device=self.device)
-            parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-            in_poly = self.cell_in_poly[cell] ^ (parity % 2 == 1)  # [Q, G]
-            in_poly &= self.poly_valid[scene]
-            drivable = drivable | in_poly.any(-1)
-            intersection = (in_poly & self.poly_intersection[scene]).any(-1)
-        else:
-            intersection = torch.zeros_like(drivable)
-        return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
+        covered |= (f[..., _DISC_B] > 0) & (bx * bx + by * by <= r2)
+        return covered
 
 
 def _next_index(valid: torch.Tensor) -> torch.Tensor:
