@@ -232,15 +232,25 @@ def measure(
     tlc = torch.ones(b, p, dtype=dtype, device=device)
     if lights["polygon"].shape[1]:
         active = lights["valid"] & lights["on_route"] & (lights["vertex_valid"].long().sum(-1) >= 3)  # [B, C]
-        red_step = lights["red"][:, :, torch.arange(t_len, device=device) // 5]  # [B, C, T]
-        red = red_step & active[..., None]
+        red = lights["red"][:, :, torch.arange(t_len, device=device) // 5] & active[..., None]  # [B, C, T]
         if bool(red.any()):
-            verts = lights["polygon"].to(gdtype)[:, None, None]  # [B, 1, 1, C, V, 2]
-            vval = lights["vertex_valid"][:, None, None]
+            verts = lights["polygon"].to(gdtype)  # [B, C, V, 2]
+            vval = lights["vertex_valid"]
+            big = torch.finfo(gdtype).max
+            lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
+            hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
+            # Screen (proposal, step, light) triples by the ego's circumscribed circle against
+            # the light polygon's bounding box, then test the few candidates exactly.
+            gap = (torch.maximum(lo[:, None, None] - centre[:, :, :, None], torch.zeros_like(lo[:, None, None]))
+                   + torch.maximum(centre[:, :, :, None] - hi[:, None, None], torch.zeros_like(lo[:, None, None])))
+            near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
+            near &= red.transpose(1, 2)[:, None]
+            ib, ip, it, ic = near.nonzero(as_tuple=True)
             touch = box_intersects_polygon(
-                corners[:, :, :, None], centre[:, :, :, None], heading[:, :, :, None], EGO_LENGTH, EGO_WIDTH, verts, vval
-            )  # [B, P, T, C]
-            bad = (touch & red.transpose(1, 2)[:, None]).flatten(2).any(-1)
+                corners[ib, ip, it], centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic]
+            )
+            bad = torch.zeros(b, p, dtype=torch.bool, device=device)
+            bad[ib[touch], ip[touch]] = True
             tlc = torch.where(bad, torch.zeros_like(tlc), tlc)
     out["tlc"] = tlc
 

@@ -106,8 +106,12 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     o_size = obj["size"].to(dtype)
     m = o_pose.shape[1]
     if m:
-        flat = o_pose[..., :2].reshape(b, -1, 2)
-        s_obj = route_arclength(flat, route, rvalid).reshape(b, m, steps + 1)
+        # Project only the valid object samples (padding is most of M): per scene, in one go.
+        s_obj = torch.zeros(b, m, steps + 1, dtype=dtype, device=device)
+        for i in range(b):
+            sel = o_valid[i]
+            if bool(sel.any()):
+                s_obj[i][sel] = route_arclength(o_pose[i][sel][None, :, :2], route[i : i + 1], rvalid[i : i + 1])[0]
         foot = _sample(arc, pts, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
         tan = _sample(arc, tangent, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
         nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
