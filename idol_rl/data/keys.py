@@ -230,6 +230,7 @@ SENSOR_KEYS: tuple[KeySpec, ...] = (
     KeySpec(("obs", "lidar"), (1, "H_lidar", "W_lidar"), _F, "-", "current rear-axle", "LiDAR BEV histogram, counts clipped at 5 then divided by 5."),
     KeySpec(("target", "bev_semantic"), ("H_bev", "W_bev"), _L, "class", "current rear-axle", "BEV semantic classes 0..7 at t = 0."),
     KeySpec(("target", "bev_semantic_future"), ("U", "H_bev", "W_bev"), _L, "class", "current rear-axle", "BEV semantic classes at each imagined future time (expert ego box)."),
+    KeySpec(("target", "bev_scene_future"), ("U", "H_bev", "W_bev"), _L, "class", "current rear-axle", "The future scene layers without the ego box (stamp any candidate's ego box on them)."),
 )
 
 #: Sub-metric names written by the scorer, lower case (SCORER.md section 2).
@@ -259,6 +260,11 @@ PLAN_KEYS: tuple[KeySpec, ...] = (
     KeySpec(("plan", "selected"), (PLAN_STEPS, 3), _F, "m, m, rad", "current rear-axle", "The selected trajectory (argmax of the fused score)."),
     KeySpec(("plan", "bev_logits"), (NUM_BEV_CLASSES, "H_bev", "W_bev"), _F, "-", "current rear-axle", "BEV semantic logits decoded from the current latent BEV."),
     KeySpec(("plan", "bev_future_logits"), ("U", NUM_BEV_CLASSES, "H_bev", "W_bev"), _F, "-", "current rear-axle", "BEV semantic logits decoded from the imagined future states of one candidate."),
+    KeySpec(("plan", "future_index"), (), _L, "-", "-", "Input: the candidate whose imagined futures are decoded (trainers pass the anchor nearest the expert; default: the top-scoring one)."),
+    KeySpec(("plan", "decoded_future_index"), (), _L, "-", "-", "The candidate whose imagined futures were decoded."),
+    KeySpec(("plan", "latent_bev_change"), ("K", "U", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Norm of the change of each latent BEV token between imagined states (for pictures)."),
+    KeySpec(("plan", "idm_spatial_map"), ("K", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Magnitude of the inverse dynamics model's spatial map S (for pictures)."),
+    KeySpec(("plan", "refinement_attention"), ("K", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Cross-attention weights of the last refinement iteration over S (for pictures)."),
 ) + tuple(
     KeySpec(("plan", "metric_logit", m), ("K",), _F, "-", "-", f"Logit of the sigmoid head predicting '{m}' per candidate.") for m in ALL_METRICS
 )
