@@ -10,3 +10,4 @@ max_iterations: 300   # Lloyd iterations per run at most
 tolerance: 1.0e-6     # stop when the centre shift^2 < tolerance x mean variance of the data
 out: ${dataset}/anchors_k${k}_seed${seed}.pt
 overwrite: false      # replace an existing anchor file
+eval_dataset: null    # optional dataset (e.g. the val split) whose coverage is reported too (held out)

@@ -7,7 +7,16 @@ import pytest
 import torch
 
 from idol_rl.cli import main
-from idol_rl.data import AnchorError, anchor_coverage, build_anchors, kmeans, load_anchors, save_anchors, save_scenes
+from idol_rl.data import (
+    AnchorError,
+    anchor_coverage,
+    build_anchors,
+    kmeans,
+    load_anchors,
+    load_scenes,
+    save_anchors,
+    save_scenes,
+)
 from idol_rl.data.anchors import format_coverage, load_anchor_file
 
 
@@ -143,8 +152,6 @@ def test_file_round_trip_and_loader_errors(dataset, tmp_path):
 
 def test_only_the_train_split_and_enough_trajectories(dataset, tmp_path):
     path, _ = dataset
-    from idol_rl.data import load_scenes
-
     val = save_scenes(load_scenes(path)[:4].to_tensordict(), tmp_path / "val", {"world": "highway", "split": "val", "seed": 2})
     with pytest.raises(ValueError, match="split 'val'"):
         build_anchors(val, 2)
@@ -167,3 +174,14 @@ def test_anchors_command(dataset, tmp_path, capsys):
     assert main(["anchors", f"dataset={path}", "k=8", f"out={out}", "overwrite=true", "seed=2"]) == 0
     assert load_anchor_file(out)[1]["seed"] == 2
     assert main(["anchors", f"dataset={path}", "kk=8"]) == 2
+    # held-out coverage of another dataset
+    held = tmp_path / "val"
+    scenes = load_scenes(path)[:12].to_tensordict()
+    save_scenes(scenes, held, {"world": "highway", "split": "val", "seed": 9})
+    out2 = tmp_path / "cli" / "k8_eval.pt"
+    assert main(["anchors", f"dataset={path}", "k=8", "seed=1", f"out={out2}", f"eval_dataset={held}"]) == 0
+    text = capsys.readouterr().out
+    assert "held-out trajectories" in text and "split val" in text
+    ev = load_anchor_file(out2)[1]["coverage_eval"]
+    assert ev["split"] == "val" and ev["num_trajectories"] == 12
+    assert ev["within_2m"] == anchor_coverage(a, scenes["expert", "trajectory"])["within_2m"]
