@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import torch
@@ -63,8 +64,10 @@ def main() -> None:
     copy_s = (time.perf_counter() - start) / reps
     print(f"stamp_ego [B={b}, K={k}, U={u}] on {tuple(layers.shape[-2:])}: {stamp_s * 1000:.1f} ms "
           f"(of which {copy_s * 1000:.1f} ms copying the output)")
+    load = os.getloadavg()[0]
+    print(f"load average {load:.2f} on {os.cpu_count()} cores (the machine may be shared: rates scale with it)")
     result = {
-        "sizes": "small" if args.small else "paper",
+        "sizes": "small" if args.small else "paper", "load_average_1min": load,
         "camera_size": list(cfg.camera.size), "lidar_size": list(cfg.lidar.size), "bev_size": list(cfg.bev.size),
         "scenes": args.scenes, "threads": torch.get_num_threads(),
         "renders_per_s": rates,
