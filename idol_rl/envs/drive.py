@@ -1,0 +1,157 @@
+"""``idol_rl/Drive-v0``: one-step, NAVSIM-style non-reactive evaluation as a gymnasium env.
+
+``reset()`` picks a scene (from a dataset folder, or generated on the fly by the embedded
+highway world), and returns what the car sees: the front camera, the LiDAR histogram and
+the ego status. The action is a plan: 8 rear-axle poses (x, y, heading) at t = 0.5 .. 4.0 s
+in the current rear-axle frame. ``step()`` scores it with :class:`idol_rl.sim.PDMScorer`
+against the logged (non-reactive) world and ends the episode: reward = PDMS (v1) or EPDMS
+(v2), ``terminated=True``, ``info`` = every sub-metric.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from tensordict import TensorDictBase
+
+from idol_rl.data import keys as K
+from idol_rl.data.keys import Split
+
+#: Bounds of the action box: generous, a plan beyond them is not a plan of this horizon.
+PLAN_LOW = np.array([-100.0, -100.0, -2 * np.pi], dtype=np.float32)
+PLAN_HIGH = np.array([200.0, 100.0, 2 * np.pi], dtype=np.float32)
+
+
+def observation_space(sensors) -> spaces.Dict:
+    """The Dict space of camera [3, H, W] uint8, lidar [1, H, W] float and ego_status [8]."""
+    h_cam, w_cam = sensors.camera.size
+    side = int(round(2 * sensors.lidar.range_m * sensors.lidar.pixels_per_m))
+    return spaces.Dict({
+        "camera": spaces.Box(0, 255, (3, h_cam, w_cam), np.uint8),
+        "lidar": spaces.Box(0.0, 1.0, (1, side, side), np.float32),
+        # command one-hot in [0, 1]; velocity and acceleration within physical bounds
+        "ego_status": spaces.Box(np.array([0, 0, 0, 0, -100, -100, -100, -100], np.float32),
+                                 np.array([1, 1, 1, 1, 100, 100, 100, 100], np.float32), dtype=np.float32),
+    })
+
+
+def plan_space() -> spaces.Box:
+    return spaces.Box(np.tile(PLAN_LOW, (K.PLAN_STEPS, 1)), np.tile(PLAN_HIGH, (K.PLAN_STEPS, 1)), dtype=np.float32)
+
+
+def check_plan(action, space: spaces.Box) -> torch.Tensor:
+    """The action as a float tensor [8, 3]; a clear error for a wrong shape or NaN / inf."""
+    plan = np.asarray(action, dtype=np.float32)
+    if plan.shape != space.shape:
+        raise ValueError(f"action: expected a plan of shape {list(space.shape)} (x, y, heading at t = 0.5 .. 4.0 s), "
+                         f"got shape {list(plan.shape)}")
+    bad = ~np.isfinite(plan)
+    if bad.any():
+        raise ValueError(f"action: {int(bad.sum())} non-finite values (NaN or inf) in the plan")
+    return torch.from_numpy(plan.copy())
+
+
+class DriveEnv(gym.Env):
+    """One scene per episode, one plan per scene, scored by NAVSIM's metrics.
+
+    Args:
+        dataset: a dataset folder (``idol-rl generate``); with a feature cache next to it
+            (``idol-rl features``) nothing is rendered at run time. ``None``: scenes are
+            generated on the fly by the highway world.
+        split: split to generate on the fly (ignored with a dataset).
+        version: "v1" (reward = PDMS) or "v2" (reward = EPDMS, with the human filter).
+        sensors: an ``idol_rl.sensors.SensorConfig`` (default: the paper's sizes).
+        world_seed: base seed of on-the-fly scenes.
+        num_scenes: on-the-fly scenes are drawn from indices 0 .. num_scenes - 1.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, dataset: str | os.PathLike | None = None, split: str = "test", version: str = "v1",
+                 sensors=None, world_seed: int = 0, num_scenes: int = 100_000):
+        from idol_rl.sensors import SensorConfig
+        from idol_rl.sim import PDMScorer
+
+        self.sensors = (sensors or SensorConfig()).validate()
+        self.version = version
+        self.scorer = PDMScorer(version, human_filter=version == "v2")
+        self.split = Split[split.upper()] if isinstance(split, str) else Split(split)
+        self.world_seed = int(world_seed)
+        self.dataset = dataset
+        self._scenes = self._features = None
+        if dataset is not None:
+            from idol_rl.data import load_scenes
+
+            self._scenes = load_scenes(dataset)
+            self._features = self._load_features(dataset)
+            self.num_scenes = int(self._scenes.shape[0])
+        else:
+            if num_scenes <= 0:
+                raise ValueError(f"num_scenes must be positive, got {num_scenes}")
+            self.num_scenes = int(num_scenes)
+        self.observation_space = observation_space(self.sensors)
+        self.action_space = plan_space()
+        self._scene: TensorDictBase | None = None
+        self._obs: dict[str, np.ndarray] | None = None
+
+    def _load_features(self, dataset):
+        from idol_rl.sensors import load_features
+
+        try:
+            return load_features(dataset, self.sensors)
+        except (FileNotFoundError, ValueError):
+            return None  # no cache (or another sensor configuration): render at reset
+
+    # ----------------------------------------------------------------------------
+    def scene(self, index: int) -> TensorDictBase:
+        """Scene ``index`` (batch size []), from the dataset or the generator."""
+        if not 0 <= index < self.num_scenes:
+            raise IndexError(f"scene_index {index} is outside 0 .. {self.num_scenes - 1}")
+        if self._scenes is not None:
+            return self._scenes[index].to_tensordict()
+        from idol_rl.worlds.highway import generate_scene
+
+        return generate_scene(index, self.split, seed=self.world_seed)
+
+    def _observe(self, index: int, scene: TensorDictBase) -> dict[str, np.ndarray]:
+        if self._features is not None:
+            feats = self._features[index]
+            camera, lidar = feats["obs", "camera"], feats["obs", "lidar"]
+        else:
+            from idol_rl.sensors import render_camera, render_lidar
+
+            camera, lidar = render_camera(scene, self.sensors.camera), render_lidar(scene, self.sensors.lidar)
+        # copies: TorchRL's GymEnv rewrites the observation dict it is handed
+        return {"camera": np.array(camera, dtype=np.uint8), "lidar": np.array(lidar, dtype=np.float32),
+                "ego_status": np.array(scene["obs", "ego_status"], dtype=np.float32)}
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        index = int(options["scene_index"]) if "scene_index" in options else int(self.np_random.integers(self.num_scenes))
+        self._index = index
+        self._scene = self.scene(index)
+        self._obs = self._observe(index, self._scene)
+        info = {"scene_index": index, "family": int(self._scene["meta", "family"]),
+                "scene_seed": int(self._scene["meta", "seed"])}
+        return {k: v.copy() for k, v in self._obs.items()}, info
+
+    def step(self, action):
+        if self._scene is None:
+            raise RuntimeError("DriveEnv.step() called before reset()")
+        plan = check_plan(action, self.action_space)
+        out = self.scorer(self._scene.unsqueeze(0), plan[None, None])[0, 0]
+        info = {name: float(out[name]) for name in self.scorer.metric_keys}
+        key = self.scorer.aggregate_key
+        info[key] = float(out[key])
+        info["progress"] = float(out["progress"])
+        info["scene_index"] = self._index
+        reward = info[key]
+        obs = {k: v.copy() for k, v in self._obs.items()}
+        self._scene = None  # one plan per scene
+        return obs, reward, True, False, info
