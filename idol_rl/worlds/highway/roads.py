@@ -208,8 +208,8 @@ def paved_shoulders(network: RoadNetwork, width: float, spacing: float = 2.0) ->
     shoulder between the outermost lane line and the verge, drivable as in nuPlan's
     roadblocks."""
     bands = []
-    for f, tos in network.graph.items():
-        for t, lanes in tos.items():
+    for tos in network.graph.values():
+        for lanes in tos.values():
             for lane, side in ((lanes[0], -1.0), (lanes[-1], 1.0)):
                 n = max(int(math.ceil(lane.length / spacing)), 1)
                 s = np.linspace(0.0, lane.length, n + 1)

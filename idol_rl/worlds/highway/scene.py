@@ -327,56 +327,87 @@ class SceneContext:
     frame: Frame
 
 
+class LiveWorld:
+    """A populated highway-env world that can be stepped at 10 Hz (the scene generator and
+    the closed-loop environment both drive one)."""
+
+    def __init__(self, seed: int, family: Family, split: Split, cfg: SceneConfig = DEFAULT_CONFIG):
+        rng = np.random.default_rng(seed)
+        self.seed, self.family, self.split, self.cfg = int(seed), Family(family), Split(split), cfg
+        self.layout = build_layout(self.family, rng)
+        self.road = Road(network=self.layout.network, np_random=np.random.default_rng(rng.integers(2**63)),
+                         neighbour_vehicles_connected_lanes=True)
+        self.plan = None
+        if self.layout.signals:
+            self.plan = SignalPlan(num_phases=len({s.phase for s in self.layout.signals}))
+            self.plan.offset = float(rng.uniform(0.0, self.plan.cycle))
+        self.world = World(self.layout, self.plan)
+        self.ego, self.objects = _populate(self.road, self.layout, rng, self.split, cfg)
+        for v in self.road.vehicles:
+            v.world = self.world
+        self.entities = list(self.road.vehicles) + list(self.objects)
+        self.k = 0  # simulation steps taken
+
+    @property
+    def time(self) -> float:
+        return self.k * K.DT
+
+    def state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Centre positions [n, 2], headings [n] and velocities [n, 2] of every entity (ego first)."""
+        pos = np.array([e.position for e in self.entities], dtype=np.float64)
+        head = np.array([e.heading for e in self.entities], dtype=np.float64)
+        vel = np.array([e.velocity for e in self.entities], dtype=np.float64)
+        return pos, head, vel
+
+    def advance(self) -> None:
+        """One 0.1 s step of every driver, pedestrian and signal."""
+        self.world.time = self.time
+        self.road.act()
+        self.road.step(K.DT)
+        for o in self.objects:
+            o.advance(self.world, K.DT)
+        self.k += 1
+
+
 def simulate_scene_with_context(seed: int, family: Family, split: Split, cfg: SceneConfig = DEFAULT_CONFIG
                                 ) -> tuple[dict[str, np.ndarray], SceneContext]:
     """:func:`simulate_scene`, also returning the road and frame (tests compare the export
     with highway-env's own lane geometry)."""
-    rng = np.random.default_rng(seed)
-    family, split = Family(family), Split(split)
-    layout = build_layout(family, rng)
-    road = Road(network=layout.network, np_random=np.random.default_rng(rng.integers(2**63)),
-                neighbour_vehicles_connected_lanes=True)
-    plan = None
-    if layout.signals:
-        plan = SignalPlan(num_phases=len({s.phase for s in layout.signals}))
-        plan.offset = float(rng.uniform(0.0, plan.cycle))
-    world = World(layout, plan)
-    ego, objects = _populate(road, layout, rng, split, cfg)
-    for v in road.vehicles:
-        v.world = world
-
-    dt = K.DT
-    warm = int(round(cfg.warmup_s / dt))
+    live = LiveWorld(seed, family, split, cfg)
+    warm = int(round(cfg.warmup_s / K.DT))
     steps = warm + K.NUM_LOG
-    entities = list(road.vehicles) + list(objects)
-    n = len(entities)
+    n = len(live.entities)
     pos = np.zeros((n, K.NUM_LOG, 2))
     head = np.zeros((n, K.NUM_LOG))
     vel = np.zeros((n, K.NUM_LOG, 2))
     targets: list[tuple] = []  # the ego's followed lane at every simulation step
     route_at_t0: list = []
-    t0_time = (warm + K.CURRENT_INDEX) * dt
     ego_crashed = False
     for k in range(steps):
-        world.time = k * dt
         if k >= warm:
             j = k - warm
-            for e, ent in enumerate(entities):
-                pos[e, j] = ent.position
-                head[e, j] = ent.heading
-                vel[e, j] = ent.velocity
+            pos[:, j], head[:, j], vel[:, j] = live.state()
             if j == K.CURRENT_INDEX:
-                route_at_t0 = list(ego.route or [])
-            ego_crashed |= bool(ego.crashed)
+                route_at_t0 = list(live.ego.route or [])
+            ego_crashed |= bool(live.ego.crashed)
         if k <= warm + K.CURRENT_INDEX:
-            targets.append(ego.target_lane_index)
+            targets.append(live.ego.target_lane_index)
         if k == steps - 1:
             break
-        road.act()
-        road.step(dt)
-        for o in objects:
-            o.advance(world, dt)
+        live.advance()
+    t0_time = (warm + K.CURRENT_INDEX) * K.DT
+    return export_scene(live, pos, head, vel, targets, route_at_t0, t0_time, ego_crashed)
 
+
+def export_scene(live: LiveWorld, pos: np.ndarray, head: np.ndarray, vel: np.ndarray, targets: list[tuple],
+                 route_at_t0: list, t0_time: float, ego_crashed: bool = False
+                 ) -> tuple[dict[str, np.ndarray], SceneContext]:
+    """The scene arrays of a log (entities x NUM_LOG samples, ego first, t = 0 at
+    CURRENT_INDEX) of ``live``'s world, in the ego's rear-axle frame at t = 0."""
+    seed, family, split, cfg = live.seed, live.family, live.split, live.cfg
+    road, layout, plan, entities = live.road, live.layout, live.plan, live.entities
+    dt = K.DT
+    n = len(entities)
     # --- ego frame at t = 0 -------------------------------------------------------------
     ego_head = np.unwrap(head[0])
     rear = pos[0] - K.EGO_REAR_AXLE_TO_CENTER * np.stack([np.cos(ego_head), np.sin(ego_head)], -1)  # [T, 2]
