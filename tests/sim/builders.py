@@ -266,3 +266,44 @@ def constant_plan(speed: float, accel: float = 0.0, *, y: float = 0.0, heading: 
         d = np.where(t > ts, speed * ts + 0.5 * accel * ts**2, d)
     c, s = math.cos(heading), math.sin(heading)
     return torch.tensor(np.stack([c * d, y + s * d, np.full_like(t, heading)], -1), dtype=torch.float32)
+
+
+# ---------------------------------------------------------------------------------------
+# Randomised scenes and plans (property and agreement tests)
+# ---------------------------------------------------------------------------------------
+def random_plans(rng: np.random.Generator, k: int, speed: float) -> torch.Tensor:
+    """[k, 8, 3] plausible random plans: speed and yaw rate drawn per plan, integrated."""
+    t = np.arange(1, 41) * 0.1
+    v0 = np.clip(speed + rng.normal(0, 3, size=(k, 1)), 0, None)
+    acc = rng.uniform(-4, 3, size=(k, 1))
+    yaw = rng.normal(0, 0.12, size=(k, 1)) + rng.normal(0, 0.05, size=(k, 1)) * t
+    v = np.clip(v0 + acc * t, 0, None)
+    h = np.cumsum(yaw * 0.1, axis=1)
+    x = np.cumsum(v * np.cos(h) * 0.1, axis=1)
+    y = np.cumsum(v * np.sin(h) * 0.1, axis=1)
+    plans = np.stack([x, y, h], -1)[:, 4::5]
+    return torch.tensor(plans, dtype=torch.float32)
+
+
+def random_scene(rng: np.random.Generator, scene_id: int = 0) -> SceneBuilder:
+    """A straight road (1-3 lanes, maybe an oncoming lane, maybe a car park strip) or a
+    junction with a light, with random vehicles, pedestrians and static objects."""
+    speed = float(rng.uniform(0, 14))
+    if rng.random() < 0.3:
+        bd = junction(speed, red=bool(rng.random() < 0.5), seed=scene_id)
+        bd.set_ego_constant(speed)
+    else:
+        bd = straight_road(speed, lanes=int(rng.integers(1, 4)), oncoming=int(rng.integers(0, 2)), seed=scene_id)
+        if rng.random() < 0.3:
+            bd.add_area([(-40.0, -1.75), (160.0, -1.75), (160.0, -5.0), (-40.0, -5.0)], AreaKind.CARPARK)
+    bd.scene_id = scene_id
+    for _ in range(int(rng.integers(0, 12))):
+        kind = rng.random()
+        x, y = rng.uniform(-30, 70), rng.choice([0.0, 3.5, 7.0, -3.0]) + rng.normal(0, 0.5)
+        if kind < 0.6:
+            bd.add_object(x, y, float(rng.choice([0.0, math.pi])) + rng.normal(0, 0.05), float(rng.uniform(0, 14)))
+        elif kind < 0.8:
+            bd.add_object(x, y, float(rng.uniform(-math.pi, math.pi)), float(rng.uniform(0, 2)), size=(0.6, 0.6, 1.8), cls=ObjectClass.PEDESTRIAN)
+        else:
+            bd.add_object(x, y, 0.0, 0.0, size=(0.5, 0.5, 0.8), cls=ObjectClass.TRAFFIC_CONE, is_agent=False)
+    return bd
