@@ -7,6 +7,7 @@
 dataset: ???          # dataset folder written by `idol-rl generate`
 overwrite: false      # replace an existing DATASET/features
 progress: true        # tqdm progress bar
+workers: 1            # rendering processes (each writes its rows of the memory-mapped cache)
 
 lidar:
   position: [1.461, 0.0, 1.9]     # roof, above the ego box centre (rear-axle frame, m)

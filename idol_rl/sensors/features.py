@@ -74,14 +74,33 @@ def features_path(dataset: str | os.PathLike) -> Path:
     return Path(dataset) / FEATURES
 
 
+def _render_chunk(task: tuple[str, str, SensorConfig, list[int]]) -> tuple[int, dict[str, float]]:
+    """Worker: render scenes ``indices`` of a dataset straight into the shared memory-mapped storage."""
+    import torch
+
+    dataset, tensors, cfg, indices = task
+    torch.set_num_threads(1)
+    scenes = load_scenes(dataset, check=False)
+    storage = TensorDict.load_memmap(tensors)  # writable: each worker fills its own rows
+    timings: dict[str, float] = {}
+    for i in indices:
+        storage[i] = render_features(scenes[i], cfg, timings)
+    return len(indices), timings
+
+
 def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *, overwrite: bool = False,
-                        progress: bool = False) -> tuple[Path, dict[str, Any]]:
+                        progress: bool = False, workers: int = 1) -> tuple[Path, dict[str, Any]]:
     """Render the features of every scene of the dataset folder ``dataset`` into
     ``dataset/features``, atomically (a temporary sibling folder, then a rename).
 
+    With ``workers > 1`` the scenes are rendered by that many spawned processes, each
+    writing its rows of the memory-mapped storage; the result does not depend on it.
     Returns the folder and its manifest, which holds the sensor configuration, the source
-    dataset's world, split, seed and scene count, and renders per second per sensor.
+    dataset's world, split, seed and scene count, and renders per second per sensor (summed
+    over processes: per-process rates).
     """
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
     cfg = (cfg or SensorConfig()).validate()
     dataset = Path(dataset)
     source = load_manifest(dataset)
@@ -93,13 +112,29 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
     tmp = Path(tempfile.mkdtemp(prefix=f".{FEATURES}.", suffix=".tmp", dir=dataset))
     timings: dict[str, float] = {}
     try:
-        storage = None
         start = time.perf_counter()
-        for i in tqdm(range(n), disable=not progress, desc="features"):
-            td = render_features(scenes[i], cfg, timings)
-            if storage is None:
-                storage = td.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
-            storage[i] = td
+        first = render_features(scenes[0], cfg, timings)  # its shapes lay out the storage
+        storage = first.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
+        storage[0] = first
+        bar = tqdm(total=n, initial=1, disable=not progress, desc="features")
+        if workers == 1 or n == 1:
+            for i in range(1, n):
+                storage[i] = render_features(scenes[i], cfg, timings)
+                bar.update()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            step = max(1, min(8, -(-(n - 1) // workers)))  # at most 8 scenes per task: progress without much overhead
+            chunks = [list(range(a, min(a + step, n))) for a in range(1, n, step)]
+            tasks = [(str(dataset), str(tmp / TENSORS), cfg, c) for c in chunks]
+            # spawn: highway-env / torch are not fork-safe together (as in idol-rl generate)
+            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+                for done, t in pool.map(_render_chunk, tasks):
+                    for k, v in t.items():
+                        timings[k] = timings.get(k, 0.0) + v
+                    bar.update(done)
+        bar.close()
         elapsed = time.perf_counter() - start
         manifest = {
             "format_version": FORMAT_VERSION,
@@ -107,6 +142,7 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
             "source": {k: source.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
             "sensors": sensor_config_dict(cfg),
             "keys": [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)],
+            "workers": int(workers),
             "seconds": {**{k: round(v, 4) for k, v in timings.items()}, "total": round(elapsed, 4)},
             "renders_per_second": {k: round(n / max(v, 1e-9), 3) for k, v in timings.items()},
         }
@@ -177,9 +213,11 @@ def sensor_config(cfg: DictConfig | dict) -> SensorConfig:
 def features(cfg: DictConfig) -> int:
     """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
     sensors = sensor_config(cfg)
-    out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress))
-    n = manifest["num_scenes"]
+    out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
+                                        workers=int(cfg.workers))
+    n, total = manifest["num_scenes"], manifest["seconds"]["total"]
     rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
-    print(f"rendered {n} scenes in {manifest['seconds']['total']:.1f} s (renders per second: {rates}; one process)")
+    print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "
+          f"renders per second per process: {rates})")
     print(f"wrote {out}")
     return 0

@@ -59,6 +59,20 @@ def test_round_trip(dataset, scene, known_scene):
                        feats["target", "bev_semantic_future"].as_subclass(torch.Tensor))
 
 
+def test_workers_give_the_same_cache(tmp_path, scene, known_scene, empty_scene):
+    scenes = torch.stack([scene, known_scene, empty_scene, known_scene])
+    one = save_scenes(scenes, tmp_path / "one", {"world": "highway", "split": "train", "seed": 5})
+    two = save_scenes(scenes, tmp_path / "two", {"world": "highway", "split": "train", "seed": 5})
+    build_feature_cache(one, SMALL)
+    _, manifest = build_feature_cache(two, SMALL, workers=2)
+    assert manifest["workers"] == 2
+    a, b = load_features(one, SMALL), load_features(two, SMALL)
+    for key in a.keys(include_nested=True, leaves_only=True):
+        assert torch.equal(a[key], b[key]), key
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        build_feature_cache(one, SMALL, workers=0, overwrite=True)
+
+
 def test_atomic_and_no_silent_overwrite(dataset, monkeypatch):
     calls = {"n": 0}
     real = F.render_features
