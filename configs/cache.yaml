@@ -1,0 +1,14 @@
+# idol-rl cache: score every anchor of the vocabulary on every scene of a dataset (the metric
+# cache): [N, K, metrics] labels, memory-mapped next to the dataset, built in a .partial
+# folder and renamed when complete; an interrupted run continues where it stopped. Every key
+# is read; an unknown key is an error. Example:
+#   idol-rl cache dataset=runs/datasets/highway_train anchors=runs/datasets/highway_train/anchors_k256_seed0.pt
+dataset: ???          # dataset folder written by `idol-rl generate`
+anchors: ???          # anchor file: `idol-rl anchors` output or any torch.save'd [K, 8, 3] tensor
+version: v2           # v1 (PDMS: nc dac ep ttc comfort) or v2 (EPDMS: nc dac ddc tlc ep ttc lk hc ec)
+human_filter: false   # v2: lift sub-metrics the logged human fails (NAVSIM's EPDMS filter)
+batch_size: 8         # scenes per scoring call (x K anchors proposals)
+out: null             # cache folder; null: DATASET/metric_cache_<anchors file stem>_<version>
+overwrite: false      # rebuild a finished cache of the same name
+progress: true        # one line per batch
+threads: 0            # torch CPU threads; 0 keeps torch's default

@@ -1,0 +1,208 @@
+"""``idol-rl cache``: the metric cache, every anchor of the vocabulary scored on every scene.
+
+Layout next to the dataset (``DATASET/metric_cache_<anchors>_<version>/`` by default)::
+
+    meta.json      version, metric names, K, anchor-file digest, dataset scene count
+    labels.npy     [N, K, M] float32, memory-mapped: the sub-metrics, the aggregate, progress
+    done.npy       [N] uint8: 1 once a scene's row is on disk
+
+The cache is built in a ``.partial`` sibling folder and renamed into place when every scene
+is done, so a reader never sees half of one. Rows are written batch by batch: labels first,
+flushed, then the batch's ``done`` flags, flushed. An interrupted run leaves the partial
+folder behind; the next run with the same dataset, anchors and version continues with the
+scenes not done yet (a done row is never written again), anything else is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig
+from tensordict import TensorDict
+
+from idol_rl.data.dataset import atomic_write_text, load_manifest, load_scenes
+from idol_rl.data.keys import PLAN_STEPS
+from idol_rl.sim.scorer import PDMScorer
+
+CACHE_FORMAT_VERSION = 1
+META, LABELS, DONE = "meta.json", "labels.npy", "done.npy"
+
+
+class MetricCacheError(RuntimeError):
+    """A metric cache is missing, incomplete or belongs to other inputs; the message says which."""
+
+
+def read_anchor_tensor(path: str | os.PathLike) -> torch.Tensor:
+    """[K, 8, 3] float32 anchors from an ``idol-rl anchors`` file or a bare ``torch.save``d
+    tensor."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"anchor file '{path}' does not exist")
+    data = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(data, dict) and "anchors" in data:
+        data = data["anchors"]
+    if not isinstance(data, torch.Tensor) or data.ndim != 3 or tuple(data.shape[1:]) != (PLAN_STEPS, 3) or data.shape[0] == 0:
+        shape = list(data.shape) if isinstance(data, torch.Tensor) else type(data).__name__
+        raise ValueError(f"'{path}': expected anchors of shape [K, {PLAN_STEPS}, 3] with K >= 1, got {shape}")
+    if not torch.isfinite(data).all():
+        raise ValueError(f"'{path}': anchors hold non-finite values")
+    return data.float()
+
+
+def _digest(anchors: torch.Tensor) -> str:
+    return hashlib.sha256(anchors.contiguous().numpy().tobytes()).hexdigest()
+
+
+def default_cache_dir(dataset: str | os.PathLike, anchors: str | os.PathLike, version: str) -> Path:
+    return Path(dataset) / f"metric_cache_{Path(anchors).stem}_{version}"
+
+
+def build_metric_cache(
+    dataset: str | os.PathLike,
+    anchors: str | os.PathLike,
+    *,
+    version: str = "v2",
+    human_filter: bool = False,
+    batch_size: int = 8,
+    out: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    progress: bool = False,
+    scorer: PDMScorer | None = None,
+) -> Path:
+    """Score the anchors on every scene of ``dataset``; returns the cache folder.
+
+    Args:
+        dataset: dataset folder (``idol-rl generate``).
+        anchors: anchor file ([K, 8, 3]).
+        version, human_filter: scorer options (``PDMScorer``).
+        batch_size: scenes per scoring call.
+        out: cache folder (default :func:`default_cache_dir`).
+        overwrite: replace a finished cache with the same name.
+        scorer: a ready scorer (tests); overrides version and human_filter.
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    scorer = scorer or PDMScorer(version, human_filter=human_filter)
+    anchor_tensor = read_anchor_tensor(anchors)
+    manifest = load_manifest(dataset)
+    scenes = load_scenes(dataset)
+    n, k = int(scenes.shape[0]), int(anchor_tensor.shape[0])
+    names = list(scorer.metric_keys) + [scorer.aggregate_key, "progress"]
+    meta: dict[str, Any] = {
+        "format_version": CACHE_FORMAT_VERSION,
+        "version": scorer.version,
+        "human_filter": scorer.human_filter,
+        "metrics": names,
+        "num_scenes": n,
+        "num_anchors": k,
+        "anchors_sha256": _digest(anchor_tensor),
+        "anchors_file": str(Path(anchors)),
+        "dataset": str(Path(dataset)),
+        "dataset_world": manifest.get("world"),
+        "dataset_split": manifest.get("split"),
+    }
+    final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version)
+    if final.exists():
+        if not overwrite:
+            raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
+    partial = final.with_name(f".{final.name}.partial")
+    if partial.exists():
+        try:
+            old = json.loads((partial / META).read_text())
+        except (OSError, json.JSONDecodeError):
+            old = None
+        if old != meta:
+            raise MetricCacheError(
+                f"'{partial}' is an interrupted cache of other inputs (dataset, anchors or scorer differ); "
+                "delete it to start over"
+            )
+        labels = np.load(partial / LABELS, mmap_mode="r+")
+        done = np.load(partial / DONE, mmap_mode="r+")
+    else:
+        partial.mkdir(parents=True)
+        labels = np.lib.format.open_memmap(partial / LABELS, mode="w+", dtype=np.float32, shape=(n, k, len(names)))
+        done = np.lib.format.open_memmap(partial / DONE, mode="w+", dtype=np.uint8, shape=(n,))
+        labels.flush()
+        done.flush()
+        atomic_write_text(partial / META, json.dumps(meta, indent=2, sort_keys=True) + "\n")
+
+    todo = np.flatnonzero(done == 0)
+    start = time.perf_counter()
+    for i in range(0, len(todo), batch_size):
+        idx = torch.as_tensor(todo[i : i + batch_size])
+        batch = scenes[idx]
+        trajs = anchor_tensor[None].expand(len(idx), k, PLAN_STEPS, 3)
+        result = scorer(batch, trajs)
+        block = torch.stack([result[m].float() for m in names], -1).numpy()  # [b, K, M]
+        if not np.isfinite(block).all():
+            raise MetricCacheError(f"non-finite labels for scenes {idx.tolist()}: refusing to cache them")
+        labels[idx.numpy()] = block
+        labels.flush()
+        done[idx.numpy()] = 1
+        done.flush()
+        if progress:
+            count = i + len(idx)
+            rate = count * k / max(time.perf_counter() - start, 1e-9)
+            print(f"metric cache: {n - len(todo) + count}/{n} scenes ({rate:.0f} proposals/s)", flush=True)
+    del labels, done
+    if final.exists():
+        shutil.rmtree(final)
+    os.replace(partial, final)
+    return final
+
+
+def load_metric_cache(path: str | os.PathLike) -> TensorDict:
+    """A finished metric cache as a TensorDict [N] of memory-mapped ("candidates", metric)
+    entries [N, K], ("candidates", "score") (the aggregate) and ("candidates", "label_valid")."""
+    path = Path(path)
+    if not (path / META).is_file():
+        partial = path.with_name(f".{path.name}.partial")
+        hint = f" (an interrupted build is in '{partial}': run `idol-rl cache` again)" if partial.exists() else ""
+        raise MetricCacheError(f"'{path}' is not a finished metric cache{hint}")
+    meta = json.loads((path / META).read_text())
+    if meta.get("format_version") != CACHE_FORMAT_VERSION:
+        raise MetricCacheError(f"'{path / META}': format_version {meta.get('format_version')!r}, this idol-rl reads {CACHE_FORMAT_VERSION}")
+    # copy-on-write map: reads come from disk, a stray write never reaches the file
+    labels = torch.from_numpy(np.load(path / LABELS, mmap_mode="c"))  # [N, K, M]
+    n, k, _ = labels.shape
+    names = meta["metrics"]
+    agg = "pdms" if meta["version"] == "v1" else "epdms"
+    cand = {m: labels[..., j] for j, m in enumerate(names) if m not in (agg,)}
+    cand["score"] = labels[..., names.index(agg)]
+    cand["label_valid"] = torch.ones(n, k, dtype=torch.bool)
+    return TensorDict({"candidates": cand}, batch_size=[n])
+
+
+def cache(cfg: DictConfig) -> int:
+    """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    start = time.perf_counter()
+    out = build_metric_cache(
+        cfg.dataset,
+        cfg.anchors,
+        version=str(cfg.version),
+        human_filter=bool(cfg.human_filter),
+        batch_size=int(cfg.batch_size),
+        out=cfg.out,
+        overwrite=bool(cfg.overwrite),
+        progress=bool(cfg.progress),
+    )
+    meta = json.loads((out / META).read_text())
+    td = load_metric_cache(out)
+    elapsed = time.perf_counter() - start
+    total = meta["num_scenes"] * meta["num_anchors"]
+    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
+    print("| metric | mean |\n|---|---:|")
+    for m in meta["metrics"]:
+        key = "score" if m in ("pdms", "epdms") else m
+        print(f"| {m} | {float(td['candidates', key].float().mean()):.4f} |")
+    return 0

@@ -1,0 +1,90 @@
+"""The metric cache: contents, atomicity, resumption after an interruption, the CLI."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from idol_rl.cli import main
+from idol_rl.data.dataset import save_scenes
+from idol_rl.sim import PDMScorer
+from idol_rl.sim.cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
+from tests.sim.builders import random_plans, random_scene, stack_scenes
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cache")
+    rng = np.random.default_rng(5)
+    scenes = stack_scenes([random_scene(rng, i) for i in range(5)])
+    save_scenes(scenes, root / "ds", {"world": "test", "split": "train"})
+    torch.save(random_plans(rng, 6, 8.0), root / "anchors.pt")
+    return root / "ds", root / "anchors.pt"
+
+
+class CountingScorer(PDMScorer):
+    """Counts the scenes it scores; raises KeyboardInterrupt on call number ``fail_at``."""
+
+    def __init__(self, *a, fail_at: int | None = None, **kw):
+        super().__init__(*a, **kw)
+        self.fail_at, self.calls, self.scene_ids = fail_at, 0, []
+
+    def __call__(self, scenes, trajectories, **kw):
+        self.calls += 1
+        if self.calls == self.fail_at:
+            raise KeyboardInterrupt
+        self.scene_ids += scenes["meta", "scene_id"].tolist()
+        return super().__call__(scenes, trajectories, **kw)
+
+
+def test_interrupted_cache_resumes_without_rescoring(dataset, tmp_path):
+    ds, anchors = dataset
+    reference = build_metric_cache(ds, anchors, version="v1", batch_size=2, out=tmp_path / "full")
+    out = tmp_path / "resumed"
+    first = CountingScorer("v1", fail_at=2)
+    with pytest.raises(KeyboardInterrupt):
+        build_metric_cache(ds, anchors, batch_size=2, out=out, scorer=first)
+    assert not out.exists()  # nothing under the final name until complete
+    with pytest.raises(MetricCacheError, match="interrupted build"):
+        load_metric_cache(out)
+    second = CountingScorer("v1")
+    build_metric_cache(ds, anchors, batch_size=2, out=out, scorer=second)
+    assert first.scene_ids == [0, 1]
+    assert second.scene_ids == [2, 3, 4]  # continues where it stopped, no scene twice
+    got, want = load_metric_cache(out), load_metric_cache(reference)
+    assert got.batch_size == torch.Size([5])
+    for key in ("nc", "dac", "ep", "ttc", "comfort", "score", "progress"):
+        assert torch.equal(got["candidates", key], want["candidates", key]), key
+
+
+def test_cache_matches_the_scorer_and_refuses_foreign_partials(dataset, tmp_path):
+    ds, anchors = dataset
+    out = build_metric_cache(ds, anchors, version="v2", batch_size=3, out=tmp_path / "c")
+    td = load_metric_cache(out)
+    from idol_rl.data.dataset import load_scenes
+
+    scenes = load_scenes(ds)[:2].clone()
+    k_anchors = torch.load(anchors)
+    direct = PDMScorer("v2")(scenes, k_anchors[None].expand(2, -1, -1, -1))
+    assert td["candidates", "nc"].shape == (5, 6)
+    torch.testing.assert_close(td["candidates", "score"][:2], direct["epdms"])
+    torch.testing.assert_close(td["candidates", "lk"][:2], direct["lk"])
+    with pytest.raises(FileExistsError):
+        build_metric_cache(ds, anchors, version="v2", out=out)
+    # an interrupted cache of other anchors is not silently continued
+    other = tmp_path / "other.pt"
+    torch.save(k_anchors + 1.0, other)
+    with pytest.raises(KeyboardInterrupt):
+        build_metric_cache(ds, anchors, batch_size=2, out=tmp_path / "x", scorer=CountingScorer("v2", fail_at=2))
+    with pytest.raises(MetricCacheError, match="other inputs"):
+        build_metric_cache(ds, other, batch_size=2, out=tmp_path / "x")
+
+
+def test_cli_cache(dataset, capsys):
+    ds, anchors = dataset
+    assert main(["cache", f"dataset={ds}", f"anchors={anchors}", "version=v1", "batch_size=5", "progress=false"]) == 0
+    text = capsys.readouterr().out
+    assert "5 scenes x 6 anchors" in text and "| pdms |" in text
+    assert load_metric_cache(default_cache_dir(ds, anchors, "v1"))["candidates", "comfort"].shape == (5, 6)
+    assert main(["cache", f"dataset={ds}", f"anchors={anchors}", "no_such_key=1"]) == 2
