@@ -15,6 +15,7 @@ lidar:
   elevation_min_deg: -25.0
   elevation_max_deg: 5.0
   num_beams: 64
+  elevation_angles_deg: null      # or an explicit list of beam elevations, e.g. [-15.0, -5.0, 0.0]
   max_range_m: 80.0
   kerb_height_m: 0.3              # kerb wall along the drivable-area outline
   range_m: 32.0                   # histogram x, y in [-32, 32] m

@@ -46,6 +46,7 @@ class LidarConfig:
     elevation_min_deg: float = -25.0  #: lowest beam (negative: below the horizon)
     elevation_max_deg: float = 5.0  #: highest beam
     num_beams: int = 64  #: beams evenly spaced from the lowest to the highest elevation
+    elevation_angles_deg: tuple[float, ...] | None = None  #: explicit beam elevations (replace the even spread)
     max_range_m: float = 80.0  #: returns farther than this (3-D distance) are dropped
     kerb_height_m: float = 0.3  #: height of the kerb wall along the drivable-area boundary
     range_m: float = 32.0  #: histogram covers x, y in [-range_m, range_m]
@@ -59,6 +60,9 @@ class LidarConfig:
         _require(-90 < self.elevation_min_deg < self.elevation_max_deg < 90,
                  f"lidar elevations must satisfy -90 < min < max < 90, got [{self.elevation_min_deg}, {self.elevation_max_deg}]")
         _require(self.num_beams >= 1, f"lidar.num_beams must be >= 1, got {self.num_beams}")
+        if self.elevation_angles_deg is not None:
+            _require(len(self.elevation_angles_deg) >= 1 and all(-90 < e < 90 for e in self.elevation_angles_deg),
+                     f"lidar.elevation_angles_deg must list angles in (-90, 90), got {self.elevation_angles_deg}")
         _require(self.max_range_m > 0, f"lidar.max_range_m must be positive, got {self.max_range_m}")
         _require(self.kerb_height_m >= 0, f"lidar.kerb_height_m must be >= 0, got {self.kerb_height_m}")
         _require(self.range_m > 0 and self.pixels_per_m > 0, f"lidar.range_m and lidar.pixels_per_m must be positive, got {self.range_m}, {self.pixels_per_m}")

@@ -40,10 +40,16 @@ class LidarScan:
 
 
 def beam_directions(cfg: LidarConfig) -> tuple[torch.Tensor, torch.Tensor]:
-    """Elevations [E] and azimuths [A] in radians (azimuth 0 along +x, counter-clockwise)."""
-    elev = torch.linspace(math.radians(cfg.elevation_min_deg), math.radians(cfg.elevation_max_deg), cfg.num_beams, dtype=torch.float64)
-    if cfg.num_beams == 1:
+    """Elevations [E] and azimuths [A] in radians (azimuth 0 along +x, counter-clockwise).
+
+    The elevations are ``cfg.elevation_angles_deg`` when given (sorted), else ``num_beams``
+    evenly spaced from ``elevation_min_deg`` to ``elevation_max_deg``."""
+    if cfg.elevation_angles_deg is not None:
+        elev = torch.tensor(sorted(math.radians(e) for e in cfg.elevation_angles_deg), dtype=torch.float64)
+    elif cfg.num_beams == 1:
         elev = torch.tensor([math.radians(cfg.elevation_min_deg)], dtype=torch.float64)
+    else:
+        elev = torch.linspace(math.radians(cfg.elevation_min_deg), math.radians(cfg.elevation_max_deg), cfg.num_beams, dtype=torch.float64)
     az = torch.arange(cfg.num_azimuths, dtype=torch.float64) * (2 * math.pi / cfg.num_azimuths)
     return elev, az
 

@@ -3,6 +3,8 @@ box, occlusion, range limit, kerbs, determinism and bad input."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -90,6 +92,20 @@ def test_ground_kerb_and_range_limit(scene):
     # without a kerb, the road edge gives no returns above the ground
     flat = simulate_lidar(with_objects(scene, []), LidarConfig(azimuth_resolution_deg=0.5, num_beams=32, kerb_height_m=0.0))
     assert (flat.kind == HIT_KERB).sum() == 0 and lidar_histogram(flat.returns(), FAST).sum() == 0
+
+
+def test_explicit_beam_elevations(known_scene):
+    from idol_rl.sensors.lidar import beam_directions
+
+    cfg = LidarConfig(azimuth_resolution_deg=1.0, elevation_angles_deg=(-3.0, -30.0))
+    elev, az = beam_directions(cfg)
+    assert torch.allclose(torch.rad2deg(elev), torch.tensor([-30.0, -3.0], dtype=elev.dtype)) and az.numel() == 360
+    scan = simulate_lidar(known_scene, cfg)
+    assert scan.points.shape == (2, 360, 3)
+    # the -30 deg beam meets the ground 3.3 m out; the -3 deg beam hits the car's rear face at azimuth 0
+    assert scan.kind[0, 0] == HIT_GROUND and scan.points[0, 0, 0] == pytest.approx(1.461 + 1.9 / math.tan(math.radians(30)), abs=1e-3)
+    assert scan.kind[1, 0] == HIT_OBJECT and scan.points[1, 0, 0] == pytest.approx(10.0, abs=1e-4)
+    assert scan.points[1, 0, 2] == pytest.approx(1.9 - (10.0 - 1.461) * math.tan(math.radians(3)), abs=1e-4)
 
 
 def test_deterministic(scene):
