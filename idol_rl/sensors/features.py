@@ -35,6 +35,7 @@ from idol_rl.data.validate import validate
 from idol_rl.sensors.bev import bev_targets
 from idol_rl.sensors.camera import render_camera
 from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
+from idol_rl.sensors.ego_status import ego_status
 from idol_rl.sensors.grid import check_single_scene
 from idol_rl.sensors.lidar import render_lidar
 
@@ -68,6 +69,15 @@ def render_features(scene: TensorDictBase, cfg: SensorConfig | None = None, timi
         "target": {"bev_semantic": bev["bev_semantic"], "bev_semantic_future": bev["bev_semantic_future"],
                    "bev_scene_future": bev["bev_scene_future"]},
     }, batch_size=[])
+
+
+def render_observation(scene: TensorDictBase, cfg: SensorConfig | None = None) -> TensorDict:
+    """What the planner sees of one scene (batch size []): ("obs", "camera"), ("obs", "lidar")
+    and ("obs", "ego_status"), for environments that render on the fly (no BEV targets)."""
+    cfg = (cfg or SensorConfig()).validate()
+    check_single_scene(scene, "render_observation")
+    return TensorDict({"obs": {"camera": render_camera(scene, cfg.camera), "lidar": render_lidar(scene, cfg.lidar),
+                               "ego_status": ego_status(scene)}}, batch_size=[])
 
 
 def features_path(dataset: str | os.PathLike) -> Path:

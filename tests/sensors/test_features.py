@@ -59,6 +59,16 @@ def test_round_trip(dataset, scene, known_scene):
                        feats["target", "bev_semantic_future"].as_subclass(torch.Tensor))
 
 
+def test_render_observation_is_what_the_planner_reads(known_scene):
+    from idol_rl.sensors import render_observation
+
+    obs = render_observation(known_scene, SMALL)
+    assert set(obs.keys(include_nested=True, leaves_only=True)) == {("obs", "camera"), ("obs", "lidar"), ("obs", "ego_status")}
+    ref = render_features(known_scene, SMALL)
+    assert torch.equal(obs["obs", "camera"], ref["obs", "camera"]) and torch.equal(obs["obs", "lidar"], ref["obs", "lidar"])
+    assert torch.equal(obs["obs", "ego_status"], known_scene["obs", "ego_status"])
+
+
 def test_workers_give_the_same_cache(tmp_path, scene, known_scene, empty_scene):
     scenes = torch.stack([scene, known_scene, empty_scene, known_scene])
     one = save_scenes(scenes, tmp_path / "one", {"world": "highway", "split": "train", "seed": 5})
