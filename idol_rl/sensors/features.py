@@ -45,9 +45,6 @@ TENSORS = "tensors"
 FORMAT_VERSION = 1
 SENSORS = ("camera", "lidar", "bev")
 
-#: the cache's entries that the key contract (idol_rl.data.keys.SENSOR_KEYS) does not name yet
-EXTRA_KEYS = (("target", "bev_scene_future"),)
-
 
 def render_features(scene: TensorDictBase, cfg: SensorConfig | None = None, timings: dict[str, float] | None = None) -> TensorDict:
     """Render every sensor entry of one scene (batch size []); ``timings`` (if given)
