@@ -184,7 +184,9 @@ def measure(
         counted = (at_fault & (steps < first_nf)).any(2)  # [B, P, M]
         cost = torch.where(counted, penalty[:, None, :].expand_as(counted), torch.ones_like(counted, dtype=penalty.dtype))
         nc = cost.amin(-1)
-        ignored = not_fault.any(2)  # [B, P, M]; NAVSIM's final per-proposal ignore list
+        # SCORER.md: a not-at-fault object is ignored "for the rest of that proposal (also by
+        # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
+        first_nf = first_nf[:, :, 0]  # [B, P, M]
 
         # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k.
         fault_area = multiple_lanes | non_drivable | rear_in_intersection  # [B, P, T]
@@ -198,7 +200,7 @@ def measure(
             inter = boxes_intersect_u(shift[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it + k], o_len[ib, im], o_wid[ib, im])
             ang = angle_to(rear[ib, ip, it], e_h, o_xy)
             fault = (ang < AHEAD_ANGLE) | (fault_area[ib, ip, it] & (ang <= BEHIND_ANGLE))
-            ok = inter & fault & (speed[ib, ip, it] >= TTC_STOPPED_SPEED) & ~ignored[ib, ip, im]
+            ok = inter & fault & (speed[ib, ip, it] >= TTC_STOPPED_SPEED) & (it < first_nf[ib, ip, im])
             hit[ib[ok], ip[ok]] = True
         ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
     out["nc"] = nc.to(dtype)
@@ -274,8 +276,7 @@ def measure(
 def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     """Logged ego states at t = -1.5 .. -0.2 s ([B, 14, 11]) for history comfort.
 
-    Yaw acceleration is not logged: backward difference of the logged yaw rate (0 for
-    the first sample).
+    Yaw acceleration is not logged: 0 (as nuPlan log states).
     """
     ego = scenes["world", "ego"]
     sl = slice(0, NUM_HISTORY_COMFORT)
@@ -286,8 +287,6 @@ def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     s[..., 3:5] = ego["velocity"].to(dtype)[:, sl]
     s[..., 5:7] = ego["acceleration"].to(dtype)[:, sl]
     s[..., StateIndex.STEERING_ANGLE] = ego["steering_angle"].to(dtype)[:, sl]
-    yaw = ego["yaw_rate"].to(dtype)[:, : NUM_HISTORY_COMFORT]
-    s[..., StateIndex.YAW_RATE] = yaw
-    s[..., 1:, StateIndex.YAW_ACCELERATION] = torch.diff(yaw, dim=1) / 0.1
+    s[..., StateIndex.YAW_RATE] = ego["yaw_rate"].to(dtype)[:, sl]
     assert NUM_PAST >= NUM_HISTORY_COMFORT
     return s

@@ -194,8 +194,8 @@ def initial_state_from_log(
 ) -> torch.Tensor:
     """The [N, 11] ego state at log ``index`` from the logged ego tensors ([N, T, ...]).
 
-    Steering rate and yaw acceleration are not logged: backward differences of the logged
-    steering angle and yaw rate (0 at the first log sample).
+    Steering rate and yaw acceleration are not logged: 0, as nuPlan's log states carry no
+    angular acceleration (it only enters the box-centre shift of HC).
     """
     state = torch.zeros(pose.shape[0], NUM_STATE_FIELDS, dtype=pose.dtype, device=pose.device)
     state[:, 0:3] = pose[:, index]
@@ -203,9 +203,7 @@ def initial_state_from_log(
     state[:, 5:7] = acceleration[:, index]
     state[:, StateIndex.STEERING_ANGLE] = steering[:, index]
     state[:, StateIndex.YAW_RATE] = yaw_rate[:, index]
-    if index > 0:
-        state[:, StateIndex.STEERING_RATE] = (steering[:, index] - steering[:, index - 1]) / dt
-        state[:, StateIndex.YAW_ACCELERATION] = (yaw_rate[:, index] - yaw_rate[:, index - 1]) / dt
+    del dt
     return state
 
 
@@ -265,16 +263,20 @@ def _propagate(s: torch.Tensor, accel_cmd: torch.Tensor, rate_cmd: torch.Tensor,
     ideal_steer = dt * rate_cmd + steer
     lagged_steer = dt / (dt + cfg.steering_time_constant) * (ideal_steer - steer) + steer
     new_rate = (lagged_steer - steer) / dt
-    yaw_rate = v * torch.tan(steer) / cfg.wheelbase
     out = torch.empty_like(s)
     out[:, StateIndex.X] = s[:, StateIndex.X] + v * torch.cos(heading) * dt
     out[:, StateIndex.Y] = s[:, StateIndex.Y] + v * torch.sin(heading) * dt
-    out[:, StateIndex.HEADING] = wrap_angle(heading + yaw_rate * dt)
-    out[:, StateIndex.VELOCITY_X] = v + new_accel * dt
+    # Heading integrates the old speed and steering; the new state's yaw rate is that of
+    # its own speed and steering (NAVSIM's BatchKinematicBicycleModel).
+    out[:, StateIndex.HEADING] = wrap_angle(heading + v * torch.tan(steer) / cfg.wheelbase * dt)
+    new_v = v + new_accel * dt
+    new_steer = torch.clamp(steer + new_rate * dt, -cfg.max_steering, cfg.max_steering)
+    yaw_rate = new_v * torch.tan(new_steer) / cfg.wheelbase
+    out[:, StateIndex.VELOCITY_X] = new_v
     out[:, StateIndex.VELOCITY_Y] = 0.0
     out[:, StateIndex.ACCELERATION_X] = new_accel
     out[:, StateIndex.ACCELERATION_Y] = 0.0
-    out[:, StateIndex.STEERING_ANGLE] = torch.clamp(steer + new_rate * dt, -cfg.max_steering, cfg.max_steering)
+    out[:, StateIndex.STEERING_ANGLE] = new_steer
     out[:, StateIndex.STEERING_RATE] = new_rate
     out[:, StateIndex.YAW_RATE] = yaw_rate
     out[:, StateIndex.YAW_ACCELERATION] = (yaw_rate - s[:, StateIndex.YAW_RATE]) / dt
