@@ -34,9 +34,10 @@ def observation_space(sensors) -> spaces.Dict:
     return spaces.Dict({
         "camera": spaces.Box(0, 255, (3, h_cam, w_cam), np.uint8),
         "lidar": spaces.Box(0.0, 1.0, (1, side, side), np.float32),
-        # command one-hot in [0, 1]; velocity and acceleration within physical bounds
-        "ego_status": spaces.Box(np.array([0, 0, 0, 0, -100, -100, -100, -100], np.float32),
-                                 np.array([1, 1, 1, 1, 100, 100, 100, 100], np.float32), dtype=np.float32),
+        # command one-hot in [0, 1]; velocity and acceleration unbounded (a wild plan in
+        # closed loop can produce any of them)
+        "ego_status": spaces.Box(np.array([0, 0, 0, 0, -np.inf, -np.inf, -np.inf, -np.inf], np.float32),
+                                 np.array([1, 1, 1, 1, np.inf, np.inf, np.inf, np.inf], np.float32), dtype=np.float32),
     })
 
 

@@ -18,7 +18,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.objects import RoadObject
 
-from idol_rl.data.keys import EGO_LENGTH, EGO_WIDTH, ObjectClass
+from idol_rl.data.keys import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, ObjectClass
 from idol_rl.worlds.highway.roads import RoadLayout, Signal, max_curvature
 
 GREEN, AMBER, RED = 0, 1, 2
@@ -213,7 +213,14 @@ class Driver(IDMVehicle):
 
 
 class ExpertDriver(Driver):
-    """The ego: a Driver with nuPlan's Pacifica footprint; its log is the human trajectory."""
+    """The ego: a Driver with nuPlan's Pacifica footprint; its log is the human trajectory.
+
+    In closed loop the ego executes a plan instead: ``replay`` holds the states a tracker
+    produced (world frame: rear-axle x, y, heading, speed, one per 0.1 s step); while it is
+    not empty the ego takes them one by one and the traffic reacts to where it is.
+    """
+
+    replay = None
 
     height = 1.777
     # tighter lateral tracking than highway-env's default traffic (tau 0.6 s): a careful
@@ -224,6 +231,22 @@ class ExpertDriver(Driver):
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, length=EGO_LENGTH, width=EGO_WIDTH, **kwargs)
+        self.replay = None
+
+    def act(self, action=None):
+        if self.replay:
+            return  # the plan decides
+        super().act(action)
+
+    def step(self, dt: float):
+        if not self.replay:
+            super().step(dt)
+            return
+        x, y, heading, speed = self.replay.popleft()
+        self.heading = float(heading)
+        self.position = np.array([x, y]) + EGO_REAR_AXLE_TO_CENTER * np.array([math.cos(heading), math.sin(heading)])
+        self.speed = float(speed)
+        self.on_state_update()
 
 
 class Cyclist(Driver):
