@@ -1,6 +1,6 @@
 """Scene contract (keys, shapes, validation) and on-disk datasets."""
 
-from idol_rl.data.dataset import DatasetError, atomic_write_text, load_manifest, load_scenes, save_scenes
+from idol_rl.data.dataset import DatasetError, atomic_write, atomic_write_text, load_manifest, load_scenes, save_scenes
 from idol_rl.data.keys import (
     ALL_KEYS,
     ALL_METRICS,
@@ -31,7 +31,7 @@ __all__ = [
     "ALL_KEYS", "ALL_METRICS", "NUM_BEV_CLASSES", "CANDIDATE_KEYS", "CURRENT_INDEX", "DT", "KEY_SPECS", "METRICS_V1", "METRICS_V2",
     "NUM_LOG", "PLAN_KEYS", "PLAN_STEPS", "SCENE_KEYS", "SENSOR_KEYS", "AreaKind", "DatasetError",
     "DrivingCommand", "Family", "KeySpec", "LaneKind", "ObjectClass", "SceneValidationError", "Split",
-    "atomic_write_text", "describe", "load_manifest", "load_scenes", "save_scenes", "validate",
+    "atomic_write", "atomic_write_text", "describe", "load_manifest", "load_scenes", "save_scenes", "validate",
 ]
 
 from idol_rl.data.anchors import AnchorError, anchor_coverage, build_anchors, kmeans, load_anchors, save_anchors  # noqa: E402

@@ -15,13 +15,12 @@ seed), k, the seed and the inertia, and the coverage report of :func:`anchor_cov
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from idol_rl.data.dataset import load_manifest, load_scenes
+from idol_rl.data.dataset import atomic_write, load_manifest, load_scenes
 from idol_rl.data.keys import PLAN_STEPS
 
 ANCHOR_FORMAT_VERSION = 1
@@ -206,18 +205,8 @@ def save_anchors(path: str | os.PathLike, anchors: torch.Tensor, manifest: dict[
     _check_trajectories(anchors, "anchors")
     if path.exists() and not overwrite:
         raise FileExistsError(f"anchor file '{path}' exists; pass overwrite=true to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save({"anchors": anchors.detach().float().contiguous().clone(), "manifest": manifest}, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    payload = {"anchors": anchors.detach().float().contiguous().clone(), "manifest": manifest}
+    return atomic_write(path, lambda f: torch.save(payload, f))
 
 
 def load_anchor_file(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, Any]]:

@@ -21,7 +21,7 @@ def test_registered_and_steps_until_truncation():
     env = gym.make(CLOSED_LOOP_ID, sensors=SMALL, max_steps=3, families=["highway_sparse"], disable_env_checker=True)
     obs, info = env.reset(seed=1)
     assert env.observation_space.contains(obs)
-    for i in range(3):
+    for _ in range(3):
         obs, reward, terminated, truncated, info = env.step(_cv_plan(obs))
         assert 0.0 <= reward <= 1.0 and set(info) >= {"nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec", "epdms"}
         if terminated:

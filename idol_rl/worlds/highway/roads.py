@@ -174,8 +174,9 @@ def intersection(rng: np.random.Generator) -> RoadLayout:
         layout.ego_starts.append(((f"o{c}", f"ir{c}", 0), (30.0, 95.0)))
         layout.spawn_lanes.append(((f"o{c}", f"ir{c}", 0), (0.0, 95.0)))
         layout.spawn_lanes.append(((f"il{c}", f"o{c}", 0), (5.0, 90.0)))
-        # crosswalk across both lanes of arm c, 3 m outside the junction
-        layout.crosswalks.append(((f"o{c}", f"ir{c}", 0), 100.0 - 3.0, 2.0))
+        # crosswalk across both lanes of arm c, between the stop line (4 m before the
+        # junction, traffic.STOP_LINE_SETBACK) and the junction
+        layout.crosswalks.append(((f"o{c}", f"ir{c}", 0), 100.0 - 1.8, 2.0))
     layout.destinations = [f"o{c}" for c in range(4)]
     return layout
 

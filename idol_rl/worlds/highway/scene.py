@@ -150,7 +150,7 @@ def _populate(road: Road, layout: RoadLayout, rng: np.random.Generator, split: S
             near = cl.width_at(s_cw) / 2 + 1.5
             far = -(widths - 0.5) * w - 1.5
             a, b = (near, far) if rng.random() < 0.5 else (far, near)
-            jitter = float(rng.uniform(-1.0, 1.0))
+            jitter = float(rng.uniform(-0.5, 0.5))
             start = cl.position(s_cw + jitter, a)
             end = cl.position(s_cw + jitter, b)
             ped = Pedestrian(road, start, end, float(rng.uniform(1.1, 1.6)),

@@ -23,6 +23,9 @@ from idol_rl.worlds.highway.roads import RoadLayout, Signal, max_curvature
 
 GREEN, AMBER, RED = 0, 1, 2
 
+#: The stop line lies this far before the junction; the crosswalk lies between the two.
+STOP_LINE_SETBACK = 4.0
+
 
 @dataclass
 class SignalPlan:
@@ -153,11 +156,11 @@ class Driver(IDMVehicle):
                 acc = min(acc, (limit * limit - v * v) / (2.0 * gap))
         if world is None:
             return acc
-        # signals: stop at the end of a signalised approach lane unless committed
+        # signals: stop at the stop line of a signalised approach unless committed
         signal = world.signal_of.get(self.lane_index)
         if signal is not None:
             state = world.signal_state(signal)
-            d = self._front_distance_to_end()
+            d = self._front_distance_to_end() - STOP_LINE_SETBACK
             key = (signal.approach, int(world.time // world.plan.cycle) if world.plan else 0)
             if state == GREEN:
                 self.committed.discard(key)
