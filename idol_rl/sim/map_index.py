@@ -178,7 +178,9 @@ class MapIndex:
         # entries live in the main block, the rest of the few crowded cells in an overflow
         # block that only their points visit.
         count = (table != e_feat.shape[0] - 1).sum(1)
-        main = min(table.shape[1], main_width)
+        occupied = count[:-1].float()
+        typical = int(occupied.quantile(0.95).ceil()) if occupied.numel() else 1
+        main = max(1, min(table.shape[1], main_width, typical))
         crowded = (count > main).nonzero()[:, 0]
         self.cell_overflow = torch.full((table.shape[0],), -1, dtype=torch.long, device=device)  # by row
         self.cell_overflow[crowded] = torch.arange(crowded.numel(), device=device)
@@ -310,8 +312,11 @@ class MapIndex:
         return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
 
     # ------------------------------------------------------------------------------
-    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False) -> PointQuery:
-        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q]."""
+    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, corridors: bool = True) -> PointQuery:
+        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q].
+
+        ``lanes`` adds the per-lane membership; without ``corridors`` only the polygon
+        answers (``intersection``, the area part of ``drivable``) are computed."""
         points = points.to(self.dtype)
         cell, cell_centre = self._cell_of(points, scene)  # [Q], [Q, 2]
         # corridors
@@ -322,7 +327,7 @@ class MapIndex:
         lane = torch.zeros(q, self.num_lanes + 1, dtype=torch.bool, device=self.device) if lanes else None
         rows = torch.arange(q, device=self.device)
         row = self.cell_row[cell]
-        for i, block in enumerate(self.blocks):
+        for i, block in enumerate(self.blocks if corridors else ()):
             if i == 0:
                 sel, pts, r_cell = rows, points, row
             else:  # overflow entries of crowded cells
@@ -361,27 +366,39 @@ class _Block:
     """Edge features and flags gathered per row of a cell table ([rows, W])."""
 
     def __init__(self, e_feat: torch.Tensor, flags: tuple[torch.Tensor, ...], table: torch.Tensor):
-        self.feat = e_feat[table]  # [rows, W, 11]
-        self.lane, self.is_lane, self.on_route, self.route, self.lanepoly = (f[table] for f in flags)
+        f = e_feat[table]  # [rows, W, 11]
+        # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
+        rect_r = torch.where(f[..., _LEN] > 0, f[..., _R], torch.full_like(f[..., _R], -1.0))
+        self.feat = torch.stack(
+            [f[..., _AX], f[..., _AY], f[..., _UX], f[..., _UY], f[..., _LEN], rect_r, f[..., _R] ** 2, f[..., _PX], f[..., _PY]], -1
+        ).contiguous()  # [rows, W, 9]
+        self.disc_a = f[..., _DISC_A] > 0
+        self.disc_b = f[..., _DISC_B] > 0
+        self.wedge = f[..., _WEDGE] > 0
+        self.any_round = bool((self.disc_a | self.disc_b | self.wedge).any())
+        self.lane, self.is_lane, self.on_route, self.route, self.lanepoly = (g[table] for g in flags)
 
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
         join sector, route end discs)."""
-        f = self.feat[row]  # [Q, W, 11]
-        rx = points[:, None, 0] - f[..., _AX]
-        ry = points[:, None, 1] - f[..., _AY]
-        ux, uy, length, r = f[..., _UX], f[..., _UY], f[..., _LEN], f[..., _R]
+        f = self.feat[row]  # [Q, W, 9]
+        rx = points[:, None, 0] - f[..., 0]
+        ry = points[:, None, 1] - f[..., 1]
+        ux, uy, length = f[..., 2], f[..., 3], f[..., 4]
         along = rx * ux + ry * uy
-        perp = (rx * uy - ry * ux).abs()
-        covered = (along >= 0) & (along <= length) & (perp <= r) & (length > 0)
-        r2 = r * r
-        da = rx * rx + ry * ry <= r2
-        covered |= (f[..., _DISC_A] > 0) & da
-        # round join: the disc sector beyond the previous edge and before this one
-        covered |= (f[..., _WEDGE] > 0) & da & (along <= 0) & (rx * f[..., _PX] + ry * f[..., _PY] >= 0)
-        bx = rx - ux * length
-        by = ry - uy * length
-        covered |= (f[..., _DISC_B] > 0) & (bx * bx + by * by <= r2)
+        covered = (rx * uy - ry * ux).abs() <= f[..., 5]
+        covered &= along >= 0
+        covered &= along <= length
+        if self.any_round:
+            r2 = f[..., 6]
+            da = rx * rx + ry * ry <= r2
+            wedge = self.wedge[row]
+            # round join: the disc sector beyond the previous edge and before this one
+            covered |= da & (self.disc_a[row] | (wedge & (along <= 0) & (rx * f[..., 7] + ry * f[..., 8] >= 0)))
+            disc_b = self.disc_b[row]
+            bx = rx - ux * length
+            by = ry - uy * length
+            covered |= disc_b & (bx * bx + by * by <= r2)
         return covered
 
 

@@ -113,13 +113,14 @@ def measure(
     per_lane = lane.sum(-2)  # corners inside each lane polygon
     multiple_lanes = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)  # [B, P, T]
     non_drivable = qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4
-    pts = torch.stack([centre, rear], dim=3)  # [B, P, T, 2, 2]
-    qp = index.query(pts.reshape(-1, 2), scene_idx[..., None].expand(b, p, t_len, 2).reshape(-1))
-    on_route = qp.on_route.reshape(b, p, t_len, 2)[..., 0]
-    near_route = qp.near_route.reshape(b, p, t_len, 2)[..., 0]
-    centre_in_intersection = qp.intersection.reshape(b, p, t_len, 2)[..., 0]
-    rear_in_intersection = qp.intersection.reshape(b, p, t_len, 2)[..., 1]
-    oncoming = ~on_route
+    flat_scene = scene_idx.reshape(-1)
+    rear_in_intersection = index.query(rear.reshape(-1, 2), flat_scene, corridors=False).intersection.reshape(b, p, t_len)
+    if version == "v2":  # DDC and LK need the centre's route relations
+        qp = index.query(centre.reshape(-1, 2), flat_scene)
+        on_route = qp.on_route.reshape(b, p, t_len)
+        near_route = qp.near_route.reshape(b, p, t_len)
+        centre_in_intersection = qp.intersection.reshape(b, p, t_len)
+        oncoming = ~on_route
 
     out: dict[str, torch.Tensor] = {}
 
