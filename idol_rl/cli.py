@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "features": ("idol_rl.sensors.features:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
     "anchors": ("idol_rl.data.anchors:anchors_command", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
     "cache": ("idol_rl.sim.cache:cache", "score the anchor vocabulary on every scene (metric cache)"),
+    "pretrain": ("idol_rl.trainers.pretrain:pretrain", "imitation pretraining end to end (data, anchors, caches, training, PDMS table)"),
 }
 
 

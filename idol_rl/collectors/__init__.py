@@ -1,1 +1,16 @@
-"""idol_rl.collectors"""
+"""Candidate collectors (TorchRL BaseCollector) and replay buffers of scored candidates."""
+
+from idol_rl.collectors.buffer import PRIORITY_KEY, make_replay_buffer, reward_head_error
+from idol_rl.collectors.candidate import (
+    CANDIDATES_KEY,
+    INDEX_KEY,
+    AnchorVocabularyPolicy,
+    CandidateCollector,
+    PlannerCandidatePolicy,
+    nearest_candidate,
+)
+
+__all__ = [
+    "CANDIDATES_KEY", "INDEX_KEY", "PRIORITY_KEY", "AnchorVocabularyPolicy", "CandidateCollector", "PlannerCandidatePolicy",
+    "make_replay_buffer", "nearest_candidate", "reward_head_error",
+]

@@ -1,0 +1,176 @@
+"""Pieces shared by the training jobs: data preparation, batches, optimiser, logger, checkpoints."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict, TensorDictBase
+
+from idol_rl.data.dataset import atomic_write, load_manifest
+from idol_rl.data.keys import Split
+
+CHECKPOINT = "checkpoint.pt"
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU runs are then deterministic)."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def sensor_overrides(model: DictConfig | dict) -> list[str]:
+    """Feature-cache settings that give the image sizes a model config expects."""
+    g, b = model["geometry"], model["backbone"]
+    r = float(g["lidar_range_m"])
+    bx, by, (h, w) = g["bev_x_range_m"], g["bev_y_range_m"], g["bev_size"]
+    res = (float(bx[1]) - float(bx[0])) / int(h)
+    if abs((float(by[1]) - float(by[0])) / int(w) - res) > 1e-9:
+        raise ValueError(f"model.geometry: bev_size {list(g['bev_size'])} gives unequal x / y resolution")
+    return [
+        f"camera.size=[{int(b['camera_size'][0])},{int(b['camera_size'][1])}]",
+        f"lidar.range_m={r}",
+        f"lidar.pixels_per_m={int(b['lidar_size'][0]) / (2 * r)}",
+        f"bev.x_range_m=[{float(bx[0])},{float(bx[1])}]",
+        f"bev.y_range_m=[{float(by[0])},{float(by[1])}]",
+        f"bev.resolution_m={res}",
+        f"bev.future_steps={int(model['world_model']['steps'])}",
+    ]
+
+
+def small_sensor_config(model: str = "idol_small"):
+    """The SensorConfig (configs/features.yaml with the model's sizes) for a model name."""
+    from idol_rl.cli import compose
+    from idol_rl.sensors.features import sensor_config
+
+    model_cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "configs" / "model" / f"{model}.yaml")
+    return sensor_config(compose("features", ["dataset=unused", *sensor_overrides(model_cfg)]))
+
+
+def prepare_split(world: DictConfig, split: Split, num_scenes: int, seed: int, root: Path, workers: int, progress: bool) -> Path:
+    """Generate a split into ``root`` or reuse the dataset already there (scenes are a pure
+    function of (seed, split, index), so a folder with the same name and count is the same)."""
+    from idol_rl.worlds.commands import _families, scene_config
+    from idol_rl.worlds.highway import generate_dataset
+
+    out = root / f"{world.name}_{split.name.lower()}_n{num_scenes}_s{seed}"
+    if (out / "manifest.json").is_file() or out.is_dir():
+        manifest = load_manifest(out)
+        if manifest["num_scenes"] != num_scenes or manifest["seed"] != seed:
+            raise ValueError(f"'{out}' holds another dataset ({manifest['num_scenes']} scenes, seed {manifest['seed']})")
+        return out
+    generate_dataset(out, num_scenes, split, seed, workers=workers, families=_families(world.families),
+                     config=scene_config(world), progress=progress)
+    return out
+
+
+def prepare_features(dataset: Path, sensors, workers: int, progress: bool):
+    """The dataset's feature cache (built once, reused when its sensor settings match)."""
+    from idol_rl.sensors import build_feature_cache, load_features
+    from idol_rl.sensors.features import features_path
+
+    if not features_path(dataset).exists():
+        build_feature_cache(dataset, sensors, workers=workers, progress=progress)
+    return load_features(dataset, sensors)
+
+
+def gather(scenes: TensorDictBase, features: TensorDictBase, rows: TensorDictBase, feature_keys, scene_keys) -> TensorDict:
+    """A training batch: buffer rows [B] joined with the ``feature_keys`` of their
+    feature-cache rows and the ``scene_keys`` of their scenes (both by ``index``)."""
+    idx = rows.get("index")
+    batch = rows.to_tensordict() if not isinstance(rows, TensorDict) else rows.clone()
+    batch.update(features[idx].select(*feature_keys).to_tensordict())
+    batch.update(scenes[idx].select(*scene_keys).to_tensordict())
+    return batch
+
+
+def make_optimizer(model: torch.nn.Module, cfg: DictConfig, steps: int):
+    """AdamW (the paper's lr 2e-4, weight decay 1e-4 by default) with linear warm-up and a
+    cosine decay to ``min_lr_ratio`` x lr over ``steps``."""
+    opt = torch.optim.AdamW(model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
+    warm, floor = int(cfg.warmup_steps), float(cfg.min_lr_ratio)
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / warm
+        t = min(1.0, (step - warm) / max(1, steps - warm))
+        return floor + (1 - floor) * 0.5 * (1 + np.cos(np.pi * t))
+
+    return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
+
+
+def make_logger(kind: str, run_dir: Path, name: str):
+    """A :mod:`torchrl.record.loggers` logger: ``wandb`` (offline unless WANDB_MODE says
+    otherwise: no network needed), ``csv`` (run_dir/csv) or ``none``."""
+    if kind == "none":
+        return None
+    from torchrl.record.loggers import CSVLogger, WandbLogger
+
+    if kind == "csv":
+        return CSVLogger(exp_name=name, log_dir=str(run_dir / "csv"))
+    if kind == "wandb":
+        os.environ.setdefault("WANDB_MODE", "offline")
+        return WandbLogger(exp_name=name, save_dir=str(run_dir), project="idol-rl", offline=os.environ["WANDB_MODE"] != "online",
+                           mode=os.environ["WANDB_MODE"])
+    raise ValueError(f"logger must be wandb, csv or none, got {kind!r}")
+
+
+def log_scalars(logger, values: dict[str, float], step: int) -> None:
+    if logger is None:
+        return
+    for k, v in values.items():
+        logger.log_scalar(k, float(v), step=step)
+
+
+def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
+    """Write run_dir/checkpoint.pt atomically (a killed run leaves the previous one whole)."""
+    return atomic_write(run_dir / CHECKPOINT, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    path = Path(path)
+    if path.is_dir():
+        path = path / CHECKPOINT
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at '{path}'")
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+def rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+class Throughput:
+    """Scenes per second over the steps since the last reading."""
+
+    def __init__(self):
+        self.t, self.n = time.perf_counter(), 0
+
+    def add(self, n: int) -> None:
+        self.n += n
+
+    def read(self) -> float:
+        now = time.perf_counter()
+        rate = self.n / max(now - self.t, 1e-9)
+        self.t, self.n = now, 0
+        return rate
+
+
+def dump_json(path: Path, data: Any) -> None:
+    from idol_rl.data.dataset import atomic_write_text
+
+    atomic_write_text(path, json.dumps(data, indent=2, sort_keys=True, default=str) + "\n")

@@ -1,0 +1,214 @@
+"""``idol-rl pretrain``: imitation pretraining of the IDOL planner, end to end.
+
+Pipeline (configs/pretrain.yaml; each stage reuses what an earlier run left in
+``data.root``): generate the train and test splits of the world, k-means anchors over the
+train experts, the metric cache of the anchors (PDMScorer labels, L_sim), the feature
+caches at the model's sizes, then train with the combined objective (L_off, L_off-im,
+L_im, L_sim, L_map) on rows of a replay buffer filled from the metric cache (features
+gathered from the memory-mapped cache by scene index), and evaluate on the test split
+against constant velocity, the ego-status MLP, PDM-Closed and the human log.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from idol_rl.collectors import make_replay_buffer, nearest_candidate
+from idol_rl.data import load_scenes
+from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
+from idol_rl.data.keys import Split
+from idol_rl.evaluation import (
+    PDM_CLOSED,
+    constant_velocity,
+    evaluate_agents,
+    format_table,
+    human_log,
+    planner_agent,
+    train_ego_mlp,
+    write_report,
+)
+from idol_rl.modules import IDOLPlanner
+from idol_rl.objectives import IDOLLoss, total_loss
+from idol_rl.sim import PDMScorer
+from idol_rl.sim.cache import build_metric_cache, default_cache_dir, load_metric_cache
+from idol_rl.trainers.common import (
+    CHECKPOINT,
+    Throughput,
+    dump_json,
+    gather,
+    load_checkpoint,
+    log_scalars,
+    make_logger,
+    make_optimizer,
+    prepare_features,
+    prepare_split,
+    rng_state,
+    save_checkpoint,
+    seed_everything,
+    sensor_overrides,
+    set_rng_state,
+)
+
+FEATURE_KEYS = (("obs", "camera"), ("obs", "lidar"), ("target", "bev_semantic"), ("target", "bev_semantic_future"))
+SCENE_KEYS = (("obs", "ego_status"),)
+
+
+def prepare_data(cfg: DictConfig) -> dict:
+    """Datasets, anchors, metric cache and feature caches of a run (built or reused)."""
+    from idol_rl.cli import compose
+    from idol_rl.sensors.features import sensor_config
+
+    root = Path(cfg.data.root)
+    root.mkdir(parents=True, exist_ok=True)
+    d = cfg.data
+    train = prepare_split(cfg.world, Split.TRAIN, int(d.train_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
+    test = prepare_split(cfg.world, Split.TEST, int(d.test_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
+    k = int(cfg.model.num_anchors)
+    anchor_file = train / f"anchors_k{k}_seed{int(d.seed)}.pt"
+    if not anchor_file.is_file():
+        anchors, manifest = build_anchors(train, k, seed=int(d.seed))
+        save_anchors(anchor_file, anchors, manifest)
+    version = str(cfg.scorer_version)
+    cache_dir = default_cache_dir(train, anchor_file, version)
+    if not cache_dir.is_dir():
+        build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
+    sensors = sensor_config(compose("features", ["dataset=unused", *sensor_overrides(OmegaConf.to_container(cfg.model))]))
+    return {
+        "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k),
+        "cache": load_metric_cache(cache_dir),
+        "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
+        "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
+    }
+
+
+def cache_rows(scenes, cache: TensorDict, anchors: torch.Tensor, metrics) -> TensorDict:
+    """Replay-buffer rows [N] of the metric cache: scene index, expert, anchor candidates and
+    their labels, and the anchor nearest the expert (the decoded future)."""
+    n, k = int(scenes.shape[0]), int(anchors.shape[0])
+    expert = scenes["expert", "trajectory"].clone()  # [N, 8, 3]
+    cand = {m: cache["candidates", m].clone() for m in metrics}
+    cand.update(score=cache["candidates", "score"].clone(), label_valid=cache["candidates", "label_valid"].clone(),
+                trajectory=anchors[None].expand(n, k, *anchors.shape[1:]).clone())
+    return TensorDict({"index": torch.arange(n), "expert": {"trajectory": expert}, "candidates": cand,
+                       "plan": {"future_index": nearest_candidate(expert, anchors)}}, batch_size=[n])
+
+
+def build_planner(cfg: DictConfig, anchors: torch.Tensor) -> IDOLPlanner:
+    return IDOLPlanner.from_config(OmegaConf.to_container(cfg.model, resolve=True), anchors=anchors)
+
+
+def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> dict:
+    """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines."""
+    scorer = PDMScorer(str(cfg.scorer_version))
+    agents = {"idol (ours)": planner_agent(planner)}
+    if with_baselines:
+        train_scenes = load_scenes(data["train"])
+        mlp = train_ego_mlp(train_scenes["obs", "ego_status"].clone(), train_scenes["expert", "trajectory"].clone(), steps=int(cfg.eval.ego_mlp_steps), seed=int(cfg.seed))
+        agents.update({"constant velocity": constant_velocity, "ego-status MLP": lambda b: mlp(b).detach(),
+                       "PDM-Closed (privileged)": PDM_CLOSED, "human log": human_log})
+    test = load_scenes(data["test"])
+    return evaluate_agents(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size))
+
+
+def pretrain(cfg: DictConfig) -> int:
+    """Entry point of ``idol-rl pretrain`` (configs/pretrain.yaml)."""
+    wall = time.perf_counter()
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    run_dir = Path(cfg.run_dir)
+    ckpt_path = run_dir / CHECKPOINT
+    if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
+        raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
+    if str(cfg.model.reward.metric_set) != str(cfg.scorer_version):
+        raise ValueError(f"scorer_version={cfg.scorer_version} but model.reward.metric_set={cfg.model.reward.metric_set}: they must agree")
+    seed_everything(int(cfg.seed))
+    t0 = time.perf_counter()
+    data = prepare_data(cfg)
+    prep_s = time.perf_counter() - t0
+    print(f"data ready in {prep_s:.1f} s: train {data['train']}, test {data['test']}", flush=True)
+
+    planner = build_planner(cfg, data["anchors"])
+    loss_fn = IDOLLoss.from_config(cfg.loss)
+    steps = int(cfg.train.steps)
+    opt, sched = make_optimizer(planner, cfg.train, steps)
+    train_scenes = load_scenes(data["train"])
+    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
+    buffer_cfg = OmegaConf.to_container(cfg.buffer, resolve=True)
+    # the pretraining buffer holds exactly the metric-cache rows of the train split
+    buffer_cfg["capacity"] = int(rows.shape[0])
+    rb = make_replay_buffer(buffer_cfg, run_dir=run_dir)
+    rb.extend(rows)
+    step = 0
+    if bool(cfg.resume) and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        planner.load_state_dict(state["model"], strict=True)
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        rb.loads(run_dir / "buffer_state")
+        set_rng_state(state["rng"])
+        step = int(state["step"])
+        print(f"resumed {ckpt_path} at step {step}", flush=True)
+    logger = make_logger(str(cfg.logger), run_dir, "pretrain")
+
+    def checkpoint() -> None:
+        rb.dumps(run_dir / "buffer_state")
+        save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                  "rng": rng_state(), "step": step, "model_config": planner.config_dict(),
+                                  "anchors": data["anchors"], "config": OmegaConf.to_container(cfg, resolve=True)})
+
+    planner.train()
+    meter, running = Throughput(), {}
+    train_s = time.perf_counter()
+    bar = tqdm(total=steps, initial=step, disable=not bool(cfg.progress), desc="pretrain")
+    history = []
+    while step < steps:
+        sample = rb.sample()
+        batch = gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS)
+        out = planner(batch)
+        losses = loss_fn(out)
+        total = total_loss(losses)
+        opt.zero_grad(set_to_none=True)
+        total.backward()
+        if float(cfg.train.grad_clip) > 0:
+            torch.nn.utils.clip_grad_norm_(planner.parameters(), float(cfg.train.grad_clip))
+        opt.step()
+        sched.step()
+        step += 1
+        meter.add(batch.batch_size[0])
+        terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
+        terms["loss_total"] = float(total.detach())
+        history.append(terms)
+        for k, v in terms.items():
+            running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
+        bar.update()
+        bar.set_postfix({k.removeprefix("loss_"): f"{v:.3f}" for k, v in running.items()})
+        if step % int(cfg.train.log_every) == 0 or step == steps:
+            log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, "train/lr": sched.get_last_lr()[0],
+                                 "train/scenes_per_s": meter.read()}, step)
+        if step % int(cfg.train.checkpoint_every) == 0 or step == steps:
+            checkpoint()
+    bar.close()
+    train_s = time.perf_counter() - train_s
+    dump_json(run_dir / "losses.json", history)
+    t1 = time.perf_counter()
+    report = evaluate(cfg, planner, data)
+    eval_s = time.perf_counter() - t1
+    log_scalars(logger, {f"eval/{a}/{m}": v for a, row in report.items() for m, v in row.items()}, step)
+    n_test = int(cfg.data.test_scenes)
+    title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {cfg.scorer_version} scorer, values x 100)"
+    write_report(run_dir, report, title)
+    total_s = time.perf_counter() - wall
+    dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
+                                        "batch_size": int(cfg.buffer.batch_size)})
+    print(format_table(report, title))
+    print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, evaluation {eval_s:.0f} s)")
+    print(f"run folder: {run_dir}")
+    return 0
