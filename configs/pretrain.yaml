@@ -40,4 +40,5 @@ train:
 
 eval:
   batch_size: 16                 # test scenes per scoring call
+  baselines: true                # also score constant velocity, the ego-status MLP, PDM-Closed and the human log
   ego_mlp_steps: 400             # full-batch Adam steps of the ego-status MLP baseline

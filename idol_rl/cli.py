@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "anchors": ("idol_rl.data.anchors:anchors_command", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
     "cache": ("idol_rl.sim.cache:cache", "score the anchor vocabulary on every scene (metric cache)"),
     "pretrain": ("idol_rl.trainers.pretrain:pretrain", "imitation pretraining end to end (data, anchors, caches, training, PDMS table)"),
+    "finetune": ("idol_rl.trainers.finetune:finetune", "reward fine-tuning: collector runs the planner, online scores feed the objective"),
 }
 
 

@@ -199,7 +199,7 @@ def pretrain(cfg: DictConfig) -> int:
     train_s = time.perf_counter() - train_s
     dump_json(run_dir / "losses.json", history)
     t1 = time.perf_counter()
-    report = evaluate(cfg, planner, data)
+    report = evaluate(cfg, planner, data, with_baselines=bool(cfg.eval.baselines))
     eval_s = time.perf_counter() - t1
     log_scalars(logger, {f"eval/{a}/{m}": v for a, row in report.items() for m, v in row.items()}, step)
     n_test = int(cfg.data.test_scenes)
