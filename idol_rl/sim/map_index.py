@@ -29,6 +29,11 @@ from tensordict import TensorDictBase
 
 from idol_rl.data.keys import AreaKind, LaneKind
 
+# Where a cell's polygon reference point sits in the cell (fractions of the cell size). Not
+# the centre: map coordinates are often round numbers, and a reference point exactly on a
+# polygon edge would make the parity count ambiguous.
+REF_POINT = (0.5731, 0.5417)
+
 # Edge feature columns: start point, unit direction, length, radius, full disc at the start
 # (route), full disc at the end (route's last edge), round-join sector at the start (lanes),
 # unit direction of the previous edge (for the sector).
@@ -223,8 +228,8 @@ class MapIndex:
         device = self.device
         ix = torch.arange(int(lo_c[0]), int(hi_c[0]) + 1, device=device)
         iy = torch.arange(int(lo_c[1]), int(hi_c[1]) + 1, device=device)
-        xc = self.origin[i, 0] + (ix.to(self.dtype) + 0.5) * self.cell  # [X]
-        yc = self.origin[i, 1] + (iy.to(self.dtype) + 0.5) * self.cell  # [Y]
+        xc = self.origin[i, 0] + (ix.to(self.dtype) + REF_POINT[0]) * self.cell  # [X]
+        yc = self.origin[i, 1] + (iy.to(self.dtype) + REF_POINT[1]) * self.cell  # [Y]
         p0, p1 = pv, torch.roll(pv, -1, 0)
         straddle = (p0[None, :, 1] > yc[:, None]) != (p1[None, :, 1] > yc[:, None])  # [Y, V]
         dy = torch.where(p1[:, 1] == p0[:, 1], torch.ones_like(p0[:, 1]), p1[:, 1] - p0[:, 1])
@@ -308,17 +313,18 @@ class MapIndex:
         inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
         idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
         cell = self.cell_offset[scene] + idx[:, 1] * dims[:, 0] + idx[:, 0]
-        centre = self.origin[scene] + (idx.to(self.dtype) + 0.5) * self.cell
+        centre = self.origin[scene] + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
         return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
 
     # ------------------------------------------------------------------------------
     def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, corridors: bool = True) -> PointQuery:
         """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q].
 
-        ``lanes`` adds the per-lane membership; without ``corridors`` only the polygon
-        answers (``intersection``, the area part of ``drivable``) are computed."""
+        ``lanes`` adds the per-lane membership and skips the route relations (``on_route``,
+        ``near_route`` stay False); without ``corridors`` only the polygon answers
+        (``intersection``, the area part of ``drivable``) are computed."""
         points = points.to(self.dtype)
-        cell, cell_centre = self._cell_of(points, scene)  # [Q], [Q, 2]
+        cell, cell_ref = self._cell_of(points, scene)  # [Q], [Q, 2]
         # corridors
         q = points.shape[0]
         drivable = torch.zeros(q, dtype=torch.bool, device=self.device)
@@ -338,9 +344,10 @@ class MapIndex:
                 pts, r_cell = points[sel], r_cell[sel]
             covered = block.covered(pts, r_cell)  # [q', W]
             drivable[sel] |= (covered & block.is_lane[r_cell]).any(-1)
-            on_route[sel] |= (covered & block.on_route[r_cell]).any(-1)
-            near_route[sel] |= (covered & block.route[r_cell]).any(-1)
-            if lanes:
+            if not lanes:  # the corners (lanes=True) need no route relations
+                on_route[sel] |= (covered & block.on_route[r_cell]).any(-1)
+                near_route[sel] |= (covered & block.route[r_cell]).any(-1)
+            else:
                 hit = torch.zeros(sel.numel(), self.num_lanes + 1, dtype=torch.bool, device=self.device)
                 hit.scatter_reduce_(1, block.lane[r_cell], covered & block.lanepoly[r_cell], reduce="amax")
                 lane[sel] |= hit
@@ -348,7 +355,7 @@ class MapIndex:
         g = self.num_polygons
         if g:
             pe = self.pedge_cells[self.pcell_row[cell]]  # [Q, W2]
-            c = cell_centre  # outside the grid: no edges and no polygon, any centre will do
+            c = cell_ref  # outside the grid: no edges and no polygon, any point will do
             s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [Q, W2, 2]
             flip = _crosses(c[:, None, :], points[:, None, :], s0, s1) & self.pedge_real[pe]
             parity = torch.zeros(points.shape[0], g, dtype=torch.long, device=self.device)

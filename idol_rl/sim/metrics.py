@@ -211,10 +211,11 @@ def measure(
     # ---------------- progress ---------------------------------------------------------
     route = scenes["world", "route", "centerline"].to(dtype)
     rvalid = scenes["world", "route", "valid"]
-    centre_full = ego_boxes(full[:, :, [0, -1]])[0]  # progress in full precision
-    ends = centre_full.reshape(b, p * 2, 2)
-    arc = route_arclength(ends, route, rvalid).reshape(b, p, 2)
-    out["progress"] = (arc[..., 1] - arc[..., 0]).clamp_min(0.0)
+    centre_full = ego_boxes(full[:, :, [0, -1]])[0]  # progress in full precision [B, P, 2, 2]
+    # Every proposal of a scene starts from the same logged state: project its start once.
+    start = route_arclength(centre_full[:, :1, 0], route, rvalid)  # [B, 1]
+    end = route_arclength(centre_full[:, :, 1], route, rvalid)  # [B, P]
+    out["progress"] = (end - start).clamp_min(0.0)
 
     if version == "v1":
         out["comfort"] = comfort_v1(full).to(dtype)
