@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from idol_rl.data.keys import Split
 from idol_rl.envs import DriveClosedLoopEnv, DriveEnv
 from idol_rl.sensors import CameraConfig, LidarConfig, SensorConfig
 from idol_rl.worlds.highway import generate_dataset
@@ -37,7 +38,7 @@ def main() -> None:
         lidar=LidarConfig(pixels_per_m=1.0), camera=CameraConfig(size=(64, 192)))
     result = {"sensors": args.sensors}
     with tempfile.TemporaryDirectory() as tmp:
-        ds, _ = generate_dataset(Path(tmp) / "ds", args.episodes, split="test", progress=False)
+        ds, _ = generate_dataset(Path(tmp) / "ds", args.episodes, split=Split.TEST, progress=False)
         env = DriveEnv(dataset=ds, sensors=sensors)
         t_reset = t_step = 0.0
         for i in range(args.episodes):
