@@ -348,9 +348,10 @@ class MapIndex:
                 on_route[sel] |= (covered & block.on_route[r_cell]).any(-1)
                 near_route[sel] |= (covered & block.route[r_cell]).any(-1)
             else:
-                hit = torch.zeros(sel.numel(), self.num_lanes + 1, dtype=torch.bool, device=self.device)
-                hit.scatter_reduce_(1, block.lane[r_cell], covered & block.lanepoly[r_cell], reduce="amax")
-                lane[sel] |= hit
+                # uint8: scatter reductions on bool tensors are not available on every device
+                hit = torch.zeros(sel.numel(), self.num_lanes + 1, dtype=torch.uint8, device=self.device)
+                hit.scatter_reduce_(1, block.lane[r_cell], (covered & block.lanepoly[r_cell]).to(torch.uint8), reduce="amax")
+                lane[sel] |= hit > 0
         # polygons
         g = self.num_polygons
         if g:
