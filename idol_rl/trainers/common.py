@@ -20,6 +20,58 @@ from idol_rl.data.keys import Split
 CHECKPOINT = "checkpoint.pt"
 
 
+class Distributed:
+    """torch.distributed data parallelism when launched by ``torchrun`` (WORLD_SIZE > 1):
+    gloo on CPU, nccl on GPU. Rank 0 prepares data, writes logs and checkpoints; every
+    rank samples its own shard of the buffer (its own sampling seed) and the gradients are
+    averaged over ranks before each optimiser step (DDP's all-reduce), so replicas stay equal."""
+
+    def __init__(self):
+        self.world = int(os.environ.get("WORLD_SIZE", "1"))
+        self.rank = int(os.environ.get("RANK", "0"))
+        if self.world > 1:
+            import torch.distributed as dist
+
+            if not dist.is_initialized():
+                dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+            self.dist = dist
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            self.dist.barrier()
+
+    def broadcast_parameters(self, model: torch.nn.Module) -> None:
+        if self.world > 1:
+            for t in model.state_dict().values():
+                self.dist.broadcast(t, 0)
+
+    def average_gradients(self, model: torch.nn.Module) -> None:
+        if self.world > 1:
+            for p in model.parameters():
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                self.dist.all_reduce(p.grad)
+                p.grad /= self.world
+
+    def replicas_equal(self, model: torch.nn.Module) -> bool:
+        """All ranks hold bitwise-equal parameters (checked by all-gathering a digest)."""
+        if self.world == 1:
+            return True
+        flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
+        digest = torch.stack([flat.sum(), (flat * torch.arange(flat.numel(), dtype=torch.float64)).sum()])
+        got = [torch.zeros_like(digest) for _ in range(self.world)]
+        self.dist.all_gather(got, digest)
+        return all(torch.equal(g, got[0]) for g in got)
+
+    def close(self) -> None:
+        if self.world > 1 and self.dist.is_initialized():
+            self.dist.destroy_process_group()
+
+
 def seed_everything(seed: int) -> None:
     """Seed python, numpy and torch (CPU runs are then deterministic)."""
     random.seed(seed)

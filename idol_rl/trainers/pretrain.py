@@ -39,6 +39,7 @@ from idol_rl.sim import PDMScorer
 from idol_rl.sim.cache import build_metric_cache, default_cache_dir, load_metric_cache
 from idol_rl.trainers.common import (
     CHECKPOINT,
+    Distributed,
     Throughput,
     dump_json,
     gather,
@@ -123,18 +124,31 @@ def pretrain(cfg: DictConfig) -> int:
         torch.set_num_threads(int(cfg.threads))
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
-    if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
-        raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
     if str(cfg.model.reward.metric_set) != str(cfg.scorer_version):
         raise ValueError(f"scorer_version={cfg.scorer_version} but model.reward.metric_set={cfg.model.reward.metric_set}: they must agree")
-    seed_everything(int(cfg.seed))
+    ddp = Distributed()
+    try:
+        return _pretrain(cfg, run_dir, ckpt_path, ddp, wall)
+    finally:
+        ddp.close()
+
+
+def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed, wall: float) -> int:
+    if ddp.main:
+        if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
+            raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
     t0 = time.perf_counter()
+    if ddp.main:
+        prepare_data(cfg)  # rank 0 builds what is missing; the others then only load
+    ddp.barrier()
     data = prepare_data(cfg)
     prep_s = time.perf_counter() - t0
-    print(f"data ready in {prep_s:.1f} s: train {data['train']}, test {data['test']}", flush=True)
+    if ddp.main:
+        print(f"data ready in {prep_s:.1f} s: train {data['train']}, test {data['test']}", flush=True)
 
+    seed_everything(int(cfg.seed))  # the same initial weights on every rank
     planner = build_planner(cfg, data["anchors"])
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
@@ -144,8 +158,12 @@ def pretrain(cfg: DictConfig) -> int:
     buffer_cfg = OmegaConf.to_container(cfg.buffer, resolve=True)
     # the pretraining buffer holds exactly the metric-cache rows of the train split
     buffer_cfg["capacity"] = int(rows.shape[0])
+    if ddp.world > 1 and buffer_cfg["storage"] == "memmap":
+        buffer_cfg["dir"] = str(run_dir / f"buffer_rank{ddp.rank}")
     rb = make_replay_buffer(buffer_cfg, run_dir=run_dir)
     rb.extend(rows)
+    ddp.broadcast_parameters(planner)
+    torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank)  # each rank samples its own batches (buffer shard by rank)
     step = 0
     if bool(cfg.resume) and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
@@ -154,11 +172,15 @@ def pretrain(cfg: DictConfig) -> int:
         sched.load_state_dict(state["scheduler"])
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
+        if ddp.world > 1:
+            torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank + step)
         step = int(state["step"])
         print(f"resumed {ckpt_path} at step {step}", flush=True)
-    logger = make_logger(str(cfg.logger), run_dir, "pretrain")
+    logger = make_logger(str(cfg.logger), run_dir, "pretrain") if ddp.main else None
 
     def checkpoint() -> None:
+        if not ddp.main:
+            return
         rb.dumps(run_dir / "buffer_state")
         save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                   "rng": rng_state(), "step": step, "model_config": planner.config_dict(),
@@ -167,7 +189,7 @@ def pretrain(cfg: DictConfig) -> int:
     planner.train()
     meter, running = Throughput(), {}
     train_s = time.perf_counter()
-    bar = tqdm(total=steps, initial=step, disable=not bool(cfg.progress), desc="pretrain")
+    bar = tqdm(total=steps, initial=step, disable=not (bool(cfg.progress) and ddp.main), desc="pretrain")
     history = []
     while step < steps:
         sample = rb.sample()
@@ -177,6 +199,7 @@ def pretrain(cfg: DictConfig) -> int:
         total = total_loss(losses)
         opt.zero_grad(set_to_none=True)
         total.backward()
+        ddp.average_gradients(planner)
         if float(cfg.train.grad_clip) > 0:
             torch.nn.utils.clip_grad_norm_(planner.parameters(), float(cfg.train.grad_clip))
         opt.step()
@@ -197,6 +220,9 @@ def pretrain(cfg: DictConfig) -> int:
             checkpoint()
     bar.close()
     train_s = time.perf_counter() - train_s
+    replicas_equal = ddp.replicas_equal(planner)
+    if not ddp.main:
+        return 0
     dump_json(run_dir / "losses.json", history)
     t1 = time.perf_counter()
     report = evaluate(cfg, planner, data, with_baselines=bool(cfg.eval.baselines))
@@ -207,7 +233,8 @@ def pretrain(cfg: DictConfig) -> int:
     write_report(run_dir, report, title)
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
-                                        "batch_size": int(cfg.buffer.batch_size)})
+                                        "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
+                                        "replicas_equal": replicas_equal})
     print(format_table(report, title))
     print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, evaluation {eval_s:.0f} s)")
     print(f"run folder: {run_dir}")
