@@ -1,0 +1,36 @@
+"""``idol-rl eval checkpoint=RUN``: score a trained planner (and the baselines) on its test split."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from omegaconf import DictConfig, OmegaConf
+
+from idol_rl.evaluation.agents import format_table, write_report
+
+
+def eval_command(cfg: DictConfig) -> int:
+    """Entry point of ``idol-rl eval`` (configs/eval.yaml)."""
+    import torch
+
+    from idol_rl.trainers.common import load_checkpoint
+    from idol_rl.trainers.finetune import planner_from_checkpoint
+    from idol_rl.trainers.pretrain import evaluate, prepare_data
+
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    state = load_checkpoint(cfg.checkpoint)
+    run_cfg = OmegaConf.create(state["config"])
+    run_cfg.progress = bool(cfg.progress)
+    run_cfg.eval.batch_size = int(cfg.batch_size)
+    run_cfg.eval.ego_mlp_steps = int(cfg.ego_mlp_steps)
+    candidates = cfg.reward_candidates or state["model_config"]["reward"]["eval_candidates"] or state["model_config"]["reward"]["candidates"]
+    planner = planner_from_checkpoint(state, str(candidates))
+    report = evaluate(run_cfg, planner, prepare_data(run_cfg), with_baselines=bool(cfg.baselines))
+    out = Path(cfg.out) if cfg.out else (Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent) / "eval"
+    out.mkdir(parents=True, exist_ok=True)
+    title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({run_cfg.scorer_version} scorer, values x 100)"
+    write_report(out, report, title)
+    print(format_table(report, title))
+    print(f"report folder: {out}")
+    return 0
