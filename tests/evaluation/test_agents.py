@@ -11,7 +11,15 @@ from tensordict import TensorDict
 
 from idol_rl.cli import main
 from idol_rl.data import load_scenes
-from idol_rl.evaluation import PDM_CLOSED, constant_velocity, evaluate_agents, format_table, human_log, train_ego_mlp, write_report
+from idol_rl.evaluation import (
+    PDM_CLOSED,
+    constant_velocity,
+    evaluate_agents,
+    format_table,
+    human_log,
+    train_ego_mlp,
+    write_report,
+)
 from idol_rl.sim import PDMScorer
 
 
