@@ -175,6 +175,15 @@ def make_logger(kind: str, run_dir: Path, name: str):
     raise ValueError(f"logger must be wandb, csv or none, got {kind!r}")
 
 
+def close_logger(logger) -> None:
+    """Flush and close a logger (wandb prints its sync hint here, before the run's last line)."""
+    if logger is None:
+        return
+    experiment = getattr(logger, "experiment", None)
+    if hasattr(experiment, "finish"):
+        experiment.finish()
+
+
 def log_scalars(logger, values: dict[str, float], step: int) -> None:
     if logger is None:
         return

@@ -33,6 +33,7 @@ from idol_rl.sim import PDMScorer
 from idol_rl.trainers.common import (
     CHECKPOINT,
     Throughput,
+    close_logger,
     dump_json,
     gather,
     load_checkpoint,
@@ -161,6 +162,7 @@ def finetune(cfg: DictConfig) -> int:
     write_report(run_dir, report, title)
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {**timing, "total_s": total_s, "steps": steps})
+    close_logger(logger)
     print(format_table(report, title))
     print(f"wall time {total_s:.0f} s (collecting + scoring {timing['collect_s']:.0f} s, model {timing['model_s']:.0f} s)")
     print(f"run folder: {run_dir}")

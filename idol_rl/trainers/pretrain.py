@@ -41,6 +41,7 @@ from idol_rl.trainers.common import (
     CHECKPOINT,
     Distributed,
     Throughput,
+    close_logger,
     dump_json,
     gather,
     load_checkpoint,
@@ -235,6 +236,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
                                         "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
                                         "replicas_equal": replicas_equal})
+    close_logger(logger)
     print(format_table(report, title))
     print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, evaluation {eval_s:.0f} s)")
     print(f"run folder: {run_dir}")
