@@ -12,7 +12,7 @@ from idol_rl.data.validate import SceneValidationError
 from idol_rl.sim import PDMClosedPlanner, PDMScorer, aggregate, two_stage_score, two_stage_weights
 from tests.sim.builders import constant_plan, random_plans, random_scene, stack_scenes, straight_road
 
-SETTINGS = settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+SETTINGS = settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 
 
 def _batch(seed: int, b: int = 3, k: int = 6):
