@@ -109,7 +109,7 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
 
 def test_config_is_strict_and_complete():
     cfg = compose("pretrain")
-    assert cfg.train.lr == 2e-4 and cfg.train.weight_decay == 1e-4 and cfg.model.num_anchors == 16
+    assert cfg.train.lr == 2e-3 and cfg.train.weight_decay == 1e-4 and cfg.train.steps == 300 and cfg.model.num_anchors == 16
     assert main(["pretrain", "train.nonsense=1"]) == 2
     assert main(["pretrain", "+extra=1"]) == 2
     assert main(["finetune", "checkpoint=x", "collector.nonsense=1"]) == 2
