@@ -131,15 +131,10 @@ def test_agreement_on_hand_built_scenes(version):
     assert min(a / c for a, c in counts.values()) >= AGREEMENT, counts
 
 
-V2_OPEN = (
-    "open disagreement classes (see the sim report): EC features - the reference filters the full 41-state "
-    "series and then slices, NAVSIM's SceneAggregator (and PDMScorer) slice the states first; and shapely "
-    "buffer artifacts at centreline kinks sharper than the detector's threshold / farther than its margin"
-)
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("version", ["v1", pytest.param("v2", marks=pytest.mark.xfail(reason=V2_OPEN, strict=False))])
+@pytest.mark.parametrize("version", ["v1", "v2"])
 def test_agreement_on_the_highway_world(version):
     """>= 2,000 compared pairs per version: 80 world scenes x (31 proposals + PDM-Closed),
     minus the pairs that pass near a centreline kink (reported separately: there shapely's

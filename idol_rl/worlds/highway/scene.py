@@ -493,9 +493,16 @@ def export_scene(live: LiveWorld, pos: np.ndarray, head: np.ndarray, vel: np.nda
         # continue one point into the lane's only successor: the joint becomes an interior
         # point (round join), so a kink between two lanes leaves no gap in the corridor
         nexts = [(index[1], n, index[2]) for n, ls in net.graph.get(index[1], {}).items() if index[2] < len(ls)]
-        if len(nexts) == 1:
+        if len(nexts) == 1 and len(world_pts) >= 2:
             succ = net.get_lane(nexts[0])
-            world_pts = np.concatenate([world_pts, succ.position(min(cfg.point_spacing, succ.length), 0.0)[None]])
+            extra = succ.position(min(cfg.point_spacing, succ.length), 0.0)
+            last_dir = world_pts[-1] - world_pts[-2]
+            step = extra - world_pts[-1]
+            cos_turn = float(np.dot(last_dir, step) / max(np.linalg.norm(last_dir) * np.linalg.norm(step), 1e-9))
+            # only a smooth continuation (< 30 deg): a successor that starts behind or beside
+            # the lane's end would make the polyline double back
+            if np.linalg.norm(step) > 1e-3 and cos_turn > math.cos(math.radians(30.0)):
+                world_pts = np.concatenate([world_pts, extra[None]])
         pts = frame.points(world_pts)
         inside = (pts[:, 0] > -cfg.map_behind) & (pts[:, 0] < cfg.map_ahead) & (np.abs(pts[:, 1]) < cfg.map_side)
         # contiguous runs of points inside the crop

@@ -117,10 +117,12 @@ def _ec_features(states: np.ndarray) -> dict[str, np.ndarray]:
 def extended_comfort(current: np.ndarray, previous: np.ndarray) -> float:
     """v2 EC between this plan's states and the previous plan's (both [41, 11], 0.5 s apart)."""
     shift = keys.PLAN_STRIDE
-    fc, fp = _ec_features(current), _ec_features(previous)
+    # the overlap first (t = 0 .. 3.5 s, 36 samples), then the filters, as NAVSIM's
+    # scene aggregator does: filtering the whole 41 states first gives other edge values
+    fc, fp = _ec_features(current[:-shift]), _ec_features(previous[shift:])
     limits = {"accel": EC_ACCEL, "jerk": EC_JERK, "yaw_rate": EC_YAW_RATE, "yaw_accel": EC_YAW_ACCEL}
     for name, limit in limits.items():
-        diff = fc[name][:-shift] - fp[name][shift:]  # 36 samples, t = 0 .. 3.5 s
+        diff = fc[name] - fp[name]
         if np.sqrt(np.mean(diff**2)) > limit:
             return 0.0
     return 1.0
