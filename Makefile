@@ -18,7 +18,7 @@ setup: $(STAMP)
 
 ## The main job on the embedded default world.
 run: $(STAMP)
-	WANDB_MODE=$${WANDB_MODE:-offline} $(BIN)/idol-rl generate overwrite=true
+	WANDB_MODE=$${WANDB_MODE:-offline} $(BIN)/idol-rl pretrain
 
 ## The test suite (slow checks excluded; see test-slow).
 test: $(STAMP)
@@ -31,7 +31,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 bench: $(STAMP)
-	$(BIN)/idol-rl bench
+	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
 
 clean:
 	rm -rf $(VENV) runs outputs
