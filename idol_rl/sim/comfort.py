@@ -42,6 +42,18 @@ def _within(x: torch.Tensor, lo: float, hi: float) -> torch.Tensor:
     return ((x > lo) & (x < hi)).all(-1)
 
 
+
+def _within_bounds(lon, lat, jerk, lon_jerk, yaw_acc, yaw_rate) -> torch.Tensor:
+    """All six comfort features inside NAVSIM's bounds at every sample -> bool [...]."""
+    return (
+        _within(lon, MIN_LON_ACCEL, MAX_LON_ACCEL)
+        & _within(lat, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
+        & _within(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK)
+        & _within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
+        & _within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)
+        & _within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE)
+    )
+
 def comfort_v1(states: torch.Tensor) -> torch.Tensor:
     """NAVSIM v1 comfort of simulated states [..., 41, 11] -> bool [...]."""
     n = states.shape[-2]
@@ -53,14 +65,7 @@ def comfort_v1(states: torch.Tensor) -> torch.Tensor:
     lon_jerk = _sg(_sg(ax, 8, 2), n, 2, 1)
     yaw_acc = _sg(heading, 5, 3, 2)
     yaw_rate = _sg(heading, 5, 2, 1)
-    return (
-        _within(lon, MIN_LON_ACCEL, MAX_LON_ACCEL)
-        & _within(lat, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
-        & _within(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK)
-        & _within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
-        & _within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)
-        & _within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE)
-    )
+    return _within_bounds(lon, lat, jerk, lon_jerk, yaw_acc, yaw_rate)
 
 
 def history_comfort(states: torch.Tensor) -> torch.Tensor:
@@ -80,14 +85,7 @@ def history_comfort(states: torch.Tensor) -> torch.Tensor:
     lon_jerk = _sg(_sg(ax_c, 8, 2), 15, 2, 1)
     yaw_acc = _sg(heading, 5, 3, 2)
     yaw_rate = _sg(heading, 5, 2, 1)
-    return (
-        _within(lon, MIN_LON_ACCEL, MAX_LON_ACCEL)
-        & _within(lat, -MAX_ABS_LAT_ACCEL, MAX_ABS_LAT_ACCEL)
-        & _within(jerk, -MAX_ABS_MAG_JERK, MAX_ABS_MAG_JERK)
-        & _within(lon_jerk, -MAX_ABS_LON_JERK, MAX_ABS_LON_JERK)
-        & _within(yaw_acc, -MAX_ABS_YAW_ACCEL, MAX_ABS_YAW_ACCEL)
-        & _within(yaw_rate, -MAX_ABS_YAW_RATE, MAX_ABS_YAW_RATE)
-    )
+    return _within_bounds(lon, lat, jerk, lon_jerk, yaw_acc, yaw_rate)
 
 
 def _ec_features(states: torch.Tensor) -> tuple[torch.Tensor, ...]:
