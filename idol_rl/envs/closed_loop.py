@@ -24,7 +24,7 @@ import torch
 
 from idol_rl.data import keys as K
 from idol_rl.data.keys import Family, Split
-from idol_rl.envs.drive import check_plan, observation_space, plan_space
+from idol_rl.envs.drive import check_plan, observation_space, observe, plan_space
 
 
 class DriveClosedLoopEnv(gym.Env):
@@ -83,14 +83,10 @@ class DriveClosedLoopEnv(gym.Env):
         return export_scene(self.live, pos, head, vel, list(self._targets), list(self.live.ego.route or []), self.live.time)
 
     def _observe(self, arrays) -> dict[str, np.ndarray]:
-        from idol_rl.sensors import render_camera, render_lidar
         from idol_rl.worlds.highway import to_tensordict
 
-        scene = to_tensordict({k: v for k, v in arrays.items() if not k.startswith("diag.")})
-        self._obs_scene = scene
-        return {"camera": np.array(render_camera(scene, self.sensors.camera), dtype=np.uint8),
-                "lidar": np.array(render_lidar(scene, self.sensors.lidar), dtype=np.float32),
-                "ego_status": np.array(scene["obs", "ego_status"], dtype=np.float32)}
+        self._obs_scene = scene = to_tensordict(arrays)
+        return observe(scene, self.sensors)
 
     # -- gymnasium ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -163,7 +159,7 @@ class DriveClosedLoopEnv(gym.Env):
         arrays, _ = self._scene(future)
         from idol_rl.worlds.highway import expert_quality, to_tensordict
 
-        scene = to_tensordict({k: v for k, v in arrays.items() if not k.startswith("diag.")})
+        scene = to_tensordict(arrays)
         previous = None
         if self._previous_plan_world is not None and self.version == "v2":
             prev = self._previous_plan_world  # [8, 3] world poses at t = 0.0 .. 3.5 s now

@@ -41,6 +41,19 @@ def observation_space(sensors) -> spaces.Dict:
     })
 
 
+def observe(scene: TensorDictBase, sensors, features: TensorDictBase | None = None) -> dict[str, np.ndarray]:
+    """The observation dict of one scene: camera and LiDAR from its feature-cache row when
+    given, else rendered (``idol_rl.sensors.render_observation``); the ego status the world
+    wrote. Arrays are copies: TorchRL's GymEnv rewrites the dict it is handed."""
+    if features is None:
+        from idol_rl.sensors import render_observation
+
+        features = render_observation(scene, sensors)
+    return {"camera": np.array(features["obs", "camera"], dtype=np.uint8),
+            "lidar": np.array(features["obs", "lidar"], dtype=np.float32),
+            "ego_status": np.array(scene["obs", "ego_status"], dtype=np.float32)}
+
+
 def plan_space() -> spaces.Box:
     return spaces.Box(np.tile(PLAN_LOW, (K.PLAN_STEPS, 1)), np.tile(PLAN_HIGH, (K.PLAN_STEPS, 1)), dtype=np.float32)
 
@@ -120,16 +133,7 @@ class DriveEnv(gym.Env):
         return generate_scene(index, self.split, seed=self.world_seed)
 
     def _observe(self, index: int, scene: TensorDictBase) -> dict[str, np.ndarray]:
-        if self._features is not None:
-            feats = self._features[index]
-            camera, lidar = feats["obs", "camera"], feats["obs", "lidar"]
-        else:
-            from idol_rl.sensors import render_camera, render_lidar
-
-            camera, lidar = render_camera(scene, self.sensors.camera), render_lidar(scene, self.sensors.lidar)
-        # copies: TorchRL's GymEnv rewrites the observation dict it is handed
-        return {"camera": np.array(camera, dtype=np.uint8), "lidar": np.array(lidar, dtype=np.float32),
-                "ego_status": np.array(scene["obs", "ego_status"], dtype=np.float32)}
+        return observe(scene, self.sensors, None if self._features is None else self._features[index])
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from idol_rl.data.keys import Family, ObjectClass, Split
+from idol_rl.data.keys import CURRENT_INDEX, Family, ObjectClass, Split
 
 
 def _split(name: str) -> Split:
@@ -44,8 +44,8 @@ def scene_config(world: DictConfig):
 
 
 def object_class_counts(scenes) -> dict[str, int]:
-    cls = scenes["world", "objects", "class"].as_tensor().numpy() if hasattr(scenes["world", "objects", "class"], "as_tensor") else scenes["world", "objects", "class"].numpy()
-    valid = scenes["world", "objects", "valid"][:, :, 15].numpy()
+    cls = scenes["world", "objects", "class"].numpy()
+    valid = scenes["world", "objects", "valid"][:, :, CURRENT_INDEX].numpy()
     counts = np.bincount(cls[valid].ravel(), minlength=len(ObjectClass))
     return {c.name.lower(): int(counts[c]) for c in ObjectClass}
 

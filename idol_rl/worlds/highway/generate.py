@@ -79,9 +79,12 @@ def _scene_task(args) -> tuple[int, dict[str, np.ndarray], dict]:
 
 
 def to_tensordict(arrays: dict[str, np.ndarray]) -> TensorDict:
-    """One scene's arrays (dotted keys) as a TensorDict with batch size []."""
+    """One scene's arrays (dotted keys) as a TensorDict with batch size []; the simulator's
+    ``diag.*`` side figures are not part of the scene and are left out."""
     td = TensorDict({}, batch_size=[])
     for name, value in arrays.items():
+        if name.startswith("diag."):
+            continue
         td.set(tuple(name.split(".")), torch.as_tensor(np.asarray(value)))
     return td
 
