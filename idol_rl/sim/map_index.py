@@ -17,6 +17,20 @@ touch the cell matter).
 
 Besides lane segments, the route centreline is indexed as a corridor of radius
 ``route_radius`` with round ends (distance to the polyline <= radius), for lane keeping.
+
+Two things keep the index small without changing answers beyond 0.1 mm:
+
+- Straight runs are merged. Exported centrelines have a point every 0.5 m even where the
+  lane is straight; within fixed blocks of ``merge_block`` edges, the interior vertices of a
+  block whose vertices all lie within ``merge_tolerance`` (10 um) of the block's chord, in
+  order along it, are dropped, so that a straight lane is one edge per block instead of 32.
+  The covered region moves by at most that tolerance (plus the same order at the block's
+  ends), far below the centimetre scale of any decision and the float32 resolution of
+  coordinates a few hundred metres from the ego.
+- ``region``: when the caller knows where its query points lie (the scorer does: every
+  point is within the circumscribed circle of a simulated ego box), the grid covers only
+  that box per scene and geometry outside it is dropped. A 4 km highway then costs a few
+  hundred cells, not thousands. Points outside the region are refused.
 """
 
 from __future__ import annotations
@@ -33,6 +47,10 @@ from idol_rl.data.keys import AreaKind, LaneKind
 # the centre: map coordinates are often round numbers, and a reference point exactly on a
 # polygon edge would make the parity count ambiguous.
 REF_POINT = (0.5731, 0.5417)
+
+# Straight-run merging of polylines (see the module docstring): blocks of 32 edges, 10 um.
+MERGE_BLOCK = 32
+MERGE_TOLERANCE = 1e-5
 
 # Edge feature columns: start point, unit direction, length, radius, full disc at the start
 # (route), full disc at the end (route's last edge), round-join sector at the start (lanes),
@@ -61,10 +79,22 @@ class MapIndex:
         cell: grid cell size (m).
         route_radius: radius of the route corridor used for lane keeping (m).
         dtype: floating dtype of the stored geometry.
+        region: optional per-scene box (lo [B, 2], hi [B, 2], m) holding every point that
+            will be queried; the grid covers only that box (see the module docstring).
+        merge_block, merge_tolerance: straight-run merging (module docstring); a block
+            of 1 disables it.
     """
 
     def __init__(
-        self, scenes: TensorDictBase, *, cell: float = 1.0, route_radius: float = 0.5, dtype=torch.float32, main_width: int = 16
+        self,
+        scenes: TensorDictBase,
+        *,
+        cell: float = 1.0,
+        route_radius: float = 0.5,
+        dtype=torch.float32,
+        region: tuple[torch.Tensor, torch.Tensor] | None = None,
+        merge_block: int = MERGE_BLOCK,
+        merge_tolerance: float = MERGE_TOLERANCE,
     ):
         self.cell = float(cell)
         self.dtype = dtype
@@ -75,9 +105,13 @@ class MapIndex:
         self.batch = b
 
         # ---------------- corridor edges: lane segments ------------------------------
-        pts = mp["lane_centerline"].to(dtype)  # [B, S, P, 2]
-        pvalid = mp["lane_point_valid"]  # [B, S, P]
         lvalid = mp["lane_valid"]  # [B, S]
+        pts, pvalid = simplify_polylines(
+            mp["lane_centerline"].to(dtype), mp["lane_point_valid"] & lvalid[..., None], merge_block, merge_tolerance
+        )  # [B, S, P', 2], [B, S, P']
+        if region is not None:
+            region = tuple(torch.as_tensor(r, dtype=dtype, device=device).reshape(b, 2) for r in region)
+        self.region = region
         s_count, p_count = pts.shape[1], pts.shape[2]
         edge_valid = pvalid[..., 1:] & pvalid[..., :-1] & lvalid[..., None]  # [B, S, P-1]
         a = pts[..., :-1, :]
@@ -109,8 +143,9 @@ class MapIndex:
         per_edge = lambda x: x[..., None].expand(edge_valid.shape)  # noqa: E731
 
         # ---------------- corridor edges: route centreline ----------------------------
-        route = scenes["world", "route", "centerline"].to(dtype)  # [B, R, 2]
-        rvalid = scenes["world", "route", "valid"]  # [B, R]
+        route, rvalid = simplify_polylines(
+            scenes["world", "route", "centerline"].to(dtype), scenes["world", "route", "valid"], merge_block, merge_tolerance
+        )  # [B, R', 2], [B, R']
         r_edge_valid = rvalid[:, 1:] & rvalid[:, :-1]  # [B, R-1]
         r_count = rvalid.long().sum(1)
         r_idx = torch.arange(route.shape[1] - 1, device=device)
@@ -125,6 +160,9 @@ class MapIndex:
         fdisc_b = torch.cat([disc_b.flatten(1, 2), r_last], dim=1)
         fwedge = torch.cat([wedge.flatten(1, 2), torch.zeros_like(r_edge_valid)], dim=1)
         fprev = torch.cat([prev_u.flatten(1, 2), torch.zeros_like(route[:, 1:])], dim=1)
+        if region is not None:  # edges whose covered region misses the query box: never tested
+            lo_r, hi_r = region[0][:, None], region[1][:, None]
+            fvalid = fvalid & _boxes_overlap(torch.minimum(fa, fb) - frad[..., None], torch.maximum(fa, fb) + frad[..., None], lo_r, hi_r)
         zeros_r = torch.zeros_like(r_edge_valid)
         self_lane = torch.cat([per_edge(seg_lane).flatten(1, 2), torch.full_like(r_idx[None].expand_as(r_edge_valid), num_lanes)], dim=1)
         fl_lane = torch.cat([per_edge(flag_lane).flatten(1, 2), zeros_r], dim=1)
@@ -155,6 +193,8 @@ class MapIndex:
         hi_p = torch.where(pe_valid[..., None], verts, torch.full_like(verts, -big)).flatten(1, 2)
         lo = torch.minimum(lo_e.amin(1), lo_p.amin(1) if lo_p.shape[1] else lo_e.amin(1))  # [B, 2]
         hi = torch.maximum(hi_e.amax(1), hi_p.amax(1) if hi_p.shape[1] else hi_e.amax(1))
+        if region is not None:
+            lo, hi = torch.maximum(lo, region[0]), torch.minimum(hi, region[1])
         empty = (lo > hi).any(-1)
         lo = torch.where(empty[:, None], torch.zeros_like(lo), lo) - self.cell
         hi = torch.where(empty[:, None], torch.zeros_like(hi), hi) + self.cell
@@ -176,26 +216,21 @@ class MapIndex:
         scene_of = torch.arange(b, device=device)[:, None].expand(fvalid.shape)
         keep = fvalid
         e_feat = torch.cat([feat[keep], torch.zeros(1, _NF, dtype=dtype, device=device)])  # [E + 1, 11]
-        self.cell_row, table = self._cells_near_edges(e_feat[:-1], scene_of[keep], pad_value=e_feat.shape[0] - 1)  # [rows + 1, W]
+        pair_cell, pair_edge = self._cell_edge_pairs(e_feat[:-1], scene_of[keep])  # [N], [N]
         pad = lambda x, v: torch.cat([x[keep], torch.tensor([v], device=device)])  # noqa: E731
-        # Per-cell dense blocks: a query gathers one contiguous row per point. Most cells
-        # list few edges while junction cells can list dozens: the first ``main_width``
-        # entries live in the main block, the rest of the few crowded cells in an overflow
-        # block that only their points visit.
-        count = (table != e_feat.shape[0] - 1).sum(1)
-        occupied = count[:-1].float()
-        typical = int(occupied.quantile(0.95).ceil()) if occupied.numel() else 1
-        main = max(1, min(table.shape[1], main_width, typical))
-        crowded = (count > main).nonzero()[:, 0]
-        self.cell_overflow = torch.full((table.shape[0],), -1, dtype=torch.long, device=device)  # by row
-        self.cell_overflow[crowded] = torch.arange(crowded.numel(), device=device)
-        flags = (pad(self_lane, num_lanes), pad(fl_lane, False), pad(fl_onroute, False), pad(fl_route, False), pad(fl_lanepoly, False))
-        self.blocks = [_Block(e_feat, flags, table[:, :main])]
-        if crowded.numel():
-            self.blocks.append(_Block(e_feat, flags, table[crowded, main:]))
+        lane_of_edge = pad(self_lane, num_lanes)
+        # One layer per question, each listing only the edges that can answer it: the
+        # corners' drivability never tests the route corridor, and so on.
+        layer = lambda flag: _Layer(self.num_cells, e_feat, lane_of_edge, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
+        self.drivable_layer = layer(fl_lane)  # LANE corridors (connectors alone are not drivable)
+        self.lane_layer = layer(fl_lanepoly)  # every lane polygon, for the multiple-lanes test
+        self.on_route_layer = layer(fl_onroute)
+        self.route_layer = layer(fl_route)  # the route centreline corridor (lane keeping)
 
         # polygon edges
         p_keep = pe_valid
+        if region is not None:  # edges outside the box cross no cell of it (cell_in_poly uses every vertex)
+            p_keep = p_keep & _boxes_overlap(torch.minimum(pe_start, pe_end), torch.maximum(pe_start, pe_end), region[0][:, None, None], region[1][:, None, None])
         p_scene = torch.arange(b, device=device)[:, None, None].expand(pe_valid.shape)[p_keep]
         p_poly = torch.arange(verts.shape[1], device=device)[None, :, None].expand(pe_valid.shape)[p_keep]
         s0, s1 = pe_start[p_keep], pe_end[p_keep]
@@ -215,6 +250,11 @@ class MapIndex:
         self.cell_in_poly = torch.zeros(self.num_cells + 1, g, dtype=torch.bool, device=device)
         for i, j in self.poly_valid.nonzero().tolist() if g else ():
             self._fill_cell_in_polygon(i, j, verts[i, j][vvalid[i, j]])
+        # per cell: inside some polygon / some intersection polygon (the sentinel: neither)
+        scene_of_cell = torch.repeat_interleave(torch.arange(b, device=device), counts)
+        self.cell_in_area = torch.cat([self.cell_in_poly[:-1].any(-1), self.cell_in_poly.new_zeros(1)])
+        inter = self.cell_in_poly[:-1] & self.poly_intersection[scene_of_cell]
+        self.cell_in_intersection = torch.cat([inter.any(-1), inter.new_zeros(1)])
 
     # ------------------------------------------------------------------------------
     def _fill_cell_in_polygon(self, i: int, j: int, pv: torch.Tensor) -> None:
@@ -239,25 +279,32 @@ class MapIndex:
         cells = (self.cell_offset[i] + iy[:, None] * self.dims[i, 0] + ix[None, :]).flatten()
         self.cell_in_poly[cells, j] = (left % 2 == 1).flatten()
 
-    def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> torch.Tensor:
-        """Padded [num_cells + 1, W] lists of the edges (rows of ``feat``) whose covered
-        region can reach a point of each cell (a superset: exact tests follow)."""
+    def _cell_edge_pairs(self, feat: torch.Tensor, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(cell [N], edge [N]) pairs, sorted, of the edges (rows of ``feat``, scene
+        ``scene``) whose covered region can reach a point of the cell (a superset: exact
+        tests follow)."""
         device = self.device
         n = feat.shape[0]
         if n == 0:
-            empty = torch.zeros(self.num_cells + 1, dtype=torch.long, device=device)
-            return empty, torch.full((1, 1), pad_value, dtype=torch.long, device=device)
+            empty = torch.zeros(0, dtype=torch.long, device=device)
+            return empty, empty
         half = self.cell * math.sqrt(0.5)  # cell centre -> corner
         # Enumerate candidate cells piece by piece (pieces no longer than a cell), so that a
-        # long edge (a 4 km shoulder polygon side) visits the cells along it, not its box.
+        # long edge (a 4 km shoulder polygon side) visits the cells along it, not its box;
+        # only the part of the edge that can reach the grid is cut into pieces.
         length = feat[:, _LEN]
-        pieces = torch.ceil(length / self.cell).long().clamp_min(1)
+        margin = feat[:, _R] + half + self.cell
+        grid_lo = self.origin[scene] - margin[:, None]
+        grid_hi = self.origin[scene] + self.dims[scene].to(feat.dtype) * self.cell + margin[:, None]
+        s_lo, s_hi = _clip_to_box(feat[:, [_AX, _AY]], feat[:, [_UX, _UY]], length, grid_lo, grid_hi)  # [n], [n] (m along)
+        span_len = (s_hi - s_lo).clamp_min(0)
+        pieces = torch.where(s_hi >= s_lo, torch.ceil(span_len / self.cell).long().clamp_min(1), torch.zeros_like(span_len, dtype=torch.long))
         edge = torch.repeat_interleave(torch.arange(n, device=device), pieces)
         k = torch.arange(edge.numel(), device=device) - (torch.cumsum(pieces, 0) - pieces)[edge]
-        t0 = (k / pieces[edge]).to(feat.dtype)[:, None]
-        t1 = ((k + 1) / pieces[edge]).to(feat.dtype)[:, None]
+        t0 = (s_lo[edge] + span_len[edge] * (k / pieces[edge]).to(feat.dtype))[:, None]
+        t1 = (s_lo[edge] + span_len[edge] * ((k + 1) / pieces[edge]).to(feat.dtype))[:, None]
         start = feat[edge][:, [_AX, _AY]]
-        vec = feat[edge][:, [_UX, _UY]] * length[edge, None]
+        vec = feat[edge][:, [_UX, _UY]]
         p, q = start + t0 * vec, start + t1 * vec
         r = feat[edge, _R]
         org = self.origin[scene[edge]]
@@ -291,8 +338,16 @@ class MapIndex:
         end = rel - f[:, [_UX, _UY]] * f[:, _LEN, None]
         ok |= (f[:, _DISC_B] > 0) & (torch.linalg.vector_norm(end, dim=-1) <= rr)
         key = key[ok]  # sorted by (cell, edge) already
-        seg = key % (n + 1)
-        cell = key // (n + 1)
+        return key // (n + 1), key % (n + 1)
+
+    def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Padded lists of the edges (rows of ``feat``) whose covered region can reach a
+        point of each cell: row of each cell [num_cells + 1] and the rows [rows + 1, W]."""
+        device = self.device
+        if feat.shape[0] == 0:
+            empty = torch.zeros(self.num_cells + 1, dtype=torch.long, device=device)
+            return empty, torch.full((1, 1), pad_value, dtype=torch.long, device=device)
+        cell, seg = self._cell_edge_pairs(feat, scene)
         # Compressed rows: only cells that list an edge get one (the grid of a long map is
         # mostly empty); the last row is the empty sentinel.
         occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
@@ -317,63 +372,125 @@ class MapIndex:
         return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
 
     # ------------------------------------------------------------------------------
-    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, corridors: bool = True) -> PointQuery:
+    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, route: bool = False, corridors: bool = True) -> PointQuery:
         """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q].
 
-        ``lanes`` adds the per-lane membership and skips the route relations (``on_route``,
-        ``near_route`` stay False); without ``corridors`` only the polygon answers
-        (``intersection``, the area part of ``drivable``) are computed."""
+        ``drivable`` and ``intersection`` are always answered; ``lanes`` adds the per-lane
+        membership and ``route`` the route relations (``on_route``, ``near_route``; False
+        otherwise). Without ``corridors`` only the polygon answers (``intersection``, the
+        area part of ``drivable``) are computed. With a ``region``, every point must lie in
+        its scene's box."""
         points = points.to(self.dtype)
+        if self.region is not None and points.numel():
+            lo, hi = self.region[0][scene], self.region[1][scene]
+            outside = ~((points >= lo) & (points <= hi)).all(-1)
+            if bool(outside.any()):
+                first = int(outside.nonzero()[0, 0])
+                raise ValueError(
+                    f"MapIndex.query: {int(outside.sum())} of {points.shape[0]} points lie outside the index region, "
+                    f"first {points[first].tolist()} of scene {int(scene[first])} (region {lo[first].tolist()} .. {hi[first].tolist()})"
+                )
         cell, cell_ref = self._cell_of(points, scene)  # [Q], [Q, 2]
         # corridors
         q = points.shape[0]
         drivable = torch.zeros(q, dtype=torch.bool, device=self.device)
         on_route = torch.zeros_like(drivable)
         near_route = torch.zeros_like(drivable)
-        lane = torch.zeros(q, self.num_lanes + 1, dtype=torch.bool, device=self.device) if lanes else None
-        rows = torch.arange(q, device=self.device)
-        row = self.cell_row[cell]
-        for i, block in enumerate(self.blocks if corridors else ()):
-            if i == 0:
-                sel, pts, r_cell = rows, points, row
-            else:  # overflow entries of crowded cells
-                r_cell = self.cell_overflow[row]
-                sel = (r_cell >= 0).nonzero()[:, 0]
-                if not sel.numel():
-                    continue
-                pts, r_cell = points[sel], r_cell[sel]
-            covered = block.covered(pts, r_cell)  # [q', W]
-            drivable[sel] |= (covered & block.is_lane[r_cell]).any(-1)
-            if not lanes:  # the corners (lanes=True) need no route relations
-                on_route[sel] |= (covered & block.on_route[r_cell]).any(-1)
-                near_route[sel] |= (covered & block.route[r_cell]).any(-1)
-            else:
-                # uint8: scatter reductions on bool tensors are not available on every device
-                hit = torch.zeros(sel.numel(), self.num_lanes + 1, dtype=torch.uint8, device=self.device)
-                hit.scatter_reduce_(1, block.lane[r_cell], (covered & block.lanepoly[r_cell]).to(torch.uint8), reduce="amax")
-                lane[sel] |= hit > 0
-        # polygons
-        g = self.num_polygons
-        if g:
-            pe = self.pedge_cells[self.pcell_row[cell]]  # [Q, W2]
-            c = cell_ref  # outside the grid: no edges and no polygon, any point will do
-            s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [Q, W2, 2]
-            flip = _crosses(c[:, None, :], points[:, None, :], s0, s1) & self.pedge_real[pe]
-            parity = torch.zeros(points.shape[0], g, dtype=torch.long, device=self.device)
-            parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-            in_poly = self.cell_in_poly[cell] ^ (parity % 2 == 1)  # [Q, G]
-            in_poly &= self.poly_valid[scene]
-            drivable = drivable | in_poly.any(-1)
-            intersection = (in_poly & self.poly_intersection[scene]).any(-1)
-        else:
-            intersection = torch.zeros_like(drivable)
+        lane = None
+        if corridors:
+            drivable = self.drivable_layer.covered_any(points, cell)
+        if route:
+            on_route = self.on_route_layer.covered_any(points, cell)
+            near_route = self.route_layer.covered_any(points, cell)
+        if lanes:
+            lane = self.lane_layer.covered_lanes(points, cell, self.num_lanes)
+        # polygons: a cell no polygon edge crosses is inside a polygon wholly or not at all
+        intersection = self.cell_in_intersection[cell]
+        if self.num_polygons:
+            in_area = self.cell_in_area[cell]
+            prow = self.pcell_row[cell]
+            edgy = (prow != self.pedge_cells.shape[0] - 1).nonzero()[:, 0]  # points whose cell an edge crosses
+            if edgy.numel():
+                pe = self.pedge_cells[prow[edgy]]  # [q', W2]
+                s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [q', W2, 2]
+                flip = _crosses(cell_ref[edgy, None, :], points[edgy, None, :], s0, s1) & self.pedge_real[pe]
+                parity = torch.zeros(edgy.numel(), self.num_polygons, dtype=torch.long, device=self.device)
+                parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
+                in_poly = (self.cell_in_poly[cell[edgy]] ^ (parity % 2 == 1)) & self.poly_valid[scene[edgy]]  # [q', G]
+                in_area[edgy] = in_poly.any(-1)
+                intersection[edgy] = (in_poly & self.poly_intersection[scene[edgy]]).any(-1)
+            drivable = drivable | in_area
         return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
 
 
-class _Block:
-    """Edge features and flags gathered per row of a cell table ([rows, W])."""
+class _Layer:
+    """The cells' edge lists for one question, as dense per-cell rows grouped in tiers.
 
-    def __init__(self, e_feat: torch.Tensor, flags: tuple[torch.Tensor, ...], table: torch.Tensor):
+    Most cells of a merged straight road list two or three edges while curve and junction
+    cells list dozens, so cells are grouped by how many edges they list (tiers of width 2,
+    4, 8, ...) and a point is tested against its cell's row in its tier only."""
+
+    def __init__(self, num_cells: int, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
+        device = e_feat.device
+        cell, edge = cell[use], edge[use]  # sorted by (cell, edge)
+        pad_edge = e_feat.shape[0] - 1
+        self.tier = torch.full((num_cells + 1,), -1, dtype=torch.long, device=device)  # the sentinel cell stays empty
+        self.pos = torch.zeros(num_cells + 1, dtype=torch.long, device=device)
+        self.blocks: list[_Block | None] = []
+        if not cell.numel():
+            return
+        occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
+        widths = [2]
+        while widths[-1] < int(per_cell.max()):
+            widths.append(widths[-1] * 2)
+        tier_occ = torch.bucketize(per_cell, torch.tensor(widths, device=device))  # smallest width >= count
+        pair_occ = torch.repeat_interleave(torch.arange(occupied.numel(), device=device), per_cell)
+        rank = torch.arange(cell.numel(), device=device) - (torch.cumsum(per_cell, 0) - per_cell)[pair_occ]
+        self.tier[occupied] = tier_occ
+        for j, w in enumerate(widths):
+            cells_j = occupied[tier_occ == j]
+            if not cells_j.numel():
+                self.blocks.append(None)
+                continue
+            self.pos[cells_j] = torch.arange(cells_j.numel(), device=device)
+            mine = tier_occ[pair_occ] == j
+            table = torch.full((cells_j.numel(), w), pad_edge, dtype=torch.long, device=device)
+            table[self.pos[cell[mine]], rank[mine]] = edge[mine]
+            self.blocks.append(_Block(e_feat, lane_of_edge, table))
+
+    def _visit(self, points: torch.Tensor, cell: torch.Tensor):
+        tier, pos = self.tier[cell], self.pos[cell]
+        for j, block in enumerate(self.blocks):
+            if block is None:
+                continue
+            sel = (tier == j).nonzero()[:, 0]
+            if sel.numel():
+                row = pos[sel]
+                yield sel, block, row, block.covered(points[sel], row)  # [q'], [q', W]
+
+    def covered_any(self, points: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+        """[Q] bool: covered by some edge of the layer."""
+        out = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        for sel, _, _, covered in self._visit(points, cell):
+            out[sel] = covered.any(-1)
+        return out
+
+    def covered_lanes(self, points: torch.Tensor, cell: torch.Tensor, num_lanes: int) -> torch.Tensor:
+        """[Q, L + 1] bool: covered by lane l (the last column collects padding)."""
+        out = torch.zeros(points.shape[0], num_lanes + 1, dtype=torch.bool, device=points.device)
+        for sel, block, row, covered in self._visit(points, cell):
+            # uint8: scatter reductions on bool tensors are not available on every device
+            hit = torch.zeros(sel.numel(), num_lanes + 1, dtype=torch.uint8, device=points.device)
+            hit.scatter_reduce_(1, block.lane[row], covered.to(torch.uint8), reduce="amax")
+            out[sel] = hit > 0
+        return out
+
+
+class _Block:
+    """Edge features gathered per row of a cell table ([rows, W]; padding: a zero edge,
+    which covers nothing)."""
+
+    def __init__(self, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, table: torch.Tensor):
         f = e_feat[table]  # [rows, W, 11]
         # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
         rect_r = torch.where(f[..., _LEN] > 0, f[..., _R], torch.full_like(f[..., _R], -1.0))
@@ -384,7 +501,7 @@ class _Block:
         self.disc_b = f[..., _DISC_B] > 0
         self.wedge = f[..., _WEDGE] > 0
         self.any_round = bool((self.disc_a | self.disc_b | self.wedge).any())
-        self.lane, self.is_lane, self.on_route, self.route, self.lanepoly = (g[table] for g in flags)
+        self.lane = lane_of_edge[table]  # [rows, W] dense lane index (L: not a lane polygon)
 
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
@@ -408,6 +525,81 @@ class _Block:
             by = ry - uy * length
             covered |= disc_b & (bx * bx + by * by <= r2)
         return covered
+
+
+def simplify_polylines(pts: torch.Tensor, valid: torch.Tensor, block: int, tolerance: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Merge straight runs of polylines [..., P, 2] with valid prefixes [..., P].
+
+    The vertices are cut into fixed blocks of ``block`` edges (the last block of a line ends
+    at its last valid vertex). A block whose interior vertices all lie within
+    ``tolerance`` of the chord from its first to its last vertex, each further along the
+    chord than the one before, loses its interior vertices. Returns the compacted
+    polylines [..., P', 2] and their valid prefixes, P' the longest remaining line."""
+    p = pts.shape[-2]
+    if block <= 1 or p < 3:
+        return pts, valid
+    lead = pts.shape[:-2]
+    device = pts.device
+    i = torch.arange(p, device=device)
+    last = (valid.long().sum(-1) - 1).clamp_min(0)[..., None]  # [..., 1]
+    a = (i // block) * block  # first vertex of each vertex's block [P]
+    e = torch.minimum(a + block, last)  # last vertex of that block [..., P]
+    pa = pts[..., a, :]
+    pe = torch.gather(pts, -2, e[..., None].expand(*e.shape, 2))
+    chord = pe - pa
+    length = torch.linalg.vector_norm(chord, dim=-1)
+    u = chord / length.clamp_min(1e-12)[..., None]
+    rel = pts - pa
+    along = (rel * u).sum(-1)
+    dev = (rel[..., 0] * u[..., 1] - rel[..., 1] * u[..., 0]).abs()
+    interior = (i > a) & (i < e) & (length > 0)
+    # Vertex i of a block is fine if it is close to the chord and beyond vertex i - 1
+    # (both measured along the chord of i's block); the block's last edge then goes forward
+    # too, as its last interior vertex lies before the chord's end.
+    prev_along = torch.where(i > a, _shifted_along(pts, pa, u), torch.full_like(along, -float("inf")))
+    fine = ~interior | ((dev <= tolerance) & (along > prev_along) & (along < length))
+    nblocks = -(-p // block)
+    pad = nblocks * block - p
+    fine_b = torch.nn.functional.pad(fine, (0, pad), value=True).reshape(*lead, nblocks, block).all(-1)  # [..., nblocks]
+    drop = interior & fine_b[..., i // block]
+    keep = valid & ~drop
+    order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)  # kept vertices first, in order
+    count = keep.long().sum(-1)
+    width = max(int(count.max()) if count.numel() else 0, 2)
+    order = order[..., :width]
+    out = torch.gather(pts, -2, order[..., None].expand(*order.shape, 2))
+    out_valid = torch.arange(width, device=device) < count[..., None]
+    return out, out_valid
+
+
+def _shifted_along(pts: torch.Tensor, pa: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """Along-chord coordinate of vertex i - 1, measured on vertex i's block chord."""
+    prev = torch.cat([pts[..., :1, :], pts[..., :-1, :]], -2)
+    return ((prev - pa) * u).sum(-1)
+
+
+def _boxes_overlap(lo: torch.Tensor, hi: torch.Tensor, rlo: torch.Tensor, rhi: torch.Tensor) -> torch.Tensor:
+    """Axis-aligned boxes [..., 2] (lo, hi) overlap boxes (rlo, rhi), broadcasting."""
+    return ((lo <= rhi) & (hi >= rlo)).all(-1)
+
+
+def _clip_to_box(start: torch.Tensor, unit: torch.Tensor, length: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor):
+    """Liang-Barsky: the part [s_lo, s_hi] (m along ``unit``) of segments start + s unit,
+    s in [0, length], inside boxes [lo, hi]; s_lo > s_hi where a segment misses its box."""
+    s_lo = torch.zeros_like(length)
+    s_hi = length.clone()
+    for d in range(2):
+        ud = unit[:, d]
+        flat = ud.abs() < 1e-12
+        inv = 1.0 / torch.where(flat, torch.ones_like(ud), ud)
+        t_a = (lo[:, d] - start[:, d]) * inv
+        t_b = (hi[:, d] - start[:, d]) * inv
+        near, far = torch.minimum(t_a, t_b), torch.maximum(t_a, t_b)
+        inside = (start[:, d] >= lo[:, d]) & (start[:, d] <= hi[:, d])
+        near = torch.where(flat, torch.where(inside, torch.full_like(near, -float("inf")), torch.full_like(near, float("inf"))), near)
+        far = torch.where(flat, torch.where(inside, torch.full_like(far, float("inf")), torch.full_like(far, -float("inf"))), far)
+        s_lo, s_hi = torch.maximum(s_lo, near), torch.minimum(s_hi, far)
+    return s_lo, s_hi
 
 
 def _next_index(valid: torch.Tensor) -> torch.Tensor:

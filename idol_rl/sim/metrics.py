@@ -29,7 +29,7 @@ from idol_rl.sim.geometry import (
     boxes_intersect_u,
     segment_intersects_box,
 )
-from idol_rl.sim.map_index import MapIndex
+from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, MapIndex, simplify_polylines
 from idol_rl.sim.tracker import StateIndex, box_centre
 
 EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault
@@ -53,6 +53,24 @@ def ego_boxes(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.T
     return centre, heading, box_corners(centre, heading, EGO_LENGTH, EGO_WIDTH)
 
 
+def query_region(states: torch.Tensor, margin: float = 0.5) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-scene box (lo [B, 2], hi [B, 2]) holding every map query :func:`measure` makes
+    for states [B, P, T, 11]: corners, centre and rear axle all lie within the ego box's
+    circumscribed circle around its centre."""
+    centre = box_centre(states.float()).flatten(1, 2)  # [B, P x T, 2]
+    reach = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) + margin
+    return centre.amin(1) - reach, centre.amax(1) + reach
+
+
+def route_polyline(scenes: TensorDictBase, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    """The scenes' route centreline [B, R', 2] and valid prefix [B, R'] with straight runs
+    merged (:func:`idol_rl.sim.map_index.simplify_polylines`, within 10 um): arc lengths
+    along it equal those along the exported route to that tolerance, at a fraction of the
+    projection cost."""
+    route = scenes["world", "route", "centerline"].to(dtype)
+    return simplify_polylines(route, scenes["world", "route", "valid"], MERGE_BLOCK, MERGE_TOLERANCE)
+
+
 def route_arclength(points: torch.Tensor, route: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Arc length (m) of each point's nearest point on the route polyline.
 
@@ -63,13 +81,15 @@ def route_arclength(points: torch.Tensor, route: torch.Tensor, valid: torch.Tens
     d = b - a
     seg_len = torch.linalg.vector_norm(d, dim=-1)
     start = torch.cat([torch.zeros_like(seg_len[:, :1]), torch.cumsum(torch.where(seg_ok, seg_len, 0.0), 1)[:, :-1]], 1)
-    rel = points[:, :, None, :] - a[:, None]  # [B, Q, R-1, 2]
-    t = ((rel * d[:, None]).sum(-1) / (seg_len**2).clamp_min(1e-18)[:, None]).clamp(0, 1)
-    nearest = a[:, None] + t[..., None] * d[:, None]
-    dist = torch.linalg.vector_norm(points[:, :, None, :] - nearest, dim=-1)
-    dist = torch.where(seg_ok[:, None], dist, torch.full_like(dist, float("inf")))
-    idx = dist.argmin(-1)  # first minimum, as a left-to-right scan
-    arc = torch.gather(start, 1, idx) + torch.gather(t * seg_len[:, None], 2, idx[..., None])[..., 0]
+    # x and y apart: [B, Q, R-1] tensors only
+    rx = points[:, :, None, 0] - a[:, None, :, 0]
+    ry = points[:, :, None, 1] - a[:, None, :, 1]
+    dx, dy = d[:, None, :, 0], d[:, None, :, 1]
+    t = ((rx * dx + ry * dy) / (seg_len**2).clamp_min(1e-18)[:, None]).clamp(0, 1)
+    ex, ey = rx - t * dx, ry - t * dy
+    dist2 = torch.where(seg_ok[:, None], ex * ex + ey * ey, torch.full_like(ex, float("inf")))
+    idx = dist2.argmin(-1)  # first minimum, as a left-to-right scan
+    arc = torch.gather(start, 1, idx) + torch.gather(t, 2, idx[..., None])[..., 0] * torch.gather(seg_len, 1, idx)
     return arc
 
 
@@ -86,7 +106,7 @@ def measure(
     Args:
         version: "v1" or "v2".
         scenes: TensorDict [B] (scene contract).
-        index: :class:`MapIndex` of the same scenes.
+        index: :class:`MapIndex` of the same scenes, covering :func:`query_region` of states.
         states: [B, P, 41, 11] simulated states (current rear-axle frame).
         previous_states: v2 only, [B, P, 41, 11] states of the plan made 0.5 s earlier
             (t = -0.5 .. 3.5 s); EC is computed when given.
@@ -108,19 +128,25 @@ def measure(
     rear = states[..., :2]
 
     # ---------------- ego-area flags (section 1) ------------------------------------
-    qc = index.query(corners.reshape(-1, 2), scene_idx[..., None].expand(b, p, t_len, 4).reshape(-1), lanes=True)
-    lane = qc.lane.reshape(b, p, t_len, 4, -1)[..., :-1]  # [B, P, T, 4, L]
-    per_lane = lane.sum(-2)  # corners inside each lane polygon
-    multiple_lanes = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)  # [B, P, T]
-    non_drivable = qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4
+    # DAC needs every corner's drivability; the lane and intersection flags matter only at
+    # the steps where NC or TTC meets an object, so they are looked up there (below).
     flat_scene = scene_idx.reshape(-1)
-    rear_in_intersection = index.query(rear.reshape(-1, 2), flat_scene, corridors=False).intersection.reshape(b, p, t_len)
+    qc = index.query(corners.reshape(-1, 2), flat_scene.repeat_interleave(4))
+    non_drivable = qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4  # [B, P, T]
     if version == "v2":  # DDC and LK need the centre's route relations
-        qp = index.query(centre.reshape(-1, 2), flat_scene)
+        qp = index.query(centre.reshape(-1, 2), flat_scene, route=True)
         on_route = qp.on_route.reshape(b, p, t_len)
         near_route = qp.near_route.reshape(b, p, t_len)
         centre_in_intersection = qp.intersection.reshape(b, p, t_len)
         oncoming = ~on_route
+
+    def area_flags(ib, ip, it):
+        """multiple_lanes and rear axle in an intersection at steps (ib, ip, it) [N]."""
+        q_lane = index.query(corners[ib, ip, it].reshape(-1, 2), ib.repeat_interleave(4), lanes=True)
+        per_lane = q_lane.lane.reshape(ib.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
+        multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
+        rear_in = index.query(rear[ib, ip, it], ib, corridors=False).intersection
+        return multiple, rear_in
 
     out: dict[str, torch.Tensor] = {}
 
@@ -157,14 +183,40 @@ def measure(
 
         def candidate_pairs(ego_xy, t0, steps):
             """(b, p, t, m) index lists of ego boxes at ``ego_xy`` [B, P, steps, 2] near
-            objects at log steps t0 .. t0 + steps - 1."""
+            objects at log steps t0 .. t0 + steps - 1 (in no particular order)."""
             oc = o_pose[:, :, t0 : t0 + steps, :2]  # [B, M, steps, 2]
-            d2 = ((ego_xy[:, :, :, None, :] - oc.transpose(1, 2)[:, None]) ** 2).sum(-1)  # [B, P, steps, M]
-            near = (d2 <= (reach**2)[:, None, None, :]) & o_valid[:, None, :, t0 : t0 + steps].transpose(2, 3)
-            return near.nonzero(as_tuple=True)
+            ov = o_valid[:, :, t0 : t0 + steps]
+            # First (proposal, object) pairs whose tracks' bounding boxes come within reach,
+            # then their steps one by one.
+            inf = torch.full_like(oc, float("inf"))
+            o_lo, o_hi = torch.where(ov[..., None], oc, inf).amin(2), torch.where(ov[..., None], oc, -inf).amax(2)  # [B, M, 2]
+            e_lo, e_hi = ego_xy.amin(2), ego_xy.amax(2)  # [B, P, 2]
+            gap = (o_lo[:, None] - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi[:, None]).clamp_min(0)  # [B, P, M, 2]
+            tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2)[:, None, :]).nonzero(as_tuple=True)
+            d = ego_xy[tb, tp] - oc[tb, tm]  # [N, steps, 2]
+            near = ((d * d).sum(-1) <= (reach**2)[tb, tm, None]) & ov[tb, tm]
+            i, it = near.nonzero(as_tuple=True)
+            return tb[i], tp[i], it, tm[i]
+
+        nc_pairs = candidate_pairs(centre, 0, t_len)
+        direction = ego_u[:, :, :ttc_steps]  # [B, P, Tt, 2]
+        ttc_pairs = []
+        for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
+            shift = centre[:, :, :ttc_steps] + direction * (speed[:, :, :ttc_steps, None] * (k * 0.1))
+            ttc_pairs.append((k, shift, candidate_pairs(shift, k, ttc_steps)))
+        # The lane / intersection flags at every ego step some pair needs, looked up once.
+        flat_step = lambda ib, ip, it: (ib * p + ip) * t_len + it  # noqa: E731
+        needed = torch.unique(torch.cat([flat_step(*nc_pairs[:3])] + [flat_step(*pairs[:3]) for _, _, pairs in ttc_pairs]))
+        multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
+        rear_in_intersection = torch.zeros_like(multiple_lanes)
+        if needed.numel():
+            s_b, s_p, s_t = needed // (p * t_len), (needed // t_len) % p, needed % t_len
+            multiple_lanes[needed], rear_in_intersection[needed] = area_flags(s_b, s_p, s_t)
+        multiple_lanes = multiple_lanes.reshape(b, p, t_len)
+        rear_in_intersection = rear_in_intersection.reshape(b, p, t_len)
 
         # NC over steps 0..T-1: the ego box against the object boxes of the same step.
-        ib, ip, it, im = candidate_pairs(centre, 0, t_len)
+        ib, ip, it, im = nc_pairs
         o_xy = o_pose[ib, im, it, :2]
         o_h = o_pose[ib, im, it, 2]
         lw = (o_len[ib, im], o_wid[ib, im])
@@ -189,13 +241,9 @@ def measure(
         # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
         first_nf = first_nf[:, :, 0]  # [B, P, M]
 
-        # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k.
         fault_area = multiple_lanes | non_drivable | rear_in_intersection  # [B, P, T]
-        direction = ego_u[:, :, :ttc_steps]  # [B, P, Tt, 2]
         hit = torch.zeros(b, p, dtype=torch.bool, device=device)
-        for k in TTC_OFFSETS:
-            shift = centre[:, :, :ttc_steps] + direction * (speed[:, :, :ttc_steps, None] * (k * 0.1))
-            ib, ip, it, im = candidate_pairs(shift, k, ttc_steps)
+        for k, shift, (ib, ip, it, im) in ttc_pairs:
             o_xy = o_pose[ib, im, it + k, :2]
             e_h = heading[ib, ip, it]
             inter = boxes_intersect_u(shift[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it + k], o_len[ib, im], o_wid[ib, im])
@@ -209,8 +257,9 @@ def measure(
     out["dac"] = (~non_drivable.any(-1)).to(dtype)
 
     # ---------------- progress ---------------------------------------------------------
-    route = scenes["world", "route", "centerline"].to(dtype)
-    rvalid = scenes["world", "route", "valid"]
+    # The route with its straight runs merged (10 um, as the map index): the projection
+    # then scans tens of segments instead of hundreds.
+    route, rvalid = route_polyline(scenes, dtype)
     centre_full = ego_boxes(full[:, :, [0, -1]])[0]  # progress in full precision [B, P, 2, 2]
     # Every proposal of a scene starts from the same logged state: project its start once.
     start = route_arclength(centre_full[:, :1, 0], route, rvalid)  # [B, 1]

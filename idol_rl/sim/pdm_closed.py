@@ -18,7 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_WIDTH, PLAN_STEPS, PLAN_STRIDE
-from idol_rl.sim.metrics import route_arclength
+from idol_rl.sim.metrics import route_arclength, route_polyline
 
 
 @dataclass(frozen=True)
@@ -80,11 +80,12 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     device = route.device
     pts, arc, tangent, normal = _polyline_frames(route, rvalid)
     end = arc.gather(1, (rvalid.long().sum(1).clamp_min(1) - 1)[:, None])[:, 0]  # [B]
+    proj_route, proj_valid = route_polyline(scenes, dtype)  # for projections onto the route
 
     ego = scenes["world", "ego"]
     pose0 = ego["pose"].to(dtype)[:, CURRENT_INDEX]  # [B, 3]
     v_start = ego["velocity"].to(dtype)[:, CURRENT_INDEX, 0].clamp_min(0.0)
-    s0 = route_arclength(pose0[:, None, :2], route, rvalid)[:, 0]  # [B]
+    s0 = route_arclength(pose0[:, None, :2], proj_route, proj_valid)[:, 0]  # [B]
     # Speed limit at the ego's place along the route.
     limits = scenes["world", "route", "speed_limit"].to(dtype)
     near = torch.searchsorted(arc.contiguous(), s0[:, None].contiguous()).clamp(0, arc.shape[1] - 1)[:, 0]
@@ -111,7 +112,7 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         for i in range(b):
             sel = o_valid[i]
             if bool(sel.any()):
-                s_obj[i][sel] = route_arclength(o_pose[i][sel][None, :, :2], route[i : i + 1], rvalid[i : i + 1])[0]
+                s_obj[i][sel] = route_arclength(o_pose[i][sel][None, :, :2], proj_route[i : i + 1], proj_valid[i : i + 1])[0]
         foot = _sample(arc, pts, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
         tan = _sample(arc, tangent, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
         nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
@@ -126,7 +127,7 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     if c:
         lverts = lights["polygon"].to(dtype)
         lvalid = lights["vertex_valid"]
-        s_l = route_arclength(lverts.reshape(b, -1, 2), route, rvalid).reshape(b, c, -1)
+        s_l = route_arclength(lverts.reshape(b, -1, 2), proj_route, proj_valid).reshape(b, c, -1)
         s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length
         active = lights["valid"] & lights["on_route"]
         red = lights["red"][:, :, torch.arange(steps + 1, device=device) // 5] & active[..., None]  # [B, C, T]

@@ -21,7 +21,7 @@ from idol_rl.data.keys import CURRENT_INDEX, PLAN_STEPS, PLAN_STRIDE, SCENE_KEYS
 from idol_rl.data.validate import validate
 from idol_rl.sim.aggregate import AGGREGATE_KEY, aggregate, ego_progress, human_filter, multiplier
 from idol_rl.sim.map_index import MapIndex
-from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure
+from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure, query_region
 from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
 from idol_rl.sim.tracker import TrackerConfig, initial_state_from_log, simulate
 
@@ -113,8 +113,10 @@ class PDMScorer:
         states = simulate(init, trajectories.to(d).reshape(b * k, PLAN_STEPS, 3), self.tracker)
         return states.reshape(b, k, *states.shape[1:])
 
-    def _raw(self, scenes, index, proposals, previous=None):
+    def _raw(self, scenes, proposals, previous=None):
         states = self.simulate(scenes, proposals)
+        # The map index covers only where these states' boxes go (module map_index).
+        index = MapIndex(scenes, cell=self.cell, region=query_region(states))
         prev_states = None
         if previous is not None:
             prev_states = self.simulate(scenes, previous, log_index=CURRENT_INDEX - PLAN_STRIDE)
@@ -128,13 +130,12 @@ class PDMScorer:
             out["ec"] = torch.ones_like(out["nc"])
         return out
 
-    def pdm_closed(self, scenes: TensorDictBase, *, index: MapIndex | None = None) -> torch.Tensor:
+    def pdm_closed(self, scenes: TensorDictBase) -> torch.Tensor:
         """PDM-Closed's trajectory [B, 8, 3]: the best of its 15 proposals under this scorer
         (EP normalised across the proposals, as PDM-Closed does)."""
         scenes = self._prepare(scenes)
-        index = index or MapIndex(scenes, cell=self.cell)
         proposals = pdm_closed_proposals(scenes, self.idm, self.dtype)  # [B, 15, 8, 3]
-        raw, _ = self._raw(scenes, index, proposals)
+        raw, _ = self._raw(scenes, proposals)
         group = (raw["progress"] * multiplier(raw, self.version)).amax(1, keepdim=True)
         metrics = self._finish(raw, group, torch.ones_like(group))
         score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]
@@ -177,9 +178,8 @@ class PDMScorer:
                 previous_trajectory = previous_trajectory[:, None].expand(b, k, PLAN_STEPS, 3)
             elif previous_trajectory.shape[1] != k:
                 raise ValueError(f"'previous_trajectory': expected shape [B, K, 8, 3] with K={k}, got {list(previous_trajectory.shape)}")
-        index = MapIndex(scenes, cell=self.cell)
         if pdm_closed is None:
-            pdm_closed = self.pdm_closed(scenes, index=index)
+            pdm_closed = self.pdm_closed(scenes)
         else:
             pdm_closed = _check_trajectories("pdm_closed", pdm_closed, b, 3)
         pdm_closed = pdm_closed.to(device)
@@ -198,7 +198,7 @@ class PDMScorer:
         previous = None
         if previous_trajectory is not None:
             previous = torch.cat([previous_trajectory, *[e for e in extra]], 1)
-        raw, states = self._raw(scenes, index, proposals, previous)
+        raw, states = self._raw(scenes, proposals, previous)
         prod = multiplier(raw, self.version)
         ref_p, ref_m = raw["progress"][:, k : k + 1], prod[:, k : k + 1]
         metrics = self._finish({n: v[:, :k] for n, v in raw.items()}, ref_p, ref_m)
