@@ -131,17 +131,39 @@ def fit_velocity_and_curvature(poses: torch.Tensor, cfg: TrackerConfig) -> tuple
     x = proj @ _velocity_operator(m, dt, cfg.jerk_penalty, dtype, str(device)).T  # [N, M]
     velocity = torch.cat([x[:, :1], x[:, :1] + dt * torch.cumsum(x[:, 1:], dim=1)], dim=1)  # [N, M]
 
-    # Curvature: unknowns [k0, kr_0 .. kr_{M-2}]; heading_disp_i = v_i dt (k0 + dt sum_{j<i} kr_j).
-    tri = torch.tril(torch.ones(m, m, dtype=dtype, device=device))
-    tri[:, 0] = 1.0 / dt  # column 0 scaled by v dt below, the others by v dt^2
-    design_k = velocity[:, :, None] * dt * dt * tri  # [N, M, M]
-    penalty = torch.full((m,), cfg.curvature_rate_penalty, dtype=dtype, device=device)
-    penalty[0] = cfg.initial_curvature_penalty
-    normal_k = design_k.transpose(1, 2) @ design_k + torch.diag(penalty)
-    rhs_k = (design_k.transpose(1, 2) @ heading_disp[..., None])[..., 0]
-    xk = torch.linalg.solve(normal_k, rhs_k)
-    curvature = torch.cat([xk[:, :1], xk[:, :1] + dt * torch.cumsum(xk[:, 1:], dim=1)], dim=1)  # [N, M]
+    # Curvature: unknowns [k0, kr_1 .. kr_{M-1}] with heading_disp_i = v_i dt kappa_i,
+    # kappa_i = k0 + dt sum_{1 <= j <= i} kr_j, penalties p0 k0^2 + p sum kr_j^2. In the
+    # profile kappa itself the same least squares reads
+    #   sum_i (v_i dt kappa_i - heading_disp_i)^2 + p0 kappa_0^2 + p / dt^2 sum_j (kappa_j - kappa_{j-1})^2,
+    # whose normal matrix is tridiagonal: an O(M) sweep per plan instead of an [M, M] solve.
+    a = velocity * dt  # [N, M]
+    smooth = cfg.curvature_rate_penalty / (dt * dt)
+    links = torch.full((m,), 2.0 * smooth, dtype=dtype, device=device)
+    links[0] = links[-1] = smooth
+    if m == 1:
+        links[0] = 0.0
+    links[0] = links[0] + cfg.initial_curvature_penalty
+    curvature = _solve_tridiagonal(a * a + links, -smooth, a * heading_disp)
     return velocity, curvature
+
+
+def _solve_tridiagonal(diag: torch.Tensor, off: float, rhs: torch.Tensor) -> torch.Tensor:
+    """Solve symmetric tridiagonal systems [N, M] (constant off-diagonal ``off``) by the
+    Thomas algorithm; stable here as the matrices are diagonally dominant."""
+    m = diag.shape[1]
+    c = [None] * m  # modified super-diagonal
+    d = [None] * m  # modified right-hand side
+    denom = diag[:, 0]
+    c[0], d[0] = off / denom, rhs[:, 0] / denom
+    for i in range(1, m):
+        denom = diag[:, i] - off * c[i - 1]
+        c[i] = off / denom
+        d[i] = (rhs[:, i] - off * d[i - 1]) / denom
+    x = [None] * m
+    x[-1] = d[-1]
+    for i in range(m - 2, -1, -1):
+        x[i] = d[i] - c[i] * x[i + 1]
+    return torch.stack(x, dim=1)
 
 
 def _lateral_lqr(
