@@ -495,35 +495,33 @@ class _Block:
         # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
         rect_r = torch.where(f[..., _LEN] > 0, f[..., _R], torch.full_like(f[..., _R], -1.0))
         self.feat = torch.stack(
-            [f[..., _AX], f[..., _AY], f[..., _UX], f[..., _UY], f[..., _LEN], rect_r, f[..., _R] ** 2, f[..., _PX], f[..., _PY]], -1
-        ).contiguous()  # [rows, W, 9]
+            [f[..., _AX], f[..., _AY], f[..., _UX], f[..., _UY], f[..., _LEN], rect_r, f[..., _R] ** 2, f[..., _PX], f[..., _PY]], 0
+        ).contiguous()  # [9, rows, W]: one contiguous [Q, W] plane per feature after a gather
         self.disc_a = f[..., _DISC_A] > 0
         self.disc_b = f[..., _DISC_B] > 0
         self.wedge = f[..., _WEDGE] > 0
-        self.any_round = bool((self.disc_a | self.disc_b | self.wedge).any())
+        self.any_start_round = bool((self.disc_a | self.wedge).any())  # lanes: joins; route: discs
+        self.any_end_disc = bool(self.disc_b.any())  # the route's last edge only
         self.lane = lane_of_edge[table]  # [rows, W] dense lane index (L: not a lane polygon)
 
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
         join sector, route end discs)."""
-        f = self.feat[row]  # [Q, W, 9]
-        rx = points[:, None, 0] - f[..., 0]
-        ry = points[:, None, 1] - f[..., 1]
-        ux, uy, length = f[..., 2], f[..., 3], f[..., 4]
+        ax, ay, ux, uy, length, rect_r, r2, px, py = self.feat[:, row]  # 9 x [Q, W]
+        rx = points[:, 0, None] - ax
+        ry = points[:, 1, None] - ay
         along = rx * ux + ry * uy
-        covered = (rx * uy - ry * ux).abs() <= f[..., 5]
+        covered = (rx * uy - ry * ux).abs() <= rect_r
         covered &= along >= 0
         covered &= along <= length
-        if self.any_round:
-            r2 = f[..., 6]
+        if self.any_start_round:
             da = rx * rx + ry * ry <= r2
-            wedge = self.wedge[row]
             # round join: the disc sector beyond the previous edge and before this one
-            covered |= da & (self.disc_a[row] | (wedge & (along <= 0) & (rx * f[..., 7] + ry * f[..., 8] >= 0)))
-            disc_b = self.disc_b[row]
+            covered |= da & (self.disc_a[row] | (self.wedge[row] & (along <= 0) & (rx * px + ry * py >= 0)))
+        if self.any_end_disc:
             bx = rx - ux * length
             by = ry - uy * length
-            covered |= disc_b & (bx * bx + by * by <= r2)
+            covered |= self.disc_b[row] & (bx * bx + by * by <= r2)
         return covered
 
 

@@ -227,19 +227,19 @@ def measure(
         front = segment_intersects_box(corners[ib, ip, it, 0], corners[ib, ip, it, 3], o_xy, o_h, *lw)
         lateral_fault = multiple_lanes[ib, ip, it] | non_drivable[ib, ip, it]
         fault = ~ego_stopped & (is_static[ib, im] | (~behind & (front | lateral_fault)))
-        shape = (b, p, t_len, m)
-        at_fault = torch.zeros(shape, dtype=torch.bool, device=device)
-        not_fault = torch.zeros(shape, dtype=torch.bool, device=device)
-        at_fault[ib, ip, it, im] = touch & fault
-        not_fault[ib, ip, it, im] = touch & ~fault
-        steps = torch.arange(t_len, device=device)[None, None, :, None]
-        first_nf = torch.where(not_fault, steps, torch.full_like(steps, t_len)).amin(2, keepdim=True)  # [B, P, 1, M]
-        counted = (at_fault & (steps < first_nf)).any(2)  # [B, P, M]
-        cost = torch.where(counted, penalty[:, None, :].expand_as(counted), torch.ones_like(counted, dtype=penalty.dtype))
-        nc = cost.amin(-1)
+        # Per (proposal, object): the first not-at-fault contact; at-fault contacts before it
+        # count (sparse over the contact pairs, not a dense [B, P, T, M] grid).
+        pair_bpm = (ib * p + ip) * m + im
+        first_nf = torch.full((b * p * m,), t_len, dtype=torch.long, device=device)
+        nf = touch & ~fault
+        first_nf.scatter_reduce_(0, pair_bpm[nf], it[nf], reduce="amin")
+        counted = touch & fault & (it < first_nf[pair_bpm])
+        nc = torch.ones(b * p, dtype=gdtype, device=device)
+        nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty[ib[counted], im[counted]], reduce="amin")
+        nc = nc.reshape(b, p)
         # SCORER.md: a not-at-fault object is ignored "for the rest of that proposal (also by
         # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
-        first_nf = first_nf[:, :, 0]  # [B, P, M]
+        first_nf = first_nf.reshape(b, p, m)
 
         fault_area = multiple_lanes | non_drivable | rear_in_intersection  # [B, P, T]
         hit = torch.zeros(b, p, dtype=torch.bool, device=device)
@@ -299,6 +299,14 @@ def measure(
             near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
             near &= red.transpose(1, 2)[:, None]
             ib, ip, it, ic = near.nonzero(as_tuple=True)
+            # The ego box against the polygon's bounding box (separating axes), then exactly.
+            box_c, box_size = (lo + hi) / 2, hi - lo  # [B, C, 2]
+            axis_x = torch.zeros_like(box_c[ib, ic])
+            axis_x[:, 0] = 1.0
+            maybe = boxes_intersect_u(
+                centre[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, box_c[ib, ic], axis_x, box_size[ib, ic, 0], box_size[ib, ic, 1]
+            )
+            ib, ip, it, ic = ib[maybe], ip[maybe], it[maybe], ic[maybe]
             touch = box_intersects_polygon(
                 corners[ib, ip, it], centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic]
             )
