@@ -18,6 +18,9 @@ import sys
 import time
 from pathlib import Path
 
+import idol_rl  # noqa: F401  (before torch: it sets OMP_WAIT_POLICY, see idol_rl/__init__.py)
+
+# isort: split
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))

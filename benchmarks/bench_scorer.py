@@ -18,6 +18,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+import idol_rl  # noqa: F401  (before torch: it sets OMP_WAIT_POLICY, see idol_rl/__init__.py)
+
+# isort: split
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))

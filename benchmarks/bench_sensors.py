@@ -14,6 +14,9 @@ import json
 import os
 import time
 
+import idol_rl  # noqa: F401  (before torch: it sets OMP_WAIT_POLICY, see idol_rl/__init__.py)
+
+# isort: split
 import torch
 
 from idol_rl.sensors import BEVConfig, CameraConfig, LidarConfig, SensorConfig, render_features, stamp_ego

@@ -7,6 +7,10 @@ import os
 os.environ.setdefault("WANDB_MODE", "disabled")
 
 import pytest  # noqa: E402
+
+import idol_rl  # noqa: E402, F401  (before torch: it sets OMP_WAIT_POLICY, see idol_rl/__init__.py)
+
+# isort: split
 import torch  # noqa: E402
 
 torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
