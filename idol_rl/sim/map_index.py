@@ -18,6 +18,12 @@ touch the cell matter).
 Besides lane segments, the route centreline is indexed as a corridor of radius
 ``route_radius`` with round ends (distance to the polyline <= radius), for lane keeping.
 
+Each question has its own cell lists (a layer): the corners' drivability sees LANE
+corridors only, the multiple-lanes test every lane polygon, lane keeping the route
+corridor. Cells are grouped by how many edges they list (tiers of 2, 4, 8, ... edges), so a
+point of a straight road tests two or three edges, not the width of the busiest junction
+cell. Cells that no polygon edge crosses answer polygon membership from a per-cell table.
+
 Two things keep the index small without changing answers beyond 0.1 mm:
 
 - Straight runs are merged. Exported centrelines have a point every 0.5 m even where the
@@ -606,13 +612,6 @@ def _next_index(valid: torch.Tensor) -> torch.Tensor:
     count = valid.long().sum(-1, keepdim=True)
     nxt = idx + 1
     return torch.where(nxt >= count, torch.zeros_like(nxt), nxt).expand(valid.shape)
-
-
-def _point_segment_distance(x: torch.Tensor, p: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
-    d = q - p
-    den = (d * d).sum(-1).clamp_min(1e-24)
-    t = (((x - p) * d).sum(-1) / den).clamp(0, 1)
-    return torch.linalg.vector_norm(x - (p + t[..., None] * d), dim=-1)
 
 
 def _crosses(c: torch.Tensor, p: torch.Tensor, s0: torch.Tensor, s1: torch.Tensor) -> torch.Tensor:
