@@ -471,8 +471,8 @@ class _Layer:
                 continue
             sel = (tier == j).nonzero()[:, 0]
             if sel.numel():
-                row = pos[sel]
-                yield sel, block, row, block.covered(points[sel], row)  # [q'], [q', W]
+                row = pos.index_select(0, sel)
+                yield sel, block, row, block.covered(points.index_select(0, sel), row)  # [q'], [q', W]
 
     def covered_any(self, points: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
         """[Q] bool: covered by some edge of the layer."""
@@ -487,7 +487,7 @@ class _Layer:
         for sel, block, row, covered in self._visit(points, cell):
             # uint8: scatter reductions on bool tensors are not available on every device
             hit = torch.zeros(sel.numel(), num_lanes + 1, dtype=torch.uint8, device=points.device)
-            hit.scatter_reduce_(1, block.lane[row], covered.to(torch.uint8), reduce="amax")
+            hit.scatter_reduce_(1, block.lane.index_select(0, row), covered.to(torch.uint8), reduce="amax")
             out[sel] = hit > 0
         return out
 
@@ -513,7 +513,7 @@ class _Block:
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
         join sector, route end discs)."""
-        ax, ay, ux, uy, length, rect_r, r2, px, py = self.feat[:, row]  # 9 x [Q, W]
+        ax, ay, ux, uy, length, rect_r, r2, px, py = self.feat.index_select(1, row)  # 9 x [Q, W] (index_select: 2x aten::index here)
         rx = points[:, 0, None] - ax
         ry = points[:, 1, None] - ay
         along = rx * ux + ry * uy
@@ -523,11 +523,11 @@ class _Block:
         if self.any_start_round:
             da = rx * rx + ry * ry <= r2
             # round join: the disc sector beyond the previous edge and before this one
-            covered |= da & (self.disc_a[row] | (self.wedge[row] & (along <= 0) & (rx * px + ry * py >= 0)))
+            covered |= da & (self.disc_a.index_select(0, row) | (self.wedge.index_select(0, row) & (along <= 0) & (rx * px + ry * py >= 0)))
         if self.any_end_disc:
             bx = rx - ux * length
             by = ry - uy * length
-            covered |= self.disc_b[row] & (bx * bx + by * by <= r2)
+            covered |= self.disc_b.index_select(0, row) & (bx * bx + by * by <= r2)
         return covered
 
 

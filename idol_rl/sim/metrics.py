@@ -140,12 +140,14 @@ def measure(
         centre_in_intersection = qp.intersection.reshape(b, p, t_len)
         oncoming = ~on_route
 
-    def area_flags(ib, ip, it):
-        """multiple_lanes and rear axle in an intersection at steps (ib, ip, it) [N]."""
-        q_lane = index.query(corners[ib, ip, it].reshape(-1, 2), ib.repeat_interleave(4), lanes=True)
-        per_lane = q_lane.lane.reshape(ib.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
+    def area_flags(steps, scene):
+        """multiple_lanes and rear axle in an intersection at flat ego steps ``steps`` [N]
+        (of scenes ``scene`` [N])."""
+        c = corners.reshape(-1, 4, 2).index_select(0, steps)  # [N, 4, 2]
+        q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True)
+        per_lane = q_lane.lane.reshape(steps.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
         multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
-        rear_in = index.query(rear[ib, ip, it], ib, corridors=False).intersection
+        rear_in = index.query(rear.reshape(-1, 2).index_select(0, steps), scene, corridors=False).intersection
         return multiple, rear_in
 
     out: dict[str, torch.Tensor] = {}
@@ -204,29 +206,35 @@ def measure(
         for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
             shift = centre[:, :, :ttc_steps] + direction * (speed[:, :, :ttc_steps, None] * (k * 0.1))
             ttc_pairs.append((k, shift, candidate_pairs(shift, k, ttc_steps)))
+        # Pairs address ego steps and object samples by flat indices (index_select is several
+        # times faster than multi-index gathers on these lists).
+        h_obj = o_pose.shape[2]
+        ego_step = lambda ib, ip, it: (ib * p + ip) * t_len + it  # noqa: E731
+        take = lambda x, i, lead=3: x.reshape(-1, *x.shape[lead:]).index_select(0, i)  # noqa: E731
+        o_flat = o_pose.reshape(b * m * h_obj, 3)
+        o_u_flat = o_u.reshape(b * m * h_obj, 2)
         # The lane / intersection flags at every ego step some pair needs, looked up once.
-        flat_step = lambda ib, ip, it: (ib * p + ip) * t_len + it  # noqa: E731
-        needed = torch.unique(torch.cat([flat_step(*nc_pairs[:3])] + [flat_step(*pairs[:3]) for _, _, pairs in ttc_pairs]))
+        needed = torch.unique(torch.cat([ego_step(*nc_pairs[:3])] + [ego_step(*pairs[:3]) for _, _, pairs in ttc_pairs]))
         multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
         rear_in_intersection = torch.zeros_like(multiple_lanes)
         if needed.numel():
-            s_b, s_p, s_t = needed // (p * t_len), (needed // t_len) % p, needed % t_len
-            multiple_lanes[needed], rear_in_intersection[needed] = area_flags(s_b, s_p, s_t)
-        multiple_lanes = multiple_lanes.reshape(b, p, t_len)
-        rear_in_intersection = rear_in_intersection.reshape(b, p, t_len)
+            multiple_lanes[needed], rear_in_intersection[needed] = area_flags(needed, needed // (p * t_len))
+        fault_area = multiple_lanes | non_drivable.reshape(-1) | rear_in_intersection  # [B x P x T] flat
 
         # NC over steps 0..T-1: the ego box against the object boxes of the same step.
         ib, ip, it, im = nc_pairs
-        o_xy = o_pose[ib, im, it, :2]
-        o_h = o_pose[ib, im, it, 2]
-        lw = (o_len[ib, im], o_wid[ib, im])
-        e_c, e_h = centre[ib, ip, it], heading[ib, ip, it]
-        touch = boxes_intersect_u(e_c, ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it], *lw)
-        ego_stopped = speed[ib, ip, it] <= EGO_STOPPED_SPEED
-        behind = angle_to(rear[ib, ip, it], e_h, o_xy) > BEHIND_ANGLE
-        front = segment_intersects_box(corners[ib, ip, it, 0], corners[ib, ip, it, 3], o_xy, o_h, *lw)
-        lateral_fault = multiple_lanes[ib, ip, it] | non_drivable[ib, ip, it]
-        fault = ~ego_stopped & (is_static[ib, im] | (~behind & (front | lateral_fault)))
+        es, bm = ego_step(ib, ip, it), ib * m + im
+        o_i = bm * h_obj + it
+        o_xy, o_h = o_flat.index_select(0, o_i)[:, :2], o_flat.index_select(0, o_i)[:, 2]
+        lw = (o_len.reshape(-1).index_select(0, bm), o_wid.reshape(-1).index_select(0, bm))
+        e_c, e_h = take(centre, es), take(heading, es)
+        touch = boxes_intersect_u(e_c, take(ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy, o_u_flat.index_select(0, o_i), *lw)
+        ego_stopped = take(speed, es) <= EGO_STOPPED_SPEED
+        behind = angle_to(take(rear, es), e_h, o_xy) > BEHIND_ANGLE
+        c_front = take(corners, es)  # [N, 4, 2]
+        front = segment_intersects_box(c_front[:, 0], c_front[:, 3], o_xy, o_h, *lw)
+        lateral_fault = multiple_lanes.index_select(0, es) | take(non_drivable, es)
+        fault = ~ego_stopped & (is_static.reshape(-1).index_select(0, bm) | (~behind & (front | lateral_fault)))
         # Per (proposal, object): the first not-at-fault contact; at-fault contacts before it
         # count (sparse over the contact pairs, not a dense [B, P, T, M] grid).
         pair_bpm = (ib * p + ip) * m + im
@@ -235,22 +243,25 @@ def measure(
         first_nf.scatter_reduce_(0, pair_bpm[nf], it[nf], reduce="amin")
         counted = touch & fault & (it < first_nf[pair_bpm])
         nc = torch.ones(b * p, dtype=gdtype, device=device)
-        nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty[ib[counted], im[counted]], reduce="amin")
+        nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty.reshape(-1)[bm[counted]], reduce="amin")
         nc = nc.reshape(b, p)
         # SCORER.md: a not-at-fault object is ignored "for the rest of that proposal (also by
         # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
-        first_nf = first_nf.reshape(b, p, m)
 
-        fault_area = multiple_lanes | non_drivable | rear_in_intersection  # [B, P, T]
-        hit = torch.zeros(b, p, dtype=torch.bool, device=device)
+        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
         for k, shift, (ib, ip, it, im) in ttc_pairs:
-            o_xy = o_pose[ib, im, it + k, :2]
-            e_h = heading[ib, ip, it]
-            inter = boxes_intersect_u(shift[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, o_xy, o_u[ib, im, it + k], o_len[ib, im], o_wid[ib, im])
-            ang = angle_to(rear[ib, ip, it], e_h, o_xy)
-            fault = (ang < AHEAD_ANGLE) | (fault_area[ib, ip, it] & (ang <= BEHIND_ANGLE))
-            ok = inter & fault & (speed[ib, ip, it] >= TTC_STOPPED_SPEED) & (it < first_nf[ib, ip, im])
-            hit[ib[ok], ip[ok]] = True
+            es, bm = ego_step(ib, ip, it), ib * m + im
+            o_i = bm * h_obj + it + k
+            o_xy = o_flat.index_select(0, o_i)[:, :2]
+            inter = boxes_intersect_u(
+                take(shift, (ib * p + ip) * ttc_steps + it), take(ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy,
+                o_u_flat.index_select(0, o_i), o_len.reshape(-1).index_select(0, bm), o_wid.reshape(-1).index_select(0, bm),
+            )
+            ang = angle_to(take(rear, es), take(heading, es), o_xy)
+            fault = (ang < AHEAD_ANGLE) | (fault_area.index_select(0, es) & (ang <= BEHIND_ANGLE))
+            ok = inter & fault & (take(speed, es) >= TTC_STOPPED_SPEED) & (it < first_nf.index_select(0, (ib * p + ip) * m + im))
+            hit[(ib * p + ip)[ok]] = True
+        hit = hit.reshape(b, p)
         ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
     out["nc"] = nc.to(dtype)
     out["ttc"] = ttc.to(dtype)
