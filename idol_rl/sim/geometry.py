@@ -68,25 +68,6 @@ def segment_intersects_box(p: torch.Tensor, q: torch.Tensor, centre: torch.Tenso
     return ~sep
 
 
-def cross2(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
-
-
-def segments_intersect(p1: torch.Tensor, p2: torch.Tensor, q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
-    """True where closed segments p1-p2 and q1-q2 ([..., 2]) share a point (non-collinear
-    configurations; collinear overlaps count when an endpoint lies on the other segment)."""
-    d1 = cross2(q2 - q1, p1 - q1)
-    d2 = cross2(q2 - q1, p2 - q1)
-    d3 = cross2(p2 - p1, q1 - p1)
-    d4 = cross2(p2 - p1, q2 - p1)
-    proper = (d1 * d2 <= 0) & (d3 * d4 <= 0)
-    # Collinear segments pass the sign test without touching: require overlapping extents.
-    lo_p, hi_p = torch.minimum(p1, p2), torch.maximum(p1, p2)
-    lo_q, hi_q = torch.minimum(q1, q2), torch.maximum(q1, q2)
-    boxes = ((lo_p <= hi_q) & (lo_q <= hi_p)).all(-1)
-    return proper & boxes
-
-
 def points_in_polygons(points: torch.Tensor, vertices: torch.Tensor, vertex_valid: torch.Tensor) -> torch.Tensor:
     """Crossing-number test of points against simple polygons.
 
@@ -129,31 +110,17 @@ def polygon_edges(vertices: torch.Tensor, vertex_valid: torch.Tensor) -> tuple[t
 
 
 def box_intersects_polygon(
-    corners: torch.Tensor, centre: torch.Tensor, heading: torch.Tensor, length, width,
-    vertices: torch.Tensor, vertex_valid: torch.Tensor,
+    centre: torch.Tensor, heading: torch.Tensor, length, width, vertices: torch.Tensor, vertex_valid: torch.Tensor
 ) -> torch.Tensor:
-    """True where an oriented box (corners [..., 4, 2], centre, heading) meets a simple
-    polygon (vertices [..., V, 2], valid prefix [..., V]).
-
-    Shapes: corners [..., 4, 2] and the polygon tensors broadcast over the leading dims.
-    """
-    # (1) a box corner inside the polygon
-    corner_in = points_in_polygons(corners, vertices[..., None, :, :], vertex_valid[..., None, :]).any(-1)
-    # (2) a polygon vertex inside the box
-    rel = vertices - centre[..., None, :]
-    u = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)[..., None, :]
-    v = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
-    lon = (rel * u).sum(-1).abs() <= torch.as_tensor(length) / 2
-    lat = (rel * v).sum(-1).abs() <= torch.as_tensor(width) / 2
-    vertex_in = (lon & lat & vertex_valid).any(-1)
-    # (3) an edge crossing
-    start, end, valid = polygon_edges(vertices, vertex_valid)
-    c_next = torch.roll(corners, -1, dims=-2)
-    cross = segments_intersect(
-        corners[..., :, None, :], c_next[..., :, None, :], start[..., None, :, :], end[..., None, :, :]
-    )  # [..., 4, V]
-    edge_hit = (cross & valid[..., None, :]).any(-1).any(-1)
-    return corner_in | vertex_in | edge_hit
+    """True where an oriented box (centre [..., 2], heading [...], length, width) meets a
+    simple polygon (vertices [..., V, 2], valid prefix [..., V]); touching counts."""
+    # The box is convex: it meets the polygon iff a polygon edge meets the box (this covers
+    # a polygon vertex inside the box and crossing edges) or, with no edge meeting it, the
+    # box lies wholly inside, which its centre tells.
+    start, end, valid = polygon_edges(vertices, vertex_valid)  # [..., V, 2]
+    edge_hit = (segment_intersects_box(start, end, centre[..., None, :], heading[..., None], length, width) & valid).any(-1)
+    inside = points_in_polygons(centre, vertices, vertex_valid)
+    return edge_hit | inside
 
 
 def angle_to(origin: torch.Tensor, heading: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

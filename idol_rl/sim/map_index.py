@@ -368,13 +368,14 @@ class MapIndex:
         return row_of, table
 
     def _cell_of(self, points: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        rel = (points - self.origin[scene]) / self.cell
+        origin = self.origin.index_select(0, scene)  # per-point copies of per-scene values
+        rel = (points - origin) / self.cell
         idx = torch.floor(rel)
-        dims = self.dims[scene]
+        dims = self.dims.index_select(0, scene)
         inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
         idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
-        cell = self.cell_offset[scene] + idx[:, 1] * dims[:, 0] + idx[:, 0]
-        centre = self.origin[scene] + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
+        cell = self.cell_offset.index_select(0, scene) + idx[:, 1] * dims[:, 0] + idx[:, 0]
+        centre = origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
         return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
 
     # ------------------------------------------------------------------------------
@@ -388,7 +389,7 @@ class MapIndex:
         its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
-            lo, hi = self.region[0][scene], self.region[1][scene]
+            lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
             outside = ~((points >= lo) & (points <= hi)).all(-1)
             if bool(outside.any()):
                 first = int(outside.nonzero()[0, 0])
@@ -465,7 +466,7 @@ class _Layer:
             self.blocks.append(_Block(e_feat, lane_of_edge, table))
 
     def _visit(self, points: torch.Tensor, cell: torch.Tensor):
-        tier, pos = self.tier[cell], self.pos[cell]
+        tier, pos = self.tier.index_select(0, cell), self.pos.index_select(0, cell)
         for j, block in enumerate(self.blocks):
             if block is None:
                 continue

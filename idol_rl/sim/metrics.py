@@ -195,8 +195,9 @@ def measure(
             e_lo, e_hi = ego_xy.amin(2), ego_xy.amax(2)  # [B, P, 2]
             gap = (o_lo[:, None] - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi[:, None]).clamp_min(0)  # [B, P, M, 2]
             tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2)[:, None, :]).nonzero(as_tuple=True)
-            d = ego_xy[tb, tp] - oc[tb, tm]  # [N, steps, 2]
-            near = ((d * d).sum(-1) <= (reach**2)[tb, tm, None]) & ov[tb, tm]
+            bm = tb * m + tm
+            d = ego_xy.reshape(b * p, steps, 2).index_select(0, tb * p + tp) - oc.reshape(b * m, steps, 2).index_select(0, bm)  # [N, steps, 2]
+            near = ((d * d).sum(-1) <= (reach**2).reshape(-1).index_select(0, bm)[:, None]) & ov.reshape(b * m, steps).index_select(0, bm)
             i, it = near.nonzero(as_tuple=True)
             return tb[i], tp[i], it, tm[i]
 
@@ -318,9 +319,7 @@ def measure(
                 centre[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, box_c[ib, ic], axis_x, box_size[ib, ic, 0], box_size[ib, ic, 1]
             )
             ib, ip, it, ic = ib[maybe], ip[maybe], it[maybe], ic[maybe]
-            touch = box_intersects_polygon(
-                corners[ib, ip, it], centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic]
-            )
+            touch = box_intersects_polygon(centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic])
             bad = torch.zeros(b, p, dtype=torch.bool, device=device)
             bad[ib[touch], ip[touch]] = True
             tlc = torch.where(bad, torch.zeros_like(tlc), tlc)

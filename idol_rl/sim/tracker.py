@@ -248,6 +248,9 @@ def simulate(initial_state: torch.Tensor, plan: torch.Tensor, cfg: TrackerConfig
     last = velocity_profile.shape[1] - 1
     h = cfg.horizon
     steps = torch.arange(h, device=plan.device, dtype=plan.dtype)
+    # Curvature over each step's horizon (held at the reference index), gathered once: [N, T, H].
+    curv_idx = [[min(t + i, min(t + h, last)) for i in range(h)] for t in range(n_ref - 1)]
+    curv_all = curvature_profile[:, torch.tensor(curv_idx, device=plan.device)]
     states = [initial_state]
     s = initial_state
     for t in range(n_ref - 1):
@@ -259,8 +262,7 @@ def simulate(initial_state: torch.Tensor, plan: torch.Tensor, cfg: TrackerConfig
         v0 = s[:, StateIndex.VELOCITY_X]
         ref_idx = min(t + h, last)
         ref_v = velocity_profile[:, ref_idx]
-        curv_idx = [min(t + i, ref_idx) if t + i < ref_idx else ref_idx for i in range(h)]
-        curv = curvature_profile[:, curv_idx]  # [N, H]
+        curv = curv_all[:, t]  # [N, H]
         # Longitudinal one-step LQR: A = 1, B = horizon * dt.
         b_long = h * dt
         accel_lqr = -(b_long * cfg.q_longitudinal * (v0 - ref_v)) / (b_long * cfg.q_longitudinal * b_long + cfg.r_longitudinal)
