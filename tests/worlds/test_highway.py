@@ -10,7 +10,6 @@ from idol_rl.data import keys as K
 from idol_rl.data import load_scenes, validate
 from idol_rl.data.keys import AreaKind, Family, LaneKind, ObjectClass, Split
 from idol_rl.worlds.highway import expert_quality, generate_dataset, generate_scene, scene_family, scene_seed
-from idol_rl.worlds.highway.quality import points_in_corridors
 from idol_rl.worlds.highway.roads import lane_indices
 from idol_rl.worlds.highway.scene import simulate_scene_with_context
 
@@ -21,6 +20,31 @@ def quality_dataset(tmp_path_factory, small_dataset):
     out = tmp_path_factory.mktemp("datasets") / "quality"
     path, manifest = generate_dataset(out, 96, seed=3, workers=2, progress=False)
     return path, manifest
+
+
+def points_in_corridors(points: np.ndarray, centerline: np.ndarray, point_valid: np.ndarray,
+                        width: np.ndarray, seg_mask: np.ndarray) -> np.ndarray:
+    """[Q] points inside any masked segment corridor (flat ends, round interior joins): an
+    independent numpy check of the export against highway-env's own lanes."""
+    q = points[:, None, None, :]  # [Q, 1, 1, 2]
+    a, b = centerline[None, :, :-1], centerline[None, :, 1:]  # [1, S, P-1, 2]
+    piece_valid = point_valid[:, :-1] & point_valid[:, 1:]
+    ab = b - a
+    t = np.sum((q - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-9)
+    foot = a + np.clip(t, 0, 1)[..., None] * ab
+    dist = np.linalg.norm(q - foot, axis=-1)  # [Q, S, P-1]
+    half = (width / 2)[None, :, None]
+    inside = (dist <= half) & (t >= 0) & (t <= 1) & piece_valid[None]
+    # round joins at interior vertices
+    interior = point_valid.copy()
+    first = np.argmax(point_valid, axis=1)
+    last = point_valid.shape[1] - 1 - np.argmax(point_valid[:, ::-1], axis=1)
+    interior[np.arange(len(interior)), first] = False
+    interior[np.arange(len(interior)), last] = False
+    dv = np.linalg.norm(points[:, None, None, :] - centerline[None], axis=-1)  # [Q, S, P]
+    inside_v = (dv <= (width / 2)[None, :, None]) & interior[None]
+    hit = inside.any(-1) | inside_v.any(-1)  # [Q, S]
+    return (hit & seg_mask[None]).any(-1)
 
 
 def _numpy(scene) -> dict[str, np.ndarray]:

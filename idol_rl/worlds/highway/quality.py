@@ -1,15 +1,21 @@
 """Sanity figures of the expert log: does the logged ego leave the drivable area or touch
-an object? Geometry follows the map semantics of :mod:`idol_rl.data.keys`.
+an object?
 
 These checks read the *log* (what the expert did), not a tracked plan, so they measure
-the world generator itself; the scorer's DAC / NC measure plans.
+the world generator itself; the scorer's DAC / NC measure plans. "Drivable" is the
+scorer's own definition: the corners are looked up in its map index
+(:class:`idol_rl.sim.map_index.MapIndex`), so the generator and DAC can never disagree on
+what the road is.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
+from tensordict import TensorDict
 
 from idol_rl.data import keys as K
+from idol_rl.sim.map_index import MapIndex
 
 
 def ego_corners(pose: np.ndarray) -> np.ndarray:
@@ -47,44 +53,16 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return overlap
 
 
-def points_in_corridors(points: np.ndarray, centerline: np.ndarray, point_valid: np.ndarray,
-                        width: np.ndarray, seg_mask: np.ndarray) -> np.ndarray:
-    """[Q] points inside any masked segment corridor (flat ends, round interior joins)."""
-    q = points[:, None, None, :]  # [Q, 1, 1, 2]
-    a, b = centerline[None, :, :-1], centerline[None, :, 1:]  # [1, S, P-1, 2]
-    piece_valid = point_valid[:, :-1] & point_valid[:, 1:]
-    ab = b - a
-    t = np.sum((q - a) * ab, -1) / np.maximum(np.sum(ab * ab, -1), 1e-9)
-    foot = a + np.clip(t, 0, 1)[..., None] * ab
-    dist = np.linalg.norm(q - foot, axis=-1)  # [Q, S, P-1]
-    half = (width / 2)[None, :, None]
-    inside = (dist <= half) & (t >= 0) & (t <= 1) & piece_valid[None]
-    # round joins at interior vertices
-    interior = point_valid.copy()
-    first = np.argmax(point_valid, axis=1)
-    last = point_valid.shape[1] - 1 - np.argmax(point_valid[:, ::-1], axis=1)
-    interior[np.arange(len(interior)), first] = False
-    interior[np.arange(len(interior)), last] = False
-    dv = np.linalg.norm(points[:, None, None, :] - centerline[None], axis=-1)  # [Q, S, P]
-    inside_v = (dv <= (width / 2)[None, :, None]) & interior[None]
-    hit = inside.any(-1) | inside_v.any(-1)  # [Q, S]
-    return (hit & seg_mask[None]).any(-1)
-
-
-def points_in_polygons(points: np.ndarray, polygons: np.ndarray, vertex_valid: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """[Q] points inside any masked polygon (even-odd rule over valid vertices)."""
-    out = np.zeros(len(points), bool)
-    for poly, vv, m in zip(polygons, vertex_valid, mask, strict=True):
-        if not m:
-            continue
-        p = poly[vv]
-        x0, y0 = p[:, 0], p[:, 1]
-        x1, y1 = np.roll(x0, -1), np.roll(y0, -1)
-        px, py = points[:, 0:1], points[:, 1:2]
-        cond = (y0 > py) != (y1 > py)
-        xint = x0 + (py - y0) * (x1 - x0) / np.where(y1 - y0 == 0, 1e-12, y1 - y0)
-        out |= (cond & (px < xint)).sum(-1) % 2 == 1
-    return out
+def points_drivable(points: np.ndarray, scene: dict[str, np.ndarray]) -> np.ndarray:
+    """[Q] points (current rear-axle frame) inside the scene's drivable area (LANE corridors
+    or area polygons), as the scorer's DAC sees it."""
+    maps = {tuple(name.split(".")): torch.as_tensor(np.asarray(v)) for name, v in scene.items()
+            if name.startswith(("world.map.", "world.route."))}
+    td = TensorDict(maps, batch_size=[]).unsqueeze(0)
+    pts = torch.as_tensor(points, dtype=torch.float64)
+    region = (pts.amin(0, keepdim=True) - 1.0, pts.amax(0, keepdim=True) + 1.0)
+    index = MapIndex(td, region=region)
+    return index.query(pts, torch.zeros(len(pts), dtype=torch.long)).drivable.numpy()
 
 
 def expert_quality(scene: dict[str, np.ndarray], horizon_steps: int = 40) -> dict[str, bool]:
@@ -94,12 +72,7 @@ def expert_quality(scene: dict[str, np.ndarray], horizon_steps: int = 40) -> dic
     pose = scene["world.ego.pose"][idx].astype(np.float64)
     corners = ego_corners(pose)  # [T, 4, 2]
     pts = corners.reshape(-1, 2)
-    lane_mask = scene["world.map.lane_valid"] & (scene["world.map.lane_kind"] == int(K.LaneKind.LANE))
-    on = points_in_corridors(pts, scene["world.map.lane_centerline"].astype(np.float64), scene["world.map.lane_point_valid"],
-                             scene["world.map.lane_width"].astype(np.float64), lane_mask)
-    on |= points_in_polygons(pts, scene["world.map.area_polygon"].astype(np.float64), scene["world.map.area_vertex_valid"],
-                             scene["world.map.area_valid"])
-    offroad = not bool(on.all())
+    offroad = not bool(points_drivable(pts, scene).all())
     o_pose = scene["world.objects.pose"][:, idx].astype(np.float64)  # [M, T, 3]
     size = scene["world.objects.size"].astype(np.float64)
     obox = box_corners(o_pose[..., :2], o_pose[..., 2], size[:, None, 0], size[:, None, 1])  # [M, T, 4, 2]

@@ -17,6 +17,7 @@ from highway_env.road.road import Road
 
 from idol_rl.data import keys as K
 from idol_rl.data.keys import DrivingCommand, Family, LaneKind, ObjectClass, Split
+from idol_rl.worlds.highway.road import FastRoad
 from idol_rl.worlds.highway.roads import RoadLayout, build_layout, lane_indices
 from idol_rl.worlds.highway.traffic import (
     RED,
@@ -335,8 +336,8 @@ class LiveWorld:
         rng = np.random.default_rng(seed)
         self.seed, self.family, self.split, self.cfg = int(seed), Family(family), Split(split), cfg
         self.layout = build_layout(self.family, rng)
-        self.road = Road(network=self.layout.network, np_random=np.random.default_rng(rng.integers(2**63)),
-                         neighbour_vehicles_connected_lanes=True)
+        self.road = FastRoad(network=self.layout.network, np_random=np.random.default_rng(rng.integers(2**63)),
+                             neighbour_vehicles_connected_lanes=True)
         self.plan = None
         if self.layout.signals:
             self.plan = SignalPlan(num_phases=len({s.phase for s in self.layout.signals}))
