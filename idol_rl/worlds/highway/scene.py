@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -221,11 +222,24 @@ class Frame:
         return np.arctan2(np.sin(np.asarray(h) - self.heading), np.cos(np.asarray(h) - self.heading))
 
 
+#: lane -> {(spacing, s_from, s_to): read-only centreline samples}. Lanes never change, and
+#: an export samples each lane up to twice (route and lane lists) while the closed loop
+#: exports the same world every step; sampling is one highway-env call per point.
+_LANE_POINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
 def _lane_points(lane: AbstractLane, spacing: float, s_from: float = 0.0, s_to: float | None = None) -> np.ndarray:
+    """World-frame centreline points of a lane every ``spacing`` m (read-only array)."""
     s_to = lane.length if s_to is None else s_to
-    n = max(int(math.ceil((s_to - s_from) / spacing)), 1)
-    s = np.linspace(s_from, s_to, n + 1)
-    return np.array([lane.position(float(x), 0.0) for x in s])
+    cached = _LANE_POINTS.setdefault(lane, {})
+    key = (float(spacing), float(s_from), float(s_to))
+    if key not in cached:
+        n = max(int(math.ceil((s_to - s_from) / spacing)), 1)
+        s = np.linspace(s_from, s_to, n + 1)
+        pts = np.array([lane.position(float(x), 0.0) for x in s])
+        pts.flags.writeable = False
+        cached[key] = pts
+    return cached[key]
 
 
 def _corridor_polygon(lane: AbstractLane, spacing: float = 1.0) -> np.ndarray:
