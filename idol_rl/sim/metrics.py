@@ -226,7 +226,8 @@ def measure(
         ib, ip, it, im = nc_pairs
         es, bm = ego_step(ib, ip, it), ib * m + im
         o_i = bm * h_obj + it
-        o_xy, o_h = o_flat.index_select(0, o_i)[:, :2], o_flat.index_select(0, o_i)[:, 2]
+        o_sel = o_flat.index_select(0, o_i)
+        o_xy, o_h = o_sel[:, :2], o_sel[:, 2]
         lw = (o_len.reshape(-1).index_select(0, bm), o_wid.reshape(-1).index_select(0, bm))
         e_c, e_h = take(centre, es), take(heading, es)
         touch = boxes_intersect_u(e_c, take(ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy, o_u_flat.index_select(0, o_i), *lw)
