@@ -118,7 +118,6 @@ class MapIndex:
         if region is not None:
             region = tuple(torch.as_tensor(r, dtype=dtype, device=device).reshape(b, 2) for r in region)
         self.region = region
-        s_count, p_count = pts.shape[1], pts.shape[2]
         edge_valid = pvalid[..., 1:] & pvalid[..., :-1] & lvalid[..., None]  # [B, S, P-1]
         a = pts[..., :-1, :]
         bpt = pts[..., 1:, :]
@@ -175,7 +174,6 @@ class MapIndex:
         fl_onroute = torch.cat([per_edge(flag_route).flatten(1, 2), zeros_r], dim=1)
         fl_route = torch.cat([torch.zeros_like(edge_valid).flatten(1, 2), r_edge_valid], dim=1)
         fl_lanepoly = torch.cat([per_edge(dense >= 0).flatten(1, 2), zeros_r], dim=1)
-        del s_count, p_count
 
         # ---------------- area polygons ---------------------------------------------
         verts = mp["area_polygon"].to(dtype)  # [B, G, V, 2]
