@@ -13,12 +13,17 @@ checkpoint: ???                  # a pretraining run folder (or its checkpoint.p
 run_dir: runs/finetune/default
 resume: false
 seed: 0
-threads: 0
+threads: 1                       # torch CPU threads of the learner (and of each collector worker); 0 keeps torch's default
 progress: true
 logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | none
-reward_candidates: candidate     # the reward heads score the planner's own candidates (L_sim labels are theirs)
+# What the reward heads score: anchor (as pretrained: the closed-loop rollout of anchor k; the
+# label of k is the online score of candidate k = anchor k + offset k, the trajectory selecting k
+# executes) | candidate (re-encode anchor + offset and roll out again: features the pretrained
+# heads never saw; measured: PDMS 74.9 -> 58.3 before any update, 72.0 after 40 steps).
+reward_candidates: anchor
 
 collector:
+  workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (measured on 2 cores: see README)
   batch_size: 8                  # scenes per collection (x K candidates scored)
   collect_every: 1               # training steps per collected batch
   update_every: 5                # training steps between weight pushes to the collector
@@ -39,7 +44,7 @@ eval:
 
 loss:
   weights:
-    policy: 0.1                  # selection-policy term on
+    policy: 0.0                  # selection-policy term off: at weight 0.1 (lr 2e-4, 40 steps) it cost 2.9 PDMS (71.0 vs 73.9); it pushes the metric logits away from calibrated probabilities
   "off":
     winner: best_score           # L_off pulls the best-scoring candidate towards the expert
   im:

@@ -1,4 +1,4 @@
-"""Candidate collectors (TorchRL BaseCollector) and replay buffers of scored candidates."""
+"""Candidate collectors (TorchRL BaseCollector; single- and multi-process) and replay buffers of scored candidates."""
 
 from idol_rl.collectors.buffer import PRIORITY_KEY, make_replay_buffer, reward_head_error
 from idol_rl.collectors.candidate import (
@@ -8,9 +8,11 @@ from idol_rl.collectors.candidate import (
     CandidateCollector,
     PlannerCandidatePolicy,
     nearest_candidate,
+    weights_state_dict,
 )
+from idol_rl.collectors.multi import MultiCandidateCollector
 
 __all__ = [
-    "CANDIDATES_KEY", "INDEX_KEY", "PRIORITY_KEY", "AnchorVocabularyPolicy", "CandidateCollector", "PlannerCandidatePolicy",
-    "make_replay_buffer", "nearest_candidate", "reward_head_error",
+    "CANDIDATES_KEY", "INDEX_KEY", "PRIORITY_KEY", "AnchorVocabularyPolicy", "CandidateCollector", "MultiCandidateCollector",
+    "PlannerCandidatePolicy", "make_replay_buffer", "nearest_candidate", "reward_head_error", "weights_state_dict",
 ]

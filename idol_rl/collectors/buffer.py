@@ -2,7 +2,8 @@
 
 Rows are the numeric TensorDicts a :class:`~idol_rl.collectors.CandidateCollector` yields
 (scene index, expert trajectory, candidates, labels); sensor features are *not* stored, they
-are gathered from the memory-mapped feature cache by ``index`` at sampling time, so a row
+are gathered from the memory-mapped feature cache by ``scene_index`` at sampling time (not
+``index``: the buffer overwrites that key with the storage position), so a row
 costs K x (24 + metrics) floats whatever the image sizes.
 
 * storage ``memmap``: :class:`torchrl.data.LazyMemmapStorage` in a folder on disk

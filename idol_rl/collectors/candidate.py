@@ -31,7 +31,9 @@ from torchrl.collectors import BaseCollector
 from idol_rl.data.keys import PLAN_STEPS
 from idol_rl.sim import PDMScorer
 
-INDEX_KEY = "index"  #: int64 [B]: row of the scene in its dataset (and its feature cache)
+INDEX_KEY = "scene_index"  #: int64 [B]: row of the scene in its dataset (and its feature cache)
+# Not "index": TensorDictReplayBuffer overwrites "index" with the storage position on every write,
+# which equals the scene row only when the rows arrive in dataset order (a pretraining buffer).
 CANDIDATES_KEY = ("candidates", "trajectory")
 EXPERT_KEY = ("expert", "trajectory")
 
@@ -106,8 +108,11 @@ class CandidateCollector(BaseCollector):
         seed: seed of the visiting order.
         indices: optional subset of dataset rows to visit (e.g. one DDP rank's shard).
         keep_predictions: keep the policy's ``plan`` predictions in the output (fine-tuning).
+        pdm_closed: optional [N, 8, 3] PDM-Closed trajectory of every scene (the EP reference,
+            ``PDMScorer.pdm_closed``), computed once per scene and reused by every collection;
+            None: the scorer computes it for each batch.
 
-    Each yielded TensorDict [B] holds ``index`` (int64 row of the scene: its feature-cache
+    Each yielded TensorDict [B] holds ``scene_index`` (int64 row of the scene: its feature-cache
     row), ``("expert", "trajectory")`` [B, 8, 3], ``("candidates", "trajectory")``
     [B, K, 8, 3], ``("candidates", m)`` [B, K] for every sub-metric of the scorer,
     ``("candidates", "score")`` [B, K] (PDMS / EPDMS), ``("candidates", "label_valid")``
@@ -129,6 +134,7 @@ class CandidateCollector(BaseCollector):
         seed: int = 0,
         indices: torch.Tensor | None = None,
         keep_predictions: bool = False,
+        pdm_closed: torch.Tensor | None = None,
     ):
         super().__init__()
         if scenes.batch_dims != 1:
@@ -137,6 +143,9 @@ class CandidateCollector(BaseCollector):
             raise ValueError(f"features: expected batch size {list(scenes.batch_size)}, got {list(features.batch_size)}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if pdm_closed is not None and tuple(pdm_closed.shape) != (scenes.shape[0], PLAN_STEPS, 3):
+            raise ValueError(f"pdm_closed: expected shape [{scenes.shape[0]}, {PLAN_STEPS}, 3], got {list(pdm_closed.shape)}")
+        self.pdm_closed = pdm_closed
         self.scenes, self.features, self.policy, self.scorer = scenes, features, policy, scorer
         self.indices = torch.arange(scenes.shape[0]) if indices is None else torch.as_tensor(indices, dtype=torch.long)
         if self.indices.numel() == 0:
@@ -152,6 +161,7 @@ class CandidateCollector(BaseCollector):
         self._epoch = 0
         self._position = 0  # scenes of the current epoch already yielded
         self._collected = 0
+        self._batches = 0  # batches collected: the draw number of the next one (its perturbation seed)
         self._shutdown = False
 
     # -- order --------------------------------------------------------------------------------
@@ -169,15 +179,28 @@ class CandidateCollector(BaseCollector):
             self._epoch, self._position = self._epoch + 1, 0
         return idx
 
+    def _seed_draw(self, draw: int) -> None:
+        # A perturbing policy's generator is re-seeded per batch from (seed, draw number), so a
+        # batch's candidates do not depend on which process collects it (MultiCandidateCollector).
+        gen = getattr(self.policy, "generator", None)
+        if isinstance(gen, torch.Generator):
+            gen.manual_seed((self._seed + 1) * 2_000_029 + int(draw))
+
     # -- one batch ----------------------------------------------------------------------------
-    def collect(self, idx: torch.Tensor) -> TensorDict:
-        """Propose and score candidates for the dataset rows ``idx`` [B]; see the class docstring."""
+    def collect(self, idx: torch.Tensor, *, draw: int | None = None) -> TensorDict:
+        """Propose and score candidates for the dataset rows ``idx`` [B]; see the class docstring.
+
+        ``draw``: the batch's number in the collection, seeding a perturbing policy's noise
+        (None keeps the generator's current state)."""
+        if draw is not None:
+            self._seed_draw(draw)
         batch = self.scenes[idx].to_tensordict()  # [B], read from the memory map
         if self.features is not None:
             batch.update(self.features[idx].to_tensordict())
         batch = self.policy(batch)
         cand = batch.get(CANDIDATES_KEY)  # [B, K, 8, 3]
-        result = self.scorer(batch, cand)  # [B, K]
+        pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 8, 3]
+        result = self.scorer(batch, cand, pdm_closed=pdm)  # [B, K]
         b, k = cand.shape[:2]
         labels = {m: result[m] for m in self.scorer.metric_keys}
         labels["score"] = result[self.scorer.aggregate_key]
@@ -214,33 +237,36 @@ class CandidateCollector(BaseCollector):
             idx = self._next_indices()
             if self.total_frames >= 0:
                 idx = idx[: self.total_frames - self._collected]
-            out = self.collect(idx)
+            out = self.collect(idx, draw=self._batches)
             self._collected += idx.numel()
+            self._batches += 1
             if self.post_collect_hook is not None:
                 self.post_collect_hook(out)
             yield out
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Seed of the visiting order and of the perturbations (drawn per batch from it)."""
         self._seed = int(seed)
-        gen = getattr(self.policy, "generator", None)
-        if isinstance(gen, torch.Generator):
-            gen.manual_seed(int(seed))
         return int(seed)
 
     def state_dict(self) -> OrderedDict:
-        state = OrderedDict(seed=self._seed, epoch=self._epoch, position=self._position, collected=self._collected)
-        gen = getattr(self.policy, "generator", None)
-        if isinstance(gen, torch.Generator):
-            state["policy_generator"] = gen.get_state()
+        state = OrderedDict(seed=self._seed, epoch=self._epoch, position=self._position, collected=self._collected,
+                            batches=self._batches)
         state["policy_state_dict"] = self.policy.state_dict()
         return state
 
     def load_state_dict(self, state_dict: OrderedDict) -> None:
+        if state_dict.get("pending"):
+            raise ValueError(f"CandidateCollector.load_state_dict: the state holds {len(state_dict['pending'])} batches collected "
+                             "but not yielded (a MultiCandidateCollector's); load it into a MultiCandidateCollector")
         self._seed, self._epoch = int(state_dict["seed"]), int(state_dict["epoch"])
         self._position, self._collected = int(state_dict["position"]), int(state_dict["collected"])
-        if "policy_generator" in state_dict:
-            self.policy.generator.set_state(state_dict["policy_generator"])
+        self._batches = int(state_dict["batches"])
         self.policy.load_state_dict(state_dict["policy_state_dict"])
+
+    def policy_weights(self) -> dict[str, torch.Tensor]:
+        """The weights ``update_policy_weights_`` replaces (the planner's inside a PlannerCandidatePolicy)."""
+        return getattr(self.policy, "planner", self.policy).state_dict()
 
     def _maybe_fallback_update(self, policy_or_weights=None, *, model_id=None) -> None:
         """Local weight update: copy the given module's (or state dict's / TensorDict's)
@@ -248,13 +274,7 @@ class CandidateCollector(BaseCollector):
         target = getattr(self.policy, "planner", self.policy)
         if policy_or_weights is None:
             raise RuntimeError("update_policy_weights_: give the trained policy or its weights (a local collector has no server)")
-        if isinstance(policy_or_weights, nn.Module):
-            state = policy_or_weights.state_dict()
-        elif isinstance(policy_or_weights, TensorDictBase):
-            state = policy_or_weights.flatten_keys(".").to_dict()
-        else:
-            state = dict(policy_or_weights)
-        target.load_state_dict(state, strict=True)
+        target.load_state_dict(weights_state_dict(policy_or_weights), strict=True)
 
     def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
         """Stop collecting (no worker processes: nothing to join)."""
@@ -263,6 +283,15 @@ class CandidateCollector(BaseCollector):
     def __repr__(self) -> str:
         return (f"CandidateCollector(scenes={self.indices.numel()}, batch_size={self.batch_size}, "
                 f"total_scenes={self.total_frames}, policy={type(self.policy).__name__})")
+
+
+def weights_state_dict(policy_or_weights) -> dict[str, torch.Tensor]:
+    """A state dict from a module, a TensorDict of weights or a mapping (update_policy_weights_ inputs)."""
+    if isinstance(policy_or_weights, nn.Module):
+        return policy_or_weights.state_dict()
+    if isinstance(policy_or_weights, TensorDictBase):
+        return policy_or_weights.flatten_keys(".").to_dict()
+    return dict(policy_or_weights)
 
 
 def nearest_candidate(expert: torch.Tensor, candidates: torch.Tensor) -> torch.Tensor:

@@ -172,7 +172,8 @@ class IDOLPlanner(TensorDictModuleBase):
         pl = c.planning
         self.planning = PlanningDecoder(d, pl.layers, pl.heads, pl.ffn, pl.hidden, n_tokens, p)
         rw = c.reward
-        self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid)
+        self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
+                                  num_anchors=self.anchors.shape[0])
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)

@@ -58,13 +58,55 @@ class RewardModel(StepModule):
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
-                 in_keys=(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY), out_keys=None) -> None:
+                 num_anchors: int | None = None, in_keys=(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY), out_keys=None) -> None:
         self.metrics = tuple(metrics)
         super().__init__(in_keys, out_keys if out_keys is not None else [IMITATION_KEY] + [metric_key(m) for m in self.metrics])
         self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
         self.fuse = mlp(4 * d_model, hidden, d_model)
         self.imitation_head = mlp(d_model, hidden, 1)
         self.metric_heads = nn.ModuleDict({m: mlp(d_model, hidden, 1) for m in self.metrics})
+        # Per-anchor bias of every head (row 0: imitation, row 1 + i: metric i), [1 + M, K]:
+        # candidate k is anchor k (+ its offset), so the heads' bias may depend on the anchor.
+        # Zero (no effect) unless set from the metric cache by init_prior.
+        self.anchor_prior = None if num_anchors is None else nn.Parameter(torch.zeros(1 + len(self.metrics), int(num_anchors)))
+
+    @torch.no_grad()
+    def init_prior(self, metric_means: Mapping[str, torch.Tensor], imitation_prior: torch.Tensor | None = None, *,
+                   zero_output: bool = True, eps: float = 1e-3) -> None:
+        """Start every head at the prior of the training labels (empirical Bayes).
+
+        ``metric_means[m]`` [K]: mean simulator label of metric m per anchor over the training
+        scenes (the metric cache); the sigmoid head of m starts at ``logit(mean)`` (clamped to
+        [eps, 1 - eps]). ``imitation_prior`` [K]: mean imitation target per anchor; the
+        imitation head starts at its log (up to a constant: softmax = the prior). With
+        ``zero_output`` the heads' last linear layers start at zero, so an untrained model
+        scores every scene with the prior (it picks the anchor that is best on average, never
+        one that is off-road on most training scenes) and training learns the deviation.
+        """
+        if self.anchor_prior is None:
+            raise RuntimeError("RewardModel.init_prior: built without num_anchors (no per-anchor prior)")
+        k = self.anchor_prior.shape[1]
+        missing = sorted(set(self.metrics) - set(metric_means))
+        if missing:
+            raise ValueError(f"RewardModel.init_prior: metric_means lacks {missing}")
+        rows = [imitation_prior] + [metric_means[m] for m in self.metrics]
+        for i, row in enumerate(rows):
+            if row is None:
+                continue
+            row = torch.as_tensor(row, dtype=torch.float32)
+            if row.shape != (k,):
+                name = "imitation_prior" if i == 0 else f"metric_means[{self.metrics[i - 1]!r}]"
+                raise ValueError(f"RewardModel.init_prior: {name}: expected shape [{k}], got {list(row.shape)}")
+            if i == 0:
+                value = row.clamp_min(1e-12).log()
+                value = value - value.mean()
+            else:
+                value = torch.logit(row.clamp(eps, 1 - eps))
+            self.anchor_prior[i] = value
+        if zero_output:
+            for head in (self.imitation_head, *self.metric_heads.values()):
+                nn.init.zeros_(head[-1].weight)
+                nn.init.zeros_(head[-1].bias)
 
     def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor):
         b, k = rollout_query.shape[:2]
@@ -73,6 +115,11 @@ class RewardModel(StepModule):
         h = self.fuse(torch.cat([current, future, rollout_query[:, :, 0], rollout_query[:, :, -1]], dim=-1))  # [B, K, d]
         imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
         metric_logits = {m: head(h).squeeze(-1) for m, head in self.metric_heads.items()}  # each [B, K]
+        if self.anchor_prior is not None:
+            if self.anchor_prior.shape[1] != k:
+                raise ValueError(f"RewardModel: {k} candidates per scene, but the anchor prior has {self.anchor_prior.shape[1]}")
+            imitation = imitation + self.anchor_prior[0]
+            metric_logits = {m: v + self.anchor_prior[1 + i] for i, (m, v) in enumerate(metric_logits.items())}
         return imitation, metric_logits
 
     @dispatch(auto_batch_size=False)

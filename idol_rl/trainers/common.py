@@ -14,6 +14,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
+from idol_rl.collectors import INDEX_KEY
 from idol_rl.data.dataset import atomic_write, load_manifest
 from idol_rl.data.keys import Split
 
@@ -134,10 +135,31 @@ def prepare_features(dataset: Path, sensors, workers: int, progress: bool):
     return load_features(dataset, sensors)
 
 
+def prepare_pdm_closed(dataset: Path, version: str, batch_size: int = 16) -> torch.Tensor:
+    """PDM-Closed [N, 8, 3] of every scene of a dataset (the scorer's EP reference), computed
+    once and kept next to the dataset (``pdm_closed_<version>.pt``, written atomically), so
+    online scoring never recomputes it per collection."""
+    from idol_rl.data import load_scenes
+    from idol_rl.sim import PDMScorer
+
+    path = Path(dataset) / f"pdm_closed_{version}.pt"
+    scenes = load_scenes(dataset)
+    n = int(scenes.shape[0])
+    if path.is_file():
+        pdm = torch.load(path, map_location="cpu", weights_only=True)
+        if tuple(pdm.shape) != (n, 8, 3):
+            raise ValueError(f"'{path}': expected shape [{n}, 8, 3], got {list(pdm.shape)}; delete it to recompute")
+        return pdm
+    scorer = PDMScorer(version)
+    pdm = torch.cat([scorer.pdm_closed(scenes[i : i + batch_size].to_tensordict()) for i in range(0, n, batch_size)])  # [N, 8, 3]
+    atomic_write(path, lambda f: torch.save(pdm, f))
+    return pdm
+
+
 def gather(scenes: TensorDictBase, features: TensorDictBase, rows: TensorDictBase, feature_keys, scene_keys) -> TensorDict:
     """A training batch: buffer rows [B] joined with the ``feature_keys`` of their
-    feature-cache rows and the ``scene_keys`` of their scenes (both by ``index``)."""
-    idx = rows.get("index")
+    feature-cache rows and the ``scene_keys`` of their scenes (both by ``scene_index``)."""
+    idx = rows.get(INDEX_KEY)
     batch = rows.to_tensordict() if not isinstance(rows, TensorDict) else rows.clone()
     batch.update(features[idx].select(*feature_keys).to_tensordict())
     batch.update(scenes[idx].select(*scene_keys).to_tensordict())

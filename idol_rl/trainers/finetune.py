@@ -1,30 +1,48 @@
 """``idol-rl finetune checkpoint=RUN``: reward fine-tuning of a pretrained planner.
 
-The collector runs a copy of the current planner over the train split (its own candidates
-anchor + offset, optionally perturbed), scores them online with :class:`PDMScorer`, and
-writes the scored rows to the replay buffer; the learner samples the buffer and trains
-with L_sim on the planner's own candidates (``reward_candidates="candidate"``), the
+The collector (in the training process, or ``collector.workers`` processes: a
+:class:`MultiCandidateCollector`) runs a copy of the current planner over the train split
+(its own candidates anchor + offset, optionally perturbed), scores them online with
+:class:`PDMScorer` against the PDM-Closed trajectory of each scene (computed once, kept next
+to the dataset), and writes the scored rows to the replay buffer; the learner samples the
+buffer and trains with L_sim against the online labels of the planner's own candidates, the
 optional selection-policy term and L_off with the best-scoring candidate as the winner
 (configs/finetune.yaml), and pushes its weights to the collector every
 ``collector.update_every`` steps through ``update_policy_weights_``. PDMS on the same test
 split is reported before and after.
 
+Which features the reward heads score (``reward_candidates``) defaults to the pretrained
+planner's own choice (``anchor``: the closed-loop rollout of anchor k, whose selected
+trajectory is candidate k = anchor k + offset k). The online label of candidate k is then
+the score of exactly the trajectory that selecting k executes. Switching to ``candidate``
+re-encodes anchor + offset and rolls the world model out again: features the pretrained
+heads never saw, so the selection changes before any update (the report then shows the
+pretrained planner both ways).
+
 The labels of a buffer row were computed for the candidates of the collector's weights
-at collection time, at most ``update_every`` steps (plus the buffer's age) behind the
-learner: L_sim's match check is therefore off in finetune.yaml (``match_atol: null``).
+at collection time, at most ``update_every`` steps (plus the workers' batches in flight and
+the buffer's age) behind the learner: L_sim's match check is therefore off in finetune.yaml
+(``match_atol: null``).
 """
 
 from __future__ import annotations
 
 import copy
 import time
+from functools import partial
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tqdm import tqdm
 
-from idol_rl.collectors import CandidateCollector, PlannerCandidatePolicy, make_replay_buffer, reward_head_error
+from idol_rl.collectors import (
+    CandidateCollector,
+    MultiCandidateCollector,
+    PlannerCandidatePolicy,
+    make_replay_buffer,
+    reward_head_error,
+)
 from idol_rl.data import load_scenes
 from idol_rl.evaluation import evaluate_agents, format_table, planner_agent, write_report
 from idol_rl.modules import IDOLPlanner
@@ -40,6 +58,7 @@ from idol_rl.trainers.common import (
     log_scalars,
     make_logger,
     make_optimizer,
+    prepare_pdm_closed,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -56,6 +75,18 @@ def planner_from_checkpoint(state: dict, reward_candidates: str) -> IDOLPlanner:
     planner = IDOLPlanner.from_config(model_cfg, anchors=state["anchors"])
     planner.load_state_dict(state["model"], strict=True)
     return planner
+
+
+def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch.Tensor, *, version: str, noise_std: float,
+                   batch_size: int, seed: int) -> CandidateCollector:
+    """The fine-tuning collector: a copy of the planner over the memory-mapped train split and
+    its feature cache, scored by PDMScorer against the precomputed PDM-Closed of each scene.
+    Module-level and cheap, so :class:`MultiCandidateCollector` calls it in each worker."""
+    from idol_rl.sensors import load_features
+
+    policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed)
+    return CandidateCollector(load_scenes(train), policy, PDMScorer(version), features=load_features(train, sensors),
+                              batch_size=batch_size, total_scenes=-1, shuffle=True, seed=seed, pdm_closed=pdm_closed)
 
 
 def finetune(cfg: DictConfig) -> int:
@@ -77,17 +108,26 @@ def finetune(cfg: DictConfig) -> int:
     scorer = PDMScorer(version)
     test = load_scenes(data["test"])
 
-    planner = planner_from_checkpoint(source, str(cfg.reward_candidates))
-    before = evaluate_agents(test, data["test_features"], {"idol (pretrained)": planner_agent(planner)}, scorer,
-                             batch_size=int(cfg.eval.batch_size))
+    mode = str(cfg.reward_candidates)
+    planner = planner_from_checkpoint(source, mode)
+    agents = {"idol (pretrained)": planner_agent(planner)}
+    pretrained_mode = source["model_config"]["reward"]["eval_candidates"] or source["model_config"]["reward"]["candidates"]
+    if mode != pretrained_mode:  # the switch alone changes what is selected: show both
+        agents = {"idol (pretrained)": planner_agent(planner_from_checkpoint(source, pretrained_mode)),
+                  f"idol (pretrained, reward heads on {mode}s)": planner_agent(planner)}
+    before = evaluate_agents(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size))
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(planner, cfg.train, steps)
     train_scenes = load_scenes(data["train"])
-    actor = copy.deepcopy(planner)  # the collector's copy, refreshed by update_policy_weights_
-    collector = CandidateCollector(
-        train_scenes, PlannerCandidatePolicy(actor, noise_std=float(cfg.collector.noise_std), seed=int(cfg.seed)), scorer,
-        features=data["train_features"], batch_size=int(cfg.collector.batch_size), total_scenes=-1, shuffle=True, seed=int(cfg.seed))
+    # the collector's copy of the planner (in each worker), refreshed by update_policy_weights_
+    create = partial(make_collector, data["train"], data["sensors"], planner, prepare_pdm_closed(data["train"], version),
+                     version=version, noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
+                     seed=int(cfg.seed))
+    workers = int(cfg.collector.workers)
+    if workers < 0:
+        raise ValueError(f"collector.workers must be >= 0, got {workers}")
+    collector = MultiCandidateCollector(create, num_workers=workers) if workers > 0 else create()
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     step = 0
     ckpt_path = run_dir / CHECKPOINT

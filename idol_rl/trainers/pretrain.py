@@ -19,7 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from idol_rl.collectors import make_replay_buffer, nearest_candidate
+from idol_rl.collectors import INDEX_KEY, make_replay_buffer, nearest_candidate
 from idol_rl.data import load_scenes
 from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
 from idol_rl.data.keys import Split
@@ -35,6 +35,7 @@ from idol_rl.evaluation import (
 )
 from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss, total_loss
+from idol_rl.objectives.common import flat_distance
 from idol_rl.sim import PDMScorer
 from idol_rl.sim.cache import build_metric_cache, default_cache_dir, load_metric_cache
 from idol_rl.trainers.common import (
@@ -82,7 +83,7 @@ def prepare_data(cfg: DictConfig) -> dict:
         build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
     sensors = sensor_config(compose("features", ["dataset=unused", *sensor_overrides(OmegaConf.to_container(cfg.model))]))
     return {
-        "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k),
+        "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,
         "cache": load_metric_cache(cache_dir),
         "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
         "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
@@ -97,12 +98,50 @@ def cache_rows(scenes, cache: TensorDict, anchors: torch.Tensor, metrics) -> Ten
     cand = {m: cache["candidates", m].clone() for m in metrics}
     cand.update(score=cache["candidates", "score"].clone(), label_valid=cache["candidates", "label_valid"].clone(),
                 trajectory=anchors[None].expand(n, k, *anchors.shape[1:]).clone())
-    return TensorDict({"index": torch.arange(n), "expert": {"trajectory": expert}, "candidates": cand,
+    return TensorDict({INDEX_KEY: torch.arange(n), "expert": {"trajectory": expert}, "candidates": cand,
                        "plan": {"future_index": nearest_candidate(expert, anchors)}}, batch_size=[n])
 
 
 def build_planner(cfg: DictConfig, anchors: torch.Tensor) -> IDOLPlanner:
     return IDOLPlanner.from_config(OmegaConf.to_container(cfg.model, resolve=True), anchors=anchors)
+
+
+def label_priors(rows: TensorDict, metrics, *, tau: float, squared: bool) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+    """Per-anchor means over the training scenes of the metric-cache labels ({m: [K]}) and of the
+    imitation target softmax_k(-d_k / tau) ([K]; d = 24-D distance of anchor k to the expert)."""
+    valid = rows["candidates", "label_valid"].float()  # [N, K]
+    count = valid.sum(0).clamp_min(1.0)
+    means = {m: (rows["candidates", m] * valid).sum(0) / count for m in metrics}
+    d = flat_distance(rows["candidates", "trajectory"], rows["expert", "trajectory"][:, None], squared=squared)  # [N, K]
+    return means, torch.softmax(-d / tau, dim=-1).mean(0)
+
+
+def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
+    """Head initialisation from the metric cache (configs/pretrain.yaml ``init``).
+
+    Why: AdamW moves each parameter by about lr per step, so at the paper's lr 2e-4 a 300-step
+    run moves no weight by more than ~0.06. From the default initialisation the reward heads
+    spend that budget learning the labels' means (NC ~0.87 is a logit of ~1.9) and stay flat
+    across anchors, the imitation softmax stays near uniform, and the random initial offsets
+    move every candidate off its anchor (candidates score worse than the raw anchors).
+    ``anchor_prior``: every head starts at the per-anchor prior of its labels (logit of the
+    mean metric label, log of the mean imitation target), so training only has to learn
+    the scene-dependent part and an untrained planner picks the on-average best anchor, not
+    an off-road one. ``zero_output``: the heads' last layers start at zero (the prior is the
+    whole initial score). ``zero_offsets``: the offset head's last layer starts at zero, so
+    candidates start at the anchors the metric cache scored.
+    """
+    init = cfg.init
+    if bool(init.anchor_prior):
+        im = cfg.loss.im
+        means, imitation = label_priors(rows, planner.metrics, tau=float(im.tau), squared=bool(im.squared))
+        planner.reward.init_prior(means, imitation, zero_output=bool(init.zero_output))
+    elif bool(init.zero_output):
+        raise ValueError("init.zero_output=true needs init.anchor_prior=true (zero heads without a prior score every anchor alike)")
+    if bool(init.zero_offsets):
+        with torch.no_grad():
+            torch.nn.init.zeros_(planner.planning.offset_head[-1].weight)
+            torch.nn.init.zeros_(planner.planning.offset_head[-1].bias)
 
 
 def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> dict:
@@ -151,11 +190,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
 
     seed_everything(int(cfg.seed))  # the same initial weights on every rank
     planner = build_planner(cfg, data["anchors"])
+    train_scenes = load_scenes(data["train"])
+    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
+    init_heads(planner, rows, cfg)  # the same on every rank (same rows)
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(planner, cfg.train, steps)
-    train_scenes = load_scenes(data["train"])
-    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
     buffer_cfg = OmegaConf.to_container(cfg.buffer, resolve=True)
     # the pretraining buffer holds exactly the metric-cache rows of the train split
     buffer_cfg["capacity"] = int(rows.shape[0])

@@ -36,7 +36,7 @@ def test_anchor_collector_keys_shapes_and_scores(scenes, anchors):
     col.shutdown()
     assert [b.batch_size[0] for b in batches] == [4, 2]
     out = torch.cat(batches)
-    assert out["index"].dtype == torch.int64 and out["index"].tolist() == list(range(6))
+    assert out["scene_index"].dtype == torch.int64 and out["scene_index"].tolist() == list(range(6))
     assert out["candidates", "trajectory"].shape == (6, 6, 8, 3)
     assert out["expert", "trajectory"].shape == (6, 8, 3)
     ref = scorer(scenes[:6].to_tensordict(), anchors[None].expand(6, 6, 8, 3))
@@ -48,13 +48,26 @@ def test_anchor_collector_keys_shapes_and_scores(scenes, anchors):
     torch.testing.assert_close(out["plan", "future_index"], nearest_candidate(out["expert", "trajectory"], anchors))
 
 
+def test_precomputed_pdm_closed_gives_the_same_labels(scenes, anchors):
+    scorer = PDMScorer("v1")
+    pdm = scorer.pdm_closed(scenes[:4].to_tensordict())  # [4, 8, 3]
+    full = torch.cat([pdm, torch.zeros(scenes.shape[0] - 4, 8, 3)])
+    make = lambda p: CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), scorer, batch_size=4, total_scenes=4,  # noqa: E731
+                                        shuffle=False, pdm_closed=p)
+    a, b = next(iter(make(full))), next(iter(make(None)))
+    for m in (*scorer.metric_keys, "score"):
+        torch.testing.assert_close(a["candidates", m], b["candidates", m], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="pdm_closed"):
+        make(pdm)
+
+
 def test_shuffled_order_is_seeded_and_resumable(scenes, anchors):
     def run(state=None, n=3):
         col = CandidateCollector(scenes, AnchorVocabularyPolicy(anchors[:2]), PDMScorer("v1"), batch_size=2, total_scenes=-1, seed=5)
         if state is not None:
             col.load_state_dict(state)
         it = iter(col)
-        idx = [next(it)["index"].tolist() for _ in range(n)]
+        idx = [next(it)["scene_index"].tolist() for _ in range(n)]
         return idx, col.state_dict()
 
     full, _ = run(n=4)
@@ -86,7 +99,8 @@ def test_planner_policy_and_weight_update(scenes, small_planner_and_features):
 @pytest.mark.parametrize("storage,sampler", [("memmap", "uniform"), ("tensor", "prioritized")])
 def test_buffer_write_sample_persist_reload(tmp_path, scenes, anchors, storage, sampler):
     cfg = {"storage": storage, "capacity": 16, "sampler": sampler, "alpha": 0.7, "beta": 0.5, "batch_size": 4, "dir": None}
-    col = CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), PDMScorer("v1"), batch_size=4, total_scenes=8, shuffle=False)
+    # shuffled: the buffer's storage positions are not the scene rows (it overwrites "index" with them)
+    col = CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), PDMScorer("v1"), batch_size=4, total_scenes=8, shuffle=True, seed=3)
     rb = make_replay_buffer(cfg, run_dir=tmp_path)
     for batch in col:
         rb.extend(batch)
@@ -94,12 +108,12 @@ def test_buffer_write_sample_persist_reload(tmp_path, scenes, anchors, storage, 
     assert len(rb) == 8
     torch.manual_seed(0)
     sample = rb.sample()
-    assert sample.batch_size[0] == 4 and sample["index"].dtype == torch.int64
-    rows = torch.cat(list(CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), PDMScorer("v1"), batch_size=8,
-                                             total_scenes=8, shuffle=False)))
-    # every sampled row is the collected row of its scene (integer ids survive storage)
-    for i, idx in enumerate(sample["index"].tolist()):
-        torch.testing.assert_close(sample["candidates", "score"][i], rows["candidates", "score"][idx])
+    assert sample.batch_size[0] == 4 and sample["scene_index"].dtype == torch.int64
+    assert sorted(rb[:8]["scene_index"].tolist()) != list(range(8))
+    # every sampled row holds the labels of its own scene
+    ref = CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), PDMScorer("v1")).collect(sample["scene_index"])
+    torch.testing.assert_close(sample["candidates", "score"], ref["candidates", "score"])
+    torch.testing.assert_close(sample["expert", "trajectory"], scenes["expert", "trajectory"][sample["scene_index"]])
     if sampler == "prioritized":
         sample.set("td_error", torch.full((4,), 5.0))
         rb.update_tensordict_priority(sample)
@@ -108,16 +122,16 @@ def test_buffer_write_sample_persist_reload(tmp_path, scenes, anchors, storage, 
     rb2.loads(tmp_path / "saved")
     assert len(rb2) == 8
     torch.testing.assert_close(rb2[:8]["candidates", "score"], rb[:8]["candidates", "score"])
-    assert rb2[:8]["index"].tolist() == rb[:8]["index"].tolist()
+    assert rb2[:8]["scene_index"].tolist() == rb[:8]["scene_index"].tolist()
     if sampler == "prioritized":
         # the updated priorities are persisted (the C++ sum tree draws with its own generator)
         prio = [[buf._sampler._sum_tree[i] for i in range(8)] for buf in (rb, rb2)]
         assert prio[0] == prio[1] and max(prio[0]) > min(prio[0])
     else:
         torch.manual_seed(1)
-        a = rb.sample()["index"]
+        a = rb.sample()["scene_index"]
         torch.manual_seed(1)
-        assert torch.equal(a, rb2.sample()["index"])
+        assert torch.equal(a, rb2.sample()["scene_index"])
     del rb, rb2
     gc.collect()
 

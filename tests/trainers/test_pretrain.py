@@ -26,9 +26,43 @@ def tiny(data_root, run_dir, *extra):
     return [f"data.root={data_root}", "data.train_scenes=24", f"run_dir={run_dir}", *TINY, *extra]
 
 
+def fixed_batch_losses(run) -> tuple[dict, dict]:
+    """Every loss term on all train scenes of a run, for its initial planner (rebuilt as the run
+    built it: seed, then init_heads) and for its checkpoint."""
+    from omegaconf import OmegaConf
+
+    from idol_rl.data import load_scenes
+    from idol_rl.objectives import IDOLLoss
+    from idol_rl.trainers.common import gather, seed_everything
+    from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, build_planner, cache_rows, init_heads, prepare_data
+
+    cfg = OmegaConf.create(json.loads((run / "config.json").read_text()))
+    data = prepare_data(cfg)
+    seed_everything(int(cfg.seed))
+    planner = build_planner(cfg, data["anchors"])
+    scenes = load_scenes(data["train"])
+    rows = cache_rows(scenes, data["cache"], data["anchors"], planner.metrics)
+    init_heads(planner, rows, cfg)
+    batch = gather(scenes, data["train_features"], rows, FEATURE_KEYS, SCENE_KEYS)
+    loss = IDOLLoss.from_config(cfg.loss)
+
+    def terms():
+        planner.train()
+        with torch.no_grad():
+            out = loss(planner(batch.clone()))
+        return {k: float(v) for k, v in out.items() if k.startswith("loss_")}
+
+    before = terms()
+    planner.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["model"], strict=True)
+    return before, terms()
+
+
 def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, capsys):
     run = tmp_path / "run"
-    code = main(["pretrain", *tiny(data_root, run, "train.steps=16", "train.lr=2e-3", "train.checkpoint_every=8")])
+    # from the plain initialisation: init.anchor_prior / init.zero_offsets start L_im and L_off at the
+    # best scene-independent values, which 16 steps on 24 scenes do not beat (tests/trainers/test_init.py)
+    code = main(["pretrain", *tiny(data_root, run, "train.steps=16", "train.lr=2e-3", "train.checkpoint_every=8",
+                                   "init.anchor_prior=false", "init.zero_output=false", "init.zero_offsets=false")])
     assert code == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert out[-1] == f"run folder: {run}"
@@ -39,12 +73,12 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
     assert "| idol (ours) |" in (run / "report.md").read_text()
     hist = json.loads((run / "losses.json").read_text())
     assert len(hist) == 16
-    terms = [k for k in hist[0] if k != "loss_total"]
-    assert {"loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map"} <= set(terms)
-    for k in terms:
-        first = sum(h[k] for h in hist[:4]) / 4
-        last = sum(h[k] for h in hist[-4:]) / 4
-        assert last < first, (k, first, last)
+    assert {"loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map"} <= set(hist[0])
+    # every term is lower after training on one fixed batch (all 24 train scenes): the running
+    # losses of 4-scene batches differ more from batch to batch than 16 steps lower L_im
+    before, after = fixed_batch_losses(run)
+    for k in before:
+        assert after[k] < before[k], (k, before[k], after[k])
     # every loss term, the lr and the throughput reach the csv logger
     logged = {p.stem for p in (run / "csv").rglob("*.csv")}
     assert {"loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map", "lr", "scenes_per_s", "pdms"} <= logged, logged
@@ -52,31 +86,57 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
     assert ckpt["step"] == 16
 
 
-def test_finetune_runs_and_updates_the_collector(data_root, tmp_path, capsys):
-    pre = tmp_path / "pre"
+@pytest.fixture(scope="module")
+def pretrained(data_root, tmp_path_factory):
+    pre = tmp_path_factory.mktemp("pretrained") / "pre"
     assert main(["pretrain", *tiny(data_root, pre, "train.steps=2", "eval.baselines=false")]) == 0
-    ft = tmp_path / "ft"
-    from idol_rl.collectors import CandidateCollector
+    return pre
 
+
+FINETUNE = ["train.steps=4", "collector.batch_size=2", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
+            "progress=false", "threads=1", "eval.batch_size=2"]
+
+
+def finetune_spying_pushes(monkeypatch, cls, target_planner, args) -> list[bool]:
+    """Run finetune with ``cls._maybe_fallback_update`` spied: one entry per weight push, True
+    when the collector's planner (``target_planner(collector)``) then equals the learner's."""
     pushes = []
-    original = CandidateCollector._maybe_fallback_update
+    original = cls._maybe_fallback_update
 
     def spy(self, policy_or_weights=None, *, model_id=None):
         original(self, policy_or_weights, model_id=model_id)
-        pushes.append(all(torch.equal(a, b) for a, b in zip(self.policy.planner.parameters(), policy_or_weights.parameters(), strict=True)))
+        pairs = zip(target_planner(self).parameters(), policy_or_weights.parameters(), strict=True)
+        pushes.append(all(torch.equal(a, b) for a, b in pairs))
 
-    CandidateCollector._maybe_fallback_update = spy
-    try:
-        code = main(["finetune", f"checkpoint={pre}", f"run_dir={ft}", "train.steps=4", "collector.batch_size=2", "buffer.batch_size=2",
-                     "collector.update_every=2", "logger=csv", "progress=false", "threads=1", "eval.batch_size=2"])
-    finally:
-        CandidateCollector._maybe_fallback_update = original
-    assert code == 0 and pushes == [True, True]
+    monkeypatch.setattr(cls, "_maybe_fallback_update", spy)
+    assert main(["finetune", *args, *FINETUNE]) == 0
+    return pushes
+
+
+def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path, monkeypatch):
+    from idol_rl.collectors import CandidateCollector
+
+    ft = tmp_path / "ft"
+    args = [f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0"]
+    assert finetune_spying_pushes(monkeypatch, CandidateCollector, lambda c: c.policy.planner, args) == [True, True]
     report = json.loads((ft / "report.json").read_text())
     assert set(report) == {"idol (pretrained)", "idol (fine-tuned)"}
-    pre_w = torch.load(pre / "checkpoint.pt", weights_only=False)["model"]
+    pre_w = torch.load(pretrained / "checkpoint.pt", weights_only=False)["model"]
     ft_w = torch.load(ft / "checkpoint.pt", weights_only=False)["model"]
     assert any(not torch.equal(pre_w[k], ft_w[k]) for k in pre_w)
+    # PDM-Closed of the train split was computed once and kept next to the dataset
+    assert torch.load(data_root / "highway_train_n24_s3" / "pdm_closed_v1.pt", weights_only=True).shape == (24, 8, 3)
+
+
+def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_path, monkeypatch):
+    """collector.workers=1: a MultiCandidateCollector gets every push (sent to its worker too;
+    tests/collectors/test_multi.py checks the worker's batches) and checkpoints its batch in flight."""
+    from idol_rl.collectors import MultiCandidateCollector
+
+    args = [f"checkpoint={pretrained}", f"run_dir={tmp_path / 'ft'}", "collector.workers=1"]
+    assert finetune_spying_pushes(monkeypatch, MultiCandidateCollector, lambda c: c.reference.policy.planner, args) == [True, True]
+    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    assert state["collector"]["batches"] >= 4 and len(state["collector"]["pending"]) == 1
 
 
 def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
@@ -109,7 +169,7 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
 
 def test_config_is_strict_and_complete():
     cfg = compose("pretrain")
-    assert cfg.train.lr == 2e-3 and cfg.train.weight_decay == 1e-4 and cfg.train.steps == 300 and cfg.model.num_anchors == 16
+    assert cfg.train.lr == 2e-4 and cfg.train.weight_decay == 1e-4 and cfg.train.steps == 300 and cfg.model.num_anchors == 16
     assert main(["pretrain", "train.nonsense=1"]) == 2
     assert main(["pretrain", "+extra=1"]) == 2
     assert main(["finetune", "checkpoint=x", "collector.nonsense=1"]) == 2
