@@ -2,9 +2,12 @@
 
 Part 1 (``--dataset DIR``, a dataset with a feature cache at idol_small sizes, e.g. the
 default pretrain run's ``runs/pretrain_data/highway_train_n160_s0``): for ``--steps``
-reward fine-tuning steps, the time spent collecting (planner forward of the collector's
-copy), scoring (PDMScorer on the K candidates) and in the learner's model step (forward,
-loss, backward, AdamW), scenes per second of the learner, and the peak resident memory.
+reward fine-tuning steps (the loop of idol_rl/trainers/finetune.py, PDM-Closed computed once
+per scene), the time spent collecting (planner forward of the collector's copy), scoring
+(PDMScorer on the K candidates) and in the learner's model step (forward, loss, backward,
+AdamW), scenes per second end to end and in the learner, and the peak resident memory;
+once per ``--workers`` count (0: collection in the learner's process; N: a
+MultiCandidateCollector with N worker processes, whose scoring overlaps the learner step).
 
 Part 2 (``--dry-scenes N --dry-anchors K``): lays out a replay buffer of N rows with K
 candidates each (LazyMemmapStorage) and a metric cache of [N, K, 7] float32 labels
@@ -14,7 +17,7 @@ memory-mapped, never loaded whole.
 
 The last line is one JSON object with every figure.
 
-    python benchmarks/bench_training.py --dataset runs/pretrain_data/highway_train_n160_s0 --steps 10
+    python benchmarks/bench_training.py --dataset runs/pretrain_data/highway_train_n160_s0 --steps 10 --workers 0,1,2
     python benchmarks/bench_training.py --dry-scenes 100000 --dry-anchors 256
 """
 
@@ -48,46 +51,53 @@ def peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def throughput(dataset: str, steps: int, batch: int) -> dict:
+def throughput(dataset: str, steps: int, batch: int, workers: int) -> dict:
+    """The fine-tuning loop of idol_rl/trainers/finetune.py (collect a batch, one learner
+    step, push the weights) timed phase by phase, with ``workers`` collector processes."""
+    from functools import partial
+
     from omegaconf import OmegaConf
 
-    from idol_rl.collectors import CandidateCollector, PlannerCandidatePolicy
+    from idol_rl.collectors import MultiCandidateCollector
     from idol_rl.data import load_scenes
     from idol_rl.modules import IDOLPlanner
     from idol_rl.objectives import IDOLLoss, total_loss
     from idol_rl.sensors import load_features
-    from idol_rl.sim import PDMScorer
-    from idol_rl.trainers.common import gather
+    from idol_rl.trainers.common import gather, prepare_pdm_closed
+    from idol_rl.trainers.finetune import make_collector
     from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS
 
+    root = Path(__file__).resolve().parent.parent
     scenes, features = load_scenes(dataset), load_features(dataset)
     torch.manual_seed(0)
     anchors = scenes["expert", "trajectory"][torch.randperm(scenes.shape[0])[:16]].clone()
-    cfg = OmegaConf.to_container(OmegaConf.load(Path(__file__).resolve().parent.parent / "configs/model/idol_small.yaml"))
-    cfg["reward"]["candidates"] = "candidate"
+    cfg = OmegaConf.to_container(OmegaConf.load(root / "configs/model/idol_small.yaml"))
     learner = IDOLPlanner.from_config(cfg, anchors=anchors)
-    actor = IDOLPlanner.from_config(cfg, anchors=anchors)
-    actor.load_state_dict(learner.state_dict())
-    loss_cfg = OmegaConf.to_container(OmegaConf.load(Path(__file__).resolve().parent.parent / "configs/loss/idol.yaml"))
+    loss_cfg = OmegaConf.to_container(OmegaConf.load(root / "configs/loss/idol.yaml"))
     loss_cfg["sim"].update(candidates="candidate", match_atol=None)
     loss = IDOLLoss.from_config(loss_cfg)
     opt = torch.optim.AdamW(learner.parameters(), lr=2e-4, weight_decay=1e-4)
-    scorer = PDMScorer("v1")
+    t = time.perf_counter()
+    pdm = prepare_pdm_closed(Path(dataset), "v1")  # once per scene (cached next to the dataset after the first run)
+    pdm_s = time.perf_counter() - t
+    create = partial(make_collector, Path(dataset), None, learner, pdm, version="v1", noise_std=0.0, batch_size=batch, seed=0)
     timed = {"collect": 0.0, "score": 0.0, "model": 0.0}
-    real_call = scorer.__call__
+    if workers == 0:
+        col = create()
+        real_call = col.scorer.__call__
 
-    class TimedScorer:
-        metric_keys, aggregate_key = scorer.metric_keys, scorer.aggregate_key
-
-        def __call__(self, *a, **k):
+        def timed_score(*a, **k):
             t = time.perf_counter()
             out = real_call(*a, **k)
             timed["score"] += time.perf_counter() - t
             return out
 
-    col = CandidateCollector(scenes, PlannerCandidatePolicy(actor), TimedScorer(), features=features, batch_size=batch)
+        col.scorer = type("TimedScorer", (), {"metric_keys": col.scorer.metric_keys, "aggregate_key": col.scorer.aggregate_key,
+                                              "__call__": staticmethod(timed_score)})()
+    else:
+        col = MultiCandidateCollector(create, num_workers=workers)
     it = iter(col)
-    next(it)  # warm-up
+    next(it)  # warm-up (worker start-up)
     timed.update(collect=0.0, score=0.0)
     start = time.perf_counter()
     for _ in range(steps):
@@ -104,12 +114,16 @@ def throughput(dataset: str, steps: int, batch: int) -> dict:
         col.update_policy_weights_(learner)
     wall = time.perf_counter() - start
     col.shutdown()
-    return {
-        "steps": steps, "batch": batch, "step_s": wall / steps, "scenes_per_s": steps * batch / wall,
-        "learner_scenes_per_s": steps * batch / timed["model"],
-        "fraction_scoring": timed["score"] / wall, "fraction_collecting_policy": (timed["collect"] - timed["score"]) / wall,
+    res = {
+        "workers": workers, "steps": steps, "batch": batch, "step_s": wall / steps, "scenes_per_s": steps * batch / wall,
+        "learner_scenes_per_s": steps * batch / timed["model"], "pdm_closed_s": pdm_s,
         "fraction_model": timed["model"] / wall, "peak_rss_mib": peak_mib(), "threads": torch.get_num_threads(),
     }
+    if workers == 0:
+        res.update(fraction_scoring=timed["score"] / wall, fraction_collecting_policy=(timed["collect"] - timed["score"]) / wall)
+    else:  # scoring and the collector's policy run in the workers: what the learner waits for
+        res.update(fraction_waiting_for_collector=timed["collect"] / wall)
+    return res
 
 
 def dry_run(n: int, k: int, rows: int) -> dict:
@@ -122,7 +136,7 @@ def dry_run(n: int, k: int, rows: int) -> dict:
         gen = torch.Generator().manual_seed(0)
 
         def make(b: int, start: int) -> TensorDict:
-            return TensorDict({"index": torch.arange(start, start + b),
+            return TensorDict({"scene_index": torch.arange(start, start + b),
                                "expert": {"trajectory": torch.randn(b, 8, 3, generator=gen)},
                                "candidates": {"trajectory": torch.randn(b, k, 8, 3, generator=gen), "score": torch.rand(b, k, generator=gen),
                                               **{m: torch.rand(b, k, generator=gen) for m in ("nc", "dac", "ep", "ttc", "comfort")}}},
@@ -159,7 +173,9 @@ def main(argv=None) -> dict:
     p.add_argument("--dataset", default=None, help="dataset folder with an idol_small feature cache (part 1)")
     p.add_argument("--steps", type=int, default=10)
     p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=1, help="torch threads of the learner (and of each collector worker)")
+    p.add_argument("--workers", type=lambda v: [int(x) for x in v.split(",")], default=[0, 1],
+                   help="collector worker counts to compare, comma-separated (0: in the learner's process)")
     p.add_argument("--dry-scenes", type=int, default=100_000)
     p.add_argument("--dry-anchors", type=int, default=256)
     p.add_argument("--dry-rows", type=int, default=4096)
@@ -173,11 +189,16 @@ def main(argv=None) -> dict:
               f"by {out['file_rss_growth_mib']:.0f} MiB after {out['rows_written']} scattered writes and samples "
               f"({out['write_rows_per_s']:.0f} rows/s written, {out['sample_rows_per_s']:.0f} rows/s sampled)")
     if args.dataset:
-        out.update(throughput(args.dataset, args.steps, args.batch))
-        print(f"idol_small fine-tuning step (B={out['batch']}, {out['threads']} threads): {out['step_s']:.2f} s, "
-              f"{out['scenes_per_s']:.2f} scenes/s end to end ({out['learner_scenes_per_s']:.2f} in the learner); "
-              f"scoring {100 * out['fraction_scoring']:.0f} %, collector policy {100 * out['fraction_collecting_policy']:.0f} %, "
-              f"model {100 * out['fraction_model']:.0f} %; peak RSS {out['peak_rss_mib']:.0f} MiB")
+        runs = []
+        for w in args.workers:
+            r = throughput(args.dataset, args.steps, args.batch, w)
+            runs.append(r)
+            where = (f"scoring {100 * r['fraction_scoring']:.0f} %, collector policy {100 * r['fraction_collecting_policy']:.0f} %"
+                     if w == 0 else f"waiting for the {w} collector workers {100 * r['fraction_waiting_for_collector']:.0f} %")
+            print(f"idol_small fine-tuning step (B={r['batch']}, {r['threads']} threads, collector workers {w}): {r['step_s']:.2f} s, "
+                  f"{r['scenes_per_s']:.2f} scenes/s end to end ({r['learner_scenes_per_s']:.2f} in the learner); "
+                  f"{where}, model {100 * r['fraction_model']:.0f} %; peak RSS {r['peak_rss_mib']:.0f} MiB")
+        out["throughput"] = runs
     out["load_average"] = os.getloadavg()[0]
     print(json.dumps(out))
     return out
