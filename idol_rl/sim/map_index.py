@@ -354,13 +354,10 @@ class MapIndex:
         cell, seg = self._cell_edge_pairs(feat, scene)
         # Compressed rows: only cells that list an edge get one (the grid of a long map is
         # mostly empty); the last row is the empty sentinel.
-        occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
+        occupied, per_cell, row, rank = _runs(cell)
         row_of = torch.full((self.num_cells + 1,), occupied.numel(), dtype=torch.long, device=device)
         row_of[occupied] = torch.arange(occupied.numel(), device=device)
         width = max(int(per_cell.max()) if per_cell.numel() else 1, 1)
-        start = torch.cumsum(per_cell, 0) - per_cell
-        row = row_of[cell]
-        rank = torch.arange(cell.numel(), device=device) - start[row]
         table = torch.full((occupied.numel() + 1, width), pad_value, dtype=torch.long, device=device)
         table[row, rank] = seg
         return row_of, table
@@ -444,13 +441,11 @@ class _Layer:
         self.blocks: list[_Block | None] = []
         if not cell.numel():
             return
-        occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
+        occupied, per_cell, pair_occ, rank = _runs(cell)
         widths = [2]
         while widths[-1] < int(per_cell.max()):
             widths.append(widths[-1] * 2)
         tier_occ = torch.bucketize(per_cell, torch.tensor(widths, device=device))  # smallest width >= count
-        pair_occ = torch.repeat_interleave(torch.arange(occupied.numel(), device=device), per_cell)
-        rank = torch.arange(cell.numel(), device=device) - (torch.cumsum(per_cell, 0) - per_cell)[pair_occ]
         self.tier[occupied] = tier_occ
         for j, w in enumerate(widths):
             cells_j = occupied[tier_occ == j]
@@ -528,6 +523,15 @@ class _Block:
             by = ry - uy * length
             covered |= self.disc_b.index_select(0, row) & (bx * bx + by * by <= r2)
         return covered
+
+
+def _runs(cell: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Runs of equal values in a sorted [N] tensor of cell ids: the cells [R], their counts
+    [R], each element's run [N] and its rank inside the run [N]."""
+    occupied, per_cell = torch.unique_consecutive(cell, return_counts=True)
+    run = torch.repeat_interleave(torch.arange(occupied.numel(), device=cell.device), per_cell)
+    rank = torch.arange(cell.numel(), device=cell.device) - (torch.cumsum(per_cell, 0) - per_cell)[run]
+    return occupied, per_cell, run, rank
 
 
 def simplify_polylines(pts: torch.Tensor, valid: torch.Tensor, block: int, tolerance: float) -> tuple[torch.Tensor, torch.Tensor]:
