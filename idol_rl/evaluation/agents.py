@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 
 from idol_rl.data.dataset import atomic_write_text
@@ -53,8 +53,6 @@ def train_ego_mlp(ego_status: torch.Tensor, expert: torch.Tensor, *, steps: int 
                   hidden: int = 256) -> EgoStatusMLP:
     """Fit :class:`EgoStatusMLP` with L1 on (ego status [N, 8], expert [N, 8, 3]), full batch."""
     torch.manual_seed(seed)
-    from tensordict import TensorDict
-
     model = EgoStatusMLP(hidden)
     opt = torch.optim.Adam(model.parameters(), lr=lr)
     batch = TensorDict({"obs": {"ego_status": ego_status.float()}}, batch_size=[ego_status.shape[0]])
@@ -66,39 +64,111 @@ def train_ego_mlp(ego_status: torch.Tensor, expert: torch.Tensor, *, steps: int 
     return model.eval()
 
 
-def planner_agent(planner: nn.Module) -> Agent:
-    """The planner's selected trajectory ("plan", "selected") in eval mode, [B, 8, 3]."""
+class PlannerAgent:
+    """A planner as an agent: calling it gives the selected trajectory ("plan", "selected")
+    [B, 8, 3] in eval mode; :meth:`plan` gives the planner's whole output (its K candidates
+    ("plan", "trajectory") [B, K, 8, 3], ("plan", "score") [B, K], the head logits), which
+    :func:`score_scenes` scores candidate by candidate."""
 
-    def act(batch: TensorDictBase) -> torch.Tensor:
-        planner.eval()
+    def __init__(self, planner: nn.Module):
+        self.planner = planner
+
+    def plan(self, batch: TensorDictBase) -> TensorDictBase:
+        self.planner.eval()
         with torch.no_grad():
-            out = planner(batch.select(*planner.in_keys).clone())
-        return out.get(("plan", "selected")).float()
+            return self.planner(batch.select(*self.planner.in_keys).clone())
 
-    return act
+    def __call__(self, batch: TensorDictBase) -> torch.Tensor:
+        return self.plan(batch).get(("plan", "selected")).float()
 
 
-def evaluate_agents(scenes: TensorDictBase, features: TensorDictBase | None, agents: Mapping[str, Agent], scorer: PDMScorer,
-                    *, batch_size: int = 16) -> dict[str, dict[str, float]]:
-    """Mean sub-metrics and aggregate of each agent over the scenes: agent -> metric -> value.
+def planner_agent(planner: nn.Module) -> PlannerAgent:
+    """The planner's selected trajectory ("plan", "selected") in eval mode, [B, 8, 3]."""
+    return PlannerAgent(planner)
 
-    The scorer's PDM-Closed reference (for EP) is computed once per batch and shared by
-    every agent; an agent called ``pdm_closed`` gets that very trajectory.
-    """
-    sums: dict[str, dict[str, float]] = {name: {} for name in agents}
+
+def scene_batches(scenes: TensorDictBase, features: TensorDictBase | None, batch_size: int) -> Iterator[TensorDict]:
+    """Yield batch TensorDicts [B] (the last one shorter) over the scenes in order: the scenes
+    joined with their features, in memory."""
     n = int(scenes.shape[0])
     for start in range(0, n, batch_size):
         idx = torch.arange(start, min(start + batch_size, n))
         batch = scenes[idx].to_tensordict()
         if features is not None:
             batch.update(features[idx].to_tensordict())
+        yield batch
+
+
+#: planner outputs :func:`score_scenes` keeps per candidate, beside the candidates' true scores
+PLAN_OUTPUT_KEYS = (("plan", "score"), ("plan", "imitation_logit"))
+
+
+def score_scenes(scenes: TensorDictBase, features: TensorDictBase | None, agents: Mapping[str, Agent], scorer: PDMScorer,
+                 *, batch_size: int = 16, candidates: bool = False) -> dict[str, TensorDict]:
+    """Per-scene sub-metrics and aggregate of each agent's plan: agent -> TensorDict [N].
+
+    Each TensorDict [N] holds one float entry [N] per ``scorer.metric_keys`` and
+    ``scorer.aggregate_key`` (values in [0, 1]). The scorer's PDM-Closed reference (for EP)
+    is computed once per batch and shared by every agent; an agent called ``pdm_closed``
+    (:func:`PDM_CLOSED`) gets that very trajectory.
+
+    With ``candidates``, a :class:`PlannerAgent` has all its K candidates ("plan",
+    "trajectory") scored against the same reference, and its TensorDict [N] also holds
+    ("candidates", m) [N, K] for every metric and the aggregate, ``chosen`` [N] int64 (the
+    candidate that is ("plan", "selected"), the argmax of ("plan", "score")), the outputs
+    :data:`PLAN_OUTPUT_KEYS` and ("plan", "metric_logit", m) [N, K]; its per-scene metrics
+    are those of its chosen candidate.
+    """
+    if int(scenes.shape[0]) == 0:
+        raise ValueError("score_scenes: no scenes to score")
+    keys = (*scorer.metric_keys, scorer.aggregate_key)
+    parts: dict[str, list[TensorDict]] = {name: [] for name in agents}
+    for batch in scene_batches(scenes, features, batch_size):
         pdm = scorer.pdm_closed(batch)  # [B, 8, 3]
         for name, agent in agents.items():
+            if candidates and isinstance(agent, PlannerAgent):
+                parts[name].append(_score_candidates(agent.plan(batch), batch, scorer, pdm, keys))
+                continue
             traj = pdm if agent is PDM_CLOSED else agent(batch)
             result = scorer(batch, traj[:, None], pdm_closed=pdm)  # [B, 1]
-            for m in (*scorer.metric_keys, scorer.aggregate_key):
-                sums[name][m] = sums[name].get(m, 0.0) + float(result[m].sum())
-    return {name: {m: v / n for m, v in row.items()} for name, row in sums.items()}
+            parts[name].append(TensorDict({m: result[m][:, 0].float() for m in keys}, batch_size=[traj.shape[0]]))
+    return {name: torch.cat(rows) for name, rows in parts.items()}
+
+
+def _score_candidates(out: TensorDictBase, batch: TensorDictBase, scorer: PDMScorer, pdm: torch.Tensor, keys) -> TensorDict:
+    """One batch of :func:`score_scenes` for a planner's output: every candidate scored."""
+    traj = out.get(("plan", "trajectory")).float()  # [B, K, 8, 3]
+    result = scorer(batch, traj, pdm_closed=pdm)  # [B, K]
+    b = traj.shape[0]
+    # the candidate the planner executes: ("plan", "selected") among the candidates (the best
+    # scored of those equal to it: the argmax of ("plan", "score") as ScoreFusion.select picks)
+    match = (traj == out.get(("plan", "selected")).float()[:, None]).flatten(2).all(-1)  # [B, K]
+    if not bool(match.any(-1).all()):
+        raise ValueError("score_scenes: ('plan', 'selected') is not one of the candidates ('plan', 'trajectory') in every scene")
+    chosen = torch.where(match, out.get(("plan", "score")), -torch.inf).argmax(-1)  # [B]
+    rows = torch.arange(b)
+    td = TensorDict({m: result[m][rows, chosen].float() for m in keys}, batch_size=[b])
+    td.set("chosen", chosen)
+    for m in keys:
+        td.set(("candidates", m), result[m].float())
+    logits = out.get(("plan", "metric_logit"))
+    for key in (*PLAN_OUTPUT_KEYS, *(("plan", "metric_logit", m) for m in logits.keys())):
+        td.set(key, out.get(key).float())
+    return td
+
+
+def evaluate_agents(scenes: TensorDictBase, features: TensorDictBase | None, agents: Mapping[str, Agent], scorer: PDMScorer,
+                    *, batch_size: int = 16) -> dict[str, dict[str, float]]:
+    """Mean sub-metrics and aggregate of each agent over the scenes: agent -> metric -> value
+    (the per-scene values of :func:`score_scenes`, averaged)."""
+    return mean_scores(score_scenes(scenes, features, agents, scorer, batch_size=batch_size), scorer)
+
+
+def mean_scores(scores: Mapping[str, TensorDictBase], scorer: PDMScorer) -> dict[str, dict[str, float]]:
+    """agent -> metric -> mean over the scenes of :func:`score_scenes`' per-scene values
+    (``scorer.metric_keys`` then ``scorer.aggregate_key``)."""
+    keys = (*scorer.metric_keys, scorer.aggregate_key)
+    return {name: {m: float(td[m].double().mean()) for m in keys} for name, td in scores.items()}
 
 
 def PDM_CLOSED(batch: TensorDictBase) -> torch.Tensor:  # noqa: N802 - a marker agent, see evaluate_agents
@@ -117,10 +187,12 @@ def format_table(report: Mapping[str, Mapping[str, float]], title: str = "") -> 
     return "\n".join(lines)
 
 
-def write_report(run_dir: str | os.PathLike, report: Mapping[str, Mapping[str, float]], title: str) -> tuple[Path, Path]:
-    """report.md (the table, values x 100) and report.json (agent -> metric -> value in [0, 1])."""
+def write_report(run_dir: str | os.PathLike, report: Mapping[str, Mapping[str, float]], title: str, *,
+                 extra_markdown: str = "") -> tuple[Path, Path]:
+    """report.md (the table, values x 100, then ``extra_markdown``) and report.json (agent ->
+    metric -> value in [0, 1])."""
     run_dir = Path(run_dir)
     md, js = run_dir / "report.md", run_dir / "report.json"
-    atomic_write_text(md, format_table(report, title) + "\n")
+    atomic_write_text(md, format_table(report, title) + (f"\n\n{extra_markdown}" if extra_markdown else "") + "\n")
     atomic_write_text(js, json.dumps(report, indent=2, sort_keys=True) + "\n")
     return md, js
