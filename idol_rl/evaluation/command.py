@@ -1,12 +1,11 @@
-"""``idol-rl eval checkpoint=RUN``: score a trained planner (and the baselines) on its test split."""
+"""``idol-rl eval checkpoint=RUN``: score a trained planner (and the baselines) on its test split:
+report.md (PDMS table and diagnostics), report.json, diagnostics.json and per_scene.csv in ``out``."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
-
-from idol_rl.evaluation.agents import format_table, write_report
 
 
 def eval_command(cfg: DictConfig) -> int:
@@ -26,11 +25,11 @@ def eval_command(cfg: DictConfig) -> int:
     run_cfg.eval.ego_mlp_steps = int(cfg.ego_mlp_steps)
     candidates = cfg.reward_candidates or state["model_config"]["reward"]["eval_candidates"] or state["model_config"]["reward"]["candidates"]
     planner = planner_from_checkpoint(state, str(candidates))
-    report = evaluate(run_cfg, planner, prepare_data(run_cfg), with_baselines=bool(cfg.baselines))
+    evaluation = evaluate(run_cfg, planner, prepare_data(run_cfg), with_baselines=bool(cfg.baselines))
     out = Path(cfg.out) if cfg.out else (Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent) / "eval"
     out.mkdir(parents=True, exist_ok=True)
     title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({run_cfg.scorer_version} scorer, values x 100)"
-    write_report(out, report, title)
-    print(format_table(report, title))
+    evaluation.write(out, title)
+    print(evaluation.markdown(title))
     print(f"report folder: {out}")
     return 0

@@ -25,13 +25,13 @@ from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
 from idol_rl.data.keys import Split
 from idol_rl.evaluation import (
     PDM_CLOSED,
+    Evaluation,
     constant_velocity,
-    evaluate_agents,
-    format_table,
+    diagnose,
     human_log,
     planner_agent,
+    score_scenes,
     train_ego_mlp,
-    write_report,
 )
 from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss, total_loss
@@ -144,17 +144,22 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
             torch.nn.init.zeros_(planner.planning.offset_head[-1].bias)
 
 
-def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> dict:
-    """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines."""
+def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> Evaluation:
+    """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines;
+    with the planner's reward-learning diagnostics (every candidate scored, heads against the
+    per-anchor prior of the metric cache) and the per-family and per-scene figures."""
     scorer = PDMScorer(str(cfg.scorer_version))
     agents = {"idol (ours)": planner_agent(planner)}
+    train_scenes = load_scenes(data["train"])
     if with_baselines:
-        train_scenes = load_scenes(data["train"])
         mlp = train_ego_mlp(train_scenes["obs", "ego_status"].clone(), train_scenes["expert", "trajectory"].clone(), steps=int(cfg.eval.ego_mlp_steps), seed=int(cfg.seed))
         agents.update({"constant velocity": constant_velocity, "ego-status MLP": lambda b: mlp(b).detach(),
                        "PDM-Closed (privileged)": PDM_CLOSED, "human log": human_log})
     test = load_scenes(data["test"])
-    return evaluate_agents(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size))
+    scores = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
+    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
+    priors, _ = label_priors(rows, planner.metrics, tau=float(cfg.loss.im.tau), squared=bool(cfg.loss.im.squared))
+    return diagnose(test, scores, scorer, priors)
 
 
 def pretrain(cfg: DictConfig) -> int:
@@ -266,18 +271,18 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
         return 0
     dump_json(run_dir / "losses.json", history)
     t1 = time.perf_counter()
-    report = evaluate(cfg, planner, data, with_baselines=bool(cfg.eval.baselines))
+    evaluation = evaluate(cfg, planner, data, with_baselines=bool(cfg.eval.baselines))
     eval_s = time.perf_counter() - t1
-    log_scalars(logger, {f"eval/{a}/{m}": v for a, row in report.items() for m, v in row.items()}, step)
+    log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)
     n_test = int(cfg.data.test_scenes)
     title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {cfg.scorer_version} scorer, values x 100)"
-    write_report(run_dir, report, title)
+    evaluation.write(run_dir, title)
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
                                         "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
                                         "replicas_equal": replicas_equal})
     close_logger(logger)
-    print(format_table(report, title))
+    print(evaluation.markdown(title))
     print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, evaluation {eval_s:.0f} s)")
     print(f"run folder: {run_dir}")
     return 0

@@ -70,4 +70,13 @@ def test_eval_command_on_a_pretrained_run(small_dataset, tmp_path, capsys):
     assert capsys.readouterr().out.strip().splitlines()[-1] == f"report folder: {run / 'eval'}"
     again = json.loads((run / "eval" / "report.json").read_text())
     assert again == pre  # the strictly loaded checkpoint scores as the trained planner did
+    # the diagnostics beside the report, the same for the run and for idol-rl eval
+    diag = json.loads((run / "diagnostics.json").read_text())
+    assert json.loads((run / "eval" / "diagnostics.json").read_text()) == diag
+    heads = diag["planners"]["idol (ours)"]["heads"]
+    assert set(heads) == {"nc", "dac", "ep", "ttc", "comfort"} and all("prior" in h for h in heads.values())
+    assert diag["overall"]["idol (ours)"] == pre["idol (ours)"]["pdms"]
+    rows = (run / "eval" / "per_scene.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 2 and rows[0].startswith("agent,scene_index,scene_id,seed,family,nc,")
+    assert "Planner selection" in (run / "eval" / "report.md").read_text()
     assert main(["eval", "checkpoint=x", "nonsense=1"]) == 2
