@@ -29,14 +29,18 @@ from __future__ import annotations
 
 import copy
 import time
+from collections.abc import Mapping
 from functools import partial
 from pathlib import Path
 
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+from torch import nn
 from tqdm import tqdm
 
 from idol_rl.collectors import (
+    INDEX_KEY,
     CandidateCollector,
     MultiCandidateCollector,
     PlannerCandidatePolicy,
@@ -44,8 +48,9 @@ from idol_rl.collectors import (
     reward_head_error,
 )
 from idol_rl.data import load_scenes
-from idol_rl.evaluation import evaluate_agents, format_table, planner_agent, write_report
+from idol_rl.evaluation import diagnose, planner_agent, score_scenes
 from idol_rl.modules import IDOLPlanner
+from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.objectives import IDOLLoss, total_loss
 from idol_rl.sim import PDMScorer
 from idol_rl.trainers.common import (
@@ -64,7 +69,7 @@ from idol_rl.trainers.common import (
     seed_everything,
     set_rng_state,
 )
-from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, prepare_data
+from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, cache_rows, label_priors, prepare_data
 
 
 def planner_from_checkpoint(state: dict, reward_candidates: str) -> IDOLPlanner:
@@ -77,16 +82,97 @@ def planner_from_checkpoint(state: dict, reward_candidates: str) -> IDOLPlanner:
     return planner
 
 
+def exploration_options(cfg: Mapping) -> dict:
+    """PlannerCandidatePolicy's exploration arguments from ``collector.exploration``
+    (``samples``, ``top_m``, and the Gaussian's ``sigma``, ``correlation_s``, ``ramp``)."""
+    cfg = dict(cfg)
+    samples = int(cfg["samples"])
+    noise = TrajectoryGaussian(list(cfg["sigma"]), correlation_s=float(cfg["correlation_s"]), ramp=bool(cfg["ramp"]))
+    return {"samples": samples, "exploration": noise if samples > 0 else None,
+            "top_m": None if cfg["top_m"] is None else int(cfg["top_m"])}
+
+
 def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch.Tensor, *, version: str, noise_std: float,
-                   batch_size: int, seed: int) -> CandidateCollector:
+                   batch_size: int, seed: int, exploration: Mapping | None = None) -> CandidateCollector:
     """The fine-tuning collector: a copy of the planner over the memory-mapped train split and
-    its feature cache, scored by PDMScorer against the precomputed PDM-Closed of each scene.
-    Module-level and cheap, so :class:`MultiCandidateCollector` calls it in each worker."""
+    its feature cache, scored by PDMScorer against the precomputed PDM-Closed of each scene;
+    with ``exploration`` (``collector.exploration``) it also draws and scores samples around
+    the candidates. Module-level and cheap, so :class:`MultiCandidateCollector` calls it in
+    each worker."""
     from idol_rl.sensors import load_features
 
-    policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed)
+    explore = exploration_options(exploration) if exploration is not None else {}
+    policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed, **explore)
     return CandidateCollector(load_scenes(train), policy, PDMScorer(version), features=load_features(train, sensors),
                               batch_size=batch_size, total_scenes=-1, shuffle=True, seed=seed, pdm_closed=pdm_closed)
+
+
+def freeze_batchnorm(module: nn.Module) -> int:
+    """Put every BatchNorm of ``module`` in eval mode: it normalises with its running statistics
+    and no longer updates them (its affine weights still train). Call after each ``train()``.
+    Returns the number of BatchNorm modules. Why: a fine-tuning batch of a few scenes moves the
+    running statistics of the pretrained backbone further than the weights move (issue 11)."""
+    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    for m in norms:
+        m.eval()
+    return len(norms)
+
+
+def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
+    """AdamW groups: the selection head at ``train.selection_lr``, the offset head at
+    ``train.offset_lr``, the rest at ``train.lr``. A group at lr 0 is frozen (no gradient is
+    computed for it). The new heads need a larger lr than the trunk: AdamW moves a weight by
+    about lr per step, and the selection logit starts at zero."""
+    heads = {"selection": planner.selection, "offset": planner.planning.offset_head}
+    rates = {"selection": float(cfg.selection_lr), "offset": float(cfg.offset_lr)}
+    owned = {id(p) for m in heads.values() if m is not None for p in m.parameters()}
+    groups = [("trunk", float(cfg.lr), [p for p in planner.parameters() if id(p) not in owned])]
+    groups += [(name, rates[name], list(m.parameters())) for name, m in heads.items() if m is not None]
+    out = []
+    for name, lr, params in groups:
+        if lr < 0:
+            raise ValueError(f"train.{'lr' if name == 'trunk' else name + '_lr'} must be >= 0, got {lr}")
+        if lr == 0:
+            for p in params:
+                p.requires_grad_(False)
+        else:
+            out.append({"name": name, "params": params, "lr": lr})
+    if not out:
+        raise ValueError("train: every learning rate is 0, nothing would train")
+    return out
+
+
+@torch.no_grad()
+def reference_outputs(planner: IDOLPlanner, scenes, features, batch_size: int) -> TensorDict:
+    """The pretrained planner's offsets [N, K, 8, 3] and selection scores [N, K] on every scene
+    (eval mode), computed once: the frozen copy the reference term (``loss.ref``) compares to."""
+    planner.eval()
+    rows = []
+    for start in range(0, int(scenes.shape[0]), batch_size):
+        idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
+        batch = features[idx].select(*FEATURE_KEYS[:2]).to_tensordict()
+        batch.update(scenes[idx].select(*SCENE_KEYS).to_tensordict())
+        out = planner(batch)
+        rows.append(TensorDict({"offset": out.get(("plan", "offset")), "score": out.get(("plan", "score"))}, batch_size=[idx.numel()]))
+    return torch.cat(rows)
+
+
+def weight_change(before: Mapping[str, torch.Tensor], planner: nn.Module) -> dict[str, float]:
+    """Max and mean |w - w0| over the parameters (overall and per top-level part), and the max
+    change of the BatchNorm running statistics (0 when they are frozen)."""
+    params = dict(planner.named_parameters())
+    out: dict[str, float] = {}
+    parts: dict[str, list[torch.Tensor]] = {}
+    for name, p in params.items():
+        parts.setdefault(name.split(".")[0], []).append((p.detach() - before[name]).abs().flatten())
+    every = torch.cat([d for ds in parts.values() for d in ds])
+    out["max"], out["mean"] = float(every.max()), float(every.mean())
+    for part, ds in sorted(parts.items()):
+        flat = torch.cat(ds)
+        out[f"{part}_max"], out[f"{part}_mean"] = float(flat.max()), float(flat.mean())
+    stats = [(b - before[n]).abs().max() for n, b in planner.named_buffers() if n.endswith(("running_mean", "running_var"))]
+    out["batchnorm_running_stats_max"] = float(torch.stack(stats).max()) if stats else 0.0
+    return out
 
 
 def finetune(cfg: DictConfig) -> int:
@@ -115,15 +201,25 @@ def finetune(cfg: DictConfig) -> int:
     if mode != pretrained_mode:  # the switch alone changes what is selected: show both
         agents = {"idol (pretrained)": planner_agent(planner_from_checkpoint(source, pretrained_mode)),
                   f"idol (pretrained, reward heads on {mode}s)": planner_agent(planner)}
-    before = evaluate_agents(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size))
+    before = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
     loss_fn = IDOLLoss.from_config(cfg.loss)
+    needs_samples = "group_offset" in loss_fn.enabled_terms or (
+        "group_selection" in loss_fn.enabled_terms and loss_fn.terms["group_selection"].reward != "candidate")
+    if needs_samples and int(cfg.collector.exploration.samples) < 1:
+        raise ValueError("loss.weights.group_offset > 0 (or loss.group_selection.reward on samples) needs exploration "
+                         "samples: set collector.exploration.samples >= 1")
     steps = int(cfg.train.steps)
-    opt, sched = make_optimizer(planner, cfg.train, steps)
+    opt, sched = make_optimizer(parameter_groups(planner, cfg.train), cfg.train, steps)
     train_scenes = load_scenes(data["train"])
+    initial = {name: p.detach().clone() for name, p in [*planner.named_parameters(), *planner.named_buffers()]}
+    reference = None
+    if "ref" in loss_fn.enabled_terms:  # the frozen pretrained planner's outputs on every train scene
+        reference = reference_outputs(planner_from_checkpoint(source, mode), train_scenes, data["train_features"],
+                                      int(cfg.eval.batch_size))
     # the collector's copy of the planner (in each worker), refreshed by update_policy_weights_
     create = partial(make_collector, data["train"], data["sensors"], planner, prepare_pdm_closed(data["train"], version),
                      version=version, noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
-                     seed=int(cfg.seed))
+                     seed=int(cfg.seed), exploration=OmegaConf.to_container(cfg.collector.exploration, resolve=True))
     workers = int(cfg.collector.workers)
     if workers < 0:
         raise ValueError(f"collector.workers must be >= 0, got {workers}")
@@ -158,14 +254,18 @@ def finetune(cfg: DictConfig) -> int:
             t = time.perf_counter()
             sample = rb.sample()
             batch = gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS)
+            if reference is not None:
+                batch.set("reference", reference[batch.get(INDEX_KEY)])
             planner.train()
+            if bool(cfg.train.freeze_batchnorm):
+                freeze_batchnorm(planner)
             out = planner(batch)
             losses = loss_fn(out)
             total = total_loss(losses)
             opt.zero_grad(set_to_none=True)
             total.backward()
             if float(cfg.train.grad_clip) > 0:
-                torch.nn.utils.clip_grad_norm_(planner.parameters(), float(cfg.train.grad_clip))
+                torch.nn.utils.clip_grad_norm_([p for p in planner.parameters() if p.requires_grad], float(cfg.train.grad_clip))
             opt.step()
             sched.step()
             if prioritized:
@@ -194,16 +294,24 @@ def finetune(cfg: DictConfig) -> int:
     finally:
         bar.close()
         collector.shutdown()
-    after = evaluate_agents(test, data["test_features"], {"idol (fine-tuned)": planner_agent(planner)}, scorer,
-                            batch_size=int(cfg.eval.batch_size))
-    report = {**before, **after}
-    log_scalars(logger, {f"eval/{a}/{m}": v for a, row in report.items() for m, v in row.items()}, step)
+    moved = weight_change(initial, planner)
+    dump_json(run_dir / "weight_change.json", moved)
+    log_scalars(logger, {f"weights/{k}": v for k, v in moved.items()}, step)
+    print(f"weights moved: max |w - w0| {moved['max']:.3g}, mean {moved['mean']:.3g} (selection head max "
+          f"{moved.get('selection_max', 0.0):.3g}, planning max {moved.get('planning_max', 0.0):.3g}); BatchNorm running "
+          f"statistics max change {moved['batchnorm_running_stats_max']:.3g}", flush=True)
+    after = score_scenes(test, data["test_features"], {"idol (fine-tuned)": planner_agent(planner)}, scorer,
+                         batch_size=int(cfg.eval.batch_size), candidates=True)
+    priors, _ = label_priors(cache_rows(train_scenes, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),
+                             squared=bool(cfg.loss.im.squared))
+    evaluation = diagnose(test, {**before, **after}, scorer, priors)
+    log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)
     title = f"PDMS before / after reward fine-tuning ({int(test.shape[0])} test scenes, {version} scorer, values x 100)"
-    write_report(run_dir, report, title)
+    evaluation.write(run_dir, title)
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {**timing, "total_s": total_s, "steps": steps})
     close_logger(logger)
-    print(format_table(report, title))
+    print(evaluation.markdown(title))
     print(f"wall time {total_s:.0f} s (collecting + scoring {timing['collect_s']:.0f} s, model {timing['model_s']:.0f} s)")
     print(f"run folder: {run_dir}")
     return 0
