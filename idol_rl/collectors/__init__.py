@@ -4,6 +4,9 @@ from idol_rl.collectors.buffer import PRIORITY_KEY, make_replay_buffer, reward_h
 from idol_rl.collectors.candidate import (
     CANDIDATES_KEY,
     INDEX_KEY,
+    SAMPLE_CANDIDATE_KEY,
+    SAMPLE_LOG_PROB_KEY,
+    SAMPLES_KEY,
     AnchorVocabularyPolicy,
     CandidateCollector,
     PlannerCandidatePolicy,
@@ -13,6 +16,6 @@ from idol_rl.collectors.candidate import (
 from idol_rl.collectors.multi import MultiCandidateCollector
 
 __all__ = [
-    "CANDIDATES_KEY", "INDEX_KEY", "PRIORITY_KEY", "AnchorVocabularyPolicy", "CandidateCollector", "MultiCandidateCollector",
+    "CANDIDATES_KEY", "INDEX_KEY", "PRIORITY_KEY", "SAMPLES_KEY", "SAMPLE_CANDIDATE_KEY", "SAMPLE_LOG_PROB_KEY", "AnchorVocabularyPolicy", "CandidateCollector", "MultiCandidateCollector",
     "PlannerCandidatePolicy", "make_replay_buffer", "nearest_candidate", "reward_head_error", "weights_state_dict",
 ]

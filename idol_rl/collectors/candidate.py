@@ -8,11 +8,15 @@ x, y, heading at t = 0.5 .. 4.0 s, current rear-axle frame):
   scores are what the metric cache stores; imitation pretraining);
 * :class:`PlannerCandidatePolicy`: the current planner's own candidates anchor + offset,
   optionally with sampled Gaussian perturbations (reward fine-tuning); the planner's
-  predictions (``plan``) are kept next to the candidates.
+  predictions (``plan``) are kept next to the candidates. With ``samples`` = G > 0 it also
+  explores: G trajectories drawn around each candidate (or each of the top-M by fused score)
+  from a :class:`~idol_rl.modules.exploration.TrajectoryGaussian`, written under ``samples``
+  with their behaviour log-density.
 
 :class:`CandidateCollector` is a :class:`torchrl.collectors.BaseCollector`: it iterates
 the scenes of a dataset, runs the policy, scores the candidates with :class:`PDMScorer`
-in batches and yields one TensorDict [B] per batch. Weights reach its policy through
+in batches (the candidates and the samples of a batch in one scoring call) and yields one
+TensorDict [B] per batch. Weights reach its policy through
 ``update_policy_weights_`` as with any TorchRL collector, and its position in the dataset
 is part of ``state_dict`` (a resumed run continues where it stopped).
 """
@@ -29,12 +33,16 @@ from torch import nn
 from torchrl.collectors import BaseCollector
 
 from idol_rl.data.keys import PLAN_STEPS
+from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.sim import PDMScorer
 
 INDEX_KEY = "scene_index"  #: int64 [B]: row of the scene in its dataset (and its feature cache)
 # Not "index": TensorDictReplayBuffer overwrites "index" with the storage position on every write,
 # which equals the scene row only when the rows arrive in dataset order (a pretraining buffer).
 CANDIDATES_KEY = ("candidates", "trajectory")
+SAMPLES_KEY = ("samples", "trajectory")  #: [B, M, G, 8, 3] exploration samples around M candidates
+SAMPLE_CANDIDATE_KEY = ("samples", "candidate")  #: int64 [B, M]: the candidate each group is drawn around
+SAMPLE_LOG_PROB_KEY = ("samples", "log_prob")  #: [B, M, G]: log-density under the behaviour policy
 EXPERT_KEY = ("expert", "trajectory")
 
 
@@ -60,7 +68,7 @@ class AnchorVocabularyPolicy(TensorDictModuleBase):
 
 
 class PlannerCandidatePolicy(TensorDictModuleBase):
-    """The current planner's candidates (anchor + offset), optionally perturbed.
+    """The current planner's candidates (anchor + offset), optionally perturbed, and samples around them.
 
     Args:
         planner: an :class:`idol_rl.modules.IDOLPlanner` (run in eval mode, no gradient).
@@ -68,17 +76,37 @@ class PlannerCandidatePolicy(TensorDictModuleBase):
             (x, y in m, heading in rad); 0 keeps the planner's own candidates, so their labels
             are exactly the scores of ``("plan", "trajectory")``.
         seed: seed of the perturbation generator.
+        samples: G, exploration samples per explored candidate (0: none).
+        exploration: the :class:`~idol_rl.modules.exploration.TrajectoryGaussian` the samples
+            are drawn from, around ``("plan", "trajectory")`` (required when ``samples`` > 0).
+        top_m: explore only the M candidates of highest fused score ``("plan", "score")``
+            of each scene (in descending score order); None: all K, in candidate order.
+
+    With samples it also writes ``("samples", "trajectory")`` [B, M, G, 8, 3],
+    ``("samples", "candidate")`` int64 [B, M] (the candidate of each group) and
+    ``("samples", "log_prob")`` [B, M, G] (log-density of each sample under ``exploration``
+    around that candidate: the behaviour log-probability of a PPO ratio).
     """
 
-    def __init__(self, planner: nn.Module, *, noise_std: float = 0.0, seed: int = 0):
+    def __init__(self, planner: nn.Module, *, noise_std: float = 0.0, seed: int = 0, samples: int = 0,
+                 exploration: TrajectoryGaussian | None = None, top_m: int | None = None):
         super().__init__()
         if noise_std < 0:
             raise ValueError(f"noise_std must be >= 0, got {noise_std}")
+        if samples < 0:
+            raise ValueError(f"samples must be >= 0, got {samples}")
+        if samples > 0 and exploration is None:
+            raise ValueError("samples > 0 needs an exploration distribution (a TrajectoryGaussian)")
+        if top_m is not None and top_m < 1:
+            raise ValueError(f"top_m must be >= 1 or None, got {top_m}")
         self.planner = planner
         self.noise_std = float(noise_std)
+        self.samples, self.exploration, self.top_m = int(samples), exploration, top_m
         self.generator = torch.Generator().manual_seed(int(seed))
         self.in_keys = list(planner.in_keys)
         self.out_keys = [CANDIDATES_KEY, *planner.out_keys]
+        if self.samples > 0:
+            self.out_keys += [SAMPLES_KEY, SAMPLE_CANDIDATE_KEY, SAMPLE_LOG_PROB_KEY]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         was_training = self.planner.training
@@ -86,11 +114,26 @@ class PlannerCandidatePolicy(TensorDictModuleBase):
         with torch.no_grad():
             out = self.planner(tensordict)
         self.planner.train(was_training)
-        cand = out.get(("plan", "trajectory")).clone()  # [B, K, 8, 3]
+        plan = out.get(("plan", "trajectory"))  # [B, K, 8, 3]
+        cand = plan.clone()
         if self.noise_std > 0:
             cand = cand + self.noise_std * torch.randn(cand.shape, generator=self.generator).to(cand.device)
         out.set(CANDIDATES_KEY, cand)
+        if self.samples > 0:
+            self._explore(out, plan)
         return out
+
+    def _explore(self, out: TensorDictBase, plan: torch.Tensor) -> None:
+        b, k = plan.shape[:2]
+        if self.top_m is None or self.top_m >= k:
+            which = torch.arange(k, device=plan.device).expand(b, k)  # [B, M = K]
+        else:
+            which = out.get(("plan", "score")).topk(self.top_m, dim=-1).indices  # [B, M]
+        mean = plan.gather(1, which[..., None, None].expand(-1, -1, *plan.shape[2:]))  # [B, M, 8, 3]
+        drawn = self.exploration.sample(mean, self.samples, generator=self.generator)  # [B, M, G, 8, 3]
+        out.set(SAMPLES_KEY, drawn)
+        out.set(SAMPLE_CANDIDATE_KEY, which.clone())
+        out.set(SAMPLE_LOG_PROB_KEY, self.exploration.log_prob(drawn, mean[:, :, None]))
 
 
 class CandidateCollector(BaseCollector):
@@ -117,8 +160,10 @@ class CandidateCollector(BaseCollector):
     [B, K, 8, 3], ``("candidates", m)`` [B, K] for every sub-metric of the scorer,
     ``("candidates", "score")`` [B, K] (PDMS / EPDMS), ``("candidates", "label_valid")``
     [B, K], ``("plan", "future_index")`` [B] (the candidate nearest the expert) and, with
-    ``keep_predictions``, the policy's ``plan`` entries. Only numeric entries: strings do
-    not survive memory-mapped storage.
+    ``keep_predictions``, the policy's ``plan`` entries. An exploring policy's samples come
+    scored under ``samples``: ``trajectory`` [B, M, G, 8, 3], ``candidate`` [B, M],
+    ``log_prob`` [B, M, G], every sub-metric and ``score`` [B, M, G]. Only numeric entries:
+    strings do not survive memory-mapped storage.
     """
 
     def __init__(
@@ -199,11 +244,13 @@ class CandidateCollector(BaseCollector):
             batch.update(self.features[idx].to_tensordict())
         batch = self.policy(batch)
         cand = batch.get(CANDIDATES_KEY)  # [B, K, 8, 3]
-        pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 8, 3]
-        result = self.scorer(batch, cand, pdm_closed=pdm)  # [B, K]
         b, k = cand.shape[:2]
-        labels = {m: result[m] for m in self.scorer.metric_keys}
-        labels["score"] = result[self.scorer.aggregate_key]
+        samples = batch.get(SAMPLES_KEY, None)  # [B, M, G, 8, 3] or None
+        scored = cand if samples is None else torch.cat([cand, samples.flatten(1, 2)], 1)  # [B, K (+ M G), 8, 3]
+        pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 8, 3]
+        result = self.scorer(batch, scored, pdm_closed=pdm)  # [B, K (+ M G)]
+        names = {m: m for m in self.scorer.metric_keys} | {"score": self.scorer.aggregate_key}
+        labels = {name: result[key][:, :k] for name, key in names.items()}
         labels["label_valid"] = torch.ones(b, k, dtype=torch.bool)
         labels["trajectory"] = cand
         expert = batch.get(EXPERT_KEY)
@@ -219,6 +266,11 @@ class CandidateCollector(BaseCollector):
             },
             batch_size=[b],
         )
+        if samples is not None:
+            shape = samples.shape[1:3]  # [M, G]
+            out.set("samples", {**{name: result[key][:, k:].reshape(b, *shape) for name, key in names.items()},
+                                "trajectory": samples, "candidate": batch.get(SAMPLE_CANDIDATE_KEY),
+                                "log_prob": batch.get(SAMPLE_LOG_PROB_KEY)})
         if self.keep_predictions and "plan" in batch.keys():
             for key in batch["plan"].keys(include_nested=True, leaves_only=True):
                 full = ("plan", *((key,) if isinstance(key, str) else key))
