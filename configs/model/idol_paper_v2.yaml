@@ -73,5 +73,6 @@ reward:
     log: {tlc: 0.1, nc: 0.1, dac: 0.9, ddc: 0.2}
     sum_weight: 6.0
     sum: {ttc: 7.0, ep: 7.0, lk: 3.0}
+    selection: 1.0               # weight of the selection head's logit (zero until reward fine-tuning trains it); 0: no head
 bev_decoder:
   channels: [256, 256, 128]

@@ -67,5 +67,6 @@ reward:
     log: {nc: 0.5, dac: 0.5}
     sum_weight: 1.0
     sum: {ttc: 5.0, comfort: 2.0, ep: 5.0}
+    selection: 1.0               # weight of the selection head's logit (zero until reward fine-tuning trains it); 0: no head
 bev_decoder:
   channels: [16, 8]

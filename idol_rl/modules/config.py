@@ -118,12 +118,16 @@ class PlanningConfig:
 
 @dataclass
 class ScoreConfig:
-    """score = imitation * log p_im + sum_m log[m] * log s_m + sum_weight * log(sum_m sum[m] * s_m)."""
+    """score = imitation * log p_im + sum_m log[m] * log s_m + sum_weight * log(sum_m sum[m] * s_m)
+    (+ selection * selection logit)."""
 
     imitation: float = MISSING  #: weight of log softmax of the imitation logit
     log: dict[str, float] = MISSING  #: metric -> weight of log sigmoid ({} for none)
     sum_weight: float = MISSING  #: weight of the log of the weighted sum
     sum: dict[str, float] = MISSING  #: metric -> coefficient inside the sum ({} for none)
+    #: weight of the selection head's logit added to the score (idol_rl/modules/selection.py; zero output until reward
+    #: fine-tuning trains it); 0 builds no head. The default lets checkpoints written before the key existed load.
+    selection: float = 1.0
 
 
 @dataclass
@@ -264,5 +268,6 @@ def check_model_config(cfg: ModelConfig) -> None:
         unknown = sorted(set(getattr(r.score, part)) - set(names))
         _require(not unknown, f"reward.score.{part} names metrics {unknown} that reward.metric_set={r.metric_set} has no head for {names}")
     _require(bool(r.score.sum) or r.score.sum_weight == 0.0, "reward.score.sum_weight is non-zero but reward.score.sum is empty")
+    _require(r.score.selection >= 0, f"reward.score.selection must be >= 0, got {r.score.selection}")
     _require(len(cfg.bev_decoder.channels) >= 1, "bev_decoder.channels must list at least one upsampling stage")
     _require(cfg.num_anchors >= 1, f"num_anchors must be positive, got {cfg.num_anchors}")

@@ -27,6 +27,9 @@ current rear-axle frame):
   ep, ttc, comfort; v2: nc, dac, ddc, tlc, ep, ttc, lk, hc, ec).
 * ("plan", "score") [B, K] the fused score, ("plan", "selected") [B, 8, 3] the trajectory of
   highest score.
+* ("plan", "selection_logit") [B, K] (when ``reward.score.selection`` > 0): the selection
+  head's logit, added to the fused score with that weight; zero until reward fine-tuning
+  trains it (:mod:`idol_rl.modules.selection`).
 * ("plan", "bev_logits") [B, 8, H_bev, W_bev] from the current latent BEV;
   ("plan", "bev_future_logits") [B, U, 8, H_bev, W_bev] from the imagined states
   u = 1..U (at t = u * 4 s / U, see :attr:`IDOLPlanner.future_times_s`) of the candidate
@@ -83,6 +86,7 @@ from idol_rl.modules.idm import InverseDynamicsModel
 from idol_rl.modules.planning import OFFSET_IMITATION_KEY, OFFSET_KEY, TRAJECTORY_KEY, PlanningDecoder
 from idol_rl.modules.refinement import ClosedLoopRefinement, ReAnchor
 from idol_rl.modules.reward import IMITATION_KEY, SCORE_KEY, SELECTED_KEY, RewardModel, ScoreFusion, metric_key
+from idol_rl.modules.selection import SELECTION_LOGIT_KEY, SelectionHead
 from idol_rl.modules.world_model import LatentWorldModel, future_times_s
 
 FUTURE_INDEX_KEY = ("plan", "future_index")
@@ -177,11 +181,15 @@ class IDOLPlanner(TensorDictModuleBase):
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)
+        # built last: the other steps' initial weights do not depend on whether it exists
+        self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0]) if rw.score.selection > 0 else None)
 
         self.in_keys = [CAMERA_KEY, LIDAR_KEY, EGO_STATUS_KEY]
         self.out_keys = [ANCHOR_KEY, OFFSET_KEY, TRAJECTORY_KEY, IMITATION_KEY, OFFSET_IMITATION_KEY,
                          *(metric_key(m) for m in self.metrics), SCORE_KEY, SELECTED_KEY, BEV_LOGITS_KEY,
                          BEV_FUTURE_LOGITS_KEY, DECODED_FUTURE_INDEX_KEY, LATENT_BEV_CHANGE_KEY]
+        if self.selection is not None:
+            self.out_keys.append(SELECTION_LOGIT_KEY)
         if self.idm is not None:
             self.out_keys.append(IDM_SPATIAL_MAP_KEY)
             if r.spatial_branch:
@@ -209,7 +217,7 @@ class IDOLPlanner(TensorDictModuleBase):
         parts = {"backbone": self.backbone, "ego_encoder": self.ego_encoder, "anchor_encoder": self.anchor_encoder,
                  "ego_query": self.ego_query, "world_model": self.world_model, "idm": self.idm,
                  "refinement": nn.ModuleList([*self.refinement, *self.reanchor]), "planning": self.planning,
-                 "reward": self.reward, "bev_decoder": self.bev_decoder}
+                 "reward": self.reward, "bev_decoder": self.bev_decoder, "selection": self.selection}
         counts = {k: sum(p.numel() for p in m.parameters()) if m is not None else 0 for k, m in parts.items()}
         counts["total"] = sum(p.numel() for p in self.parameters())
         assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
@@ -286,6 +294,11 @@ class IDOLPlanner(TensorDictModuleBase):
         for key in self.reward.out_keys:
             work.set(key, scored.get(key))
         self.score_fusion(work)
+        if self.selection is not None:  # score + w * selection logit (zero until fine-tuned)
+            self.selection(work)
+            score = work.get(SCORE_KEY) + self.config.reward.score.selection * work.get(SELECTION_LOGIT_KEY)
+            work.set(SCORE_KEY, score)
+            work.set(SELECTED_KEY, ScoreFusion.select(score, work.get(TRAJECTORY_KEY)))
         # 8: BEV semantics, current and the imagined future of one candidate per scene
         self.bev_decoder(work)
         score = work.get(SCORE_KEY)

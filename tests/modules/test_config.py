@@ -129,6 +129,7 @@ def _mutations(tmp_path) -> dict[str, object]:
         "reward.conv_channels": 24, "reward.conv_layers": 2, "reward.hidden": 48,
         "reward.score.imitation": 1.0, "reward.score.log": {"nc": 2.0}, "reward.score.sum_weight": 3.0,
         "reward.score.sum": {"ttc": 1.0, "ep": 9.0, "comfort": 2.0},
+        "reward.score.selection": 0.0,
         "bev_decoder.channels": [16],
     }
 

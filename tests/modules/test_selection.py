@@ -1,0 +1,49 @@
+"""The selection head: zero at the start (selection unchanged), older checkpoints load, only it learns from its logit."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from tests.modules.helpers import build, make_obs
+
+
+def _plan(planner, obs):
+    planner.eval()
+    with torch.no_grad():
+        return planner(obs.clone())
+
+
+def test_untrained_head_leaves_the_score_and_selection_unchanged():
+    with_head, without = build(), build(overrides=["reward.score.selection=0"])
+    assert without.selection is None and ("plan", "selection_logit") not in without.out_keys
+    shared = {k: v for k, v in with_head.state_dict().items() if not k.startswith("selection.")}
+    without.load_state_dict(shared, strict=True)  # the same network but the head: built last, same initial weights
+    obs = make_obs(with_head.config, 3)
+    a, b = _plan(with_head, obs), _plan(without, obs)
+    assert (a["plan", "selection_logit"] == 0).all()
+    assert torch.equal(a["plan", "score"], b["plan", "score"]) and torch.equal(a["plan", "selected"], b["plan", "selected"])
+
+
+def test_a_checkpoint_without_the_head_loads_with_a_zero_head_and_says_so():
+    old = {k: v for k, v in build(seed=1).state_dict().items() if not k.startswith("selection.")}
+    planner = build(seed=2)
+    with pytest.warns(UserWarning, match="no selection head"):
+        planner.load_state_dict(old, strict=True)
+    assert (_plan(planner, make_obs(planner.config, 2))["plan", "selection_logit"] == 0).all()
+    partial = {**old, "selection.anchor_bias": torch.zeros(16)}  # a broken head is still an error
+    with pytest.raises(RuntimeError, match="selection.net"):
+        build().load_state_dict(partial, strict=True)
+
+
+def test_logit_moves_the_selection_and_trains_the_head_alone():
+    planner = build()
+    obs = make_obs(planner.config, 2)
+    planner.train()
+    out = planner(obs.clone())
+    out["plan", "selection_logit"].sum().backward()
+    grads = {n for n, p in planner.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+    assert grads and all(n.startswith("selection.") for n in grads)
+    with torch.no_grad():
+        planner.selection.anchor_bias[5] = 100.0
+    assert (_plan(planner, obs)["plan", "score"].argmax(-1) == 5).all()
