@@ -1,5 +1,6 @@
 # The IDOL objective (MODEL_AND_LOSSES.md, "Objective"), read by idol_rl.objectives.IDOLLoss.from_config:
-#   L = w_off L_off + w_off_im L_off-im + w_im L_im + w_sim L_sim + w_map L_map (+ w_policy L_policy)
+#   L = w_off L_off + w_off_im L_off-im + w_im L_im + w_sim L_sim + w_map L_map
+#       (+ w_policy L_policy + w_group_offset L_group_offset + w_group_selection L_group_selection + w_ref L_ref)
 # Every key is read (tests/objectives/test_idol.py proves it); an unknown key is an error.
 # A term of weight 0 is not computed and its input keys are not read.
 # "off" is quoted: YAML 1.1 reads a bare off as the boolean false.
@@ -7,7 +8,7 @@
 # Reduction over scenes of every term: mean | sum | none.
 reduction: mean
 
-# WoTE's weights; the selection-policy term is for reward fine-tuning (off in pretraining).
+# WoTE's weights; the last four terms are for reward fine-tuning (off in pretraining; configs/finetune.yaml sets them).
 weights:
   "off": 1.0
   off_im: 0.1
@@ -15,6 +16,9 @@ weights:
   sim: 1.0
   map: 1.0
   policy: 0.0
+  group_offset: 0.0
+  group_selection: 0.0
+  ref: 0.0
 
 # L_off: winner-take-all offset L1. winner: nearest_anchor (24-D Euclidean) | best_score (simulator score).
 "off":
@@ -56,3 +60,30 @@ map:
 policy:
   temperature: 1.0
   eps: 1.0e-6
+
+# Group-relative offsets (GRPO): samples around each candidate, advantage normalised within its (scene, candidate) group.
+# sigma / correlation_s / ramp: the exploration Gaussian (must be the collector's: finetune.yaml copies collector.exploration here).
+# clip_epsilon: PPO ratio clipping against the behaviour log-density, null: the plain policy gradient.
+# safety_rule: DiffusionDriveV2's rule, samples with NC != 1 or DAC != 1 get advantage -1. eps: added to the group std.
+group_offset:
+  sigma: [0.5, 0.5, 0.05]
+  correlation_s: 1.0
+  ramp: true
+  clip_epsilon: null
+  safety_rule: false
+  eps: 1.0e-4
+
+# Group-relative selection through the planner's selection logit (the fused score detached): softmax(score / temperature)
+# over the scene's candidates, advantage of candidate k from reward: candidate (its own score) | sample_mean | sample_max.
+group_selection:
+  reward: candidate
+  temperature: 1.0
+  eps: 1.0e-6
+
+# Reference (the pretrained planner, frozen): kl_coef x KL(pi_ref || pi) of the selection softmax(score / temperature),
+# bc_coef x mean |offset - pretrained offset| (norm l1) or its square (l2).
+ref:
+  kl_coef: 1.0
+  bc_coef: 1.0
+  temperature: 1.0
+  norm: l1

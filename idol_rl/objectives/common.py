@@ -23,7 +23,7 @@ so that a batch without labels gives a zero, gradient-free term rather than NaN)
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import torch
 from tensordict import TensorDictBase
@@ -198,6 +198,56 @@ class IDOLLossModule(LossModule):
             return total
         count = per_scene.numel() if contributing is None else contributing.sum().clamp_min(1)
         return total / count
+
+
+def group_advantage(reward: torch.Tensor, valid: torch.Tensor, eps: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Group-relative advantages over the last dimension (GRPO): ``(r - mean) / (std + eps)``.
+
+    Mean and population std over the ``valid`` members of each group (``[..., N]`` bool);
+    invalid members get advantage 0 (their reward may be NaN). Returns ``(advantage [..., N],
+    std [..., 1], count [..., 1])``; a group with fewer than two valid members or a zero std
+    carries no signal (its advantages are 0).
+    """
+    reward = torch.where(valid, reward, torch.zeros_like(reward))
+    count = valid.sum(-1, keepdim=True)
+    mean = reward.sum(-1, keepdim=True) / count.clamp_min(1)
+    centred = torch.where(valid, reward - mean, torch.zeros_like(reward))
+    std = (centred.square().sum(-1, keepdim=True) / count.clamp_min(1)).sqrt()
+    return centred / (std + eps), std, count
+
+
+class GroupPolicy(NamedTuple):
+    """A softmax policy over a group's candidates scored by group-relative advantages."""
+
+    per_scene: torch.Tensor  #: [B] -sum_k pi_k A_k, the exact expected advantage (with its gradient)
+    contributing: torch.Tensor  #: [B] bool: at least two valid candidates and a non-zero reward std
+    pi: torch.Tensor  #: [B, K] policy (detached)
+    expected: torch.Tensor  #: [B] expected reward sum_k pi_k r_k (detached)
+    selected: torch.Tensor  #: [B] reward of the arg-max candidate
+    best: torch.Tensor  #: [B] the best valid reward (the oracle)
+
+
+def group_policy(logits: torch.Tensor, reward: torch.Tensor, valid: torch.Tensor, eps: float) -> GroupPolicy:
+    """``pi = softmax(logits)`` over the ``valid`` candidates [B, K] and the loss ``-sum_k pi_k A_k``
+    with the group-relative advantages of ``reward`` (:func:`group_advantage`): every candidate
+    is scored, so the expectation over the policy is exact (no sampling); its gradient is the
+    policy gradient of the expected advantage, bounded below by ``-max_k A_k``."""
+    reward = torch.where(valid, reward, torch.zeros_like(reward))  # missing rewards may be NaN
+    advantage, std, count = group_advantage(reward, valid, eps)  # [B, K], [B, 1], [B, 1]
+    log_pi = masked_log_softmax(logits, valid)  # [B, K]
+    pi = log_pi.exp()
+    selected = reward.gather(1, log_pi.detach().argmax(-1, keepdim=True)).squeeze(1)
+    best = torch.where(valid, reward, torch.full_like(reward, -torch.inf)).amax(-1)
+    contributing = (count.squeeze(-1) > 1) & (std.squeeze(-1) > 0)
+    return GroupPolicy(-(pi * advantage).sum(-1), contributing, pi.detach(), (pi.detach() * reward).sum(-1), selected, best)
+
+
+def masked_log_softmax(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """``log_softmax`` over the ``valid`` entries of the last dimension (-inf elsewhere; a row
+    with no valid entry gives the uniform log-probabilities instead of NaN)."""
+    logits = torch.where(valid, logits, torch.full_like(logits, -torch.inf))
+    logits = torch.where(valid.any(-1, keepdim=True), logits, torch.zeros_like(logits))
+    return logits.log_softmax(-1)
 
 
 def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

@@ -15,8 +15,11 @@ from torch import nn
 
 from idol_rl.objectives.bev_semantic import BEVSemanticLoss
 from idol_rl.objectives.common import IDOLLossModule, Reduction, as_plain_dict
+from idol_rl.objectives.group_relative_offset import GroupRelativeOffsetLoss
+from idol_rl.objectives.group_relative_selection import GroupRelativeSelectionLoss
 from idol_rl.objectives.imitation import ImitationRewardLoss, OffsetImitationLoss
 from idol_rl.objectives.offset_wta import OffsetWTALoss
+from idol_rl.objectives.reference import ReferenceLoss
 from idol_rl.objectives.selection_policy import SelectionPolicyLoss
 from idol_rl.objectives.sim_reward import SimRewardLoss
 
@@ -28,10 +31,15 @@ TERMS: dict[str, type[IDOLLossModule]] = {
     "sim": SimRewardLoss,
     "map": BEVSemanticLoss,
     "policy": SelectionPolicyLoss,
+    "group_offset": GroupRelativeOffsetLoss,
+    "group_selection": GroupRelativeSelectionLoss,
+    "ref": ReferenceLoss,
 }
 
-#: Default weights: WoTE's (off 1, off-im 0.1, im 1, sim 1, map 1); the policy term is off.
-DEFAULT_WEIGHTS: dict[str, float] = {"off": 1.0, "off_im": 0.1, "im": 1.0, "sim": 1.0, "map": 1.0, "policy": 0.0}
+#: Default weights: WoTE's (off 1, off-im 0.1, im 1, sim 1, map 1); the reward fine-tuning
+#: terms (policy, group_offset, group_selection, ref) are off.
+DEFAULT_WEIGHTS: dict[str, float] = {"off": 1.0, "off_im": 0.1, "im": 1.0, "sim": 1.0, "map": 1.0, "policy": 0.0,
+                                     "group_offset": 0.0, "group_selection": 0.0, "ref": 0.0}
 
 #: Options that differ from the term classes' own defaults (SimRewardLoss has no default
 #: for ``candidates``: the objective's default is imitation pretraining on the metric cache).
@@ -49,24 +57,28 @@ class IDOLLoss(IDOLLossModule):
     """The IDOL training objective (MODEL_AND_LOSSES.md, "Objective").
 
     ``L = w_off L_off + w_off_im L_off-im + w_im L_im + w_sim L_sim + w_map L_map
-    (+ w_policy L_policy)``: it owns one loss module per term (:data:`TERMS`) and returns
+    (+ w_policy L_policy + w_group_offset L_group_offset + w_group_selection L_group_selection
+    + w_ref L_ref)``: it owns one loss module per term (:data:`TERMS`) and returns
     each *weighted* term as its ``loss_*`` entry, so that, as everywhere in TorchRL, the
     total to back-propagate is the sum of the ``loss_*`` entries
     (:func:`idol_rl.objectives.total_loss`). The unweighted value of each ``loss_x`` entry
     is reported as ``unweighted_x`` (detached), and every term's diagnostics pass through
     under their own names. A term of weight 0 is not computed: its entries are absent and
     its input keys are not read (so a model without, e.g., BEV decoding can train with
-    ``weights.map = 0``). The selection-policy term (reward fine-tuning) has weight 0 by
-    default.
+    ``weights.map = 0``). The reward fine-tuning terms (selection policy, group-relative
+    offsets and selection, reference) have weight 0 by default.
 
     Keyword Args:
         weights (mapping): weight per term name (``off``, ``off_im``, ``im``, ``sim``,
-            ``map``, ``policy``), >= 0; missing names take :data:`DEFAULT_WEIGHTS`.
+            ``map``, ``policy``, ``group_offset``, ``group_selection``, ``ref``), >= 0; missing
+            names take :data:`DEFAULT_WEIGHTS`.
         reduction (str): ``"mean"`` (default), ``"sum"`` or ``"none"``, for every term.
-        off, off_im, im, sim, map, policy (mapping, optional): keyword options of each
-            term's loss class (:class:`OffsetWTALoss`, :class:`OffsetImitationLoss`,
-            :class:`ImitationRewardLoss`, :class:`SimRewardLoss`, :class:`BEVSemanticLoss`,
-            :class:`SelectionPolicyLoss`); an unknown option is an error.
+        off, off_im, im, sim, map, policy, group_offset, group_selection, ref (mapping,
+            optional): keyword options of each term's loss class (:class:`OffsetWTALoss`,
+            :class:`OffsetImitationLoss`, :class:`ImitationRewardLoss`, :class:`SimRewardLoss`,
+            :class:`BEVSemanticLoss`, :class:`SelectionPolicyLoss`,
+            :class:`GroupRelativeOffsetLoss`, :class:`GroupRelativeSelectionLoss`,
+            :class:`ReferenceLoss`); an unknown option is an error.
 
     :meth:`from_config` builds it from a plain dict or an OmegaConf config with exactly
     these keys (``configs/loss/idol.yaml`` is the default). :meth:`set_keys` accepts every
@@ -116,6 +128,14 @@ class IDOLLoss(IDOLLossModule):
         bev_target: NestedKey = ("target", "bev_semantic")
         bev_future_logits: NestedKey = ("plan", "bev_future_logits")
         bev_future_target: NestedKey = ("target", "bev_semantic_future")
+        sample_trajectory: NestedKey = ("samples", "trajectory")
+        sample_candidate: NestedKey = ("samples", "candidate")
+        sample_score: NestedKey = ("samples", "score")
+        sample_log_prob: NestedKey = ("samples", "log_prob")
+        sample_label: NestedKey = "samples"
+        selection_logit: NestedKey = ("plan", "selection_logit")
+        reference_score: NestedKey = ("reference", "score")
+        reference_offset: NestedKey = ("reference", "offset")
 
     default_keys = _AcceptedKeys
     tensor_keys: _AcceptedKeys
@@ -131,6 +151,9 @@ class IDOLLoss(IDOLLossModule):
         sim: Mapping | None = None,
         map: Mapping | None = None,  # noqa: A002 - the config section's name
         policy: Mapping | None = None,
+        group_offset: Mapping | None = None,
+        group_selection: Mapping | None = None,
+        ref: Mapping | None = None,
     ) -> None:
         super().__init__(reduction=reduction)
         given = as_plain_dict(weights, "loss.weights")
@@ -145,7 +168,8 @@ class IDOLLoss(IDOLLossModule):
             resolved[name] = value
         # Read-only: which terms run (and so in_keys / out_keys) is fixed at construction.
         self.weights: Mapping[str, float] = MappingProxyType(resolved)
-        sections = {"off": off, "off_im": off_im, "im": im, "sim": sim, "map": map, "policy": policy}
+        sections = {"off": off, "off_im": off_im, "im": im, "sim": sim, "map": map, "policy": policy,
+                    "group_offset": group_offset, "group_selection": group_selection, "ref": ref}
         self.terms = nn.ModuleDict({name: self._build_term(name, sections[name]) for name in TERMS})
         out_keys: list[str] = []
         for name in self.enabled_terms:

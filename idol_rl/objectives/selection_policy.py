@@ -9,7 +9,14 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import dispatch
 from tensordict.utils import NestedKey
 
-from idol_rl.objectives.common import IDOLLossModule, InputReader, Reduction, masked_mean
+from idol_rl.objectives.common import (
+    IDOLLossModule,
+    InputReader,
+    Reduction,
+    group_policy,
+    masked_log_softmax,
+    masked_mean,
+)
 
 
 class SelectionPolicyLoss(IDOLLossModule):
@@ -96,30 +103,17 @@ class SelectionPolicyLoss(IDOLLossModule):
         score = read.get(k.score, ("B", "K"))  # [B, K]
         reward = read.get(k.candidate_score, ("B", "K")).detach()  # [B, K]
         valid = read.get(k.label_valid, ("B", "K"), kind="bool")  # [B, K]
-        reward = torch.where(valid, reward, torch.zeros_like(reward))  # missing rewards may be NaN
-        n_valid = valid.sum(-1, keepdim=True)  # [B, 1]
-        mean = reward.sum(-1, keepdim=True) / n_valid.clamp_min(1)
-        centred = torch.where(valid, reward - mean, torch.zeros_like(reward))
-        std = (centred.square().sum(-1, keepdim=True) / n_valid.clamp_min(1)).sqrt()
-        advantage = centred / (std + self.eps)  # [B, K]
-        logits = torch.where(valid, score / self.temperature, torch.full_like(score, -torch.inf))
-        # A scene without valid candidates would softmax over -inf only: give it zeros.
-        logits = torch.where(n_valid > 0, logits, torch.zeros_like(logits))
-        log_pi = logits.log_softmax(-1)  # [B, K]
-        pi = log_pi.exp()
-        per_scene = -(pi * advantage).sum(-1)  # [B]
-        contributing = (n_valid.squeeze(-1) > 1) & (std.squeeze(-1) > 0)
-        pi_d, log_pi_d = pi.detach(), log_pi.detach()  # diagnostics only (pi * log_pi is NaN at -inf)
+        policy = group_policy(score / self.temperature, reward, valid, self.eps)
+        contributing, pi_d = policy.contributing, policy.pi
+        log_pi_d = masked_log_softmax(score.detach() / self.temperature, valid)  # diagnostics only (pi * log_pi is NaN at -inf)
         entropy = -torch.where(valid, pi_d * log_pi_d, torch.zeros_like(pi_d)).sum(-1)
-        selected = reward.gather(1, logits.argmax(-1, keepdim=True)).squeeze(1)
-        best = torch.where(valid, reward, torch.full_like(reward, -torch.inf)).amax(-1)
         return TensorDict(
             {
-                "loss_policy": self.reduce_scenes(per_scene, contributing),
+                "loss_policy": self.reduce_scenes(policy.per_scene, contributing),
                 "policy_entropy": masked_mean(entropy, contributing),
-                "policy_expected_score": masked_mean((pi_d * reward).sum(-1), contributing),
-                "policy_selected_score": masked_mean(selected, contributing),
-                "policy_best_score": masked_mean(best, contributing),
+                "policy_expected_score": masked_mean(policy.expected, contributing),
+                "policy_selected_score": masked_mean(policy.selected, contributing),
+                "policy_best_score": masked_mean(policy.best, contributing),
             },
             batch_size=[],
         )

@@ -24,6 +24,7 @@ from idol_rl.objectives import REDUCTIONS, total_loss
 from idol_rl.objectives.common import key_name
 
 B, K, U, H, W = 3, 6, 2, 4, 5
+G = 4  # exploration samples per candidate
 
 
 def make_anchors(k: int = K, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -41,7 +42,10 @@ def make_batch(seed: int = 0, *, b: int = B, k: int = K, u: int = U, h: int = H,
     """A batch of ``b`` scenes with ``k`` candidates, every key of the objective present.
 
     Candidate labels are those of the anchors (the metric cache), so ``SimRewardLoss`` in
-    ``candidates="anchor"`` mode accepts them; one candidate per scene has no label.
+    ``candidates="anchor"`` mode accepts them; one candidate per scene has no label. The
+    reward fine-tuning entries follow (drawn after the others, which they leave unchanged):
+    ``G`` scored exploration samples around every candidate (``samples``), the selection
+    logit and a pretrained planner's outputs (``reference``).
     """
     g = torch.Generator().manual_seed(seed)
     anchor = make_anchors(k, g)  # [K, 8, 3]
@@ -52,7 +56,7 @@ def make_batch(seed: int = 0, *, b: int = B, k: int = K, u: int = U, h: int = H,
     valid[torch.arange(b), torch.randint(0, k, (b,), generator=g)] = False
     labels = {m: torch.rand(b, k, generator=g) for m in ALL_METRICS}
     labels["nc"] = torch.randint(0, 3, (b, k), generator=g).float() / 2  # NC in {0, 0.5, 1}
-    return TensorDict(
+    batch = TensorDict(
         {
             "plan": {
                 "anchor": anchor,
@@ -79,6 +83,21 @@ def make_batch(seed: int = 0, *, b: int = B, k: int = K, u: int = U, h: int = H,
         },
         batch_size=[],
     )
+    from idol_rl.modules.exploration import TrajectoryGaussian
+
+    noise = TrajectoryGaussian([0.5, 0.5, 0.05], correlation_s=1.0, ramp=True)  # GroupRelativeOffsetLoss's default
+    mean = anchor + offset  # [B, K, 8, 3]
+    drawn = noise.sample(mean, G, generator=g)  # [B, K, G, 8, 3]
+    sample_labels = {m: torch.rand(b, k, G, generator=g) for m in ALL_METRICS}
+    sample_labels["nc"] = torch.randint(0, 3, (b, k, G), generator=g).float() / 2
+    sample_labels["dac"] = torch.randint(0, 2, (b, k, G), generator=g).float()
+    batch["samples"] = {"trajectory": drawn, "candidate": torch.arange(k).expand(b, k).clone(),
+                        "log_prob": noise.log_prob(drawn, mean[:, :, None]), "score": torch.rand(b, k, G, generator=g),
+                        **sample_labels}
+    batch["plan", "selection_logit"] = 0.1 * torch.randn(b, k, generator=g)
+    batch["reference"] = {"offset": offset + 0.1 * torch.randn(b, k, PLAN_STEPS, 3, generator=g),
+                          "score": torch.randn(b, k, generator=g)}
+    return batch
 
 
 def as_tuple(key: NestedKey) -> tuple[str, ...]:
@@ -118,6 +137,10 @@ class LossContract:
 
     def make_batch(self, seed: int = 0) -> TensorDict:
         return make_batch(seed)
+
+    def derive(self, step: TensorDict, batch: TensorDict) -> None:
+        """Recompute, in ``step``, the entries a model derives from the predicted ones (none by
+        default): e.g. the planner's score holds its selection logit."""
 
     # --- keys ---------------------------------------------------------------------------
     def test_default_keys(self):
@@ -211,6 +234,7 @@ class LossContract:
             step = batch.copy()
             for key, p in params.items():
                 step.set(key, p)
+            self.derive(step, batch)
             value = total_loss(loss(step))
             values.append(value.item())
             optimiser.zero_grad()

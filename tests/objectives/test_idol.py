@@ -50,6 +50,14 @@ class TestIDOLLossFineTuning(LossContract):
         return batch
 
 
+class TestIDOLLossRewardFineTuning(TestIDOLLossFineTuning):
+    """Every reward fine-tuning term on: group-relative offsets and selection, the reference."""
+
+    loss_kwargs = {**TestIDOLLossFineTuning.loss_kwargs,
+                   "weights": {"policy": 1.0, "group_offset": 1.0, "group_selection": 1.0, "ref": 0.5}}
+    predicted = (*TestIDOLLossFineTuning.predicted, ("plan", "selection_logit"))
+
+
 def test_accepted_keys_are_the_union_of_the_terms():
     union = {}
     for cls in TERMS.values():
@@ -60,7 +68,8 @@ def test_accepted_keys_are_the_union_of_the_terms():
 
 def test_loss_entries_are_the_weighted_terms_and_sum_to_the_total():
     batch = make_batch()
-    weights = {"off": 2.0, "off_im": 0.3, "im": 0.7, "sim": 1.5, "map": 0.25, "policy": 0.4}
+    weights = {"off": 2.0, "off_im": 0.3, "im": 0.7, "sim": 1.5, "map": 0.25, "policy": 0.4, "group_offset": 0.6,
+               "group_selection": 0.8, "ref": 0.9}
     loss = IDOLLoss(weights=weights)
     out = loss(batch)
     expected_total = 0.0
@@ -76,7 +85,8 @@ def test_loss_entries_are_the_weighted_terms_and_sum_to_the_total():
                 torch.testing.assert_close(out[key], term[key])
     torch.testing.assert_close(total_loss(out), expected_total)
     assert sorted(k for k in out.keys() if k.startswith("loss_")) == sorted(
-        ["loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map", "loss_map_future", "loss_policy"]
+        ["loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map", "loss_map_future", "loss_policy",
+         "loss_group_offset", "loss_group_selection", "loss_ref_kl", "loss_ref_bc"]
     )
 
 
@@ -103,10 +113,11 @@ def test_weights_are_fixed_at_construction():
         loss.weights["policy"] = 1.0  # would silently desynchronise in_keys / out_keys
 
 
-def test_policy_term_is_off_by_default():
-    assert DEFAULT_WEIGHTS["policy"] == 0.0
+def test_fine_tuning_terms_are_off_by_default():
     loss = IDOLLoss()
-    assert "policy" not in loss.enabled_terms and ("plan", "score") not in loss.in_keys
+    for name in ("policy", "group_offset", "group_selection", "ref"):
+        assert DEFAULT_WEIGHTS[name] == 0.0 and name not in loss.enabled_terms
+    assert ("plan", "score") not in loss.in_keys and not any(key[0] in ("samples", "reference") for key in loss.in_keys)
     assert "loss_policy" in IDOLLoss(weights={"policy": 1.0})(make_batch()).keys()
 
 
@@ -174,6 +185,22 @@ ALTERNATIVES = {
     ("map", "ignore_index"): 0,
     ("policy", "temperature"): 0.5,
     ("policy", "eps"): 0.5,
+    ("weights", "group_offset"): 0.0,
+    ("weights", "group_selection"): 0.0,
+    ("weights", "ref"): 0.0,
+    ("group_offset", "sigma"): [0.3, 0.3, 0.03],
+    ("group_offset", "correlation_s"): 0.0,
+    ("group_offset", "ramp"): False,
+    ("group_offset", "clip_epsilon"): 0.2,
+    ("group_offset", "safety_rule"): True,
+    ("group_offset", "eps"): 0.5,
+    ("group_selection", "reward"): "sample_max",
+    ("group_selection", "temperature"): 0.5,
+    ("group_selection", "eps"): 0.5,
+    ("ref", "kl_coef"): 0.5,
+    ("ref", "bc_coef"): 0.5,
+    ("ref", "temperature"): 0.5,
+    ("ref", "norm"): "l2",
 }
 
 
@@ -192,7 +219,8 @@ def _outcome(config, batch):
 def test_every_config_key_is_read():
     config = OmegaConf.to_container(OmegaConf.load(CONFIG))
     assert set(_leaves(config)) == set(ALTERNATIVES), "each key of the config needs an entry here"
-    config["weights"]["policy"] = 1.0  # every term on, so that each term's options show
+    for name in ("policy", "group_offset", "group_selection", "ref"):
+        config["weights"][name] = 1.0  # every term on, so that each term's options show
     batch = make_batch()
     batch["candidates", "trajectory"] = batch["candidates", "trajectory"] + 1e-4  # within 1e-3, not 1e-5
     base = _outcome(config, batch)
