@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("idol_rl.trainers.finetune:finetune", "reward fine-tuning: collector runs the planner, online scores feed the objective"),
     "eval": ("idol_rl.evaluation.command:eval_command", "PDMS table of a trained planner and the baselines on its test split"),
     "sweep": ("idol_rl.trainers.sweep:sweep", "N seeds of pretrain (and finetune) on the same data: means, 95% intervals, paired differences"),
+    "ablate": ("idol_rl.trainers.ablate:ablate", "the paper's ablations as model switches, N seeds each, one table with 95% intervals"),
 }
 
 
