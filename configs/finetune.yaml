@@ -28,10 +28,19 @@ collector:
   collect_every: 1               # training steps per collected batch
   update_every: 5                # training steps between weight pushes to the collector
   noise_std: 0.0                 # Gaussian perturbation of candidate poses (m, rad); > 0 needs loss.sim.match_atol null
+  exploration:                   # G samples around each explored candidate, scored with the candidates (idol_rl/modules/exploration.py)
+    samples: 4                   # G per candidate; 0: no exploration (then loss.weights.group_offset must be 0)
+    top_m: null                  # explore the M candidates of highest fused score; null: all K
+    sigma: [0.5, 0.5, 0.05]      # std of x (m), y (m), heading (rad) at t = 4 s (ramp) / at every pose
+    correlation_s: 1.0           # time correlation length of the noise (s): smooth, drivable samples; 0: independent poses
+    ramp: true                   # std grows linearly with the plan time (0 at t = 0)
 
 train:
   steps: 40
-  lr: 5.0e-5
+  lr: 5.0e-5                     # the trunk (everything but the two heads below); 0 freezes it
+  offset_lr: 5.0e-5              # the offset head (planning.offset_head); 0 freezes it
+  selection_lr: 5.0e-5           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
+  freeze_batchnorm: true         # BatchNorm in eval mode (running statistics frozen) while the rest trains
   weight_decay: 1.0e-4
   warmup_steps: 0
   min_lr_ratio: 1.0
@@ -54,3 +63,7 @@ loss:
   sim:
     candidates: candidate        # online labels of anchor + offset
     match_atol: null             # labels lag the learner by <= update_every steps (see idol_rl/trainers/finetune.py)
+  group_offset:                  # the exploration Gaussian of the collector
+    sigma: ${collector.exploration.sigma}
+    correlation_s: ${collector.exploration.correlation_s}
+    ramp: ${collector.exploration.ramp}

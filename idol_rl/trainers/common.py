@@ -166,10 +166,12 @@ def gather(scenes: TensorDictBase, features: TensorDictBase, rows: TensorDictBas
     return batch
 
 
-def make_optimizer(model: torch.nn.Module, cfg: DictConfig, steps: int):
+def make_optimizer(model: torch.nn.Module | list[dict], cfg: DictConfig, steps: int):
     """AdamW (the paper's lr 2e-4, weight decay 1e-4 by default) with linear warm-up and a
-    cosine decay to ``min_lr_ratio`` x lr over ``steps``."""
-    opt = torch.optim.AdamW(model.parameters(), lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
+    cosine decay to ``min_lr_ratio`` x lr over ``steps``. ``model``: a module (every parameter
+    at ``cfg.lr``) or AdamW parameter groups (each at its own lr, the schedule applied to each)."""
+    params = model.parameters() if isinstance(model, torch.nn.Module) else model
+    opt = torch.optim.AdamW(params, lr=float(cfg.lr), weight_decay=float(cfg.weight_decay))
     warm, floor = int(cfg.warmup_steps), float(cfg.min_lr_ratio)
 
     def factor(step: int) -> float:
