@@ -70,6 +70,7 @@ reward:
   conv_channels: 256
   conv_layers: 2
   hidden: 1024
+  trajectory_features: false   # heads also read the latent BEV along each scored trajectory (TrajectoryFeatureNet)
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

@@ -62,6 +62,7 @@ reward:
   conv_channels: 16
   conv_layers: 1
   hidden: 32
+  trajectory_features: false   # heads also read the latent BEV along each scored trajectory (TrajectoryFeatureNet)
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

@@ -24,6 +24,7 @@ LATENT_IDM_SPATIAL = ("latent", "idm_spatial")  # [B, K, N, d] S
 LATENT_IDM_GLOBAL = ("latent", "idm_global")  # [B, K, d] g
 LATENT_ATTENTION = ("latent", "refinement_attention")  # [B, K, N] head-averaged weights
 LATENT_PLAN_FEATURE = ("latent", "plan_feature")  # [B, K, d] planning-decoder output
+LATENT_SCORED_TRAJECTORY = ("latent", "scored_trajectory")  # [B or 1, K, 8, 3] the trajectories the reward heads score
 
 
 class StepModule(TensorDictModuleBase):
@@ -104,3 +105,28 @@ def bilinear_splat_weights(xy: torch.Tensor, grid: int, range_m: float) -> torch
             idx = (r.clamp(0, grid - 1) * grid + c.clamp(0, grid - 1)).long()
             weights = weights.scatter_add(-1, idx.unsqueeze(-1), (w * inside).unsqueeze(-1))
     return weights
+
+
+def bilinear_sample(tokens: torch.Tensor, xy: torch.Tensor, grid: int, range_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Read a token grid at points (bilinear): the adjoint of :func:`bilinear_splat_weights`.
+
+    A point reads the 4 cells nearest to it with the same weights a splat there would
+    write (cells outside the grid read zero), so ``sample(x) == splat_weights(x) @ tokens``.
+
+    Args:
+        tokens: [B, G * G, d], row-major over (row = x, col = y) as the LiDAR grid.
+        xy: [B, ..., 2] points in metres, current rear-axle frame.
+    Returns:
+        ([B, ..., d] features, [B, ...] bool: the point lies within the grid's extent).
+    """
+    b, n, d = tokens.shape
+    rc = grid_coordinates(xy, grid, range_m)  # [B, ..., 2]
+    # grid_sample's x indexes the width (columns = y), its y the height (rows = x); with
+    # align_corners -1 / +1 are the centres of the first / last cells, as in grid_coordinates
+    norm = rc.flip(-1) * (2.0 / max(grid - 1, 1)) - 1.0
+    image = tokens.transpose(1, 2).reshape(b, d, grid, grid)
+    out = nn.functional.grid_sample(image, norm.reshape(b, -1, 1, 2), mode="bilinear", padding_mode="zeros",
+                                    align_corners=True)  # [B, d, P, 1]
+    inside = ((rc >= -0.5) & (rc <= grid - 0.5)).all(-1)
+    return out[..., 0].transpose(1, 2).reshape(*xy.shape[:-1], d), inside
+

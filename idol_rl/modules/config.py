@@ -138,6 +138,10 @@ class RewardConfig:
     conv_channels: int = MISSING  #: channels of the small BEV conv net
     conv_layers: int = MISSING  #: 3x3 convolutions of the small BEV conv net
     hidden: int = MISSING  #: hidden width of the fusion MLP and the heads
+    #: also feed the heads the latent BEV sampled along each scored trajectory's poses
+    #: (idol_rl/modules/reward.py TrajectoryFeatureNet); false: WoTE's pooled features only.
+    #: The default lets checkpoints written before the key existed load as they were built.
+    trajectory_features: bool = False
     score: ScoreConfig = field(default_factory=ScoreConfig)
 
 

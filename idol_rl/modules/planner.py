@@ -79,6 +79,7 @@ from idol_rl.modules.common import (
     LATENT_QUERY_REFINED,
     LATENT_ROLLOUT_BEV,
     LATENT_ROLLOUT_QUERY,
+    LATENT_SCORED_TRAJECTORY,
 )
 from idol_rl.modules.config import METRIC_SETS, REWARD_CANDIDATES, ModelConfig, load_model_config
 from idol_rl.modules.encoders import ANCHOR_KEY, EGO_STATUS_KEY, AnchorEncoder, EgoQueryBuilder, EgoStatusEncoder
@@ -177,7 +178,8 @@ class IDOLPlanner(TensorDictModuleBase):
         self.planning = PlanningDecoder(d, pl.layers, pl.heads, pl.ffn, pl.hidden, n_tokens, p)
         rw = c.reward
         self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
-                                  num_anchors=self.anchors.shape[0])
+                                  num_anchors=self.anchors.shape[0],
+                                  trajectory_range_m=g.lidar_range_m if rw.trajectory_features else None)
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)
@@ -284,12 +286,13 @@ class IDOLPlanner(TensorDictModuleBase):
         # 7: reward heads on the chosen candidates, fused score, selection
         if self.active_reward_candidates == "anchor":
             scored = work.select(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY)
+            scored.set(LATENT_SCORED_TRAJECTORY, work.get(ANCHOR_KEY))  # [1, K, 8, 3]
         else:
             candidate = work.get(TRAJECTORY_KEY).detach()  # [B, K, 8, 3]
             query = self.ego_query.build(work.get(LATENT_EGO), self.anchor_encoder.encode(candidate))
             rollout_bev, rollout_query = self.world_model.rollout(work.get(LATENT_BEV), query, candidate)
             scored = TensorDict({LATENT_BEV: work.get(LATENT_BEV), LATENT_ROLLOUT_BEV: rollout_bev,
-                                 LATENT_ROLLOUT_QUERY: rollout_query}, batch_size=[])
+                                 LATENT_ROLLOUT_QUERY: rollout_query, LATENT_SCORED_TRAJECTORY: candidate}, batch_size=[])
         self.reward(scored)
         for key in self.reward.out_keys:
             work.set(key, scored.get(key))

@@ -10,7 +10,15 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torch import nn
 
-from idol_rl.modules.common import LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY, StepModule, mlp
+from idol_rl.modules.common import (
+    LATENT_BEV,
+    LATENT_ROLLOUT_BEV,
+    LATENT_ROLLOUT_QUERY,
+    LATENT_SCORED_TRAJECTORY,
+    StepModule,
+    bilinear_sample,
+    mlp,
+)
 
 IMITATION_KEY = ("plan", "imitation_logit")
 SCORE_KEY = ("plan", "score")
@@ -42,27 +50,63 @@ class BEVFeatureNet(nn.Module):
         return self.out(self.net(x).mean(dim=(-2, -1)))
 
 
+class TrajectoryFeatureNet(nn.Module):
+    """Features of the latent BEV along a candidate's path (trajectory-conditioned features).
+
+    A mean-pooled BEV says what the scene is, not whether candidate k's poses lie on the
+    road: the heads then have to learn the interaction of a scene summary with an anchor
+    code. Here each pose of the candidate reads the token grid where it is (bilinear, zero
+    outside the grid: a pose beyond the LiDAR range reads nothing and is flagged), a shared
+    MLP sees the sampled feature with the pose itself (x, y in units of the range, heading,
+    the in-view flag), and the 8 per-pose features are max- and mean-pooled over time
+    (a sub-metric such as DAC fails when any pose fails).
+    """
+
+    def __init__(self, d_model: int, hidden: int, grid: int, range_m: float) -> None:
+        super().__init__()
+        self.grid = grid
+        self.range_m = float(range_m)
+        self.pose_mlp = mlp(d_model + 4, hidden, d_model)
+        self.out = nn.Linear(2 * d_model, d_model)
+
+    def forward(self, tokens: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        """tokens [B, N, d] (row-major G x G, rows x, columns y), trajectory [B or 1, K, T, 3]
+        (metres / radians, current rear-axle frame) -> [B, K, d]."""
+        b = tokens.shape[0]
+        traj = trajectory.expand(b, *trajectory.shape[1:])  # [B, K, T, 3]
+        sampled, inside = bilinear_sample(tokens, traj[..., :2], self.grid, self.range_m)  # [B, K, T, d], [B, K, T]
+        pose = torch.cat([traj[..., :2] / self.range_m, traj[..., 2:3], inside.unsqueeze(-1).to(tokens.dtype)], dim=-1)
+        h = self.pose_mlp(torch.cat([sampled, pose], dim=-1))  # [B, K, T, d]
+        return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
+
+
 class RewardModel(StepModule):
     """Per-candidate reward features and heads (WoTE's design).
 
     Features of candidate k: the pooled conv features of the current BEV B^(0) and of the
     last imagined state B_k^(U) of the candidate's rollout, its ego query e_k (the query
-    the rollout started from) and the rollout's final ego query e_k^(U), concatenated and
-    fused by an MLP. Heads (one MLP each): the imitation logit (softmax over K) and one
-    sigmoid logit per simulator sub-metric of ``metrics``.
+    the rollout started from) and the rollout's final ego query e_k^(U), and, with
+    ``trajectory_range_m`` set, the features of B^(0) along the scored trajectory's poses
+    (:class:`TrajectoryFeatureNet`), concatenated and fused by an MLP. Heads (one MLP
+    each): the imitation logit (softmax over K) and one sigmoid logit per simulator
+    sub-metric of ``metrics``.
 
     in_keys: ("latent", "bev_tokens") [B, N, d], ("latent", "rollout_bev")
-    [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d].
+    [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d]; with trajectory
+    features also ("latent", "scored_trajectory") [B or 1, K, 8, 3].
     out_keys: ("plan", "imitation_logit") [B, K], ("plan", "metric_logit", m) [B, K] for m in
     ``metrics``.
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
-                 num_anchors: int | None = None, in_keys=(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY), out_keys=None) -> None:
+                 num_anchors: int | None = None, trajectory_range_m: float | None = None, in_keys=None, out_keys=None) -> None:
         self.metrics = tuple(metrics)
+        if in_keys is None:
+            in_keys = (LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY) + ((LATENT_SCORED_TRAJECTORY,) if trajectory_range_m else ())
         super().__init__(in_keys, out_keys if out_keys is not None else [IMITATION_KEY] + [metric_key(m) for m in self.metrics])
         self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
-        self.fuse = mlp(4 * d_model, hidden, d_model)
+        self.trajectory_net = TrajectoryFeatureNet(d_model, hidden, grid, trajectory_range_m) if trajectory_range_m else None
+        self.fuse = mlp((5 if self.trajectory_net is not None else 4) * d_model, hidden, d_model)
         self.imitation_head = mlp(d_model, hidden, 1)
         self.metric_heads = nn.ModuleDict({m: mlp(d_model, hidden, 1) for m in self.metrics})
         # Per-anchor bias of every head (row 0: imitation, row 1 + i: metric i), [1 + M, K]:
@@ -108,11 +152,17 @@ class RewardModel(StepModule):
                 nn.init.zeros_(head[-1].weight)
                 nn.init.zeros_(head[-1].bias)
 
-    def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor):
+    def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor,
+                       trajectory: torch.Tensor | None = None):
         b, k = rollout_query.shape[:2]
         current = self.bev_net(bev).unsqueeze(1).expand(b, k, -1)  # [B, K, d]
         future = self.bev_net(rollout_bev[:, :, -1].flatten(0, 1)).reshape(b, k, -1)  # [B, K, d]
-        h = self.fuse(torch.cat([current, future, rollout_query[:, :, 0], rollout_query[:, :, -1]], dim=-1))  # [B, K, d]
+        parts = [current, future, rollout_query[:, :, 0], rollout_query[:, :, -1]]
+        if self.trajectory_net is not None:
+            if trajectory is None:
+                raise ValueError("RewardModel: built with trajectory features, but no scored trajectory was given")
+            parts.append(self.trajectory_net(bev, trajectory))  # [B, K, d]
+        h = self.fuse(torch.cat(parts, dim=-1))  # [B, K, d]
         imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
         metric_logits = {m: head(h).squeeze(-1) for m, head in self.metric_heads.items()}  # each [B, K]
         if self.anchor_prior is not None:
