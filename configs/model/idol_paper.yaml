@@ -70,7 +70,7 @@ reward:
   conv_channels: 256
   conv_layers: 2
   hidden: 1024
-  trajectory_features: false   # heads also read the latent BEV along each scored trajectory (TrajectoryFeatureNet)
+  path_features: none          # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

@@ -68,7 +68,7 @@ reward:
   conv_channels: 256
   conv_layers: 2
   hidden: 1024
-  trajectory_features: false   # heads also read the latent BEV along each scored trajectory (TrajectoryFeatureNet)
+  path_features: none          # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
   score:
     imitation: 0.03
     log: {tlc: 0.1, nc: 0.1, dac: 0.9, ddc: 0.2}

@@ -23,6 +23,7 @@ METRIC_SETS: dict[str, tuple[str, ...]] = {"v1": METRICS_V1, "v2": METRICS_V2}
 TRANSITIONS = ("idm", "latent_difference", "future_state_only")
 GLOBAL_FUSIONS = ("additive", "concat_mlp", "mln")
 REWARD_CANDIDATES = ("anchor", "candidate")
+PATH_FEATURES = ("none", "latent", "semantic")  # idol_rl/modules/reward.py
 
 
 class ModelConfigError(ValueError):
@@ -138,10 +139,11 @@ class RewardConfig:
     conv_channels: int = MISSING  #: channels of the small BEV conv net
     conv_layers: int = MISSING  #: 3x3 convolutions of the small BEV conv net
     hidden: int = MISSING  #: hidden width of the fusion MLP and the heads
-    #: also feed the heads the latent BEV sampled along each scored trajectory's poses
-    #: (idol_rl/modules/reward.py TrajectoryFeatureNet); false: WoTE's pooled features only.
-    #: The default lets checkpoints written before the key existed load as they were built.
-    trajectory_features: bool = False
+    #: what the heads also read along each scored trajectory (idol_rl/modules/reward.py): none
+    #: (WoTE's pooled features only) | latent (the latent BEV tokens at each pose) | semantic
+    #: (the planner's own BEV class prediction under the ego box at each pose). The default
+    #: lets checkpoints written before the key existed load as they were built.
+    path_features: str = "none"
     score: ScoreConfig = field(default_factory=ScoreConfig)
 
 
@@ -201,6 +203,13 @@ def load_model_config(source: str | Path | Mapping[str, Any] | ModelConfig, over
             known = sorted(p.stem for p in model_config_dir().glob("*.yaml"))
             raise FileNotFoundError(f"model config '{source}' not found (looked at '{path}'; known names: {known})")
         data = OmegaConf.load(path)
+    reward = data.get("reward") if isinstance(data, DictConfig) else None
+    if isinstance(reward, DictConfig) and "trajectory_features" in reward:
+        # configs of fceb916 had reward.trajectory_features (bool); false is path_features none
+        if reward.pop("trajectory_features") or "path_features" in reward:
+            raise ModelConfigError("reward.trajectory_features (written by fceb916) is now reward.path_features: none | latent | "
+                                   "semantic; a checkpoint trained with trajectory_features=true has other weight names: retrain it")
+        reward["path_features"] = "none"
     try:
         cfg = OmegaConf.merge(schema, data)
         if overrides:
@@ -266,6 +275,7 @@ def check_model_config(cfg: ModelConfig) -> None:
     _require(r.candidates in REWARD_CANDIDATES, f"reward.candidates must be one of {REWARD_CANDIDATES}, got '{r.candidates}'")
     _require(r.eval_candidates is None or r.eval_candidates in REWARD_CANDIDATES,
              f"reward.eval_candidates must be null or one of {REWARD_CANDIDATES}, got '{r.eval_candidates}'")
+    _require(r.path_features in PATH_FEATURES, f"reward.path_features must be one of {PATH_FEATURES}, got '{r.path_features}'")
     _require(r.metric_set in METRIC_SETS, f"reward.metric_set must be one of {tuple(METRIC_SETS)}, got '{r.metric_set}'")
     names = METRIC_SETS[r.metric_set]
     for part in ("log", "sum"):

@@ -178,8 +178,8 @@ class IDOLPlanner(TensorDictModuleBase):
         self.planning = PlanningDecoder(d, pl.layers, pl.heads, pl.ffn, pl.hidden, n_tokens, p)
         rw = c.reward
         self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
-                                  num_anchors=self.anchors.shape[0],
-                                  trajectory_range_m=g.lidar_range_m if rw.trajectory_features else None)
+                                  num_anchors=self.anchors.shape[0], path_features=rw.path_features, range_m=g.lidar_range_m,
+                                  bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m)
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)
@@ -283,6 +283,8 @@ class IDOLPlanner(TensorDictModuleBase):
             block(work)
         # 6: planning decoder -> offsets and candidates
         self.planning(work)
+        # 8 (current state first): the BEV semantics the reward heads may read along each path
+        self.bev_decoder(work)
         # 7: reward heads on the chosen candidates, fused score, selection
         if self.active_reward_candidates == "anchor":
             scored = work.select(LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY)
@@ -293,6 +295,8 @@ class IDOLPlanner(TensorDictModuleBase):
             rollout_bev, rollout_query = self.world_model.rollout(work.get(LATENT_BEV), query, candidate)
             scored = TensorDict({LATENT_BEV: work.get(LATENT_BEV), LATENT_ROLLOUT_BEV: rollout_bev,
                                  LATENT_ROLLOUT_QUERY: rollout_query, LATENT_SCORED_TRAJECTORY: candidate}, batch_size=[])
+        if BEV_LOGITS_KEY in self.reward.in_keys:
+            scored.set(BEV_LOGITS_KEY, work.get(BEV_LOGITS_KEY))
         self.reward(scored)
         for key in self.reward.out_keys:
             work.set(key, scored.get(key))
@@ -302,8 +306,7 @@ class IDOLPlanner(TensorDictModuleBase):
             score = work.get(SCORE_KEY) + self.config.reward.score.selection * work.get(SELECTION_LOGIT_KEY)
             work.set(SCORE_KEY, score)
             work.set(SELECTED_KEY, ScoreFusion.select(score, work.get(TRAJECTORY_KEY)))
-        # 8: BEV semantics, current and the imagined future of one candidate per scene
-        self.bev_decoder(work)
+        # 8: the imagined future BEV semantics of one candidate per scene
         score = work.get(SCORE_KEY)
         if FUTURE_INDEX_KEY in tensordict.keys(include_nested=True):
             future_index = tensordict.get(FUTURE_INDEX_KEY)

@@ -10,6 +10,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torch import nn
 
+from idol_rl.data.keys import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, NUM_BEV_CLASSES
+from idol_rl.modules.bev_decoder import BEV_LOGITS_KEY
 from idol_rl.modules.common import (
     LATENT_BEV,
     LATENT_ROLLOUT_BEV,
@@ -19,6 +21,7 @@ from idol_rl.modules.common import (
     bilinear_sample,
     mlp,
 )
+from idol_rl.modules.config import PATH_FEATURES
 
 IMITATION_KEY = ("plan", "imitation_logit")
 SCORE_KEY = ("plan", "score")
@@ -80,33 +83,102 @@ class TrajectoryFeatureNet(nn.Module):
         return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
 
 
+#: the ego box as points in the body frame (rear axle at the origin): its centre and 4 corners, [5, 2] m
+EGO_BOX_POINTS = torch.tensor([[EGO_REAR_AXLE_TO_CENTER, 0.0]] + [
+    [EGO_REAR_AXLE_TO_CENTER + sx * EGO_LENGTH / 2, sy * EGO_WIDTH / 2] for sx in (1, -1) for sy in (1, -1)])
+
+
+class SemanticPathNet(nn.Module):
+    """Features of the planner's own BEV semantic prediction under the ego box along a path.
+
+    The BEV decoder is trained to say where the road, the walkway and the objects are; the
+    reward heads ask whether candidate k's ego box stays on the road and clear of objects.
+    Each pose of the candidate reads the predicted class probabilities (softmax of the
+    current ``("plan", "bev_logits")``, detached: perception is supervised by L_map alone)
+    at the box's centre and 4 corners (bilinear; the map covers ``x_range_m`` x
+    ``y_range_m``, points outside read zero and are flagged), a shared MLP sees them with
+    the pose (x, y in units of ``scale_m``, heading), and the per-pose features are max- and
+    mean-pooled over time. Nothing here reads the map: only the planner's own prediction.
+    """
+
+    def __init__(self, d_model: int, hidden: int, num_classes: int, x_range_m, y_range_m, scale_m: float) -> None:
+        super().__init__()
+        self.x_range = (float(x_range_m[0]), float(x_range_m[1]))
+        self.y_range = (float(y_range_m[0]), float(y_range_m[1]))
+        self.scale_m = float(scale_m)
+        self.register_buffer("box_points", EGO_BOX_POINTS.clone(), persistent=False)  # [5, 2]
+        n = self.box_points.shape[0]
+        self.pose_mlp = mlp(n * (num_classes + 1) + 3, hidden, d_model)
+        self.out = nn.Linear(2 * d_model, d_model)
+
+    def box_points_xy(self, trajectory: torch.Tensor) -> torch.Tensor:
+        """[..., T, 3] poses -> [..., T, 5, 2] the ego box's centre and corners (m)."""
+        c, s = torch.cos(trajectory[..., 2:3]), torch.sin(trajectory[..., 2:3])  # [..., T, 1]
+        px, py = self.box_points[:, 0], self.box_points[:, 1]  # [5]
+        return trajectory[..., None, :2] + torch.stack([c * px - s * py, s * px + c * py], dim=-1)
+
+    def forward(self, bev_logits: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
+        """bev_logits [B, C, H, W] (rows x ascending over x_range, columns y over y_range),
+        trajectory [B or 1, K, T, 3] -> [B, K, d]."""
+        b, c = bev_logits.shape[:2]
+        traj = trajectory.expand(b, *trajectory.shape[1:])  # [B, K, T, 3]
+        k, t = traj.shape[1:3]
+        pts = self.box_points_xy(traj)  # [B, K, T, 5, 2]
+        (x0, x1), (y0, y1) = self.x_range, self.y_range
+        # grid_sample: x indexes the columns (y), y the rows (x); align_corners=False: -1 / +1 are the map's edges
+        norm = torch.stack([(pts[..., 1] - y0) / (y1 - y0) * 2 - 1, (pts[..., 0] - x0) / (x1 - x0) * 2 - 1], dim=-1)
+        probs = torch.softmax(bev_logits.detach(), dim=1)
+        read = F.grid_sample(probs, norm.reshape(b, -1, 1, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
+        read = read[..., 0].transpose(1, 2).reshape(b, k, t, -1)  # [B, K, T, 5 * C]
+        inside = (norm.abs() <= 1).all(-1).to(read.dtype).reshape(b, k, t, -1)  # [B, K, T, 5]
+        pose = torch.cat([traj[..., :2] / self.scale_m, traj[..., 2:3]], dim=-1)  # [B, K, T, 3]
+        h = self.pose_mlp(torch.cat([read, inside, pose], dim=-1))  # [B, K, T, d]
+        return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
+
+
 class RewardModel(StepModule):
     """Per-candidate reward features and heads (WoTE's design).
 
     Features of candidate k: the pooled conv features of the current BEV B^(0) and of the
     last imagined state B_k^(U) of the candidate's rollout, its ego query e_k (the query
     the rollout started from) and the rollout's final ego query e_k^(U), and, with
-    ``trajectory_range_m`` set, the features of B^(0) along the scored trajectory's poses
-    (:class:`TrajectoryFeatureNet`), concatenated and fused by an MLP. Heads (one MLP
+    ``path_features``, what lies along the scored trajectory's poses (``latent``: B^(0),
+    :class:`TrajectoryFeatureNet`; ``semantic``: the predicted BEV classes under the ego box,
+    :class:`SemanticPathNet`), concatenated and fused by an MLP. Heads (one MLP
     each): the imitation logit (softmax over K) and one sigmoid logit per simulator
     sub-metric of ``metrics``.
 
     in_keys: ("latent", "bev_tokens") [B, N, d], ("latent", "rollout_bev")
-    [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d]; with trajectory
-    features also ("latent", "scored_trajectory") [B or 1, K, 8, 3].
+    [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d]; with path features
+    also ("latent", "scored_trajectory") [B or 1, K, 8, 3], and for ``semantic``
+    ("plan", "bev_logits") [B, 8, H_bev, W_bev].
     out_keys: ("plan", "imitation_logit") [B, K], ("plan", "metric_logit", m) [B, K] for m in
     ``metrics``.
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
-                 num_anchors: int | None = None, trajectory_range_m: float | None = None, in_keys=None, out_keys=None) -> None:
+                 num_anchors: int | None = None, path_features: str = "none", range_m: float | None = None,
+                 bev_x_range_m=None, bev_y_range_m=None, in_keys=None, out_keys=None) -> None:
+        if path_features not in PATH_FEATURES:
+            raise ValueError(f"RewardModel: path_features must be one of {PATH_FEATURES}, got '{path_features}'")
+        if path_features != "none" and range_m is None:
+            raise ValueError(f"RewardModel: path_features='{path_features}' needs range_m (the token grid's half extent)")
+        if path_features == "semantic" and (bev_x_range_m is None or bev_y_range_m is None):
+            raise ValueError("RewardModel: path_features='semantic' needs bev_x_range_m and bev_y_range_m (the BEV map's extent)")
         self.metrics = tuple(metrics)
+        self.path_features = path_features
         if in_keys is None:
-            in_keys = (LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY) + ((LATENT_SCORED_TRAJECTORY,) if trajectory_range_m else ())
+            in_keys = [LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY]
+            in_keys += [LATENT_SCORED_TRAJECTORY] if path_features != "none" else []
+            in_keys += [BEV_LOGITS_KEY] if path_features == "semantic" else []
         super().__init__(in_keys, out_keys if out_keys is not None else [IMITATION_KEY] + [metric_key(m) for m in self.metrics])
         self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
-        self.trajectory_net = TrajectoryFeatureNet(d_model, hidden, grid, trajectory_range_m) if trajectory_range_m else None
-        self.fuse = mlp((5 if self.trajectory_net is not None else 4) * d_model, hidden, d_model)
+        self.path_net: nn.Module | None = None
+        if path_features == "latent":
+            self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m)
+        elif path_features == "semantic":
+            self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m)
+        self.fuse = mlp((5 if self.path_net is not None else 4) * d_model, hidden, d_model)
         self.imitation_head = mlp(d_model, hidden, 1)
         self.metric_heads = nn.ModuleDict({m: mlp(d_model, hidden, 1) for m in self.metrics})
         # Per-anchor bias of every head (row 0: imitation, row 1 + i: metric i), [1 + M, K]:
@@ -153,15 +225,21 @@ class RewardModel(StepModule):
                 nn.init.zeros_(head[-1].bias)
 
     def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor,
-                       trajectory: torch.Tensor | None = None):
+                       trajectory: torch.Tensor | None = None, bev_logits: torch.Tensor | None = None):
         b, k = rollout_query.shape[:2]
         current = self.bev_net(bev).unsqueeze(1).expand(b, k, -1)  # [B, K, d]
         future = self.bev_net(rollout_bev[:, :, -1].flatten(0, 1)).reshape(b, k, -1)  # [B, K, d]
         parts = [current, future, rollout_query[:, :, 0], rollout_query[:, :, -1]]
-        if self.trajectory_net is not None:
+        if self.path_net is not None:
             if trajectory is None:
-                raise ValueError("RewardModel: built with trajectory features, but no scored trajectory was given")
-            parts.append(self.trajectory_net(bev, trajectory))  # [B, K, d]
+                raise ValueError(f"RewardModel: path_features='{self.path_features}' needs the scored trajectory "
+                                 f"{'.'.join(LATENT_SCORED_TRAJECTORY)} [B or 1, K, 8, 3]")
+            if self.path_features == "semantic":
+                if bev_logits is None:
+                    raise ValueError(f"RewardModel: path_features='semantic' needs the BEV prediction {'.'.join(BEV_LOGITS_KEY)}")
+                parts.append(self.path_net(bev_logits, trajectory))  # [B, K, d]
+            else:
+                parts.append(self.path_net(bev, trajectory))  # [B, K, d]
         h = self.fuse(torch.cat(parts, dim=-1))  # [B, K, d]
         imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
         metric_logits = {m: head(h).squeeze(-1) for m, head in self.metric_heads.items()}  # each [B, K]

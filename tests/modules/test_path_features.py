@@ -1,4 +1,4 @@
-"""Trajectory-conditioned reward features: the token grid read along each scored trajectory."""
+"""Path features of the reward heads: the latent BEV and the planner's own BEV prediction read along each scored trajectory."""
 
 import pytest
 import torch
@@ -48,14 +48,15 @@ def test_features_depend_on_the_path_not_only_on_the_scene():
 
 
 @pytest.mark.parametrize("mode", ["anchor", "candidate"])
-def test_planner_heads_read_the_scored_trajectory(mode):
+@pytest.mark.parametrize("path", ["latent", "semantic"])
+def test_planner_heads_read_the_scored_trajectory(mode, path):
     """With trajectory features on, the reward heads see which trajectory they score: the
     same scene with the anchors permuted gives the permuted metric logits (anchor mode)."""
     torch.manual_seed(0)
     anchors = torch.zeros(16, 8, 3)
     anchors[..., 0] = torch.linspace(1, 30, 16)[:, None] * torch.linspace(0.125, 1, 8)
     anchors[..., 1] = torch.linspace(-10, 10, 16)[:, None] * torch.linspace(0.125, 1, 8) ** 2
-    planner = IDOLPlanner.from_config("idol_small", anchors, overrides=["reward.trajectory_features=true", f"reward.candidates={mode}"])
+    planner = IDOLPlanner.from_config("idol_small", anchors, overrides=[f"reward.path_features={path}", f"reward.candidates={mode}"])
     assert ("latent", "scored_trajectory") in planner.reward.in_keys
     td = TensorDict({"obs": {"camera": torch.randint(0, 255, (2, 3, 32, 128), dtype=torch.uint8), "lidar": torch.rand(2, 1, 64, 64),
                              "ego_status": torch.randn(2, 8)}}, batch_size=[2])
@@ -64,8 +65,8 @@ def test_planner_heads_read_the_scored_trajectory(mode):
     assert out["plan", "metric_logit", "dac"].shape == (2, 16)
     # zero the trajectory branch's output: the heads' logits change, so it is read
     with torch.no_grad():
-        planner.reward.trajectory_net.out.weight.zero_()
-        planner.reward.trajectory_net.out.bias.zero_()
+        planner.reward.path_net.out.weight.zero_()
+        planner.reward.path_net.out.bias.zero_()
     again = planner(td.clone())
     assert not torch.allclose(out["plan", "metric_logit", "dac"], again["plan", "metric_logit", "dac"])
 
@@ -73,6 +74,48 @@ def test_planner_heads_read_the_scored_trajectory(mode):
 def test_missing_trajectory_is_a_clear_error():
     from idol_rl.modules.reward import RewardModel
 
-    model = RewardModel(8, ("nc", "dac"), 4, 1, 8, G, num_anchors=3, trajectory_range_m=RANGE)
+    model = RewardModel(8, ("nc", "dac"), 4, 1, 8, G, num_anchors=3, path_features="latent", range_m=RANGE)
     with pytest.raises(ValueError, match="scored trajectory"):
         model.score_features(torch.zeros(1, G * G, 8), torch.zeros(1, 3, 2, G * G, 8), torch.zeros(1, 3, 2, 8))
+
+
+def test_semantic_path_reads_the_prediction_under_the_ego_box():
+    """A map that predicts road (class 1) on y < 0 and background elsewhere: the box points of
+    a pose on the right read road, those of a pose on the left read background; outside
+    the map the points are flagged and read nothing."""
+    from idol_rl.modules.reward import EGO_BOX_POINTS, SemanticPathNet
+
+    net = SemanticPathNet(4, 8, 8, [0.0, 32.0], [-32.0, 32.0], 32.0)
+    logits = torch.full((1, 8, 32, 64), -20.0)
+    logits[0, 0, :, 32:] = 20.0  # background on y > 0
+    logits[0, 1, :, :32] = 20.0  # road on y < 0
+    pose = torch.tensor([[[[10.0, -10.0, 0.3]], [[10.0, 10.0, -0.3]], [[50.0, 0.0, 0.0]]]])  # [1, 3, 1, 3]
+    pts = net.box_points_xy(pose)  # [1, 3, 1, 5, 2]
+    assert pts.shape == (1, 3, 1, 5, 2)
+    centre = torch.tensor([10.0, -10.0]) + EGO_BOX_POINTS[0, 0] * torch.tensor([0.3]).cos().item() * torch.tensor([1.0, 0.0]) \
+        + EGO_BOX_POINTS[0, 0] * torch.tensor([0.3]).sin().item() * torch.tensor([0.0, 1.0])
+    torch.testing.assert_close(pts[0, 0, 0, 0], centre)  # the box centre, 1.461 m ahead of the rear axle along the heading
+    seen = {}
+    net.pose_mlp.register_forward_hook(lambda m, i, o: seen.update(x=i[0]))  # returns None: the output is kept
+    net(logits, pose)
+    x = seen["x"][0, :, 0]  # [3, 5 * 9 + 3]
+    read = x[:, :40].reshape(3, 5, 8)
+    inside = x[:, 40:45]
+    assert bool((read[0, :, 1] > 0.99).all()) and bool((read[1, :, 0] > 0.99).all())
+    assert bool(inside[:2].eq(1).all()) and bool(inside[2].eq(0).all()) and bool(read[2].eq(0).all())
+
+
+def test_configs_of_fceb916_load_or_fail_clearly():
+    """reward.trajectory_features (fceb916) is reward.path_features now: false loads as none,
+    true (other weight names) is refused with a message that says what to do."""
+    from omegaconf import OmegaConf
+
+    from idol_rl.modules.config import ModelConfigError, load_model_config, model_config_dir
+
+    data = OmegaConf.to_container(OmegaConf.load(model_config_dir() / "idol_small.yaml"))
+    del data["reward"]["path_features"]
+    data["reward"]["trajectory_features"] = False
+    assert load_model_config(data).reward.path_features == "none"
+    data["reward"]["trajectory_features"] = True
+    with pytest.raises(ModelConfigError, match="path_features"):
+        load_model_config(data)
