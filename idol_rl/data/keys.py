@@ -239,6 +239,22 @@ METRICS_V2: tuple[str, ...] = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc
 ALL_METRICS: tuple[str, ...] = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "comfort", "lk", "hc", "ec")
 NUM_BEV_CLASSES = 8  # 0 background, 1 road, 2 walkway, 3 centreline, 4 static, 5 vehicle, 6 pedestrian, 7 ego
 
+
+class BEVClass(enum.IntEnum):
+    """The classes of the BEV semantic maps (MODEL_AND_LOSSES.md step 8)."""
+
+    BACKGROUND = 0
+    ROAD = 1
+    WALKWAY = 2
+    CENTERLINE = 3
+    STATIC_OBJECT = 4
+    VEHICLE = 5
+    PEDESTRIAN = 6
+    EGO = 7
+
+
+assert len(BEVClass) == NUM_BEV_CLASSES
+
 #: Candidate sets (collectors, metric cache); K candidates per scene. Sub-metric labels
 #: live at ("candidates", <metric>) for every name of ALL_METRICS a scorer version writes.
 CANDIDATE_KEYS: tuple[KeySpec, ...] = (

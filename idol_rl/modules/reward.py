@@ -10,7 +10,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torch import nn
 
-from idol_rl.data.keys import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, NUM_BEV_CLASSES
+from idol_rl.data.keys import EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH, NUM_BEV_CLASSES, BEVClass
 from idol_rl.modules.bev_decoder import BEV_LOGITS_KEY
 from idol_rl.modules.common import (
     LATENT_BEV,
@@ -83,6 +83,9 @@ class TrajectoryFeatureNet(nn.Module):
         return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
 
 
+BEV_BACKGROUND, BEV_WALKWAY = int(BEVClass.BACKGROUND), int(BEVClass.WALKWAY)
+BEV_STATIC, BEV_VEHICLE, BEV_PEDESTRIAN = int(BEVClass.STATIC_OBJECT), int(BEVClass.VEHICLE), int(BEVClass.PEDESTRIAN)
+
 #: the ego box as points in the body frame (rear axle at the origin): its centre and 4 corners, [5, 2] m
 EGO_BOX_POINTS = torch.tensor([[EGO_REAR_AXLE_TO_CENTER, 0.0]] + [
     [EGO_REAR_AXLE_TO_CENTER + sx * EGO_LENGTH / 2, sy * EGO_WIDTH / 2] for sx in (1, -1) for sy in (1, -1)])
@@ -133,7 +136,25 @@ class SemanticPathNet(nn.Module):
         inside = (norm.abs() <= 1).all(-1).to(read.dtype).reshape(b, k, t, -1)  # [B, K, T, 5]
         pose = torch.cat([traj[..., :2] / self.scale_m, traj[..., 2:3]], dim=-1)  # [B, K, T, 3]
         h = self.pose_mlp(torch.cat([read, inside, pose], dim=-1))  # [B, K, T, d]
-        return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
+        features = self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
+        return features, self.evidence(read.reshape(b, k, t, -1, c), inside)
+
+    @staticmethod
+    def evidence(read: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
+        """[B, K, T, 5, C] class probabilities under the box points, [B, K, T, 5] in view ->
+        [B, K, 3]: the largest predicted probability, over the points in view, of being off
+        the road (background + walkway) and of an object (static, vehicle, pedestrian), and
+        the share of the points in view. These are the direct answers to DAC's and NC's
+        questions; the heads weigh them with one linear layer each (:class:`RewardModel`),
+        a short path from evidence to logit that a few hundred steps can learn."""
+        offroad = read[..., BEV_BACKGROUND] + read[..., BEV_WALKWAY]  # [B, K, T, 5]
+        obstacle = read[..., BEV_STATIC] + read[..., BEV_VEHICLE] + read[..., BEV_PEDESTRIAN]
+        return torch.stack([(offroad * inside).amax(dim=(-2, -1)), (obstacle * inside).amax(dim=(-2, -1)),
+                            inside.mean(dim=(-2, -1))], dim=-1)
+
+
+#: number of evidence scalars SemanticPathNet.evidence gives per candidate
+PATH_EVIDENCE = 3
 
 
 class RewardModel(StepModule):
@@ -178,6 +199,10 @@ class RewardModel(StepModule):
             self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m)
         elif path_features == "semantic":
             self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m)
+            # one linear read-out of the path evidence per metric head, zero at the start
+            self.evidence_heads = nn.Linear(PATH_EVIDENCE, len(self.metrics))
+            nn.init.zeros_(self.evidence_heads.weight)
+            nn.init.zeros_(self.evidence_heads.bias)
         self.fuse = mlp((5 if self.path_net is not None else 4) * d_model, hidden, d_model)
         self.imitation_head = mlp(d_model, hidden, 1)
         self.metric_heads = nn.ModuleDict({m: mlp(d_model, hidden, 1) for m in self.metrics})
@@ -237,12 +262,16 @@ class RewardModel(StepModule):
             if self.path_features == "semantic":
                 if bev_logits is None:
                     raise ValueError(f"RewardModel: path_features='semantic' needs the BEV prediction {'.'.join(BEV_LOGITS_KEY)}")
-                parts.append(self.path_net(bev_logits, trajectory))  # [B, K, d]
+                features, evidence = self.path_net(bev_logits, trajectory)  # [B, K, d], [B, K, E]
+                parts.append(features)
             else:
                 parts.append(self.path_net(bev, trajectory))  # [B, K, d]
         h = self.fuse(torch.cat(parts, dim=-1))  # [B, K, d]
         imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
         metric_logits = {m: head(h).squeeze(-1) for m, head in self.metric_heads.items()}  # each [B, K]
+        if self.path_features == "semantic":
+            read_out = self.evidence_heads(evidence)  # [B, K, M]
+            metric_logits = {m: v + read_out[..., i] for i, (m, v) in enumerate(metric_logits.items())}
         if self.anchor_prior is not None:
             if self.anchor_prior.shape[1] != k:
                 raise ValueError(f"RewardModel: {k} candidates per scene, but the anchor prior has {self.anchor_prior.shape[1]}")

@@ -30,12 +30,13 @@ from idol_rl.data.keys import (
     NUM_LOG,
     PLAN_STEPS,
     PLAN_STRIDE,
+    BEVClass,
 )
 from idol_rl.sensors.config import BEVConfig
 from idol_rl.sensors.grid import Grid, SensorInputError, _get, check_single_scene, objects_at
 from idol_rl.sensors.map_raster import SceneMap, centerlines, drivable_mask, polylines_mask, walkway_mask
 
-BACKGROUND, ROAD, WALKWAY, CENTERLINE, STATIC, VEHICLE, PEDESTRIAN, EGO = range(8)
+BACKGROUND, ROAD, WALKWAY, CENTERLINE, STATIC, VEHICLE, PEDESTRIAN, EGO = (int(c) for c in BEVClass)  # idol_rl.data.keys
 
 
 def bev_grid(cfg: BEVConfig) -> Grid:

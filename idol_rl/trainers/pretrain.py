@@ -144,6 +144,25 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
             torch.nn.init.zeros_(planner.planning.offset_head[-1].bias)
 
 
+def reward_lr_groups(planner: IDOLPlanner, train: DictConfig) -> list[dict]:
+    """AdamW groups: the reward model (heads, their features and per-anchor priors) at
+    ``train.reward_lr`` (null: ``train.lr``), everything else at ``train.lr``.
+
+    Why a group of its own: AdamW moves each weight by about lr per step, so in a few hundred
+    steps at the paper's lr no weight moves by more than ~lr x steps. The per-anchor priors
+    are close to right on most scenes; what the heads have to learn is the scene-dependent
+    deviation from them (a few logits where a turning anchor is on the road), which at that
+    budget they cannot reach while the perception trunk would be disturbed by a larger lr."""
+    reward = list(planner.reward.parameters())
+    ids = {id(p) for p in reward}
+    rest = [p for p in planner.parameters() if id(p) not in ids]
+    lr = float(train.lr)
+    reward_lr = lr if train.reward_lr is None else float(train.reward_lr)
+    if reward_lr <= 0:
+        raise ValueError(f"train.reward_lr must be positive (or null for train.lr), got {train.reward_lr}")
+    return [{"params": rest, "lr": lr}, {"params": reward, "lr": reward_lr}]
+
+
 def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> Evaluation:
     """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines;
     with the planner's reward-learning diagnostics (every candidate scored, heads against the
@@ -200,7 +219,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     init_heads(planner, rows, cfg)  # the same on every rank (same rows)
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
-    opt, sched = make_optimizer(planner, cfg.train, steps)
+    opt, sched = make_optimizer(reward_lr_groups(planner, cfg.train), cfg.train, steps)
     buffer_cfg = OmegaConf.to_container(cfg.buffer, resolve=True)
     # the pretraining buffer holds exactly the metric-cache rows of the train split
     buffer_cfg["capacity"] = int(rows.shape[0])

@@ -119,3 +119,41 @@ def test_configs_of_fceb916_load_or_fail_clearly():
     data["reward"]["trajectory_features"] = True
     with pytest.raises(ModelConfigError, match="path_features"):
         load_model_config(data)
+
+
+def test_semantic_evidence_answers_dac_and_nc_directly():
+    """evidence = (largest off-road probability, largest object probability, share in view)
+    over the box points; the metric heads read it through one zero-initialised linear layer."""
+    from idol_rl.data.keys import BEVClass
+    from idol_rl.modules.reward import PATH_EVIDENCE, RewardModel, SemanticPathNet
+
+    read = torch.zeros(1, 2, 3, 5, 8)  # [B, K, T, 5, C]
+    read[..., BEVClass.ROAD] = 1.0
+    read[0, 1, 2, 4] = 0.0
+    read[0, 1, 2, 4, BEVClass.BACKGROUND] = 0.7  # one corner of candidate 1 at its last pose off the road
+    read[0, 1, 2, 4, BEVClass.VEHICLE] = 0.3
+    inside = torch.ones(1, 2, 3, 5)
+    ev = SemanticPathNet.evidence(read, inside)
+    assert ev.shape == (1, 2, PATH_EVIDENCE)
+    torch.testing.assert_close(ev[0, 0], torch.tensor([0.0, 0.0, 1.0]))
+    torch.testing.assert_close(ev[0, 1], torch.tensor([0.7, 0.3, 1.0]))
+    inside[0, 1, 2, 4] = 0.0  # that corner out of view: nothing is known there
+    torch.testing.assert_close(SemanticPathNet.evidence(read, inside)[0, 1], torch.tensor([0.0, 0.0, 14 / 15]))
+    model = RewardModel(8, ("nc", "dac"), 4, 1, 8, G, num_anchors=2, path_features="semantic", range_m=RANGE,
+                        bev_x_range_m=[0.0, 32.0], bev_y_range_m=[-32.0, 32.0])
+    assert model.evidence_heads.weight.abs().sum() == 0 and model.evidence_heads.weight.shape == (2, PATH_EVIDENCE)
+
+
+def test_reward_lr_groups():
+    from omegaconf import OmegaConf
+
+    from idol_rl.trainers.pretrain import reward_lr_groups
+
+    planner = IDOLPlanner.from_config("idol_small", torch.zeros(16, 8, 3))
+    trunk, reward = reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": 2e-3}))
+    assert (trunk["lr"], reward["lr"]) == (2e-4, 2e-3)
+    assert {id(p) for p in reward["params"]} == {id(p) for p in planner.reward.parameters()}
+    assert len(trunk["params"]) + len(reward["params"]) == len(list(planner.parameters()))
+    assert reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": None}))[1]["lr"] == 2e-4
+    with pytest.raises(ValueError, match="reward_lr"):
+        reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": 0.0}))
