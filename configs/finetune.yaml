@@ -31,9 +31,8 @@ collector:
   exploration:                   # G samples around each explored candidate, scored with the candidates (idol_rl/modules/exploration.py)
     samples: 4                   # G per candidate; 0: no exploration (then loss.weights.group_offset must be 0)
     top_m: null                  # explore the M candidates of highest fused score; null: all K
-    sigma: [0.5, 0.5, 0.05]      # std of x (m), y (m), heading (rad) at t = 4 s (ramp) / at every pose
-    correlation_s: 1.0           # time correlation length of the noise (s): smooth, drivable samples; 0: independent poses
-    ramp: true                   # std grows linearly with the plan time (0 at t = 0)
+    sigma: [0.5, 0.5, 0.05]      # std of x (m), y (m), heading (rad) at t = 4 s
+    degree: 2                    # the samples are smooth polynomial bends of this degree in time (0 at t = 0)
 
 train:
   steps: 40
@@ -50,6 +49,7 @@ train:
 
 eval:
   batch_size: 16
+  train_scenes: 160              # also score the chosen candidate on this many train scenes before / after (train_split.json); 0: off
 
 loss:
   weights:
@@ -65,5 +65,4 @@ loss:
     match_atol: null             # labels lag the learner by <= update_every steps (see idol_rl/trainers/finetune.py)
   group_offset:                  # the exploration Gaussian of the collector
     sigma: ${collector.exploration.sigma}
-    correlation_s: ${collector.exploration.correlation_s}
-    ramp: ${collector.exploration.ramp}
+    degree: ${collector.exploration.degree}

@@ -62,13 +62,17 @@ policy:
   eps: 1.0e-6
 
 # Group-relative offsets (GRPO): samples around each candidate, advantage normalised within its (scene, candidate) group.
-# sigma / correlation_s / ramp: the exploration Gaussian (must be the collector's: finetune.yaml copies collector.exploration here).
+# sigma / degree: the exploration Gaussian, std at t = 4 s and polynomial degree of its bends (must be the collector's:
+#   finetune.yaml copies collector.exploration here).
+# baseline: group (GRPO: the group's mean score) | candidate (the score of the candidate the samples are drawn around).
+# positive_only: DiffusionDriveV2's clamp of the advantages at >= 0 (a bounded regression toward the better samples).
 # clip_epsilon: PPO ratio clipping against the behaviour log-density, null: the plain policy gradient.
 # safety_rule: DiffusionDriveV2's rule, samples with NC != 1 or DAC != 1 get advantage -1. eps: added to the group std.
 group_offset:
   sigma: [0.5, 0.5, 0.05]
-  correlation_s: 1.0
-  ramp: true
+  degree: 2
+  baseline: group
+  positive_only: false
   clip_epsilon: null
   safety_rule: false
   eps: 1.0e-4

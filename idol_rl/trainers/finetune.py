@@ -48,7 +48,7 @@ from idol_rl.collectors import (
     reward_head_error,
 )
 from idol_rl.data import load_scenes
-from idol_rl.evaluation import diagnose, planner_agent, score_scenes
+from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
 from idol_rl.modules import IDOLPlanner
 from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.objectives import IDOLLoss, total_loss
@@ -84,10 +84,10 @@ def planner_from_checkpoint(state: dict, reward_candidates: str) -> IDOLPlanner:
 
 def exploration_options(cfg: Mapping) -> dict:
     """PlannerCandidatePolicy's exploration arguments from ``collector.exploration``
-    (``samples``, ``top_m``, and the Gaussian's ``sigma``, ``correlation_s``, ``ramp``)."""
+    (``samples``, ``top_m``, and the Gaussian's ``sigma`` and ``degree``)."""
     cfg = dict(cfg)
     samples = int(cfg["samples"])
-    noise = TrajectoryGaussian(list(cfg["sigma"]), correlation_s=float(cfg["correlation_s"]), ramp=bool(cfg["ramp"]))
+    noise = TrajectoryGaussian(list(cfg["sigma"]), degree=int(cfg["degree"]))
     return {"samples": samples, "exploration": noise if samples > 0 else None,
             "top_m": None if cfg["top_m"] is None else int(cfg["top_m"])}
 
@@ -175,6 +175,13 @@ def weight_change(before: Mapping[str, torch.Tensor], planner: nn.Module) -> dic
     return out
 
 
+def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer, count: int, batch_size: int) -> dict[str, float]:
+    """Mean sub-metrics and aggregate of the planner's chosen candidate on the first ``count``
+    train scenes (``eval.train_scenes``): did the selection improve where it was trained?"""
+    count = min(int(count), int(scenes.shape[0]))
+    return evaluate_agents(scenes[:count], features[:count], {"idol": planner_agent(planner)}, scorer, batch_size=batch_size)["idol"]
+
+
 def finetune(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl finetune`` (configs/finetune.yaml)."""
     wall = time.perf_counter()
@@ -202,6 +209,11 @@ def finetune(cfg: DictConfig) -> int:
         agents = {"idol (pretrained)": planner_agent(planner_from_checkpoint(source, pretrained_mode)),
                   f"idol (pretrained, reward heads on {mode}s)": planner_agent(planner)}
     before = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
+    train_scenes = load_scenes(data["train"])
+    on_train = {}
+    if int(cfg.eval.train_scenes) > 0:
+        on_train["before"] = train_split_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
+                                                int(cfg.eval.batch_size))
     loss_fn = IDOLLoss.from_config(cfg.loss)
     needs_samples = "group_offset" in loss_fn.enabled_terms or (
         "group_selection" in loss_fn.enabled_terms and loss_fn.terms["group_selection"].reward != "candidate")
@@ -210,7 +222,6 @@ def finetune(cfg: DictConfig) -> int:
                          "samples: set collector.exploration.samples >= 1")
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(parameter_groups(planner, cfg.train), cfg.train, steps)
-    train_scenes = load_scenes(data["train"])
     initial = {name: p.detach().clone() for name, p in [*planner.named_parameters(), *planner.named_buffers()]}
     reference = None
     if "ref" in loss_fn.enabled_terms:  # the frozen pretrained planner's outputs on every train scene
@@ -283,7 +294,10 @@ def finetune(cfg: DictConfig) -> int:
             bar.update()
             bar.set_postfix({k.removeprefix("loss_"): f"{v:.3f}" for k, v in running.items()})
             if step % int(cfg.train.log_every) == 0 or step == steps:
-                log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, "train/lr": sched.get_last_lr()[0],
+                # the terms' scalar diagnostics too (e.g. group_offset_gain, group_selection_selected_score)
+                diagnostics = {f"train/{k}": float(v) for k, v in losses.items() if not k.startswith(("loss_", "unweighted_"))
+                               and v.numel() == 1 and v.is_floating_point()}
+                log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, **diagnostics, "train/lr": sched.get_last_lr()[0],
                                      "train/scenes_per_s": meter.read(), "train/buffer_rows": len(rb)}, step)
             if step % int(cfg.train.checkpoint_every) == 0 or step == steps:
                 rb.dumps(run_dir / "buffer_state")
@@ -300,6 +314,13 @@ def finetune(cfg: DictConfig) -> int:
     print(f"weights moved: max |w - w0| {moved['max']:.3g}, mean {moved['mean']:.3g} (selection head max "
           f"{moved.get('selection_max', 0.0):.3g}, planning max {moved.get('planning_max', 0.0):.3g}); BatchNorm running "
           f"statistics max change {moved['batchnorm_running_stats_max']:.3g}", flush=True)
+    if on_train:
+        on_train["after"] = train_split_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
+                                               int(cfg.eval.batch_size))
+        dump_json(run_dir / "train_split.json", on_train)
+        print(f"train split, first {int(cfg.eval.train_scenes)} scenes (chosen candidate, values x 100): "
+              + "; ".join(f"{m} {100 * on_train['before'][m]:.1f} -> {100 * on_train['after'][m]:.1f}" for m in on_train["before"]),
+              flush=True)
     after = score_scenes(test, data["test_features"], {"idol (fine-tuned)": planner_agent(planner)}, scorer,
                          batch_size=int(cfg.eval.batch_size), candidates=True)
     priors, _ = label_priors(cache_rows(train_scenes, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),

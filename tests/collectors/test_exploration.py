@@ -15,7 +15,7 @@ from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.sim import PDMScorer
 from tests.collectors.test_multi import assert_same
 
-NOISE = TrajectoryGaussian([0.5, 0.5, 0.05], correlation_s=1.0, ramp=True)
+NOISE = TrajectoryGaussian([0.5, 0.5, 0.05], degree=2)
 
 
 def exploring_collector(path, planner, *, samples=3, top_m=None, seed=0, **kwargs) -> CandidateCollector:

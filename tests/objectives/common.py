@@ -85,7 +85,7 @@ def make_batch(seed: int = 0, *, b: int = B, k: int = K, u: int = U, h: int = H,
     )
     from idol_rl.modules.exploration import TrajectoryGaussian
 
-    noise = TrajectoryGaussian([0.5, 0.5, 0.05], correlation_s=1.0, ramp=True)  # GroupRelativeOffsetLoss's default
+    noise = TrajectoryGaussian([0.5, 0.5, 0.05], degree=2)  # GroupRelativeOffsetLoss's default
     mean = anchor + offset  # [B, K, 8, 3]
     drawn = noise.sample(mean, G, generator=g)  # [B, K, G, 8, 3]
     sample_labels = {m: torch.rand(b, k, G, generator=g) for m in ALL_METRICS}

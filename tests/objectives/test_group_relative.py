@@ -19,6 +19,7 @@ OFFSET_KEYS = {
     "sample_score": ("samples", "score"),
     "sample_log_prob": ("samples", "log_prob"),
     "sample_label": "samples",
+    "candidate_score": ("candidates", "score"),
 }
 SELECTION_KEYS = {
     "selection_logit": ("plan", "selection_logit"),
@@ -41,6 +42,19 @@ class TestGroupRelativeOffsetLossClippedWithSafetyRule(LossContract):
     loss_kwargs = {"clip_epsilon": 0.2, "safety_rule": True}
     default_keys = OFFSET_KEYS
     predicted = (("plan", "offset"),)
+
+
+class TestGroupRelativeOffsetLossAgainstTheCandidate(LossContract):
+    loss_cls = GroupRelativeOffsetLoss
+    loss_kwargs = {"baseline": "candidate", "positive_only": True}
+    default_keys = OFFSET_KEYS
+    predicted = (("plan", "offset"),)
+    lr = 0.005  # a regression toward samples 0.05 rad apart in heading: lr 0.05 overshoots it
+
+    def make_batch(self, seed: int = 0):
+        batch = make_batch(seed)
+        batch["candidates", "score"] = 0.3 * batch["candidates", "score"]  # some samples beat their candidate in every scene
+        return batch
 
 
 class TestGroupRelativeSelectionLoss(LossContract):
@@ -72,10 +86,10 @@ def test_group_advantage_by_hand():
 
 
 def _offset_scene(rewards, nc=None, dac=None) -> TensorDict:
-    """One scene, one candidate at the origin, its G samples shifted sideways by 0.1 m steps."""
+    """One scene, one candidate at the origin, its G samples drifting sideways, 0.1 g m at t = 4 s (linear in time)."""
     g = len(rewards)
     samples = torch.zeros(1, 1, g, 8, 3)
-    samples[..., 1] = 0.1 * torch.arange(g, dtype=torch.float32)[:, None]
+    samples[..., 1] = 0.1 * torch.arange(g, dtype=torch.float32)[:, None] * torch.arange(1, 9) / 8
     labels = {"nc": torch.tensor(nc or [1.0] * g)[None, None], "dac": torch.tensor(dac or [1.0] * g)[None, None]}
     return TensorDict({
         "plan": {"anchor": torch.zeros(1, 8, 3), "offset": torch.zeros(1, 1, 8, 3, requires_grad=True)},
@@ -84,25 +98,38 @@ def _offset_scene(rewards, nc=None, dac=None) -> TensorDict:
     }, batch_size=[])
 
 
-def test_offset_loss_is_the_advantage_weighted_natural_log_density():
+def test_offset_loss_is_the_advantage_weighted_log_density():
     data = _offset_scene([0.0, 0.5, 1.0, 0.5])
-    loss = GroupRelativeOffsetLoss(sigma=0.5, correlation_s=0.0, ramp=False)
+    loss = GroupRelativeOffsetLoss(sigma=0.5, degree=1)
     value = loss(data)["loss_group_offset"]
     advantage = torch.tensor([-0.5, 0.0, 0.5, 0.0]) / (math.sqrt(0.125) + 1e-4)
-    distance = (0.1 * torch.arange(4.0) / 0.5).square() * 8  # 8 poses shifted in y, sigma 0.5
+    distance = (0.1 * torch.arange(4.0) / 0.5).square()  # the drift coefficient in units of sigma 0.5
     torch.testing.assert_close(value, (advantage * 0.5 * distance).mean())
 
 
 def test_safety_rule_gives_unsafe_samples_minus_one():
     rewards = [0.9, 0.5, 0.6, 0.4]
-    plain = GroupRelativeOffsetLoss(sigma=0.5, correlation_s=0.0, ramp=False)
-    ruled = GroupRelativeOffsetLoss(sigma=0.5, correlation_s=0.0, ramp=False, safety_rule=True)
+    plain = GroupRelativeOffsetLoss(sigma=0.5, degree=1)
+    ruled = GroupRelativeOffsetLoss(sigma=0.5, degree=1, safety_rule=True)
     data = _offset_scene(rewards, nc=[1.0, 1.0, 0.5, 1.0], dac=[1.0, 0.0, 1.0, 1.0])
     a, _, _ = group_advantage(torch.tensor(rewards), torch.ones(4, dtype=torch.bool), 1e-4)
     expected = torch.where(torch.tensor([False, True, True, False]), torch.tensor(-1.0), a)
-    distance = (0.1 * torch.arange(4.0) / 0.5).square() * 8
+    distance = (0.1 * torch.arange(4.0) / 0.5).square()
     torch.testing.assert_close(ruled(data)["loss_group_offset"], (expected * 0.5 * distance).mean())
     assert not torch.allclose(ruled(data)["loss_group_offset"], plain(data)["loss_group_offset"])
+
+
+def test_candidate_baseline_and_positive_clamp():
+    data = _offset_scene([0.2, 0.5, 0.6, 0.9])
+    data["candidates"] = {"score": torch.tensor([[0.55]])}
+    loss = GroupRelativeOffsetLoss(sigma=0.5, degree=1, baseline="candidate", positive_only=True)
+    std = torch.tensor([0.2, 0.5, 0.6, 0.9]).std(unbiased=False)
+    advantage = (torch.tensor([0.2, 0.5, 0.6, 0.9]) - 0.55).clamp_min(0) / (std + 1e-4)  # only the two above the candidate
+    distance = (0.1 * torch.arange(4.0) / 0.5).square()
+    torch.testing.assert_close(loss(data)["loss_group_offset"], (advantage * 0.5 * distance).mean())
+    data["candidates", "score"] = torch.tensor([[0.95]])  # no sample beats the candidate: nothing to learn
+    out = GroupRelativeOffsetLoss(degree=1, baseline="candidate", positive_only=True, reduction="none")(data)
+    assert out["loss_group_offset"].item() == 0.0
 
 
 def test_clipped_ratio_matches_the_plain_gradient_on_policy():
@@ -120,9 +147,9 @@ def test_clipped_ratio_matches_the_plain_gradient_on_policy():
 def test_offset_steps_on_a_fixed_batch_raise_the_expected_reward():
     """Reward -|y - 1| (1 m to the left is best): a few steps on one batch of scored samples move
     the offsets left and raise the expected reward of fresh samples."""
-    noise = TrajectoryGaussian(0.5, correlation_s=1.0, ramp=True)
+    noise = TrajectoryGaussian(0.5, degree=2)
     gen = torch.Generator().manual_seed(0)
-    b, k, g = 4, 3, 8
+    b, k, g = 4, 3, 16
     anchor = torch.zeros(k, 8, 3)
     offset = torch.nn.Parameter(torch.zeros(b, k, 8, 3))
 
@@ -137,10 +164,10 @@ def test_offset_steps_on_a_fixed_batch_raise_the_expected_reward():
     data = TensorDict({"plan": {"anchor": anchor},
                        "samples": {"trajectory": drawn, "candidate": torch.arange(k).expand(b, k), "score": reward(drawn)}},
                       batch_size=[])
-    loss = GroupRelativeOffsetLoss(sigma=0.5, correlation_s=1.0, ramp=True)
+    loss = GroupRelativeOffsetLoss(sigma=0.5, degree=2)
     opt = torch.optim.Adam([offset], lr=0.02)
     before = expected_reward()
-    for _ in range(10):
+    for _ in range(20):
         step = data.copy()
         step["plan", "offset"] = offset
         value = loss(step)["loss_group_offset"]
@@ -148,7 +175,7 @@ def test_offset_steps_on_a_fixed_batch_raise_the_expected_reward():
         value.backward()
         opt.step()
     assert offset[..., 1].mean() > 0.05
-    assert expected_reward() > before + 0.02, (before, expected_reward())
+    assert expected_reward() > before + 0.05, (before, expected_reward())
 
 
 def test_candidate_indices_are_checked():
