@@ -24,14 +24,14 @@ data:
   root: runs/pretrain_data       # datasets, anchors, caches: reused by later runs with the same sizes
   seed: 0                        # world seed (scene i of a split is a pure function of it)
   train_scenes: 160
-  test_scenes: 48
+  test_scenes: 200              # one scene is 0.5 PDMS points
   workers: 2                     # scene simulation / rendering processes
   cache_batch_size: 8            # scenes per metric-cache scoring call
 
 train:
   steps: 300
   lr: 2.0e-4                     # AdamW, the paper's lr (trainable at 300 steps thanks to init below)
-  reward_lr: null                # lr of the reward model (heads, path features, per-anchor priors); null: lr
+  reward_lr: 2.0e-3              # lr of the reward model (heads, path features, per-anchor priors); null: lr
   weight_decay: 1.0e-4
   warmup_steps: 10
   min_lr_ratio: 0.1              # cosine decay to lr x this
@@ -41,8 +41,9 @@ train:
 
 init:                            # head initialisation from the metric cache (idol_rl/trainers/pretrain.py: init_heads)
   anchor_prior: true             # each head's per-anchor bias starts at its label prior: logit of the anchor's mean metric label, log of its mean imitation target
-  zero_output: true              # the heads' last layers start at zero: an untrained planner scores by the prior alone (measured 74.9 vs 74.6 with false)
+  zero_output: false            # true: the heads' last layers start at zero (an untrained planner scores by the prior alone); it also blocks their gradient into the features until the last layer grows
   zero_offsets: true             # the offset head's last layer starts at zero: candidates start at the scored anchors
+  evidence_prior: true           # refit the metric priors jointly with the path-evidence read-out on the train split's BEV targets (trainers/pretrain.py fit_evidence_prior; needs model.reward.path_features=semantic)
 
 eval:
   batch_size: 16                 # test scenes per scoring call

@@ -62,7 +62,7 @@ reward:
   conv_channels: 16
   conv_layers: 1
   hidden: 32
-  path_features: none          # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
+  path_features: semantic      # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

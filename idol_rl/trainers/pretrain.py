@@ -22,7 +22,7 @@ from tqdm import tqdm
 from idol_rl.collectors import INDEX_KEY, make_replay_buffer, nearest_candidate
 from idol_rl.data import load_scenes
 from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
-from idol_rl.data.keys import Split
+from idol_rl.data.keys import NUM_BEV_CLASSES, Split
 from idol_rl.evaluation import (
     PDM_CLOSED,
     Evaluation,
@@ -116,7 +116,7 @@ def label_priors(rows: TensorDict, metrics, *, tau: float, squared: bool) -> tup
     return means, torch.softmax(-d / tau, dim=-1).mean(0)
 
 
-def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
+def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features=None) -> None:
     """Head initialisation from the metric cache (configs/pretrain.yaml ``init``).
 
     Why: AdamW moves each parameter by about lr per step, so at the paper's lr 2e-4 a 300-step
@@ -129,7 +129,8 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
     the scene-dependent part and an untrained planner picks the on-average best anchor, not
     an off-road one. ``zero_output``: the heads' last layers start at zero (the prior is the
     whole initial score). ``zero_offsets``: the offset head's last layer starts at zero, so
-    candidates start at the anchors the metric cache scored.
+    candidates start at the anchors the metric cache scored. ``evidence_prior`` (semantic path
+    features; ``features``: the train split's feature cache): :func:`fit_evidence_prior`.
     """
     init = cfg.init
     if bool(init.anchor_prior):
@@ -138,10 +139,76 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig) -> None:
         planner.reward.init_prior(means, imitation, zero_output=bool(init.zero_output))
     elif bool(init.zero_output):
         raise ValueError("init.zero_output=true needs init.anchor_prior=true (zero heads without a prior score every anchor alike)")
+    if bool(init.evidence_prior):
+        if planner.config.reward.path_features != "semantic":
+            raise ValueError("init.evidence_prior=true needs model.reward.path_features=semantic (the evidence it fits); "
+                             "set one of them, e.g. init.evidence_prior=false for model=idol_paper")
+        if not bool(init.anchor_prior):
+            raise ValueError("init.evidence_prior=true needs init.anchor_prior=true (it refits that prior with the evidence)")
+        if features is None:
+            raise ValueError("init.evidence_prior=true needs the train split's feature cache (its BEV targets)")
+        fit_evidence_prior(planner, rows, features)
     if bool(init.zero_offsets):
         with torch.no_grad():
             torch.nn.init.zeros_(planner.planning.offset_head[-1].weight)
             torch.nn.init.zeros_(planner.planning.offset_head[-1].bias)
+
+
+@torch.no_grad()
+def target_path_evidence(planner: IDOLPlanner, features, batch_size: int = 32) -> torch.Tensor:
+    """[N, K, E] the path evidence of every anchor on every training scene, read from the
+    scene's BEV semantic *target* (a one-hot map where the planner will read its prediction)."""
+    net = planner.reward.path_net
+    target = features["target", "bev_semantic"]
+    anchors = planner.anchors[None]  # [1, K, 8, 3]
+    out = []
+    for start in range(0, int(target.shape[0]), batch_size):
+        cls = target[start : start + batch_size].as_subclass(torch.Tensor).long().clamp_min(0)  # [b, H, W]
+        onehot = torch.nn.functional.one_hot(cls, NUM_BEV_CLASSES).permute(0, 3, 1, 2).float()  # [b, C, H, W]
+        out.append(net(torch.log(onehot.clamp_min(1e-6)), anchors)[1])  # evidence [b, K, E]
+    return torch.cat(out)
+
+
+def fit_evidence_prior(planner: IDOLPlanner, rows: TensorDict, features, *, ridge: float = 1e-3, iterations: int = 200) -> dict:
+    """Refit every metric head's per-anchor prior jointly with the weights of its path-evidence
+    read-out (empirical Bayes, as the anchor prior itself).
+
+    Why: the per-anchor prior alone says an anchor that turns is off the road on most training
+    scenes, and a few hundred steps at the paper's lr cannot move a head's logit by the ~4 it
+    needs where such an anchor is on the road (measured: the DAC head's within-scene AUC stays
+    at the prior's, and a linear probe on the heads' features predicts DAC no better than the
+    prior, while the off-road evidence under the ego box ranks DAC within curved scenes with AUC
+    0.98). So for each metric m the logistic model ``label_mk ~ sigmoid(b_mk + w_m . e_k)`` is
+    fitted on the training scenes' metric-cache labels, with ``e_k`` the evidence of anchor k
+    read from the scene's BEV *target* (training data only); the planner starts with ``b_mk``
+    as its per-anchor prior and ``w_m`` as its evidence read-out, and at test time reads the
+    evidence from its own BEV prediction. A small ridge keeps ``b`` near the plain prior.
+    Returns {metric: {"weight": [E], "bias_shift_mean": float}} for the logs."""
+    evidence = target_path_evidence(planner, features)  # [N, K, E]
+    valid = rows["candidates", "label_valid"].float()
+    reward = planner.reward
+    report = {}
+    for i, m in enumerate(planner.metrics):
+        labels = rows["candidates", m].float()  # [N, K]
+        prior = reward.anchor_prior[1 + i].detach().clone()  # [K]
+        w = torch.zeros(evidence.shape[-1], requires_grad=True)
+        b = prior.clone().requires_grad_(True)
+        opt = torch.optim.LBFGS([w, b], max_iter=iterations, line_search_fn="strong_wolfe")
+
+        def closure():
+            opt.zero_grad()
+            bce = torch.nn.functional.binary_cross_entropy_with_logits(b + evidence @ w, labels, reduction="none")
+            loss = (bce * valid).sum() / valid.sum().clamp_min(1.0) + ridge * ((b - prior) ** 2).mean()
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        with torch.no_grad():
+            reward.anchor_prior[1 + i] = b.detach()
+            reward.evidence_heads.weight[i] = w.detach()
+            reward.evidence_heads.bias[i] = 0.0
+        report[m] = {"weight": [round(float(v), 3) for v in w.detach()], "bias_shift_mean": float((b.detach() - prior).mean())}
+    return report
 
 
 def reward_lr_groups(planner: IDOLPlanner, train: DictConfig) -> list[dict]:
@@ -216,7 +283,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     planner = build_planner(cfg, data["anchors"])
     train_scenes = load_scenes(data["train"])
     rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
-    init_heads(planner, rows, cfg)  # the same on every rank (same rows)
+    init_heads(planner, rows, cfg, data["train_features"])  # the same on every rank (same rows)
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(reward_lr_groups(planner, cfg.train), cfg.train, steps)

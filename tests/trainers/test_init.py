@@ -26,7 +26,7 @@ def cache_like_rows(anchors: torch.Tensor, n: int = 6) -> TensorDict:
 
 
 def config(**init):
-    base = {"anchor_prior": True, "zero_output": True, "zero_offsets": True}
+    base = {"anchor_prior": True, "zero_output": True, "zero_offsets": True, "evidence_prior": False}
     return OmegaConf.create({"init": {**base, **init}, "loss": {"im": {"tau": 1.0, "squared": False}}})
 
 
@@ -57,3 +57,35 @@ def test_init_heads_untrained_planner_plans_the_prior_best_anchor():
     assert all(torch.equal(v, reference[k]) for k, v in plain.state_dict().items())
     with pytest.raises(ValueError, match="init.zero_output"):
         init_heads(plain, rows, config(anchor_prior=False))
+
+
+def test_evidence_prior_learns_where_a_turning_anchor_is_on_the_road():
+    """Scenes 0-7: road everywhere; scenes 8-15: road only up to 3 m left of the ego. An
+    anchor's DAC label is 1 where its box stays on the road. The plain per-anchor prior
+    ranks the anchors alike in every scene; the evidence prior, fitted on the BEV targets,
+    reads that left-turning anchors leave the road in scenes 8-15 only."""
+    from idol_rl.trainers.pretrain import fit_evidence_prior, target_path_evidence
+
+    anchors = arc_anchors(16)
+    planner = IDOLPlanner.from_config("idol_small", anchors, overrides=["reward.path_features=semantic"])
+    n = 16
+    target = torch.ones(n, 32, 64, dtype=torch.int64)  # road
+    target[8:, :, 35:] = 0  # background on y > 3 m (the ego box reaches y = +-1.15 m)
+    features = TensorDict({"target": {"bev_semantic": target}}, batch_size=[n])
+    evidence = target_path_evidence(planner, features)  # [N, K, 3]
+    offroad = evidence[..., 0]
+    assert bool((offroad[:8] < 0.01).all()) and bool((offroad[8:].amax(-1) > 0.99).all())
+    labels = {m: (offroad < 0.5).float() for m in planner.metrics}
+    rows = TensorDict({"candidates": {**labels, "label_valid": torch.ones(n, 16, dtype=torch.bool),
+                                      "trajectory": anchors.expand(n, *anchors.shape).clone()},
+                       "expert": {"trajectory": anchors[0].expand(n, 8, 3).clone()}}, batch_size=[n])
+    init_heads(planner, rows, config(evidence_prior=True), features)
+    i = planner.metrics.index("dac")
+    w = planner.reward.evidence_heads.weight[i]
+    assert w[0] < -2.0  # off-road evidence lowers the DAC logit
+    logit = planner.reward.anchor_prior[1 + i] + evidence @ w  # [N, K]
+    on, off = labels["dac"][8:] > 0.5, labels["dac"][8:] < 0.5
+    assert bool(on.any() and off.any())
+    assert logit[8:][on].min() > logit[8:][off].max()  # the fitted model separates the scenes the prior cannot
+    with pytest.raises(ValueError, match="path_features=semantic"):
+        init_heads(IDOLPlanner.from_config("idol_small", anchors), rows, config(evidence_prior=True), features)
