@@ -191,24 +191,32 @@ def fit_evidence_prior(planner: IDOLPlanner, rows: TensorDict, features, *, ridg
     for i, m in enumerate(planner.metrics):
         labels = rows["candidates", m].float()  # [N, K]
         prior = reward.anchor_prior[1 + i].detach().clone()  # [K]
-        w = torch.zeros(evidence.shape[-1], requires_grad=True)
-        b = prior.clone().requires_grad_(True)
-        opt = torch.optim.LBFGS([w, b], max_iter=iterations, line_search_fn="strong_wolfe")
-
-        def closure():
-            opt.zero_grad()
-            bce = torch.nn.functional.binary_cross_entropy_with_logits(b + evidence @ w, labels, reduction="none")
-            loss = (bce * valid).sum() / valid.sum().clamp_min(1.0) + ridge * ((b - prior) ** 2).mean()
-            loss.backward()
-            return loss
-
-        opt.step(closure)
+        w, b = _fit_prior_and_readout(evidence, labels, valid, prior, ridge=ridge, iterations=iterations)
         with torch.no_grad():
-            reward.anchor_prior[1 + i] = b.detach()
-            reward.evidence_heads.weight[i] = w.detach()
+            reward.anchor_prior[1 + i] = b
+            reward.evidence_heads.weight[i] = w
             reward.evidence_heads.bias[i] = 0.0
-        report[m] = {"weight": [round(float(v), 3) for v in w.detach()], "bias_shift_mean": float((b.detach() - prior).mean())}
+        report[m] = {"weight": [round(float(v), 3) for v in w], "bias_shift_mean": float((b - prior).mean())}
     return report
+
+
+def _fit_prior_and_readout(evidence: torch.Tensor, labels: torch.Tensor, valid: torch.Tensor, prior: torch.Tensor, *,
+                           ridge: float, iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """L-BFGS fit of ``labels [N, K] ~ sigmoid(b [K] + evidence [N, K, E] @ w [E])`` over the
+    valid labels, ``b`` starting at (and held near, by ``ridge``) ``prior``; returns (w, b)."""
+    w = torch.zeros(evidence.shape[-1], requires_grad=True)
+    b = prior.clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([w, b], max_iter=iterations, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        bce = torch.nn.functional.binary_cross_entropy_with_logits(b + evidence @ w, labels, reduction="none")
+        loss = (bce * valid).sum() / valid.sum().clamp_min(1.0) + ridge * ((b - prior) ** 2).mean()
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    return w.detach(), b.detach()
 
 
 def reward_lr_groups(planner: IDOLPlanner, train: DictConfig) -> list[dict]:

@@ -64,10 +64,11 @@ def test_evidence_prior_learns_where_a_turning_anchor_is_on_the_road():
     anchor's DAC label is 1 where its box stays on the road. The plain per-anchor prior
     ranks the anchors alike in every scene; the evidence prior, fitted on the BEV targets,
     reads that left-turning anchors leave the road in scenes 8-15 only."""
-    from idol_rl.trainers.pretrain import fit_evidence_prior, target_path_evidence
+    from idol_rl.trainers.pretrain import target_path_evidence
 
     anchors = arc_anchors(16)
-    planner = IDOLPlanner.from_config("idol_small", anchors, overrides=["reward.path_features=semantic"])
+    planner = IDOLPlanner.from_config("idol_small", anchors)  # path_features semantic by default
+    assert planner.config.reward.path_features == "semantic"
     n = 16
     target = torch.ones(n, 32, 64, dtype=torch.int64)  # road
     target[8:, :, 35:] = 0  # background on y > 3 m (the ego box reaches y = +-1.15 m)
@@ -88,4 +89,5 @@ def test_evidence_prior_learns_where_a_turning_anchor_is_on_the_road():
     assert bool(on.any() and off.any())
     assert logit[8:][on].min() > logit[8:][off].max()  # the fitted model separates the scenes the prior cannot
     with pytest.raises(ValueError, match="path_features=semantic"):
-        init_heads(IDOLPlanner.from_config("idol_small", anchors), rows, config(evidence_prior=True), features)
+        init_heads(IDOLPlanner.from_config("idol_small", anchors, overrides=["reward.path_features=none"]), rows,
+                   config(evidence_prior=True), features)
