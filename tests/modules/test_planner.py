@@ -38,6 +38,8 @@ def expected_shapes(planner: IDOLPlanner, b: int) -> dict:
         ("plan", "idm_spatial_map"): (b, k, g, g), ("plan", "refinement_attention"): (b, k, g, g),
     }
     shapes.update({("plan", "metric_logit", m): (b, k) for m in planner.metrics})
+    if planner.selection is not None:
+        shapes[("plan", "selection_logit")] = (b, k)
     return shapes
 
 
