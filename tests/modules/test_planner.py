@@ -26,6 +26,11 @@ def small():
     return build("idol_small")
 
 
+#: the selection head learns from the selection term alone (detached inputs, zero output at the
+#: start: tests/modules/test_selection.py checks its gradient), not from the planner's other outputs
+SELECTION_ONLY = "selection."
+
+
 def expected_shapes(planner: IDOLPlanner, b: int) -> dict:
     c = planner.config
     k, u, g = c.num_anchors, c.world_model.steps, planner.grid
@@ -139,7 +144,8 @@ def _grad_report(planner: IDOLPlanner, candidates: str | None = None, b: int = 2
 def test_gradients_reach_every_parameter(candidates):
     planner = build("idol_small", seed=3)
     grads = _grad_report(planner, candidates)
-    missing = [n for n, g in grads.items() if g is None or not torch.isfinite(g).all() or g.abs().sum() == 0]
+    missing = [n for n, g in grads.items() if (g is None or not torch.isfinite(g).all() or g.abs().sum() == 0)
+               and not n.startswith(SELECTION_ONLY)]
     assert not missing, f"parameters without gradient: {missing}"
 
 
@@ -170,7 +176,7 @@ def test_ablations_train_what_they_keep_and_drop_the_rest(overrides, absent):
     for part in absent:
         assert not [n for n in names if part in n], f"{overrides}: parameters of '{part}' still exist"
     grads = _grad_report(planner)
-    missing = [n for n, g in grads.items() if g is None or g.abs().sum() == 0]
+    missing = [n for n, g in grads.items() if (g is None or g.abs().sum() == 0) and not n.startswith(SELECTION_ONLY)]
     assert not missing, f"{overrides}: parameters without gradient: {missing}"
 
 
