@@ -43,7 +43,7 @@ init:                            # head initialisation from the metric cache (id
   anchor_prior: true             # each head's per-anchor bias starts at its label prior: logit of the anchor's mean metric label, log of its mean imitation target
   zero_output: false            # true: the heads' last layers start at zero (an untrained planner scores by the prior alone); it also blocks their gradient into the features until the last layer grows
   zero_offsets: true             # the offset head's last layer starts at zero: candidates start at the scored anchors
-  evidence_prior: true           # refit the metric priors jointly with the path-evidence read-out on the train split's BEV targets (trainers/pretrain.py fit_evidence_prior; needs model.reward.path_features=semantic)
+  evidence_prior: true           # refit the metric priors jointly with the path-evidence read-out on the train split's BEV targets (trainers/pretrain.py fit_evidence_prior; needs model.reward.path_features=semantic; off with anchor_prior=false)
 
 eval:
   batch_size: 16                 # test scenes per scoring call

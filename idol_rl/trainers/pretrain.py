@@ -139,12 +139,10 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features
         planner.reward.init_prior(means, imitation, zero_output=bool(init.zero_output))
     elif bool(init.zero_output):
         raise ValueError("init.zero_output=true needs init.anchor_prior=true (zero heads without a prior score every anchor alike)")
-    if bool(init.evidence_prior):
+    if bool(init.evidence_prior) and bool(init.anchor_prior):  # it refits the anchor prior: nothing to refit without one
         if planner.config.reward.path_features != "semantic":
             raise ValueError("init.evidence_prior=true needs model.reward.path_features=semantic (the evidence it fits); "
                              "set one of them, e.g. init.evidence_prior=false for model=idol_paper")
-        if not bool(init.anchor_prior):
-            raise ValueError("init.evidence_prior=true needs init.anchor_prior=true (it refits that prior with the evidence)")
         if features is None:
             raise ValueError("init.evidence_prior=true needs the train split's feature cache (its BEV targets)")
         fit_evidence_prior(planner, rows, features)
