@@ -184,7 +184,8 @@ class IDOLPlanner(TensorDictModuleBase):
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)
         # built last: the other steps' initial weights do not depend on whether it exists
-        self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0]) if rw.score.selection > 0 else None)
+        self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0], bev_x_range_m=g.bev_x_range_m,
+                                        bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m) if rw.score.selection > 0 else None)
 
         self.in_keys = [CAMERA_KEY, LIDAR_KEY, EGO_STATUS_KEY]
         self.out_keys = [ANCHOR_KEY, OFFSET_KEY, TRAJECTORY_KEY, IMITATION_KEY, OFFSET_IMITATION_KEY,

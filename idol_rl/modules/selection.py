@@ -7,9 +7,11 @@ picked without pushing those probabilities off calibration: the planner adds
 trained by the selection term (:class:`idol_rl.objectives.GroupRelativeSelectionLoss`).
 
 The head starts at zero output (its last layer and its per-anchor bias are zero), so a
-pretrained planner selects exactly what it selected before; a checkpoint written before the
-head existed loads with a fresh zero-output head (``_fill_missing_head``, a load hook that
-says so with a warning; any other missing or unexpected key still fails the strict load).
+pretrained planner selects exactly what it selected before. A checkpoint written before the
+head existed, or with an untrained (zero-output) head of another layout, loads with a fresh
+zero-output head (``_fill_untrained_head``, a load hook that says so with a warning: the
+planner's function is unchanged either way); a *trained* head that does not fit, or any
+other missing or unexpected key, still fails the strict load.
 """
 
 from __future__ import annotations
@@ -22,8 +24,11 @@ from tensordict import TensorDictBase
 from tensordict.nn import dispatch
 from torch import nn
 
+from idol_rl.data.keys import NUM_BEV_CLASSES
+from idol_rl.modules.bev_decoder import BEV_LOGITS_KEY
 from idol_rl.modules.common import LATENT_PLAN_FEATURE, StepModule, mlp
-from idol_rl.modules.reward import IMITATION_KEY, metric_key
+from idol_rl.modules.planning import TRAJECTORY_KEY
+from idol_rl.modules.reward import IMITATION_KEY, PATH_EVIDENCE, SemanticPathNet, metric_key
 
 SELECTION_LOGIT_KEY = ("plan", "selection_logit")
 
@@ -33,30 +38,42 @@ class SelectionHead(StepModule):
 
     Inputs, all detached (the head learns alone; nothing upstream moves with it): the
     planning decoder's per-candidate feature, the imitation log-probability and the
-    sub-metric probabilities of the reward heads. Output: an MLP of their concatenation
-    plus a per-anchor bias (candidate k is anchor k + its offset), both zero at the start.
+    sub-metric probabilities of the reward heads, and what the planner's own BEV semantic
+    prediction shows under the ego box along the candidate *as executed* (anchor + offset;
+    :class:`~idol_rl.modules.reward.SemanticPathNet`: learnt path features and the largest
+    off-road / object probability on the path). The reward heads may score the anchor's
+    rollout (``reward.candidates: anchor``) and miss a candidate that leaves the road: with
+    ``path_features: none`` their DAC ranks the candidates of curved scenes at chance. Output:
+    an MLP of the concatenation plus a per-anchor bias (candidate k is anchor k + its offset),
+    both zero at the start.
 
     in_keys: ("latent", "plan_feature") [B, K, d], ("plan", "imitation_logit") [B, K],
-    ("plan", "metric_logit", m) [B, K] for m in ``metrics``.
+    ("plan", "metric_logit", m) [B, K] for m in ``metrics``, ("plan", "bev_logits")
+    [B, 8, H_bev, W_bev], ("plan", "trajectory") [B, K, 8, 3].
     out_keys: ("plan", "selection_logit") [B, K].
     """
 
-    def __init__(self, d_model: int, metrics: Sequence[str], hidden: int, num_anchors: int) -> None:
+    def __init__(self, d_model: int, metrics: Sequence[str], hidden: int, num_anchors: int, *, bev_x_range_m: Sequence[float],
+                 bev_y_range_m: Sequence[float], scale_m: float) -> None:
         self.metrics = tuple(metrics)
-        super().__init__([LATENT_PLAN_FEATURE, IMITATION_KEY, *(metric_key(m) for m in self.metrics)], [SELECTION_LOGIT_KEY])
-        self.net = mlp(d_model + 1 + len(self.metrics), hidden, 1)
+        super().__init__([LATENT_PLAN_FEATURE, IMITATION_KEY, *(metric_key(m) for m in self.metrics), BEV_LOGITS_KEY, TRAJECTORY_KEY],
+                         [SELECTION_LOGIT_KEY])
+        self.path = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, scale_m)
+        self.net = mlp(2 * d_model + 1 + len(self.metrics) + PATH_EVIDENCE, hidden, 1)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.anchor_bias = nn.Parameter(torch.zeros(int(num_anchors)))  # [K]
-        self.register_load_state_dict_pre_hook(_fill_missing_head)
+        self.register_load_state_dict_pre_hook(_fill_untrained_head)
 
-    def logit(self, feature: torch.Tensor, imitation_logit: torch.Tensor, *metric_logits: torch.Tensor) -> torch.Tensor:
+    def logit(self, feature: torch.Tensor, imitation_logit: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
+        *metric_logits, bev_logits, trajectory = rest
         k = feature.shape[1]
         if self.anchor_bias.shape[0] != k:
             raise ValueError(f"SelectionHead: {k} candidates per scene, but the per-anchor bias has {self.anchor_bias.shape[0]}")
         probs = [torch.sigmoid(v.detach()) for v in metric_logits]  # each [B, K]
-        inputs = torch.cat([feature.detach(), imitation_logit.detach().log_softmax(-1)[..., None],
-                            torch.stack(probs, -1)], dim=-1)  # [B, K, d + 1 + M]
+        path, evidence = self.path(bev_logits.detach(), trajectory.detach())  # [B, K, d], [B, K, 3]
+        inputs = torch.cat([feature.detach(), path, imitation_logit.detach().log_softmax(-1)[..., None],
+                            torch.stack(probs, -1), evidence], dim=-1)  # [B, K, 2 d + 1 + M + 3]
         return self.net(inputs).squeeze(-1) + self.anchor_bias  # [B, K]
 
     @dispatch(auto_batch_size=False)
@@ -65,14 +82,27 @@ class SelectionHead(StepModule):
         return tensordict
 
 
-def _fill_missing_head(head: SelectionHead, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
-                       error_msgs) -> None:
-    """Load pre-hook: a state dict without any of the head's entries gets the head's own
-    (zero-output) values, with a warning; a partial head is left to the strict load to report."""
+def _is_untrained(entries: dict[str, torch.Tensor]) -> bool:
+    """A stored head whose output is zero for any input: last layer and per-anchor bias all zero."""
+    last = sorted({name.split(".")[1] for name in entries if name.startswith("net.")}, key=int)
+    keys = [f"net.{last[-1]}.weight", f"net.{last[-1]}.bias", "anchor_bias"] if last else []
+    return bool(keys) and all(k in entries for k in keys) and all(not entries[k].any() for k in keys)
+
+
+def _fill_untrained_head(head: SelectionHead, state_dict, prefix, local_metadata, strict, missing_keys, unexpected_keys,
+                         error_msgs) -> None:
+    """Load pre-hook: a state dict without the head, or with an untrained (zero-output) head of
+    another layout, gets this head's own zero-output values, with a warning (the planner's output
+    is the same either way); a trained or partial head is left to the strict load to report."""
     own = head.state_dict()
-    if any(prefix + name in state_dict for name in own):
+    stored = {name[len(prefix):]: value for name, value in state_dict.items() if name.startswith(prefix)}
+    fits = set(stored) == set(own) and all(stored[n].shape == own[n].shape for n in own)
+    if fits or (stored and not _is_untrained(stored)):
         return
-    warnings.warn(f"the state dict has no selection head ('{prefix}*': a checkpoint written before it existed); "
-                  "it starts at zero output, so the planner selects what the checkpoint selected", stacklevel=2)
+    why = "no selection head (a checkpoint written before it existed)" if not stored else "an untrained selection head of another layout"
+    warnings.warn(f"the state dict has {why} at '{prefix}*'; it starts at zero output, so the planner selects what the "
+                  "checkpoint selected", stacklevel=2)
+    for name in stored:
+        del state_dict[prefix + name]
     for name, value in own.items():
         state_dict[prefix + name] = value.clone()

@@ -36,6 +36,19 @@ def test_a_checkpoint_without_the_head_loads_with_a_zero_head_and_says_so():
         build().load_state_dict(partial, strict=True)
 
 
+def test_an_untrained_head_of_another_layout_is_replaced_a_trained_one_is_refused():
+    other = {k: v for k, v in build(seed=1).state_dict().items() if not k.startswith("selection.")}
+    untrained = {**other, "selection.net.0.weight": torch.randn(32, 38), "selection.net.0.bias": torch.randn(32),
+                 "selection.net.2.weight": torch.zeros(1, 32), "selection.net.2.bias": torch.zeros(1),
+                 "selection.anchor_bias": torch.zeros(16)}  # the first layout: no path features
+    planner = build(seed=2)
+    with pytest.warns(UserWarning, match="untrained selection head of another layout"):
+        planner.load_state_dict(untrained, strict=True)
+    trained = {**untrained, "selection.anchor_bias": torch.ones(16)}
+    with pytest.raises(RuntimeError, match="selection"):
+        build().load_state_dict(trained, strict=True)
+
+
 def test_logit_moves_the_selection_and_trains_the_head_alone():
     planner = build()
     obs = make_obs(planner.config, 2)
