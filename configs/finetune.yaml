@@ -1,8 +1,12 @@
 # idol-rl finetune: reward fine-tuning of a pretrained planner. The collector runs the
-# current planner over the pretraining run's train split, its candidates are scored online
-# and written to the replay buffer, which feeds the objective; the learner's weights reach
-# the collector every collector.update_every steps. PDMS before / after on the same test
-# split (report.md, report.json in run_dir). Every key is read; an unknown key is an error.
+# current planner over the pretraining run's train split, its candidates (and, with
+# exploration, samples around them) are scored online and written to the replay buffer,
+# which feeds the objective; the learner's weights reach the collector every
+# collector.update_every steps. PDMS and every sub-metric before / after on the same test
+# split (report.md, report.json in run_dir), weight_change.json. Every key is read; an
+# unknown key is an error. The default trains the selection head alone with the simulator's
+# scores (group_selection, KL to the pretrained selection); README "Reward fine-tuning" has
+# the measured figures and the other recipes (group-relative offsets, supervised terms).
 #   idol-rl finetune checkpoint=runs/pretrain/default
 defaults:
   - loss: idol
@@ -25,20 +29,20 @@ reward_candidates: anchor
 collector:
   workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (measured on 2 cores: see README)
   batch_size: 8                  # scenes per collection (x K candidates scored)
-  collect_every: 1               # training steps per collected batch
+  collect_every: 2               # training steps per collected batch
   update_every: 5                # training steps between weight pushes to the collector
   noise_std: 0.0                 # Gaussian perturbation of candidate poses (m, rad); > 0 needs loss.sim.match_atol null
   exploration:                   # G samples around each explored candidate, scored with the candidates (idol_rl/modules/exploration.py)
-    samples: 4                   # G per candidate; 0: no exploration (then loss.weights.group_offset must be 0)
+    samples: 0                   # G per candidate (e.g. 4 with loss.weights.group_offset > 0); 0: no exploration
     top_m: null                  # explore the M candidates of highest fused score; null: all K
     sigma: [0.5, 0.5, 0.05]      # std of x (m), y (m), heading (rad) at t = 4 s
     degree: 2                    # the samples are smooth polynomial bends of this degree in time (0 at t = 0)
 
 train:
-  steps: 40
-  lr: 5.0e-5                     # the trunk (everything but the two heads below); 0 freezes it
-  offset_lr: 5.0e-5              # the offset head (planning.offset_head); 0 freezes it
-  selection_lr: 5.0e-5           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
+  steps: 150
+  lr: 0.0                        # the trunk (everything but the two heads below); 0 freezes it
+  offset_lr: 0.0                 # the offset head (planning.offset_head); 0 freezes it
+  selection_lr: 3.0e-3           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
   freeze_batchnorm: true         # BatchNorm in eval mode (running statistics frozen) while the rest trains
   weight_decay: 1.0e-4
   warmup_steps: 0
@@ -49,11 +53,19 @@ train:
 
 eval:
   batch_size: 16
-  train_scenes: 160              # also score the chosen candidate on this many train scenes before / after (train_split.json); 0: off
+  train_scenes: 0                # also score the chosen candidate on this many train scenes before / after (train_split.json); 0: off
 
 loss:
-  weights:
+  weights:                       # the supervised terms are off (a frozen trunk gives them nothing to train); set them > 0 with train.lr > 0
+    "off": 0.0
+    off_im: 0.0
+    im: 0.0
+    sim: 0.0
+    map: 0.0
     policy: 0.0                  # selection-policy term off: at weight 0.1 (lr 2e-4, 40 steps) it cost 2.9 PDMS (71.0 vs 73.9); it pushes the metric logits away from calibrated probabilities
+    group_offset: 0.0            # group-relative offsets (needs collector.exploration.samples >= 1 and train.offset_lr > 0)
+    group_selection: 1.0         # the selection logit, group-relative over each scene's candidates
+    ref: 0.1                     # KL to the pretrained selection (and BC of the offsets when they train)
   "off":
     winner: best_score           # L_off pulls the best-scoring candidate towards the expert
   im:
@@ -66,3 +78,6 @@ loss:
   group_offset:                  # the exploration Gaussian of the collector
     sigma: ${collector.exploration.sigma}
     degree: ${collector.exploration.degree}
+    baseline: candidate          # a sample is praised only when it beats the candidate it was drawn around
+    positive_only: true          # bounded regression toward the better samples (the plain gradient diverged on replayed rows)
+    eps: 0.05                    # added to the group std: groups whose samples differ by less carry little weight

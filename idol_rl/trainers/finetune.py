@@ -2,14 +2,26 @@
 
 The collector (in the training process, or ``collector.workers`` processes: a
 :class:`MultiCandidateCollector`) runs a copy of the current planner over the train split
-(its own candidates anchor + offset, optionally perturbed), scores them online with
-:class:`PDMScorer` against the PDM-Closed trajectory of each scene (computed once, kept next
-to the dataset), and writes the scored rows to the replay buffer; the learner samples the
-buffer and trains with L_sim against the online labels of the planner's own candidates, the
-optional selection-policy term and L_off with the best-scoring candidate as the winner
-(configs/finetune.yaml), and pushes its weights to the collector every
-``collector.update_every`` steps through ``update_policy_weights_``. PDMS on the same test
-split is reported before and after.
+(its own candidates anchor + offset, optionally perturbed, and with
+``collector.exploration.samples`` = G also G samples around each candidate from the
+exploration Gaussian), scores them online with :class:`PDMScorer` against the PDM-Closed
+trajectory of each scene (computed once, kept next to the dataset), and writes the scored
+rows to the replay buffer; the learner samples the buffer, trains with the terms of
+``loss.weights`` (configs/finetune.yaml) and pushes its weights to the collector every
+``collector.update_every`` steps through ``update_policy_weights_``.
+
+The terms: the selection head's logit group-relatively over each scene's candidates
+(``group_selection``; the fused score of the reward heads is detached, so the heads stay
+calibrated probabilities), the offsets toward the better exploration samples
+(``group_offset``), the reference (``ref``: KL of the selection and BC of the offsets to the
+pretrained planner, whose outputs on every train scene are computed once at the start, a
+frozen copy), and the supervised terms of pretraining on the online labels (L_sim against
+the scores of the planner's own candidates, L_off with the best-scoring candidate as the
+winner, ...). ``train.lr`` / ``train.offset_lr`` / ``train.selection_lr`` set the lr of the
+trunk, the offset head and the selection head (0 freezes a part); BatchNorm running
+statistics stay frozen (``train.freeze_batchnorm``). PDMS and every sub-metric on the same
+test split are reported before and after, the weights' change in ``weight_change.json``
+and, with ``eval.train_scenes``, the chosen candidate's scores on the train split.
 
 Which features the reward heads score (``reward_candidates``) defaults to the pretrained
 planner's own choice (``anchor``: the closed-loop rollout of anchor k, whose selected
@@ -22,7 +34,9 @@ pretrained planner both ways).
 The labels of a buffer row were computed for the candidates of the collector's weights
 at collection time, at most ``update_every`` steps (plus the workers' batches in flight and
 the buffer's age) behind the learner: L_sim's match check is therefore off in finetune.yaml
-(``match_atol: null``).
+(``match_atol: null``), and the offset term's default is a bounded regression toward the
+samples that beat their candidate (``positive_only``), not a policy gradient that replayed
+rows can drive without bound.
 """
 
 from __future__ import annotations

@@ -47,8 +47,9 @@ def test_parameter_groups_freeze_at_lr_zero():
     planner = build()
     groups = parameter_groups(planner, OmegaConf.create({"lr": 0.0, "offset_lr": 1e-3, "selection_lr": 1e-2}))
     assert [(g["name"], g["lr"]) for g in groups] == [("selection", 1e-2), ("offset", 1e-3)]
-    trainable = {n.split(".")[0] + "." + n.split(".")[1] for n, p in planner.named_parameters() if p.requires_grad}
-    assert trainable == {"selection.net", "selection.anchor_bias", "planning.offset_head"}
+    trainable = [n for n, p in planner.named_parameters() if p.requires_grad]
+    assert {n.split(".")[0] for n in trainable} == {"selection", "planning"}
+    assert all(n.startswith(("selection.", "planning.offset_head.")) for n in trainable)
     with pytest.raises(ValueError, match="nothing would train"):
         parameter_groups(build(), OmegaConf.create({"lr": 0.0, "offset_lr": 0.0, "selection_lr": 0.0}))
 

@@ -93,7 +93,7 @@ def pretrained(data_root, tmp_path_factory):
     return pre
 
 
-FINETUNE = ["train.steps=4", "collector.batch_size=2", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
+FINETUNE = ["train.steps=4", "collector.batch_size=2", "collector.collect_every=1", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
             "progress=false", "threads=1", "eval.batch_size=2"]
 
 
