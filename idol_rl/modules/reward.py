@@ -120,9 +120,10 @@ class SemanticPathNet(nn.Module):
         px, py = self.box_points[:, 0], self.box_points[:, 1]  # [5]
         return trajectory[..., None, :2] + torch.stack([c * px - s * py, s * px + c * py], dim=-1)
 
-    def forward(self, bev_logits: torch.Tensor, trajectory: torch.Tensor) -> torch.Tensor:
-        """bev_logits [B, C, H, W] (rows x ascending over x_range, columns y over y_range),
-        trajectory [B or 1, K, T, 3] -> [B, K, d]."""
+    def read_under_box(self, bev_logits: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The predicted class probabilities under the ego box along a path: bev_logits
+        [B, C, H, W] (rows x ascending over x_range, columns y over y_range), trajectory
+        [B or 1, K, T, 3] -> (read [B, K, T, 5, C], in view [B, K, T, 5] as 0 / 1)."""
         b, c = bev_logits.shape[:2]
         traj = trajectory.expand(b, *trajectory.shape[1:])  # [B, K, T, 3]
         k, t = traj.shape[1:3]
@@ -132,12 +133,19 @@ class SemanticPathNet(nn.Module):
         norm = torch.stack([(pts[..., 1] - y0) / (y1 - y0) * 2 - 1, (pts[..., 0] - x0) / (x1 - x0) * 2 - 1], dim=-1)
         probs = torch.softmax(bev_logits.detach(), dim=1)
         read = F.grid_sample(probs, norm.reshape(b, -1, 1, 2), mode="bilinear", padding_mode="zeros", align_corners=False)
-        read = read[..., 0].transpose(1, 2).reshape(b, k, t, -1)  # [B, K, T, 5 * C]
-        inside = (norm.abs() <= 1).all(-1).to(read.dtype).reshape(b, k, t, -1)  # [B, K, T, 5]
+        read = read[..., 0].transpose(1, 2).reshape(b, k, t, -1, c)  # [B, K, T, 5, C]
+        inside = (norm.abs() <= 1).all(-1).to(read.dtype)  # [B, K, T, 5]
+        return read, inside
+
+    def forward(self, bev_logits: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """bev_logits [B, C, H, W], trajectory [B or 1, K, T, 3] -> (features [B, K, d],
+        evidence [B, K, 3], :meth:`evidence`)."""
+        read, inside = self.read_under_box(bev_logits, trajectory)
+        traj = trajectory.expand(read.shape[0], *trajectory.shape[1:])
         pose = torch.cat([traj[..., :2] / self.scale_m, traj[..., 2:3]], dim=-1)  # [B, K, T, 3]
-        h = self.pose_mlp(torch.cat([read, inside, pose], dim=-1))  # [B, K, T, d]
+        h = self.pose_mlp(torch.cat([read.flatten(-2), inside, pose], dim=-1))  # [B, K, T, d]
         features = self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
-        return features, self.evidence(read.reshape(b, k, t, -1, c), inside)
+        return features, self.evidence(read, inside)
 
     @staticmethod
     def evidence(read: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:

@@ -163,7 +163,7 @@ def target_path_evidence(planner: IDOLPlanner, features, batch_size: int = 32) -
     for start in range(0, int(target.shape[0]), batch_size):
         cls = target[start : start + batch_size].as_subclass(torch.Tensor).long().clamp_min(0)  # [b, H, W]
         onehot = torch.nn.functional.one_hot(cls, NUM_BEV_CLASSES).permute(0, 3, 1, 2).float()  # [b, C, H, W]
-        out.append(net(torch.log(onehot.clamp_min(1e-6)), anchors)[1])  # evidence [b, K, E]
+        out.append(net.evidence(*net.read_under_box(torch.log(onehot.clamp_min(1e-6)), anchors)))  # [b, K, E]
     return torch.cat(out)
 
 
