@@ -39,6 +39,11 @@ train:
   log_every: 10                  # steps between logger writes
   checkpoint_every: 100          # steps between atomic checkpoints
 
+reward_stage:                    # after the end-to-end steps: the reward model alone on the frozen trunk's outputs (trainers/reward_stage.py)
+  steps: 1200                    # AdamW steps on the metric cache's labels with L_sim; 0: off (the heads underfit the train split without it)
+  lr: 1.0e-3
+  batch_size: 16                 # train scenes per step
+
 init:                            # head initialisation from the metric cache (idol_rl/trainers/pretrain.py: init_heads)
   anchor_prior: true             # each head's per-anchor bias starts at its label prior: logit of the anchor's mean metric label, log of its mean imitation target
   zero_output: false            # true: the heads' last layers start at zero (an untrained planner scores by the prior alone); it also blocks their gradient into the features until the last layer grows

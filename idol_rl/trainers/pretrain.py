@@ -57,6 +57,7 @@ from idol_rl.trainers.common import (
     sensor_overrides,
     set_rng_state,
 )
+from idol_rl.trainers.reward_stage import train_reward_stage
 
 FEATURE_KEYS = (("obs", "camera"), ("obs", "lidar"), ("target", "bev_semantic"), ("target", "bev_semantic_future"))
 SCENE_KEYS = (("obs", "ego_status"),)
@@ -303,6 +304,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     ddp.broadcast_parameters(planner)
     torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank)  # each rank samples its own batches (buffer shard by rank)
     step = 0
+    stage_done = False  # the reward stage (after the end-to-end steps) has run
     if bool(cfg.resume) and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         planner.load_state_dict(state["model"], strict=True)
@@ -313,6 +315,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
         if ddp.world > 1:
             torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank + step)
         step = int(state["step"])
+        stage_done = bool(state.get("reward_stage_done", False))
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "pretrain") if ddp.main else None
 
@@ -321,7 +324,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
             return
         rb.dumps(run_dir / "buffer_state")
         save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                                  "rng": rng_state(), "step": step, "model_config": planner.config_dict(),
+                                  "rng": rng_state(), "step": step, "reward_stage_done": stage_done, "model_config": planner.config_dict(),
                                   "anchors": data["anchors"], "config": OmegaConf.to_container(cfg, resolve=True)})
 
     planner.train()
@@ -358,6 +361,16 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
             checkpoint()
     bar.close()
     train_s = time.perf_counter() - train_s
+    # the reward model alone on the frozen trunk (every rank the same: same data, same seed)
+    stage_s = time.perf_counter()
+    if not stage_done:
+        stage_history = train_reward_stage(planner, train_scenes, data["train_features"], rows, cfg, seed=int(cfg.seed),
+                                           progress=bool(cfg.progress) and ddp.main)
+        stage_done = True
+        checkpoint()
+        if ddp.main:
+            dump_json(run_dir / "reward_stage.json", stage_history)
+    stage_s = time.perf_counter() - stage_s
     replicas_equal = ddp.replicas_equal(planner)
     if not ddp.main:
         return 0
@@ -370,11 +383,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {cfg.scorer_version} scorer, values x 100)"
     evaluation.write(run_dir, title)
     total_s = time.perf_counter() - wall
-    dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
+    dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "reward_stage_s": stage_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
                                         "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
                                         "replicas_equal": replicas_equal})
     close_logger(logger)
     print(evaluation.markdown(title))
-    print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, evaluation {eval_s:.0f} s)")
+    print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, reward stage {stage_s:.0f} s, "
+          f"evaluation {eval_s:.0f} s)")
     print(f"run folder: {run_dir}")
     return 0

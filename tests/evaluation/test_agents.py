@@ -62,7 +62,7 @@ def test_eval_command_on_a_pretrained_run(small_dataset, tmp_path, capsys):
     shutil.copytree(small_dataset[0], root / "highway_train_n24_s3")
     run = tmp_path / "run"
     args = [f"data.root={root}", "data.train_scenes=24", "data.test_scenes=2", "data.seed=3", "data.workers=1", f"run_dir={run}",
-            "train.steps=1", "buffer.batch_size=2", "progress=false", "logger=none", "threads=1", "eval.baselines=false", "eval.batch_size=2"]
+            "train.steps=1", "reward_stage.steps=2", "buffer.batch_size=2", "progress=false", "logger=none", "threads=1", "eval.baselines=false", "eval.batch_size=2"]
     assert main(["pretrain", *args]) == 0
     pre = json.loads((run / "report.json").read_text())
     capsys.readouterr()

@@ -11,7 +11,8 @@ import torch
 from idol_rl.cli import compose, main
 
 TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1",
-        "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2"]
+        "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2",
+        "reward_stage.steps=3"]
 
 
 @pytest.fixture(scope="module")
