@@ -26,6 +26,9 @@ logger: wandb                    # wandb (offline unless WANDB_MODE=online) | cs
 # heads never saw; measured: PDMS 74.9 -> 58.3 before any update, 72.0 after 40 steps).
 reward_candidates: anchor
 
+data:
+  train_scenes: null             # scenes the collector drives: null = the pretraining run's train split; N = the first N of the same world's train split (a superset; generated with its features if missing; no metric cache needed)
+
 collector:
   workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (measured on 2 cores: see README)
   batch_size: 8                  # scenes per collection (x K candidates scored)

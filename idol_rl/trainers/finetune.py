@@ -62,6 +62,7 @@ from idol_rl.collectors import (
     reward_head_error,
 )
 from idol_rl.data import load_scenes
+from idol_rl.data.keys import Split
 from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
 from idol_rl.modules import IDOLPlanner
 from idol_rl.modules.exploration import TrajectoryGaussian
@@ -77,7 +78,9 @@ from idol_rl.trainers.common import (
     log_scalars,
     make_logger,
     make_optimizer,
+    prepare_features,
     prepare_pdm_closed,
+    prepare_split,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -189,6 +192,26 @@ def weight_change(before: Mapping[str, torch.Tensor], planner: nn.Module) -> dic
     return out
 
 
+def finetune_split(cfg: DictConfig, pre_cfg: DictConfig, data: dict) -> dict:
+    """The scenes the collector drives: the pretraining run's train split, or with
+    ``data.train_scenes`` = N the first N scenes of the same world's train split (``data.seed``
+    of the pretraining run; generated with its feature cache if missing). Scene i of a split
+    is a pure function of (seed, split, i), so N >= the pretraining count is a superset of the
+    scenes pretraining saw and never overlaps the test split. Reward fine-tuning needs no metric
+    cache, only the online scorer, so it can drive more scenes than pretraining labelled."""
+    n = cfg.data.train_scenes
+    if n is None:
+        return {}
+    n = int(n)
+    if n < 1:
+        raise ValueError(f"data.train_scenes must be >= 1 (or null for the pretraining run's train split), got {n}")
+    d = pre_cfg.data
+    root = Path(d.root)
+    split = prepare_split(pre_cfg.world, Split.TRAIN, n, int(d.seed), root, int(d.workers), bool(pre_cfg.progress))
+    return {"train": split, "train_features": prepare_features(split, data["sensors"], int(d.workers), bool(pre_cfg.progress)),
+            "labelled": data["train"]}
+
+
 def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer, count: int, batch_size: int) -> dict[str, float]:
     """Mean sub-metrics and aggregate of the planner's chosen candidate on the first ``count``
     train scenes (``eval.train_scenes``): did the selection improve where it was trained?"""
@@ -211,6 +234,7 @@ def finetune(cfg: DictConfig) -> int:
     seed_everything(int(cfg.seed))
     pre_cfg.progress = bool(cfg.progress)
     data = prepare_data(pre_cfg)  # the pretraining run's datasets and caches (same test split)
+    data.update(finetune_split(cfg, pre_cfg, data))
     version = str(pre_cfg.scorer_version)
     scorer = PDMScorer(version)
     test = load_scenes(data["test"])
@@ -337,7 +361,8 @@ def finetune(cfg: DictConfig) -> int:
               flush=True)
     after = score_scenes(test, data["test_features"], {"idol (fine-tuned)": planner_agent(planner)}, scorer,
                          batch_size=int(cfg.eval.batch_size), candidates=True)
-    priors, _ = label_priors(cache_rows(train_scenes, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),
+    labelled = load_scenes(data.get("labelled", data["train"]))  # the split the metric cache labels
+    priors, _ = label_priors(cache_rows(labelled, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),
                              squared=bool(cfg.loss.im.squared))
     evaluation = diagnose(test, {**before, **after}, scorer, priors)
     log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)

@@ -140,6 +140,24 @@ def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_
     assert state["collector"]["batches"] >= 4 and len(state["collector"]["pending"]) == 1
 
 
+def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(data_root, pretrained, tmp_path, capsys):
+    """data.train_scenes=N: the collector drives the first N scenes of the world's train split
+    (generated once, no metric cache); the pretraining scenes are its first ones."""
+    from idol_rl.data import load_scenes
+
+    ft = tmp_path / "ft"
+    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", "data.train_scenes=26", *FINETUNE]) == 0
+    big = data_root / "highway_train_n26_s3"
+    assert torch.load(big / "pdm_closed_v1.pt", weights_only=True).shape == (26, 8, 3)
+    small, large = load_scenes(data_root / "highway_train_n24_s3"), load_scenes(big)
+    for key in (("expert", "trajectory"), ("obs", "ego_status")):
+        assert torch.equal(large[key][:24], small[key]), key
+    assert set(json.loads((ft / "report.json").read_text())) == {"idol (pretrained)", "idol (fine-tuned)"}
+    capsys.readouterr()
+    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={tmp_path / 'bad'}", "data.train_scenes=0", *FINETUNE]) == 1
+    assert "data.train_scenes must be >= 1" in capsys.readouterr().err
+
+
 def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     args = ["train.steps=6", "train.checkpoint_every=3", "eval.baselines=false"]
     assert main(["pretrain", *tiny(data_root, tmp_path / "full", *args)]) == 0
@@ -166,6 +184,24 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
     assert json.loads((tmp_path / "full" / "report.json").read_text()) == json.loads((tmp_path / "cut" / "report.json").read_text())
+    assert a["reward_stage_done"] and b["reward_stage_done"]
+
+    # killed in the reward stage, after the last end-to-end step: resume runs the stage again, the same
+    real_stage = P.train_reward_stage
+
+    def dying_stage(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(P, "train_reward_stage", dying_stage)
+    with pytest.raises(KeyboardInterrupt):
+        main(["pretrain", *tiny(data_root, tmp_path / "cut2", *args)])
+    state = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=False)
+    assert state["step"] == 6 and not state["reward_stage_done"]
+    monkeypatch.setattr(P, "train_reward_stage", real_stage)
+    assert main(["pretrain", *tiny(data_root, tmp_path / "cut2", *args, "resume=true")]) == 0
+    c = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=False)
+    for k in a["model"]:
+        assert torch.equal(a["model"][k], c["model"][k]), k
 
 
 def test_config_is_strict_and_complete():
