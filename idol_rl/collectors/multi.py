@@ -31,7 +31,7 @@ from collections.abc import Callable, Iterator
 
 import torch
 import torch.multiprocessing as mp
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.collectors import BaseCollector
 from torchrl.data.utils import CloudpickleWrapper
 
@@ -206,7 +206,8 @@ class MultiCandidateCollector(BaseCollector):
         collected but not yet yielded (waits for the ones in flight)."""
         self._drain()
         state = self.reference.state_dict()
-        state["pending"] = [td.clone() for td in self._ready]
+        # plain data (nested dicts of tensors), so a checkpoint loads with torch.load(weights_only=True)
+        state["pending"] = [{"batch_size": list(td.batch_size), "data": td.to_dict()} for td in self._ready]
         return state
 
     def load_state_dict(self, state_dict: OrderedDict) -> None:
@@ -215,7 +216,7 @@ class MultiCandidateCollector(BaseCollector):
         state = OrderedDict(state_dict)
         pending = state.pop("pending", [])
         self.reference.load_state_dict(state)
-        self._ready = deque(pending)
+        self._ready = deque(p if isinstance(p, TensorDictBase) else TensorDict(p["data"], batch_size=p["batch_size"]) for p in pending)
         if self._procs:
             self._broadcast(self.reference.policy_weights())
 

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import pickle
 import random
 import time
 from pathlib import Path
@@ -178,7 +180,7 @@ def make_optimizer(model: torch.nn.Module | list[dict], cfg: DictConfig, steps: 
         if step < warm:
             return (step + 1) / warm
         t = min(1.0, (step - warm) / max(1, steps - warm))
-        return floor + (1 - floor) * 0.5 * (1 + np.cos(np.pi * t))
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * t))  # a Python float: checkpoints hold plain data
 
     return opt, torch.optim.lr_scheduler.LambdaLR(opt, factor)
 
@@ -226,17 +228,30 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         path = path / CHECKPOINT
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at '{path}'")
-    return torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        raise ValueError(f"checkpoint '{path}' holds objects other than tensors and plain data, so it is not loaded "
+                         f"(torch.load(weights_only=True) only). A checkpoint of idol-rl before 2026-12-16 pickled numpy's "
+                         f"RNG state; continue such a run with the version that wrote it, or retrain. ({err})".replace("\n", " ")) from None
 
 
 def rng_state() -> dict[str, Any]:
-    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    """Every RNG's state as tensors and plain data (a checkpoint must load with weights_only=True)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    version, internal, gauss = random.getstate()
+    return {"torch": torch.get_rng_state(),
+            "numpy": {"name": str(name), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+            "python": {"version": int(version), "internal": list(internal), "gauss": gauss}}
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
     torch.set_rng_state(state["torch"])
-    np.random.set_state(state["numpy"])
-    random.setstate(state["python"])
+    n = state["numpy"]
+    np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    p = state["python"]
+    random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
 
 
 class Throughput:

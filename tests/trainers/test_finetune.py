@@ -64,8 +64,8 @@ def test_finetune_with_every_reward_term(pretrained, tmp_path):  # noqa: F811 - 
     assert {"idol (pretrained)", "idol (fine-tuned)"} <= set(report)
     moved = json.loads((ft / "weight_change.json").read_text())
     assert moved["batchnorm_running_stats_max"] == 0.0 and moved["selection_max"] > 0 and moved["max"] >= moved["mean"] > 0
-    pre = torch.load(pretrained / "checkpoint.pt", weights_only=False)["model"]
-    post = torch.load(ft / "checkpoint.pt", weights_only=False)["model"]
+    pre = torch.load(pretrained / "checkpoint.pt", weights_only=True)["model"]
+    post = torch.load(ft / "checkpoint.pt", weights_only=True)["model"]
     for name in pre:
         if name.endswith(BN_STATS):
             assert torch.equal(pre[name], post[name]), name

@@ -54,7 +54,7 @@ def fixed_batch_losses(run) -> tuple[dict, dict]:
         return {k: float(v) for k, v in out.items() if k.startswith("loss_")}
 
     before = terms()
-    planner.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=False)["model"], strict=True)
+    planner.load_state_dict(torch.load(run / "checkpoint.pt", weights_only=True)["model"], strict=True)
     return before, terms()
 
 
@@ -83,7 +83,7 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
     # every loss term, the lr and the throughput reach the csv logger
     logged = {p.stem for p in (run / "csv").rglob("*.csv")}
     assert {"loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map", "lr", "scenes_per_s", "pdms"} <= logged, logged
-    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 16
 
 
@@ -122,8 +122,8 @@ def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path
     assert finetune_spying_pushes(monkeypatch, CandidateCollector, lambda c: c.policy.planner, args) == [True, True]
     report = json.loads((ft / "report.json").read_text())
     assert set(report) == {"idol (pretrained)", "idol (fine-tuned)"}
-    pre_w = torch.load(pretrained / "checkpoint.pt", weights_only=False)["model"]
-    ft_w = torch.load(ft / "checkpoint.pt", weights_only=False)["model"]
+    pre_w = torch.load(pretrained / "checkpoint.pt", weights_only=True)["model"]
+    ft_w = torch.load(ft / "checkpoint.pt", weights_only=True)["model"]
     assert any(not torch.equal(pre_w[k], ft_w[k]) for k in pre_w)
     # PDM-Closed of the train split was computed once and kept next to the dataset
     assert torch.load(data_root / "highway_train_n24_s3" / "pdm_closed_v1.pt", weights_only=True).shape == (24, 8, 3)
@@ -136,7 +136,7 @@ def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_
 
     args = [f"checkpoint={pretrained}", f"run_dir={tmp_path / 'ft'}", "collector.workers=1"]
     assert finetune_spying_pushes(monkeypatch, MultiCandidateCollector, lambda c: c.reference.policy.planner, args) == [True, True]
-    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=True)
     assert state["collector"]["batches"] >= 4 and len(state["collector"]["pending"]) == 1
 
 
@@ -175,11 +175,11 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     monkeypatch.setattr(P, "total_loss", dying)
     with pytest.raises(KeyboardInterrupt):
         main(["pretrain", *tiny(data_root, tmp_path / "cut", *args)])
-    assert torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)["step"] == 3
+    assert torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)["step"] == 3
     monkeypatch.setattr(P, "total_loss", real)
     assert main(["pretrain", *tiny(data_root, tmp_path / "cut", *args, "resume=true")]) == 0
-    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=False)
-    b = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=False)
+    a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
+    b = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
     assert a["step"] == b["step"] == 6
     for k in a["model"]:
         assert torch.equal(a["model"][k], b["model"][k]), k
@@ -195,11 +195,11 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     monkeypatch.setattr(P, "train_reward_stage", dying_stage)
     with pytest.raises(KeyboardInterrupt):
         main(["pretrain", *tiny(data_root, tmp_path / "cut2", *args)])
-    state = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=False)
+    state = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=True)
     assert state["step"] == 6 and not state["reward_stage_done"]
     monkeypatch.setattr(P, "train_reward_stage", real_stage)
     assert main(["pretrain", *tiny(data_root, tmp_path / "cut2", *args, "resume=true")]) == 0
-    c = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=False)
+    c = torch.load(tmp_path / "cut2" / "checkpoint.pt", weights_only=True)
     for k in a["model"]:
         assert torch.equal(a["model"][k], c["model"][k]), k
 

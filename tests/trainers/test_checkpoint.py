@@ -1,0 +1,38 @@
+"""Checkpoints hold tensors and plain data only: they load with torch.load(weights_only=True)."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from idol_rl.trainers.common import load_checkpoint, rng_state, save_checkpoint, set_rng_state
+
+
+def draws():
+    return torch.rand(3).tolist(), np.random.rand(3).tolist(), [random.random() for _ in range(3)]
+
+
+def test_rng_state_round_trips_through_a_weights_only_checkpoint(tmp_path):
+    torch.manual_seed(1)
+    np.random.seed(2)
+    random.seed(3)
+    np.random.standard_normal()  # a cached gaussian in numpy's state
+    save_checkpoint(tmp_path, {"rng": rng_state(), "step": 7})
+    want = draws()
+    torch.manual_seed(99)
+    np.random.seed(99)
+    random.seed(99)
+    state = load_checkpoint(tmp_path)  # weights_only=True inside
+    set_rng_state(state["rng"])
+    assert draws() == want and state["step"] == 7
+
+
+def test_a_checkpoint_with_arbitrary_objects_is_refused_with_a_clear_error(tmp_path):
+    torch.save({"rng": {"numpy": np.random.get_state()}}, tmp_path / "checkpoint.pt")  # pickled numpy objects (old format)
+    with pytest.raises(ValueError, match="weights_only=True"):
+        load_checkpoint(tmp_path)
+    with pytest.raises(FileNotFoundError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "missing")
