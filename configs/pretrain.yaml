@@ -40,7 +40,7 @@ train:
   checkpoint_every: 100          # steps between atomic checkpoints
 
 reward_stage:                    # after the end-to-end steps: the reward model alone on the frozen trunk's outputs (trainers/reward_stage.py)
-  steps: 1200                    # AdamW steps on the metric cache's labels with L_sim; 0: off (the heads underfit the train split without it)
+  steps: 0                       # AdamW steps on the metric cache's labels with L_sim; 0: off. Measured at 1200 (lr 1e-3): better calibrated heads, not better picks (README)
   lr: 1.0e-3
   batch_size: 16                 # train scenes per step
 

@@ -1,16 +1,23 @@
 """The reward stage of ``idol-rl pretrain``: the reward model alone, trained further on the
 frozen trunk's outputs after the end-to-end steps (configs/pretrain.yaml ``reward_stage``).
 
-Why: after the end-to-end steps the metric heads still underfit the training split (seed 1
-of the default: chosen PDMS 74.7 on the train scenes against an oracle best-of-16 of 93.0,
+Why it exists: after the end-to-end steps the metric heads underfit the training split (seed
+1 of the default: chosen PDMS 74.7 on the train scenes against an oracle best-of-16 of 93.0,
 no better than on the test split), and every further end-to-end step costs a pass through the
 backbone, the world model and the refinement. The heads' inputs do not change while the
 trunk is frozen, so they are computed once per training scene (eval mode, as at test time)
 and the reward model trains on them for many cheap steps with the same L_sim as before
 (:class:`~idol_rl.objectives.SimRewardLoss` of ``loss.sim``, the metric cache's labels of
-the scored anchors). Measured on that checkpoint with the heads' online labels (the idea's
-check before it became a stage): 1,200 steps at lr 1e-3 took the test split's chosen PDMS from
-73.2 to 77.9 and the DAC head's test BCE from 0.348 to 0.232.
+the scored anchors).
+
+Measured (the default pretrain of seeds 0, 1, 2, 200 test scenes, 1,200 steps at lr 1e-3,
+about 90-120 s): the heads fit better (DAC Brier 0.099 -> 0.067-0.082, comfort 0.058 ->
+0.023-0.031, DAC within-scene AUC up) but the selection does not improve: test PDMS 78.4 ->
+76.3, 73.2 -> 76.1, 76.8 -> 73.9, and in every seed highway_sparse falls (84-88 -> 72-75:
+off-road picks of a long straight anchor that leaves the road only in simulation or beyond
+the 32 m BEV view) and roundabouts fall (94-96 -> 88-90: slower picks). On 40 held-out train scenes (stage on the other 120) the chosen PDMS did not
+rise either (77.3 before, 69.6-77.3 over 300-2,400 steps). So it is off by default
+(``reward_stage.steps`` 0); the README has the table.
 """
 
 from __future__ import annotations
