@@ -361,9 +361,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
             checkpoint()
     bar.close()
     train_s = time.perf_counter() - train_s
-    # the reward model alone on the frozen trunk (every rank the same: same data, same seed)
+    # the reward model alone on the frozen trunk. Every rank runs it on the same data with the same
+    # seed; BatchNorm running statistics differ by rank (each saw its own batches), so every rank
+    # first takes rank 0's (the model rank 0 evaluates and saves), which makes the stage's inputs equal
     stage_s = time.perf_counter()
     if not stage_done:
+        ddp.broadcast_parameters(planner)
         stage_history = train_reward_stage(planner, train_scenes, data["train_features"], rows, cfg, seed=int(cfg.seed),
                                            progress=bool(cfg.progress) and ddp.main)
         stage_done = True
