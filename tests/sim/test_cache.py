@@ -65,7 +65,7 @@ def test_cache_matches_the_scorer_and_refuses_foreign_partials(dataset, tmp_path
     from idol_rl.data.dataset import load_scenes
 
     scenes = load_scenes(ds)[:2].clone()
-    k_anchors = torch.load(anchors)
+    k_anchors = torch.load(anchors, weights_only=True)
     direct = PDMScorer("v2")(scenes, k_anchors[None].expand(2, -1, -1, -1))
     assert td["candidates", "nc"].shape == (5, 6)
     torch.testing.assert_close(td["candidates", "score"][:2], direct["epdms"])
