@@ -365,7 +365,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     # seed; BatchNorm running statistics differ by rank (each saw its own batches), so every rank
     # first takes rank 0's (the model rank 0 evaluates and saves), which makes the stage's inputs equal
     stage_s = time.perf_counter()
-    if not stage_done:
+    if not stage_done and int(cfg.reward_stage.steps) != 0:  # off by default (steps 0): nothing to run or save
         ddp.broadcast_parameters(planner)
         stage_history = train_reward_stage(planner, train_scenes, data["train_features"], rows, cfg, seed=int(cfg.seed),
                                            progress=bool(cfg.progress) and ddp.main)
