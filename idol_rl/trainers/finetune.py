@@ -73,6 +73,7 @@ from idol_rl.trainers.common import (
     Throughput,
     close_logger,
     dump_json,
+    freeze_batchnorm,
     gather,
     load_checkpoint,
     log_scalars,
@@ -122,17 +123,6 @@ def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch
     policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed, **explore)
     return CandidateCollector(load_scenes(train), policy, PDMScorer(version), features=load_features(train, sensors),
                               batch_size=batch_size, total_scenes=-1, shuffle=True, seed=seed, pdm_closed=pdm_closed)
-
-
-def freeze_batchnorm(module: nn.Module) -> int:
-    """Put every BatchNorm of ``module`` in eval mode: it normalises with its running statistics
-    and no longer updates them (its affine weights still train). Call after each ``train()``.
-    Returns the number of BatchNorm modules. Why: a fine-tuning batch of a few scenes moves the
-    running statistics of the pretrained backbone further than the weights move (issue 11)."""
-    norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
-    for m in norms:
-        m.eval()
-    return len(norms)
 
 
 def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:

@@ -30,7 +30,8 @@ from tqdm import tqdm
 from idol_rl.collectors import INDEX_KEY
 from idol_rl.evaluation.agents import scene_batches
 from idol_rl.modules import IDOLPlanner
-from idol_rl.objectives import SimRewardLoss
+from idol_rl.objectives import IDOLLoss
+from idol_rl.trainers.common import freeze_batchnorm
 
 #: the planner key of the anchor vocabulary L_sim checks its labels against
 ANCHOR_KEY = ("plan", "anchor")
@@ -63,12 +64,6 @@ def reward_inputs(planner: IDOLPlanner, scenes: TensorDictBase, features: Tensor
     return torch.cat(rows)
 
 
-def _freeze_batchnorm(module: torch.nn.Module) -> None:
-    for m in module.modules():
-        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
-            m.eval()
-
-
 def train_reward_stage(planner: IDOLPlanner, scenes: TensorDictBase, features: TensorDictBase, rows: TensorDictBase,
                        cfg: DictConfig, *, seed: int, progress: bool = False) -> list[dict[str, float]]:
     """Train ``planner.reward`` alone for ``cfg.reward_stage.steps`` AdamW steps (lr
@@ -90,10 +85,8 @@ def train_reward_stage(planner: IDOLPlanner, scenes: TensorDictBase, features: T
     labels = rows[rows.get(INDEX_KEY).argsort()]  # row i <-> scene i
     if not torch.equal(labels.get(INDEX_KEY), torch.arange(inputs.shape[0])):
         raise ValueError(f"reward_stage: the metric-cache rows do not cover the {inputs.shape[0]} train scenes one each")
-    sim = dict(cfg.loss.sim)
-    loss_fn = SimRewardLoss(candidates=str(sim["candidates"]), metrics=sim["metrics"], metric_weights=sim["metric_weights"],
-                            match_atol=sim["match_atol"])
-    weight = float(cfg.loss.weights.sim)
+    objective = IDOLLoss.from_config(cfg.loss)
+    loss_fn, weight = objective.terms["sim"], objective.weights["sim"]
     if not weight > 0:
         raise ValueError("reward_stage.steps > 0 trains the metric heads with L_sim, but loss.weights.sim is 0")
     reward = planner.reward
@@ -102,7 +95,7 @@ def train_reward_stage(planner: IDOLPlanner, scenes: TensorDictBase, features: T
     anchors = planner.anchors.unsqueeze(0)
     history = []
     reward.train()
-    _freeze_batchnorm(reward)
+    freeze_batchnorm(reward)
     bar = tqdm(range(steps), disable=not progress, desc="reward stage")
     try:
         for _ in bar:
