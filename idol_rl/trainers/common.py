@@ -172,7 +172,8 @@ def freeze_batchnorm(module: torch.nn.Module) -> int:
     """Put every BatchNorm of ``module`` in eval mode: it normalises with its running statistics
     and no longer updates them (its affine weights still train). Call after each ``train()``.
     Returns the number of BatchNorm modules. Why: a fine-tuning batch of a few scenes moves the
-    running statistics of the pretrained backbone further than the weights move (issue 11). The reward stage of pretraining freezes them too."""
+    running statistics of the pretrained backbone further than the weights move (issue 11).
+    The reward stage of pretraining freezes them too."""
     norms = [m for m in module.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     for m in norms:
         m.eval()

@@ -43,18 +43,19 @@ def reward_inputs(planner: IDOLPlanner, scenes: TensorDictBase, features: Tensor
     passes them (the trunk's latents, the scored trajectories expanded to [N, K, 8, 3], the
     BEV prediction when the heads read it)."""
     captured: list[TensorDictBase] = []
+    sizes: list[int] = []  # scenes per batch: the reward model's inputs hold some entries once per batch ([1, K, ...])
     hook = planner.reward.register_forward_pre_hook(lambda module, args: captured.append(args[0].select(*module.in_keys).clone()))
     was_training = planner.training
     planner.eval()
     try:
         for batch in scene_batches(scenes, features, batch_size):
+            sizes.append(int(batch.batch_size[0]))
             planner(batch.select(*planner.in_keys).clone())
     finally:
         hook.remove()
         planner.train(was_training)
     rows = []
-    for td in captured:
-        b = int(td.get(planner.reward.in_keys[2]).shape[0])  # rollout_query [B, K, U + 1, d]
+    for td, b in zip(captured, sizes, strict=True):
         for key in td.keys(include_nested=True, leaves_only=True):
             value = td.get(key)
             if value.shape[0] != b:  # shared by the batch ([1, K, ...]): one copy per scene
