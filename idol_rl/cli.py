@@ -17,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 #: sub-command -> (implementation, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("idol_rl.worlds.commands:generate", "generate scenes of a world into an on-disk dataset"),
+    "validate": ("idol_rl.worlds.commands:validate_command", "check a dataset and its caches: sizes, SHA-256, key contract, finite values"),
     "features": ("idol_rl.sensors.features:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
     "anchors": ("idol_rl.data.anchors:anchors_command", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
     "cache": ("idol_rl.sim.cache:cache", "score the anchor vocabulary on every scene (metric cache)"),

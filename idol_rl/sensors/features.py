@@ -11,15 +11,15 @@ Entries: ("obs", "camera") [N, 3, H_cam, W_cam] uint8, ("obs", "lidar") [N, 1, H
 ("target", "bev_semantic") [N, H_bev, W_bev], ("target", "bev_semantic_future")
 [N, U, H_bev, W_bev] (expert ego box) and ("target", "bev_scene_future") [N, U, H_bev, W_bev]
 (the same scene layers without the ego, for :func:`idol_rl.sensors.bev.stamp_ego`), int64.
-The folder is written under a temporary name and renamed into place.
+The folder is written under a temporary name and renamed into place; the manifest records
+the size and SHA-256 of every file of ``tensors/`` (checked as for datasets:
+:mod:`idol_rl.data.dataset`).
 """
 
 from __future__ import annotations
 
 import json
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
-from idol_rl.data.dataset import DatasetError, load_manifest, load_scenes, publish_folder
+from idol_rl.data.dataset import DatasetError, check_files, load_manifest, load_scenes, staged_folder, write_manifest
 from idol_rl.data.keys import SENSOR_KEYS
 from idol_rl.data.validate import validate
 from idol_rl.sensors.bev import bev_targets
@@ -42,7 +42,7 @@ from idol_rl.sensors.lidar import render_lidar
 FEATURES = "features"
 MANIFEST = "manifest.json"
 TENSORS = "tensors"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the manifest records every file's size and SHA-256
 SENSORS = ("camera", "lidar", "bev")
 
 
@@ -113,12 +113,9 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
     source = load_manifest(dataset)
     scenes = load_scenes(dataset)
     out = features_path(dataset)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"feature cache '{out}' exists; pass overwrite=true to replace it")
     n = int(scenes.shape[0])
-    tmp = Path(tempfile.mkdtemp(prefix=f".{FEATURES}.", suffix=".tmp", dir=dataset))
     timings: dict[str, float] = {}
-    try:
+    with staged_folder(out, overwrite=overwrite, what="feature cache", payload_of=lambda m: (TENSORS,)) as tmp:
         start = time.perf_counter()
         first = render_features(scenes[0], cfg, timings)  # its shapes lay out the storage
         storage = first.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
@@ -143,30 +140,28 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
                     bar.update(done)
         bar.close()
         elapsed = time.perf_counter() - start
-        manifest = {
+        keys = [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)]
+        del storage
+        manifest = write_manifest(tmp, {
             "format_version": FORMAT_VERSION,
             "num_scenes": n,
             "source": {k: source.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
             "sensors": sensor_config_dict(cfg),
-            "keys": [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)],
+            "keys": keys,
             "workers": int(workers),
             "seconds": {**{k: round(v, 4) for k, v in timings.items()}, "total": round(elapsed, 4)},
             "renders_per_second": {k: round(n / max(v, 1e-9), 3) for k, v in timings.items()},
-        }
-        (tmp / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-        del storage
-        publish_folder(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        }, [TENSORS])
     return out, manifest
 
 
-def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None) -> TensorDictBase:
+def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *, verify: bool = False) -> TensorDictBase:
     """The feature cache of a dataset folder as a memory-mapped TensorDict [N].
 
     Checks that the cache is complete, matches the dataset's scene count and (when ``cfg``
-    is given) was rendered with that sensor configuration. Join it to the scenes with
+    is given) was rendered with that sensor configuration, and that its files have the sizes
+    (with ``verify`` also the SHA-256) its manifest recorded. The files are mapped
+    copy-on-write: an in-place edit never reaches the cache. Join it to the scenes with
     ``scenes.update(features)``.
 
     Raises:
@@ -176,15 +171,20 @@ def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None) -
     file = folder / MANIFEST
     if not file.is_file():
         raise DatasetError(f"no feature cache for '{dataset}': '{file}' is missing (run `idol-rl features dataset={dataset}`)")
-    manifest = json.loads(file.read_text())
+    try:
+        manifest = json.loads(file.read_text())
+    except json.JSONDecodeError as err:
+        raise DatasetError(f"'{file}' is not valid JSON: {err}") from err
     if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"'{file}': format_version {manifest.get('format_version')!r}, this idol-rl reads {FORMAT_VERSION}")
+        raise DatasetError(f"'{file}': format_version {manifest.get('format_version')!r}, this idol-rl reads {FORMAT_VERSION}; "
+                           f"rebuild it (`idol-rl features dataset={dataset} overwrite=true`)")
     expected = load_manifest(dataset)["num_scenes"]
     if manifest["num_scenes"] != expected:
         raise DatasetError(f"'{file}' holds {manifest['num_scenes']} scenes, the dataset '{dataset}' has {expected}")
     if cfg is not None and manifest["sensors"] != sensor_config_dict(cfg):
         raise DatasetError(f"'{file}' was rendered with other sensor settings than requested; rebuild it with overwrite=true")
-    td = TensorDict.load_memmap(folder / TENSORS)
+    check_files(folder, manifest, file, checksums=verify)
+    td = TensorDict.load_memmap(folder / TENSORS, mode="r")
     if tuple(td.batch_size) != (expected,):
         raise DatasetError(f"'{folder / TENSORS}' holds batch size {list(td.batch_size)}, expected [{expected}]")
     validate(td, SENSOR_KEYS, required=SENSOR_KEYS, check_finite=False)

@@ -10,7 +10,10 @@ The cache is built in a ``.partial`` sibling folder and renamed into place when 
 is done, so a reader never sees half of one. Rows are written batch by batch: labels first,
 flushed, then the batch's ``done`` flags, flushed. An interrupted run leaves the partial
 folder behind; the next run with the same dataset, anchors and version continues with the
-scenes not done yet (a done row is never written again), anything else is refused.
+scenes not done yet (a done row is never written again), anything else is refused. The
+finished cache's ``meta.json`` records the size and SHA-256 of both arrays: a load checks the
+sizes (``verify=True`` the checksums too) and maps the labels copy-on-write. A lock on the
+cache folder makes two builds of one cache run one after the other.
 """
 
 from __future__ import annotations
@@ -28,16 +31,26 @@ import torch
 from omegaconf import DictConfig
 from tensordict import TensorDict
 
-from idol_rl.data.dataset import atomic_write_text, load_manifest, load_scenes
+from idol_rl.data.dataset import (
+    FILES,
+    atomic_write_text,
+    check_files,
+    check_replaceable,
+    folder_lock,
+    load_manifest,
+    load_scenes,
+    write_manifest,
+)
 from idol_rl.data.keys import PLAN_STEPS
 from idol_rl.sim.scorer import PDMScorer
 
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2  # 2: meta.json records the arrays' sizes and SHA-256
 META, LABELS, DONE = "meta.json", "labels.npy", "done.npy"
 
 
-class MetricCacheError(RuntimeError):
-    """A metric cache is missing, incomplete or belongs to other inputs; the message says which."""
+class MetricCacheError(RuntimeError, ValueError):
+    """A metric cache is missing, incomplete, corrupted or belongs to other inputs; the message
+    says which. A ValueError too: bad input, which ``idol-rl`` reports in one line."""
 
 
 def read_anchor_tensor(path: str | os.PathLike) -> torch.Tensor:
@@ -110,15 +123,27 @@ def build_metric_cache(
         "dataset_split": manifest.get("split"),
     }
     final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version)
+    with folder_lock(final):
+        _build(final, meta, scenes, anchor_tensor, scorer, names, batch_size=batch_size, overwrite=overwrite, progress=progress)
+    return final
+
+
+def _build(final: Path, meta: dict[str, Any], scenes, anchor_tensor: torch.Tensor, scorer: PDMScorer, names: list[str], *,
+           batch_size: int, overwrite: bool, progress: bool) -> None:
+    """Build (or continue) the partial cache of ``final`` and publish it; the caller holds the lock."""
+    n, k = int(scenes.shape[0]), int(anchor_tensor.shape[0])
     if final.exists():
         if not overwrite:
             raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
+        check_replaceable(final, META, lambda m: (LABELS, DONE), "metric cache")
     partial = final.with_name(f".{final.name}.partial")
     if partial.exists():
         try:
             old = json.loads((partial / META).read_text())
         except (OSError, json.JSONDecodeError):
             old = None
+        if isinstance(old, dict):  # killed between writing the file table and publishing: the same inputs
+            old.pop(FILES, None)
         if old != meta:
             raise MetricCacheError(
                 f"'{partial}' is an interrupted cache of other inputs (dataset, anchors or scorer differ); "
@@ -153,23 +178,29 @@ def build_metric_cache(
             rate = count * k / max(time.perf_counter() - start, 1e-9)
             print(f"metric cache: {n - len(todo) + count}/{n} scenes ({rate:.0f} proposals/s)", flush=True)
     del labels, done
+    write_manifest(partial, meta, [LABELS, DONE], name=META)  # the finished arrays' sizes and checksums
     if final.exists():
         shutil.rmtree(final)
     os.replace(partial, final)
-    return final
 
 
-def load_metric_cache(path: str | os.PathLike) -> TensorDict:
+def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> TensorDict:
     """A finished metric cache as a TensorDict [N] of memory-mapped ("candidates", metric)
-    entries [N, K], ("candidates", "score") (the aggregate) and ("candidates", "label_valid")."""
+    entries [N, K], ("candidates", "score") (the aggregate) and ("candidates", "label_valid").
+    The arrays' sizes (with ``verify`` their SHA-256 too) are checked against ``meta.json``."""
     path = Path(path)
     if not (path / META).is_file():
         partial = path.with_name(f".{path.name}.partial")
         hint = f" (an interrupted build is in '{partial}': run `idol-rl cache` again)" if partial.exists() else ""
         raise MetricCacheError(f"'{path}' is not a finished metric cache{hint}")
-    meta = json.loads((path / META).read_text())
+    try:
+        meta = json.loads((path / META).read_text())
+    except json.JSONDecodeError as err:
+        raise MetricCacheError(f"'{path / META}' is not valid JSON: {err}") from err
     if meta.get("format_version") != CACHE_FORMAT_VERSION:
-        raise MetricCacheError(f"'{path / META}': format_version {meta.get('format_version')!r}, this idol-rl reads {CACHE_FORMAT_VERSION}")
+        raise MetricCacheError(f"'{path / META}': format_version {meta.get('format_version')!r}, this idol-rl reads "
+                               f"{CACHE_FORMAT_VERSION}; rebuild it (`idol-rl cache ... overwrite=true`)")
+    check_files(path, meta, path / META, checksums=verify, error=MetricCacheError)
     # copy-on-write map: reads come from disk, a stray write never reaches the file
     labels = torch.from_numpy(np.load(path / LABELS, mmap_mode="c"))  # [N, K, M]
     n, k, _ = labels.shape

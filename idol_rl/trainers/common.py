@@ -17,7 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
 from idol_rl.collectors import INDEX_KEY
-from idol_rl.data.dataset import atomic_write, load_manifest
+from idol_rl.data.dataset import atomic_write, folder_lock, load_manifest
 from idol_rl.data.keys import Split
 
 CHECKPOINT = "checkpoint.pt"
@@ -117,13 +117,14 @@ def prepare_split(world: DictConfig, split: Split, num_scenes: int, seed: int, r
     from idol_rl.worlds.highway import generate_dataset
 
     out = root / f"{world.name}_{split.name.lower()}_n{num_scenes}_s{seed}"
-    if (out / "manifest.json").is_file() or out.is_dir():
-        manifest = load_manifest(out)
-        if manifest["num_scenes"] != num_scenes or manifest["seed"] != seed:
-            raise ValueError(f"'{out}' holds another dataset ({manifest['num_scenes']} scenes, seed {manifest['seed']})")
-        return out
-    generate_dataset(out, num_scenes, split, seed, workers=workers, families=_families(world.families),
-                     config=scene_config(world), progress=progress)
+    with folder_lock(out):  # a run building it now finishes first; this one then reuses it
+        if (out / "manifest.json").is_file() or out.is_dir():
+            manifest = load_manifest(out)
+            if manifest["num_scenes"] != num_scenes or manifest["seed"] != seed:
+                raise ValueError(f"'{out}' holds another dataset ({manifest['num_scenes']} scenes, seed {manifest['seed']})")
+            return out
+        generate_dataset(out, num_scenes, split, seed, workers=workers, families=_families(world.families),
+                         config=scene_config(world), progress=progress)
     return out
 
 
@@ -132,8 +133,9 @@ def prepare_features(dataset: Path, sensors, workers: int, progress: bool):
     from idol_rl.sensors import build_feature_cache, load_features
     from idol_rl.sensors.features import features_path
 
-    if not features_path(dataset).exists():
-        build_feature_cache(dataset, sensors, workers=workers, progress=progress)
+    with folder_lock(features_path(dataset)):
+        if not features_path(dataset).exists():
+            build_feature_cache(dataset, sensors, workers=workers, progress=progress)
     return load_features(dataset, sensors)
 
 

@@ -22,6 +22,7 @@ from tqdm import tqdm
 from idol_rl.collectors import INDEX_KEY, make_replay_buffer, nearest_candidate
 from idol_rl.data import load_scenes
 from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
+from idol_rl.data.dataset import folder_lock
 from idol_rl.data.keys import NUM_BEV_CLASSES, Split
 from idol_rl.evaluation import (
     PDM_CLOSED,
@@ -80,8 +81,9 @@ def prepare_data(cfg: DictConfig) -> dict:
         save_anchors(anchor_file, anchors, manifest)
     version = str(cfg.scorer_version)
     cache_dir = default_cache_dir(train, anchor_file, version)
-    if not cache_dir.is_dir():
-        build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
+    with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
+        if not cache_dir.is_dir():
+            build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
     sensors = sensor_config(compose("features", ["dataset=unused", *sensor_overrides(OmegaConf.to_container(cfg.model))]))
     return {
         "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,

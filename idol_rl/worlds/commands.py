@@ -1,4 +1,5 @@
-"""``idol-rl generate``: scenes of a world into an on-disk dataset, with a summary table."""
+"""``idol-rl generate``: scenes of a world into an on-disk dataset, with a summary table;
+``idol-rl validate``: check such a dataset and the caches next to it."""
 
 from __future__ import annotations
 
@@ -89,3 +90,55 @@ def generate(cfg: DictConfig) -> int:
     print(format_table(manifest, object_class_counts(scenes), elapsed))
     print(f"\nwrote {out}")
     return 0
+
+
+def validate_command(cfg: DictConfig) -> int:
+    """``idol-rl validate dataset=DIR``: the dataset, its feature cache and its metric caches,
+    each against its manifest's sizes and SHA-256, the key contract and finite values. Prints
+    one row per folder; returns 1 if any check failed (each problem named on its own line)."""
+    import json
+    import sys
+
+    import torch
+
+    from idol_rl.data import load_scenes, validate
+    from idol_rl.data.dataset import FILES, MANIFEST, DatasetError
+    from idol_rl.data.keys import SENSOR_KEYS
+    from idol_rl.data.validate import SceneValidationError
+    from idol_rl.sensors.features import features_path, load_features
+    from idol_rl.sim.cache import META, MetricCacheError, load_metric_cache
+
+    dataset = Path(cfg.dataset)
+    rows, problems = [], []
+
+    def check(name: str, folder: Path, manifest_name: str, load) -> None:
+        try:
+            load()
+            table = json.loads((folder / manifest_name).read_text()).get(FILES, {})
+            rows.append((name, folder, len(table), sum(e["size"] for e in table.values()), "ok"))
+        except (DatasetError, MetricCacheError, SceneValidationError, ValueError, OSError) as err:
+            rows.append((name, folder, "-", "-", "FAILED"))
+            problems.append(f"{folder}: {err}")
+
+    def scenes() -> None:
+        validate(load_scenes(dataset, verify=True))  # the contract with finite values
+
+    def features() -> None:
+        validate(load_features(dataset, verify=True), SENSOR_KEYS, required=SENSOR_KEYS)
+
+    check("dataset", dataset, MANIFEST, scenes)
+    if features_path(dataset).exists():
+        check("feature cache", features_path(dataset), MANIFEST, features)
+    for cache_dir in sorted(dataset.glob("metric_cache_*")):
+        def labels(path=cache_dir) -> None:
+            td = load_metric_cache(path, verify=True)
+            bad = sum(int((~torch.isfinite(v)).sum()) for v in td["candidates"].values() if v.is_floating_point())
+            if bad:
+                raise MetricCacheError(f"'{path}' holds {bad} non-finite labels")
+        check("metric cache", cache_dir, META, labels)
+    print("| folder | path | files | bytes | result |\n|---|---|---:|---:|---|")
+    for name, folder, files, size, result in rows:
+        print(f"| {name} | {folder} | {files} | {size} | {result} |")
+    for line in problems:
+        print(f"idol-rl validate: {line}", file=sys.stderr)
+    return 1 if problems else 0

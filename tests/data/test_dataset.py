@@ -9,6 +9,7 @@ import torch
 from tensordict.memmap import MemoryMappedTensor
 
 from idol_rl.data import DatasetError, load_manifest, load_scenes, save_scenes
+from idol_rl.data.dataset import FORMAT_VERSION
 
 
 def test_load_is_memory_mapped(small_dataset):
@@ -27,7 +28,7 @@ def test_save_and_reload_round_trip(family_scenes, tmp_path):
         save_scenes(family_scenes, tmp_path / "ds", {})
     save_scenes(family_scenes[:3], tmp_path / "ds", {}, overwrite=True)
     assert load_scenes(tmp_path / "ds").shape == (3,)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"], "temporary folders left behind"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".ds.lock", "ds"], "temporary folders left behind"
 
 
 def test_invalid_scenes_are_not_written(family_scenes, tmp_path):
@@ -50,6 +51,6 @@ def test_clear_errors_for_broken_folders(small_dataset, tmp_path):
     (tmp_path / "empty" / "manifest.json").write_text(json.dumps({"format_version": 99}))
     with pytest.raises(DatasetError, match="format_version 99"):
         load_scenes(tmp_path / "empty")
-    (tmp_path / "empty" / "manifest.json").write_text(json.dumps({"format_version": 1, "num_scenes": 3}))
+    (tmp_path / "empty" / "manifest.json").write_text(json.dumps({"format_version": FORMAT_VERSION, "num_scenes": 3}))
     with pytest.raises(DatasetError, match="scenes' is missing"):
         load_scenes(tmp_path / "empty")

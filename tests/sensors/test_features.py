@@ -96,13 +96,13 @@ def test_atomic_and_no_silent_overwrite(dataset, monkeypatch):
     monkeypatch.setattr(F, "render_features", failing)
     with pytest.raises(RuntimeError, match="renderer died"):
         build_feature_cache(dataset, SMALL)
-    assert sorted(p.name for p in dataset.iterdir()) == ["manifest.json", "scenes"]  # nothing half written, no temp left
+    assert sorted(p.name for p in dataset.iterdir()) == [".features.lock", "manifest.json", "scenes"]  # nothing half written, no temp left
     monkeypatch.setattr(F, "render_features", real)
     build_feature_cache(dataset, SMALL)
     with pytest.raises(FileExistsError, match="overwrite=true"):
         build_feature_cache(dataset, SMALL)
     build_feature_cache(dataset, SMALL, overwrite=True)
-    assert sorted(p.name for p in dataset.iterdir()) == ["features", "manifest.json", "scenes"]
+    assert sorted(p.name for p in dataset.iterdir()) == [".features.lock", "features", "manifest.json", "scenes"]
 
 
 def test_load_errors_name_the_file(dataset):

@@ -214,6 +214,6 @@ def test_failed_generation_leaves_nothing_behind(tmp_path, monkeypatch):
     monkeypatch.setattr(G, "simulate_scene", flaky)
     with pytest.raises(RuntimeError, match="simulated crash"):
         generate_dataset(tmp_path / "ds", 5, workers=1, progress=False)
-    assert list(tmp_path.iterdir()) == []
+    assert [p.name for p in tmp_path.iterdir()] == [".ds.lock"]  # only the writers' lock file
     with pytest.raises(ValueError, match="num_scenes must be positive"):
         generate_dataset(tmp_path / "ds", 0, progress=False)

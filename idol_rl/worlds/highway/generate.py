@@ -3,10 +3,7 @@ an atomic, streaming write to a memory-mapped TensorDict."""
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
@@ -153,13 +150,9 @@ def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Spl
         raise ValueError(f"num_scenes must be positive, got {num_scenes}")
     split = Split(split)
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise FileExistsError(f"dataset folder '{out}' exists; pass overwrite=true to replace it")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
     start = time.perf_counter()
     infos: list[dict] = [None] * num_scenes  # type: ignore[list-item]
-    try:
+    with D.staged_dataset(out, overwrite=overwrite) as tmp:
         storage = None
         it = _iter_scenes(range(num_scenes), seed, split, families, config, workers)
         for index, arrays, info in tqdm(it, total=num_scenes, disable=not progress, desc=f"generate {split.name.lower()}"):
@@ -170,8 +163,8 @@ def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Spl
             infos[index] = info
         elapsed = time.perf_counter() - start
         summary = summarize(infos)
-        manifest = {
-            "format_version": D.FORMAT_VERSION,
+        del storage
+        manifest = D.write_dataset_manifest(tmp, {
             "world": "highway",
             "world_version": WORLD_VERSION,
             "split": split.name.lower(),
@@ -184,11 +177,5 @@ def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Spl
             "keys": [s.name for s in SCENE_KEYS],
             "generation_seconds": elapsed,
             "workers": workers,
-        }
-        (tmp / D.MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-        del storage
-        D.publish_folder(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        })
     return out, manifest
