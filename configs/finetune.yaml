@@ -15,7 +15,9 @@ defaults:
 
 checkpoint: ???                  # a pretraining run folder (or its checkpoint.pt)
 run_dir: runs/finetune/default
-resume: false
+resume: false                    # continue the run in run_dir from its checkpoint
+resume_changes: false            # resume although training keys differ from the checkpoint's (refused otherwise, naming them);
+                                 #   the new values apply from the resumed step on, recorded in run_dir/resumes.json
 seed: 0
 threads: 1                       # torch CPU threads of the learner (and of each collector worker); 0 keeps torch's default
 progress: true

@@ -14,6 +14,8 @@ defaults:
 
 run_dir: runs/pretrain/default   # checkpoint.pt, buffer, logs, report.md, report.json
 resume: false                    # continue the run in run_dir from its checkpoint
+resume_changes: false            # resume although training keys differ from the checkpoint's (refused otherwise, naming them);
+                                 #   the new values apply from the resumed step on, recorded in run_dir/resumes.json
 seed: 0                          # model init and sampling seed
 threads: 1                       # torch CPU threads (1 measured fastest on a shared 2-core machine); 0 keeps torch's default
 progress: true                   # tqdm bars with running losses

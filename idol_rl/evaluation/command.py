@@ -25,7 +25,7 @@ def eval_command(cfg: DictConfig) -> int:
     run_cfg.eval.ego_mlp_steps = int(cfg.ego_mlp_steps)
     candidates = cfg.reward_candidates or state["model_config"]["reward"]["eval_candidates"] or state["model_config"]["reward"]["candidates"]
     planner = planner_from_checkpoint(state, str(candidates))
-    evaluation = evaluate(run_cfg, planner, prepare_data(run_cfg), with_baselines=bool(cfg.baselines))
+    evaluation = evaluate(run_cfg, planner, prepare_data(run_cfg, build=False), with_baselines=bool(cfg.baselines))
     out = Path(cfg.out) if cfg.out else (Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent) / "eval"
     out.mkdir(parents=True, exist_ok=True)
     title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({run_cfg.scorer_version} scorer, values x 100)"

@@ -8,6 +8,7 @@ import os
 import pickle
 import random
 import time
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -110,13 +111,18 @@ def small_sensor_config(model: str = "idol_small"):
     return sensor_config(compose("features", ["dataset=unused", *sensor_overrides(model_cfg)]))
 
 
+def split_dir(root: str | Path, world_name: str, split: Split, num_scenes: int, seed: int) -> Path:
+    """Where :func:`prepare_split` keeps a split under a data root."""
+    return Path(root) / f"{world_name}_{split.name.lower()}_n{int(num_scenes)}_s{int(seed)}"
+
+
 def prepare_split(world: DictConfig, split: Split, num_scenes: int, seed: int, root: Path, workers: int, progress: bool) -> Path:
     """Generate a split into ``root`` or reuse the dataset already there (scenes are a pure
     function of (seed, split, index), so a folder with the same name and count is the same)."""
     from idol_rl.worlds.commands import _families, scene_config
     from idol_rl.worlds.highway import generate_dataset
 
-    out = root / f"{world.name}_{split.name.lower()}_n{num_scenes}_s{seed}"
+    out = split_dir(root, world.name, split, num_scenes, seed)
     with folder_lock(out):  # a run building it now finishes first; this one then reuses it
         if (out / "manifest.json").is_file() or out.is_dir():
             manifest = load_manifest(out)
@@ -231,6 +237,81 @@ def log_scalars(logger, values: dict[str, float], step: int) -> None:
         logger.log_scalar(k, float(v), step=step)
 
 
+def flat_config(tree: Any, prefix: str = "") -> dict[str, Any]:
+    """``{"a.b.c": value}`` of a nested configuration (mappings only; lists are values)."""
+    if isinstance(tree, Mapping):
+        out: dict[str, Any] = {}
+        for k, v in tree.items():
+            out.update(flat_config(v, f"{prefix}{k}."))
+        return out
+    return {prefix[:-1]: tree}
+
+
+def config_differences(stored: Mapping[str, Any], wanted: Mapping[str, Any] | DictConfig,
+                       ignore: Iterable[str] = ()) -> tuple[list[str], list[str]]:
+    """How a stored run configuration differs from ``wanted``: ``key: stored -> wanted`` lines
+    for the keys both hold with different values, and the keys only one of them holds.
+    ``ignore`` names keys not compared (a name ending in ``.`` stands for every key under it);
+    ``data.root`` is compared as an absolute path (runs store it absolute)."""
+    if isinstance(wanted, DictConfig):
+        wanted = OmegaConf.to_container(wanted, resolve=True)
+    have, want = flat_config(json.loads(json.dumps(stored, default=str))), flat_config(json.loads(json.dumps(wanted, default=str)))
+    for flat in (have, want):
+        if isinstance(flat.get("data.root"), str):
+            flat["data.root"] = str(Path(flat["data.root"]).resolve())
+    skip = tuple(ignore)
+
+    def compared(key: str) -> bool:
+        return not any(key == i or (i.endswith(".") and key.startswith(i)) for i in skip)
+
+    both = sorted(k for k in set(have) & set(want) if compared(k))
+    changed = [f"{k}: {have[k]!r} -> {want[k]!r}" for k in both if have[k] != want[k]]
+    return changed, sorted(k for k in set(have) ^ set(want) if compared(k))
+
+
+#: keys a resume may change: how the run is watched and where it runs, not what it computes
+#: (the evaluation after training reads ``eval.*`` afresh)
+RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "data.workers", "train.log_every",
+               "train.checkpoint_every", "eval.")
+
+
+def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int) -> list[str]:
+    """Refuse (ValueError, naming the keys) a resume whose training configuration differs from
+    the checkpoint's ``saved`` one, unless ``cfg.resume_changes``: then the changes are
+    appended to ``run_dir/resumes.json`` and returned (the caller applies the new values from
+    the resumed step on)."""
+    if saved is None:
+        print(f"note: the checkpoint in '{run_dir}' stores no run configuration (an older idol-rl); resuming unchecked", flush=True)
+        return []
+    changed, unmatched = config_differences(saved, cfg, RESUME_FREE)
+    changes = changed + [f"{k}: only in {'the checkpoint' if k in flat_config(saved) else 'this command'}" for k in unmatched]
+    if changes and not bool(cfg.resume_changes):
+        shown = "; ".join(changes[:6]) + ("; ..." if len(changes) > 6 else "")
+        raise ValueError(f"resume=true: the configuration differs from the checkpoint's in '{run_dir}' ({shown}); resume "
+                         "with the checkpoint's values, or pass resume_changes=true to continue with the new ones "
+                         "(recorded in resumes.json)")
+    if changes:
+        log = run_dir / "resumes.json"
+        records = json.loads(log.read_text()) if log.is_file() else []
+        dump_json(log, [*records, {"step": int(step), "changes": changes}])
+        print(f"resuming at step {step} with changed configuration (recorded in {log}): {changes}", flush=True)
+    return changes
+
+
+def reapply_hyperparameters(opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LambdaLR,
+                            fresh: list[dict[str, Any]]) -> None:
+    """After loading a checkpoint's optimizer and scheduler states, put back the hyperparameters
+    the current configuration built (``fresh``: each param group's options, taken before the
+    load): its lr, weight decay and schedule (whose length the scheduler's factor closes over)
+    apply from the resumed step on."""
+    for group, new in zip(opt.param_groups, fresh, strict=True):
+        group.update({k: v for k, v in new.items() if k not in ("params", "lr")})
+    sched.base_lrs = [g["initial_lr"] for g in fresh]
+    for group, base, factor in zip(opt.param_groups, sched.base_lrs, sched.lr_lambdas, strict=True):
+        group["lr"] = base * factor(sched.last_epoch)
+    sched._last_lr = [g["lr"] for g in opt.param_groups]
+
+
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
     """Write run_dir/checkpoint.pt atomically (a killed run leaves the previous one whole)."""
     return atomic_write(run_dir / CHECKPOINT, lambda f: torch.save(state, f))
@@ -245,9 +326,14 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as err:
-        raise ValueError(f"checkpoint '{path}' holds objects other than tensors and plain data, so it is not loaded "
-                         f"(torch.load(weights_only=True) only). A checkpoint of idol-rl before 2026-12-16 pickled numpy's "
-                         f"RNG state; continue such a run with the version that wrote it, or retrain. ({err})".replace("\n", " ")) from None
+        if "unsupported global" in str(err).lower():  # a pickle of objects the weights-only loader refuses
+            raise ValueError(f"checkpoint '{path}' holds objects other than tensors and plain data, so it is not loaded "
+                             f"(torch.load(weights_only=True) only). A checkpoint of idol-rl before 2026-12-16 pickled numpy's "
+                             f"RNG state; continue such a run with the version that wrote it, or retrain. ({err})".replace("\n", " ")) from None
+        damage = err
+    except Exception as err:  # truncated or damaged bytes fail in many ways inside torch.load (RuntimeError, EOFError, IndexError, ...)
+        damage = err
+    raise ValueError(f"checkpoint '{path}' is not a readable torch checkpoint: truncated or corrupted ({type(damage).__name__})")
 
 
 def rng_state() -> dict[str, Any]:

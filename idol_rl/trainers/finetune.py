@@ -71,6 +71,7 @@ from idol_rl.sim import PDMScorer
 from idol_rl.trainers.common import (
     CHECKPOINT,
     Throughput,
+    check_resume,
     close_logger,
     dump_json,
     freeze_batchnorm,
@@ -82,6 +83,7 @@ from idol_rl.trainers.common import (
     prepare_features,
     prepare_pdm_closed,
     prepare_split,
+    reapply_hyperparameters,
     rng_state,
     save_checkpoint,
     seed_everything,
@@ -217,13 +219,18 @@ def finetune(cfg: DictConfig) -> int:
     source = load_checkpoint(cfg.checkpoint)
     pre_cfg = OmegaConf.create(source["config"])
     run_dir = Path(cfg.run_dir)
+    ckpt_path = run_dir / CHECKPOINT
+    # a resume is checked against the checkpoint's configuration before any work
+    state = load_checkpoint(ckpt_path) if bool(cfg.resume) and ckpt_path.is_file() else None
+    changes = check_resume(state.get("finetune_config"), cfg, run_dir, int(state["step"])) if state is not None else []
     if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
         raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
     run_dir.mkdir(parents=True, exist_ok=True)
-    dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
+    if state is None or changes:  # a plain resume keeps the configuration it started with
+        dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
     seed_everything(int(cfg.seed))
     pre_cfg.progress = bool(cfg.progress)
-    data = prepare_data(pre_cfg)  # the pretraining run's datasets and caches (same test split)
+    data = prepare_data(pre_cfg, build=False)  # the pretraining run's datasets and caches (same test split): never rebuilt
     data.update(finetune_split(cfg, pre_cfg, data))
     version = str(pre_cfg.scorer_version)
     scorer = PDMScorer(version)
@@ -265,12 +272,13 @@ def finetune(cfg: DictConfig) -> int:
     collector = MultiCandidateCollector(create, num_workers=workers) if workers > 0 else create()
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     step = 0
-    ckpt_path = run_dir / CHECKPOINT
-    if bool(cfg.resume) and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
+    if state is not None:
+        fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         planner.load_state_dict(state["model"], strict=True)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        if bool(cfg.resume_changes):  # accepted changes apply from here on (the same values: no change)
+            reapply_hyperparameters(opt, sched, fresh)
         collector.load_state_dict(state["collector"])
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
@@ -332,7 +340,7 @@ def finetune(cfg: DictConfig) -> int:
                 save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                           "collector": collector.state_dict(), "rng": rng_state(), "step": step,
                                           "model_config": planner.config_dict(), "anchors": source["anchors"],
-                                          "config": source["config"]})
+                                          "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True)})
     finally:
         bar.close()
         collector.shutdown()

@@ -43,6 +43,7 @@ from idol_rl.trainers.common import (
     CHECKPOINT,
     Distributed,
     Throughput,
+    check_resume,
     close_logger,
     dump_json,
     gather,
@@ -52,11 +53,13 @@ from idol_rl.trainers.common import (
     make_optimizer,
     prepare_features,
     prepare_split,
+    reapply_hyperparameters,
     rng_state,
     save_checkpoint,
     seed_everything,
     sensor_overrides,
     set_rng_state,
+    split_dir,
 )
 from idol_rl.trainers.reward_stage import train_reward_stage
 
@@ -64,22 +67,32 @@ FEATURE_KEYS = (("obs", "camera"), ("obs", "lidar"), ("target", "bev_semantic"),
 SCENE_KEYS = (("obs", "ego_status"),)
 
 
-def prepare_data(cfg: DictConfig) -> dict:
-    """Datasets, anchors, metric cache and feature caches of a run (built or reused)."""
+def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
+    """Datasets, anchors, metric cache and feature caches of a run (built or reused).
+
+    With ``build=False`` (``idol-rl eval`` and ``finetune``, which read what the pretraining
+    run left) nothing is built: a missing part is a FileNotFoundError naming it and the
+    ``data.root`` it was looked for under."""
     from idol_rl.cli import compose
     from idol_rl.sensors.features import sensor_config
 
     root = Path(cfg.data.root)
-    root.mkdir(parents=True, exist_ok=True)
     d = cfg.data
+    k = int(cfg.model.num_anchors)
+    version = str(cfg.scorer_version)
+    if not build:
+        for part in _data_parts(cfg):
+            if not part.exists():
+                where = f" (relative, so resolved against the current directory '{Path.cwd()}')" if not root.is_absolute() else ""
+                raise FileNotFoundError(f"'{part}' is missing: this command reads the pretraining run's data and builds none; "
+                                        f"data.root is '{root}'{where}")
+    root.mkdir(parents=True, exist_ok=True)
     train = prepare_split(cfg.world, Split.TRAIN, int(d.train_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
     test = prepare_split(cfg.world, Split.TEST, int(d.test_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
-    k = int(cfg.model.num_anchors)
     anchor_file = train / f"anchors_k{k}_seed{int(d.seed)}.pt"
     if not anchor_file.is_file():
         anchors, manifest = build_anchors(train, k, seed=int(d.seed))
         save_anchors(anchor_file, anchors, manifest)
-    version = str(cfg.scorer_version)
     cache_dir = default_cache_dir(train, anchor_file, version)
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
         if not cache_dir.is_dir():
@@ -91,6 +104,17 @@ def prepare_data(cfg: DictConfig) -> dict:
         "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
         "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
     }
+
+
+def _data_parts(cfg: DictConfig) -> list[Path]:
+    """The folders and files :func:`prepare_data` builds, in build order."""
+    from idol_rl.sensors.features import features_path
+
+    d = cfg.data
+    train, test = (split_dir(d.root, cfg.world.name, s, n, d.seed) for s, n in ((Split.TRAIN, d.train_scenes), (Split.TEST, d.test_scenes)))
+    anchor_file = train / f"anchors_k{int(cfg.model.num_anchors)}_seed{int(d.seed)}.pt"
+    return [train, test, anchor_file, default_cache_dir(train, anchor_file, str(cfg.scorer_version)), features_path(train),
+            features_path(test)]
 
 
 def cache_rows(scenes, cache: TensorDict, anchors: torch.Tensor, metrics) -> TensorDict:
@@ -274,11 +298,17 @@ def pretrain(cfg: DictConfig) -> int:
 
 
 def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed, wall: float) -> int:
+    # stored absolute in config.json and the checkpoint: eval / finetune from any directory find the same data
+    cfg.data.root = str(Path(cfg.data.root).resolve())
+    # a resume is checked against the checkpoint's configuration before any work
+    state = load_checkpoint(ckpt_path) if bool(cfg.resume) and ckpt_path.is_file() else None
+    changes = check_resume(state.get("config"), cfg, run_dir, int(state["step"])) if state is not None and ddp.main else []
     if ddp.main:
         if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
             raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
         run_dir.mkdir(parents=True, exist_ok=True)
-        dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
+        if state is None or changes:  # a plain resume keeps the configuration it started with
+            dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
     t0 = time.perf_counter()
     if ddp.main:
         prepare_data(cfg)  # rank 0 builds what is missing; the others then only load
@@ -307,17 +337,21 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank)  # each rank samples its own batches (buffer shard by rank)
     step = 0
     stage_done = False  # the reward stage (after the end-to-end steps) has run
-    if bool(cfg.resume) and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
+    history = []  # per-step loss terms, kept whole across resumes (in the checkpoint)
+    if state is not None:
+        fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         planner.load_state_dict(state["model"], strict=True)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        if bool(cfg.resume_changes):  # accepted changes apply from here on (the same values: no change)
+            reapply_hyperparameters(opt, sched, fresh)
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
+        step = int(state["step"])
         if ddp.world > 1:
             torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank + step)
-        step = int(state["step"])
         stage_done = bool(state.get("reward_stage_done", False))
+        history = list(state.get("history", []))
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "pretrain") if ddp.main else None
 
@@ -327,13 +361,13 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
         rb.dumps(run_dir / "buffer_state")
         save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                   "rng": rng_state(), "step": step, "reward_stage_done": stage_done, "model_config": planner.config_dict(),
-                                  "anchors": data["anchors"], "config": OmegaConf.to_container(cfg, resolve=True)})
+                                  "anchors": data["anchors"], "config": OmegaConf.to_container(cfg, resolve=True),
+                                  "history": history})
 
     planner.train()
     meter, running = Throughput(), {}
     train_s = time.perf_counter()
     bar = tqdm(total=steps, initial=step, disable=not (bool(cfg.progress) and ddp.main), desc="pretrain")
-    history = []
     while step < steps:
         sample = rb.sample()
         batch = gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS)

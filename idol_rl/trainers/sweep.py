@@ -328,26 +328,6 @@ def quote(path: str | Path) -> str:
     return f"'{body}'"
 
 
-def _flat(tree: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(tree, Mapping):
-        out: dict[str, Any] = {}
-        for k, v in tree.items():
-            out.update(_flat(v, f"{prefix}{k}."))
-        return out
-    return {prefix[:-1]: tree}
-
-
-def config_differences(stored: Mapping[str, Any], cfg: DictConfig) -> tuple[list[str], list[str]]:
-    """How a run's config.json differs from ``cfg`` (keys in :data:`NOT_COMPARED` ignored):
-    ``key: stored -> wanted`` lines for the keys both hold with different values, and the keys
-    only one of them holds (the configuration files gained or lost a key since that run)."""
-    wanted = _flat(json.loads(json.dumps(OmegaConf.to_container(cfg, resolve=True), default=str)))
-    have = _flat(stored)
-    both = sorted((set(wanted) & set(have)) - set(NOT_COMPARED))
-    changed = [f"{k}: {have[k]!r} -> {wanted[k]!r}" for k in both if have[k] != wanted[k]]
-    return changed, sorted((set(wanted) ^ set(have)) - set(NOT_COMPARED))
-
-
 def finished(run_dir: Path) -> bool:
     """A stage's run is finished when its report.json and timing.json (written last) exist."""
     return (run_dir / "report.json").is_file() and (run_dir / "timing.json").is_file()
@@ -361,7 +341,9 @@ def check_reusable(stage: str, cfg: DictConfig) -> None:
     stored = run_dir / "config.json"
     if not stored.is_file():
         return
-    changed, unmatched = config_differences(json.loads(stored.read_text()), cfg)
+    from idol_rl.trainers.common import config_differences
+
+    changed, unmatched = config_differences(json.loads(stored.read_text()), cfg, NOT_COMPARED)
     if changed:
         raise ValueError(f"'{run_dir}' holds a {stage} run of another configuration ({'; '.join(changed[:6])}"
                          f"{'; ...' if len(changed) > 6 else ''}); use another run_dir= or remove it")

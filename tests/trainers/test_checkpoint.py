@@ -36,3 +36,14 @@ def test_a_checkpoint_with_arbitrary_objects_is_refused_with_a_clear_error(tmp_p
         load_checkpoint(tmp_path)
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing")
+
+
+@pytest.mark.parametrize("damage", ["truncated", "random bytes", "empty"])
+def test_a_damaged_checkpoint_is_one_clear_error_naming_the_file(tmp_path, damage):
+    path = tmp_path / "checkpoint.pt"
+    torch.save({"model": {"w": torch.randn(64, 64)}, "step": 3}, path)
+    data = path.read_bytes()
+    damaged = {"truncated": data[: len(data) // 3], "random bytes": np.random.default_rng(0).bytes(len(data)), "empty": b""}[damage]
+    path.write_bytes(damaged)
+    with pytest.raises(ValueError, match=rf"checkpoint '{path}' is not a readable torch checkpoint: truncated or corrupted"):
+        load_checkpoint(tmp_path)

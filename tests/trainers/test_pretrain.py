@@ -217,3 +217,45 @@ def test_existing_run_folder_is_refused(tmp_path, capsys):
     (tmp_path / "x" / "file").write_text("")
     assert main(["pretrain", f"run_dir={tmp_path / 'x'}"]) == 1
     assert "resume=true" in capsys.readouterr().err
+
+
+def test_data_root_is_stored_absolute_and_eval_never_builds_data(data_root, tmp_path, monkeypatch, capsys):
+    """Issue 13 defect 5: a relative data.root was resolved against the current directory by
+    eval, which then silently generated all data there."""
+    monkeypatch.chdir(data_root.parent)
+    run = tmp_path / "rel"
+    assert main(["pretrain", *tiny(data_root.name, run, "train.steps=1", "eval.baselines=false")]) == 0
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["config"]["data"]["root"] == str(data_root.resolve())
+    assert json.loads((run / "config.json").read_text())["data"]["root"] == str(data_root.resolve())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    assert main(["eval", f"checkpoint={run}", "baselines=false", "batch_size=2"]) == 0
+    state["config"]["data"]["root"] = data_root.name  # a checkpoint of before: relative root
+    torch.save(state, tmp_path / "old.pt")
+    capsys.readouterr()
+    assert main(["eval", f"checkpoint={tmp_path / 'old.pt'}", "baselines=false"]) == 1
+    err = capsys.readouterr().err
+    assert "builds none" in err and f"'{data_root.name}' (relative, so resolved against the current directory" in err
+    assert list(elsewhere.iterdir()) == []  # nothing generated here
+
+
+def test_resume_with_another_configuration_is_refused_unless_accepted_and_then_recorded(data_root, pretrained, tmp_path, capsys):
+    """Issue 13 defect 6: a resume with a new lr ignored it, restarted the schedule, rewrote
+    config.json and dropped the loss history of the steps before it."""
+    run = tmp_path / "run"
+    shutil.copytree(pretrained, run)
+    before = (run / "config.json").read_text()
+    args = tiny(data_root, run, "train.steps=3", "train.lr=1e-3", "eval.baselines=false", "resume=true")
+    assert main(["pretrain", *args]) == 1
+    err = capsys.readouterr().err
+    assert "train.lr: 0.0002 -> 0.001" in err and "train.steps: 2 -> 3" in err and "resume_changes=true" in err
+    assert (run / "config.json").read_text() == before and not (run / "resumes.json").exists()
+    assert main(["pretrain", *args, "resume_changes=true"]) == 0
+    state = torch.load(run / "checkpoint.pt", weights_only=True)
+    assert state["step"] == 3 and len(json.loads((run / "losses.json").read_text())) == 3  # the whole history
+    assert state["scheduler"]["base_lrs"][0] == 1e-3 and state["config"]["train"]["lr"] == 1e-3
+    record = json.loads((run / "resumes.json").read_text())
+    assert [r["step"] for r in record] == [2] and any(c.startswith("train.lr") for c in record[0]["changes"])
+    assert json.loads((run / "config.json").read_text())["train"]["lr"] == 1e-3
