@@ -8,6 +8,7 @@ composed ``DictConfig`` and returns an exit code (or None).
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import sys
 from pathlib import Path
@@ -70,8 +71,27 @@ def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = ["usage: idol-rl SUBCOMMAND [key=value ...]", "", "sub-commands:"]
     lines += [f"  {n.ljust(width)}  {h}" for n, (_, h) in COMMANDS.items()]
-    lines += ["", "`idol-rl SUBCOMMAND --cfg` prints the configuration that would run."]
+    lines += ["", "`idol-rl SUBCOMMAND --help` lists its keys; `idol-rl SUBCOMMAND --cfg` prints the configuration that would run."]
     return "\n".join(lines)
+
+
+def command_help(name: str) -> str:
+    """``idol-rl NAME --help``: the command's line, then its configuration file, whose comments
+    document every key (and the config groups it composes)."""
+    text = (config_dir() / f"{name}.yaml").read_text()
+    return (f"usage: idol-rl {name} [key=value ...] [--cfg]\n\n{COMMANDS[name][1]}.\n\n"
+            f"Keys, defaults and what they do (configs/{name}.yaml; set any with key=value, nested as a.b=value):\n\n{text}")
+
+
+def _explain(err: Exception, name: str) -> str:
+    """Hydra's error, with its hint to append a key with ``+key`` (which idol-rl refuses: no
+    code would read it) replaced by the plain fact."""
+    import re
+
+    found = re.match(r"Could not override '([^']+)'", str(err))
+    if found and "To append to your config use +" in str(err):
+        return f"unknown configuration key '{found.group(1)}' for `idol-rl {name}` (every key: `idol-rl {name} --help`)"
+    return str(err)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -83,6 +103,10 @@ def main(argv: list[str] | None = None) -> int:
     if name not in COMMANDS:
         print(f"idol-rl: unknown sub-command '{name}'\n\n{_usage()}", file=sys.stderr)
         return 2
+    if any(o in ("-h", "--help") for o in overrides):
+        with contextlib.suppress(BrokenPipeError):  # `idol-rl NAME --help | head`
+            print(command_help(name))
+        return 0
     show = "--cfg" in overrides
     overrides = [o for o in overrides if o != "--cfg"]
     from hydra.errors import HydraException
@@ -91,20 +115,46 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = compose(name, overrides)
     except (HydraException, OmegaConfBaseException, ConfigKeyError) as err:
-        print(f"idol-rl {name}: bad configuration: {err}", file=sys.stderr)
+        print(f"idol-rl {name}: bad configuration: {_explain(err, name)}", file=sys.stderr)
         return 2
     if show:
         print(OmegaConf.to_yaml(cfg))
         return 0
     target, _ = COMMANDS[name]
     module, func = target.split(":")
+    previous = _terminate_as_exit()
     try:
         code = getattr(importlib.import_module(module), func)(cfg)
     except (ValueError, FileExistsError, FileNotFoundError) as err:
         # bad input from the user: one clear line, no traceback
         print(f"idol-rl {name}: error: {err}", file=sys.stderr)
         return 1
+    finally:
+        _restore(previous)
     return int(code or 0)
+
+
+def _terminate_as_exit() -> dict:
+    """SIGTERM (``kill``, a scheduler's timeout) and SIGHUP raise SystemExit in the main thread
+    instead of ending the process on the spot, so every ``finally`` runs: temporary folders
+    are removed and worker pools terminated, as on Ctrl-C. Returns the handlers replaced."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    return {sig: signal.signal(sig, stop) for sig in (signal.SIGTERM, signal.SIGHUP)}
+
+
+def _restore(handlers: dict) -> None:
+    import signal
+
+    for sig, handler in handlers.items():
+        signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from idol_rl.cli import COMMANDS, compose, config_dir, main
 from idol_rl.data import load_scenes
 
@@ -53,6 +55,39 @@ def test_generate_writes_a_valid_dataset_and_prints_a_table(tmp_path, capsys):
 
 def test_bad_values_name_the_key(capsys):
     assert main(["generate", "split=nope", "num_scenes=1", "progress=false"]) == 1
-    assert "split='nope' is not one of" in capsys.readouterr().err
+    assert "key 'split' must be one of ['train', 'val', 'test', 'hard'], got 'nope'" in capsys.readouterr().err
     assert main(["generate", "world.families=[swamp]", "num_scenes=1", "progress=false"]) == 1
     assert "world.families: 'swamp'" in capsys.readouterr().err
+
+
+def test_each_command_has_help_listing_its_keys(capsys):
+    """Issue 13 defect 8: `idol-rl <command> --help` was a hydra lexer error."""
+    for name in COMMANDS:
+        assert main([name, "--help"]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith(f"usage: idol-rl {name}") and (config_dir() / f"{name}.yaml").read_text() in out
+    assert main(["pretrain", "train.nonsense=1"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown configuration key 'train.nonsense'" in err and "+train" not in err
+
+
+
+@pytest.mark.parametrize(("command", "args", "named"), [
+    ("pretrain", ["train.steps=-5"], "key 'train.steps' must be >= 1, got -5"),
+    ("pretrain", ["train.steps=abc"], "key 'train.steps': Value 'abc'"),
+    ("pretrain", ["data.test_scenes=0"], "key 'data.test_scenes' must be >= 1"),
+    ("pretrain", ["logger=tensorboard"], "key 'logger' must be one of ['wandb', 'csv', 'none']"),
+    ("pretrain", ["train.min_lr_ratio=2"], "key 'train.min_lr_ratio' must be <= 1.0"),
+    ("pretrain", ["model.d_model=abc"], "d_model"),
+    ("finetune", ["checkpoint=nowhere", "collector.batch_size=0"], "key 'collector.batch_size' must be >= 1"),
+    ("generate", ["num_scenes=0"], "key 'num_scenes' must be >= 1"),
+    ("generate", ["split=dev"], "key 'split' must be one of"),
+])
+def test_bad_values_are_refused_before_any_work_naming_the_key(tmp_path, capsys, command, args, named):
+    """Issue 13 defect 7: train.steps=-5 was accepted, train.steps=abc failed after the data
+    preparation and left a run folder that blocked the retry."""
+    paths = {"pretrain": [f"run_dir={tmp_path / 'run'}", f"data.root={tmp_path / 'data'}"],
+             "finetune": [f"run_dir={tmp_path / 'run'}"], "generate": [f"out={tmp_path / 'data'}"]}[command]
+    assert main([command, *args, *paths]) == 1
+    assert named in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing written: the retry is not blocked

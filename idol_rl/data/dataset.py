@@ -24,6 +24,7 @@ import fnmatch
 import hashlib
 import json
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -158,6 +159,18 @@ def check_replaceable(out: Path, manifest_name: str, payload_of: Callable[[dict]
                               "move them out or choose another folder")
 
 
+def remove_stale_temporaries(out: Path) -> list[Path]:
+    """Remove the temporary folders an earlier writer of ``out`` left when it was killed
+    (``.NAME.XXXXXXXX.tmp`` beside it, as :func:`staged_folder` names them). Only called with
+    the lock of ``out`` held: no live writer of ``out`` then has one."""
+    pattern = re.compile(rf"\.{re.escape(out.name)}\.[a-z0-9_]{{8}}\.tmp")
+    stale = [p for p in out.parent.iterdir() if p.is_dir() and pattern.fullmatch(p.name)] if out.parent.is_dir() else []
+    for path in stale:
+        print(f"removing '{path}', left by a killed writer of '{out}'", file=sys.stderr, flush=True)
+        shutil.rmtree(path, ignore_errors=True)
+    return stale
+
+
 @contextlib.contextmanager
 def staged_folder(out: str | os.PathLike, *, overwrite: bool, what: str, manifest_name: str = MANIFEST,
                   payload_of: Callable[[dict], Iterable[str]] = lambda m: (), derived: Iterable[str] = ()) -> Iterator[Path]:
@@ -173,6 +186,7 @@ def staged_folder(out: str | os.PathLike, *, overwrite: bool, what: str, manifes
             if not overwrite:
                 raise FileExistsError(f"{what} '{out}' exists; pass overwrite=true to replace it")
             check_replaceable(out, manifest_name, payload_of, what, derived)
+        remove_stale_temporaries(out)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
         try:
             yield tmp

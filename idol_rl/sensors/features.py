@@ -32,6 +32,7 @@ from tqdm import tqdm
 from idol_rl.data.dataset import DatasetError, check_files, load_manifest, load_scenes, staged_folder, write_manifest
 from idol_rl.data.keys import SENSOR_KEYS
 from idol_rl.data.validate import validate
+from idol_rl.data.workers import ordered_map
 from idol_rl.sensors.bev import bev_targets
 from idol_rl.sensors.camera import render_camera
 from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
@@ -126,18 +127,13 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
                 storage[i] = render_features(scenes[i], cfg, timings)
                 bar.update()
         else:
-            import multiprocessing as mp
-            from concurrent.futures import ProcessPoolExecutor
-
             step = max(1, min(8, -(-(n - 1) // workers)))  # at most 8 scenes per task: progress without much overhead
             chunks = [list(range(a, min(a + step, n))) for a in range(1, n, step)]
             tasks = [(str(dataset), str(tmp / TENSORS), cfg, c) for c in chunks]
-            # spawn: highway-env / torch are not fork-safe together (as in idol-rl generate)
-            with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-                for done, t in pool.map(_render_chunk, tasks):
-                    for k, v in t.items():
-                        timings[k] = timings.get(k, 0.0) + v
-                    bar.update(done)
+            for done, t in ordered_map(_render_chunk, tasks, workers):
+                for k, v in t.items():
+                    timings[k] = timings.get(k, 0.0) + v
+                bar.update(done)
         bar.close()
         elapsed = time.perf_counter() - start
         keys = [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)]

@@ -283,7 +283,10 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
 
 def pretrain(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl pretrain`` (configs/pretrain.yaml)."""
+    from idol_rl.schema import check_pretrain
+
     wall = time.perf_counter()
+    check_pretrain(cfg)  # every key typed and in range before any work
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     run_dir = Path(cfg.run_dir)

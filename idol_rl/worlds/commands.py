@@ -73,6 +73,9 @@ def format_table(manifest: dict, class_counts: dict[str, int], elapsed: float) -
 
 def generate(cfg: DictConfig) -> int:
     from idol_rl.data import load_scenes
+    from idol_rl.schema import Generate, check_config
+
+    check_config(cfg, Generate, groups=("world",))
 
     world = cfg.world
     if world.name != "highway":

@@ -200,3 +200,47 @@ def test_validate_command_checks_the_dataset_and_its_caches(dataset, tmp_path, c
     captured = capsys.readouterr()
     assert captured.out.count("FAILED") == 2 and captured.out.count("| ok |") == 1
     assert f"{file.name}' is 8 bytes" in captured.err and f"{LABELS}': SHA-256" in captured.err
+
+
+def test_a_stale_temporary_folder_of_a_killed_writer_is_removed_by_the_next(scenes, tmp_path):
+    stale = tmp_path / ".ds.ab12cd_3.tmp"  # as tempfile.mkdtemp names them
+    (stale / SCENES).mkdir(parents=True)
+    other = tmp_path / ".ds2.ab12cd_3.tmp"  # another target's: left alone
+    other.mkdir()
+    save_scenes(scenes, tmp_path / "ds", {})
+    assert not stale.exists() and other.exists()
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(c) for c in open(f"/proc/{pid}/task/{pid}/children").read().split()]
+    except OSError:
+        return []
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self/task"), reason="reads /proc for the worker processes")
+def test_sigterm_to_generate_stops_its_workers_and_leaves_no_temporary_folder(tmp_path):
+    """Issue 13 defect 9: a killed generate left its workers alive for over a minute and its
+    temporary folder behind."""
+    import signal
+    import subprocess
+    import sys
+
+    out = tmp_path / "ds"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "idol_rl.cli", "generate", f"out={out}", "num_scenes=200", "workers=2",
+                             "progress=false"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir()):
+        time.sleep(0.2)
+    while time.monotonic() < deadline and len(_children(proc.pid)) < 2:  # the pool is up
+        time.sleep(0.2)
+    workers = _children(proc.pid)
+    assert workers, "generate started no workers"
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=30) == 128 + signal.SIGTERM
+    time.sleep(1.0)
+    alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "zombie" not in open(f"/proc/{w}/status").read().lower()]
+    assert alive == [], f"workers {alive} outlived generate"
+    assert [p.name for p in tmp_path.iterdir()] == [".ds.lock"]

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +16,7 @@ from tqdm import tqdm
 from idol_rl.data import dataset as D
 from idol_rl.data.keys import SCENE_KEYS, Family, Split
 from idol_rl.data.validate import validate
+from idol_rl.data.workers import ordered_map
 from idol_rl.worlds.highway.quality import expert_quality
 from idol_rl.worlds.highway.scene import (
     DEFAULT_CONFIG,
@@ -98,9 +97,7 @@ def _iter_scenes(indices, seed, split, families, cfg, workers):
     if workers <= 1:
         yield from map(_scene_task, tasks)
         return
-    # spawn: highway-env and torch are not fork-safe together, and torchrl sets spawn anyway
-    with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn")) as pool:
-        yield from pool.map(_scene_task, tasks, chunksize=4)
+    yield from ordered_map(_scene_task, tasks, workers, chunksize=4)
 
 
 def generate_scenes(num_scenes: int, split: Split = Split.TRAIN, seed: int = 0, workers: int = 1,
