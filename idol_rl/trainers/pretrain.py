@@ -306,12 +306,8 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     # a resume is checked against the checkpoint's configuration before any work
     state = load_checkpoint(ckpt_path) if bool(cfg.resume) and ckpt_path.is_file() else None
     changes = check_resume(state.get("config"), cfg, run_dir, int(state["step"])) if state is not None and ddp.main else []
-    if ddp.main:
-        if run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
-            raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        if state is None or changes:  # a plain resume keeps the configuration it started with
-            dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
+    if ddp.main and run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
+        raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
     t0 = time.perf_counter()
     if ddp.main:
         prepare_data(cfg)  # rank 0 builds what is missing; the others then only load
@@ -320,6 +316,10 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     prep_s = time.perf_counter() - t0
     if ddp.main:
         print(f"data ready in {prep_s:.1f} s: train {data['train']}, test {data['test']}", flush=True)
+        # the run folder appears once the data is ready: a run that failed before leaves nothing blocking a retry
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if state is None or changes:  # a plain resume keeps the configuration it started with
+            dump_json(run_dir / "config.json", OmegaConf.to_container(cfg, resolve=True))
 
     seed_everything(int(cfg.seed))  # the same initial weights on every rank
     planner = build_planner(cfg, data["anchors"])

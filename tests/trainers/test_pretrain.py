@@ -155,7 +155,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     assert set(json.loads((ft / "report.json").read_text())) == {"idol (pretrained)", "idol (fine-tuned)"}
     capsys.readouterr()
     assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={tmp_path / 'bad'}", "data.train_scenes=0", *FINETUNE]) == 1
-    assert "data.train_scenes must be >= 1" in capsys.readouterr().err
+    assert "key 'data.train_scenes' must be >= 1, got 0" in capsys.readouterr().err
 
 
 def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
