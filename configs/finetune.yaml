@@ -29,7 +29,9 @@ logger: wandb                    # wandb (offline unless WANDB_MODE=online) | cs
 reward_candidates: anchor
 
 data:
-  train_scenes: null             # scenes the collector drives: null = the pretraining run's train split; N = the first N of the same world's train split (a superset; generated with its features if missing; no metric cache needed)
+  train_scenes: 400              # scenes the collector drives: N = the first N of the pretraining world's train split (a superset of the
+                                 #   pretraining scenes when N >= theirs; generated with its features if missing; no metric cache needed);
+                                 #   null = the pretraining run's train split. 400 measured twice (README): +2.1 and +3.7 PDMS over 3 seeds
 
 collector:
   workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (measured on 2 cores: see README)

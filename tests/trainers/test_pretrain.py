@@ -95,7 +95,7 @@ def pretrained(data_root, tmp_path_factory):
 
 
 FINETUNE = ["train.steps=4", "collector.batch_size=2", "collector.collect_every=1", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
-            "progress=false", "threads=1", "eval.batch_size=2"]
+            "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null"]
 
 
 def finetune_spying_pushes(monkeypatch, cls, target_planner, args) -> list[bool]:
@@ -146,7 +146,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     from idol_rl.data import load_scenes
 
     ft = tmp_path / "ft"
-    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", "data.train_scenes=26", *FINETUNE]) == 0
+    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", *FINETUNE, "data.train_scenes=26"]) == 0
     big = data_root / "highway_train_n26_s3"
     assert torch.load(big / "pdm_closed_v1.pt", weights_only=True).shape == (26, 8, 3)
     small, large = load_scenes(data_root / "highway_train_n24_s3"), load_scenes(big)
@@ -154,7 +154,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
         assert torch.equal(large[key][:24], small[key]), key
     assert set(json.loads((ft / "report.json").read_text())) == {"idol (pretrained)", "idol (fine-tuned)"}
     capsys.readouterr()
-    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={tmp_path / 'bad'}", "data.train_scenes=0", *FINETUNE]) == 1
+    assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={tmp_path / 'bad'}", *FINETUNE, "data.train_scenes=0"]) == 1
     assert "key 'data.train_scenes' must be >= 1, got 0" in capsys.readouterr().err
 
 
