@@ -1,4 +1,5 @@
-"""The ``idol-rl`` command: ``idol-rl SUBCOMMAND [key=value ...]``.
+"""The ``idol-rl`` command: ``idol-rl SUBCOMMAND [key=value ...]`` (the entry of the command
+layer, :mod:`idol_rl.commands`; the library never imports it).
 
 Each sub-command has a hydra configuration ``configs/<name>.yaml``; overrides are strict
 (an unknown key is an error, as hydra's struct mode makes it). Sub-commands are looked up
@@ -11,31 +12,24 @@ from __future__ import annotations
 import contextlib
 import importlib
 import sys
-from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from idol_rl.paths import config_dir  # noqa: F401 - re-exported for callers of idol_rl.cli
+
 #: sub-command -> (implementation, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "generate": ("idol_rl.worlds.commands:generate", "generate scenes of a world into an on-disk dataset"),
-    "validate": ("idol_rl.worlds.commands:validate_command", "check a dataset and its caches: sizes, SHA-256, key contract, finite values"),
-    "features": ("idol_rl.sensors.features:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
-    "anchors": ("idol_rl.data.anchors:anchors_command", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
-    "cache": ("idol_rl.sim.cache:cache", "score the anchor vocabulary on every scene (metric cache)"),
-    "pretrain": ("idol_rl.trainers.pretrain:pretrain", "imitation pretraining end to end (data, anchors, caches, training, PDMS table)"),
-    "finetune": ("idol_rl.trainers.finetune:finetune", "reward fine-tuning: collector runs the planner, online scores feed the objective"),
-    "eval": ("idol_rl.evaluation.command:eval_command", "PDMS table of a trained planner and the baselines on its test split"),
-    "sweep": ("idol_rl.trainers.sweep:sweep", "N seeds of pretrain (and finetune) on the same data: means, 95% intervals, paired differences"),
-    "ablate": ("idol_rl.trainers.ablate:ablate", "the paper's ablations as model switches, N seeds each, one table with 95% intervals"),
+    "generate": ("idol_rl.commands.data:generate", "generate scenes of a world into an on-disk dataset"),
+    "validate": ("idol_rl.commands.data:validate_command", "check a dataset and its caches: sizes, SHA-256, key contract, finite values"),
+    "features": ("idol_rl.commands.data:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
+    "anchors": ("idol_rl.commands.data:anchors", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),
+    "cache": ("idol_rl.commands.data:cache", "score the anchor vocabulary on every scene (metric cache)"),
+    "pretrain": ("idol_rl.commands.train:pretrain", "imitation pretraining end to end (data, anchors, caches, training, PDMS table)"),
+    "finetune": ("idol_rl.commands.train:finetune", "reward fine-tuning: collector runs the planner, online scores feed the objective"),
+    "eval": ("idol_rl.commands.evaluate:eval_command", "PDMS table of a trained planner and the baselines on its test split"),
+    "sweep": ("idol_rl.commands.sweep:sweep", "N seeds of pretrain (and finetune) on the same data: means, 95% intervals, paired differences"),
+    "ablate": ("idol_rl.commands.ablate:ablate", "the paper's ablations as model switches, N seeds each, one table with 95% intervals"),
 }
-
-
-def config_dir() -> Path:
-    """The ``configs/`` folder of this checkout."""
-    here = Path(__file__).resolve().parent.parent / "configs"
-    if not here.is_dir():
-        raise FileNotFoundError(f"idol-rl configuration folder not found at '{here}' (install with `pip install -e .`)")
-    return here
 
 
 def compose(name: str, overrides: list[str] | None = None) -> DictConfig:

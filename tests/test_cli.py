@@ -31,7 +31,7 @@ def test_every_command_config_composes():
 
 
 def test_world_scene_block_matches_scene_config():
-    from idol_rl.worlds.commands import scene_config
+    from idol_rl.worlds.config import scene_config
     from idol_rl.worlds.highway import SceneConfig
 
     assert scene_config(compose("generate").world) == SceneConfig()

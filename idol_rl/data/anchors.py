@@ -267,27 +267,3 @@ def format_coverage(coverage: dict[str, Any]) -> str:
     for kind, ok in coverage["represented"].items():
         lines.append(f"| {kind} | {'yes' if ok else 'NO'} | {coverage['anchors_of_kind'][kind]} | {coverage['experts_of_kind'][kind]} |")
     return "\n".join(lines)
-
-
-def anchors_command(cfg) -> int:
-    """``idol-rl anchors dataset=DIR k=256 out=FILE [eval_dataset=DIR2]``: build, report the
-    coverage of the training trajectories (and of a held-out dataset's), write."""
-    out = Path(cfg.out)
-    if out.exists() and not bool(cfg.overwrite):
-        raise FileExistsError(f"anchor file '{out}' exists; pass overwrite=true to replace it")
-    anchors, manifest = build_anchors(Path(cfg.dataset), int(cfg.k), seed=int(cfg.seed), n_init=int(cfg.n_init),
-                                      max_iterations=int(cfg.max_iterations), tolerance=float(cfg.tolerance))
-    if cfg.eval_dataset is not None:
-        held_out = anchor_coverage(anchors, expert_trajectories(cfg.eval_dataset))
-        split = load_manifest(cfg.eval_dataset).get("split")
-        manifest["coverage_eval"] = {"path": str(cfg.eval_dataset), "split": split, **held_out}
-    save_anchors(out, anchors, manifest, overwrite=bool(cfg.overwrite))
-    print("training trajectories (in-sample):\n" + format_coverage(manifest["coverage"]))
-    if "coverage_eval" in manifest:
-        print(f"\nheld-out trajectories of '{cfg.eval_dataset}' (split {manifest['coverage_eval']['split']}):\n"
-              + format_coverage(manifest["coverage_eval"]))
-    print(f"\nk-means: k={manifest['k']} seed={manifest['seed']} inertia={manifest['inertia']:.3f} "
-          f"({manifest['iterations']} iterations)")
-    print(f"wrote {out}")
-    return 0
-

@@ -146,10 +146,11 @@ def check_replaceable(out: Path, manifest_name: str, payload_of: Callable[[dict]
     file = out / manifest_name
     try:
         manifest = json.loads(file.read_text())
-        assert isinstance(manifest, dict) and "format_version" in manifest
-    except (OSError, ValueError, AssertionError):
+    except (OSError, ValueError):
+        manifest = None
+    if not isinstance(manifest, dict) or "format_version" not in manifest:
         raise FileExistsError(f"'{out}' exists and is not an idol-rl {what} ('{file}' is missing or unreadable): "
-                              "refusing to replace it; remove it yourself or choose another folder") from None
+                              "refusing to replace it; remove it yourself or choose another folder")
     table = manifest.get(FILES)
     # the files the table lists, or (a manifest of before the table) the payload's patterns
     own = [manifest_name, *derived, *(table if isinstance(table, dict) and table else payload_of(manifest))]

@@ -202,6 +202,20 @@ def _block(cls, given: dict, name: str):
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in given.items()})
 
 
+def configured_sensors(overrides: list[str] | tuple[str, ...] = ()) -> SensorConfig:
+    """The sensor settings of ``configs/features.yaml`` (the ``lidar``, ``camera`` and ``bev``
+    blocks) with dotted ``key=value`` overrides, e.g. a model's sizes
+    (:func:`idol_rl.trainers.common.sensor_overrides`); an unknown key is an error. What
+    ``idol-rl features`` renders with the same overrides."""
+    from idol_rl.paths import config_dir
+
+    file = OmegaConf.load(config_dir() / "features.yaml")
+    blocks = OmegaConf.create({k: file[k] for k in SENSORS})
+    OmegaConf.set_struct(blocks, True)
+    blocks.merge_with_dotlist(list(overrides))
+    return sensor_config(blocks)
+
+
 def sensor_config(cfg: DictConfig | dict) -> SensorConfig:
     """A SensorConfig from a mapping with ``lidar``, ``camera`` and ``bev`` blocks (every
     field must be given: configs/features.yaml)."""
@@ -211,16 +225,3 @@ def sensor_config(cfg: DictConfig | dict) -> SensorConfig:
         camera=_block(CameraConfig, given["camera"], "camera"),
         bev=_block(BEVConfig, given["bev"], "bev"),
     ).validate()
-
-
-def features(cfg: DictConfig) -> int:
-    """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
-    sensors = sensor_config(cfg)
-    out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
-                                        workers=int(cfg.workers))
-    n, total = manifest["num_scenes"], manifest["seconds"]["total"]
-    rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
-    print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "
-          f"renders per second per process: {rates})")
-    print(f"wrote {out}")
-    return 0

@@ -28,7 +28,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import DictConfig
 from tensordict import TensorDict
 
 from idol_rl.data.dataset import (
@@ -210,30 +209,3 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> Tenso
     cand["score"] = labels[..., names.index(agg)]
     cand["label_valid"] = torch.ones(n, k, dtype=torch.bool)
     return TensorDict({"candidates": cand}, batch_size=[n])
-
-
-def cache(cfg: DictConfig) -> int:
-    """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
-    if int(cfg.threads) > 0:
-        torch.set_num_threads(int(cfg.threads))
-    start = time.perf_counter()
-    out = build_metric_cache(
-        cfg.dataset,
-        cfg.anchors,
-        version=str(cfg.version),
-        human_filter=bool(cfg.human_filter),
-        batch_size=int(cfg.batch_size),
-        out=cfg.out,
-        overwrite=bool(cfg.overwrite),
-        progress=bool(cfg.progress),
-    )
-    meta = json.loads((out / META).read_text())
-    td = load_metric_cache(out)
-    elapsed = time.perf_counter() - start
-    total = meta["num_scenes"] * meta["num_anchors"]
-    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
-    print("| metric | mean |\n|---|---:|")
-    for m in meta["metrics"]:
-        key = "score" if m in ("pdms", "epdms") else m
-        print(f"| {m} | {float(td['candidates', key].float().mean()):.4f} |")
-    return 0

@@ -104,11 +104,10 @@ def sensor_overrides(model: DictConfig | dict) -> list[str]:
 
 def small_sensor_config(model: str = "idol_small"):
     """The SensorConfig (configs/features.yaml with the model's sizes) for a model name."""
-    from idol_rl.cli import compose
-    from idol_rl.sensors.features import sensor_config
+    from idol_rl.paths import config_dir
+    from idol_rl.sensors.features import configured_sensors
 
-    model_cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "configs" / "model" / f"{model}.yaml")
-    return sensor_config(compose("features", ["dataset=unused", *sensor_overrides(model_cfg)]))
+    return configured_sensors(sensor_overrides(OmegaConf.load(config_dir() / "model" / f"{model}.yaml")))
 
 
 def split_dir(root: str | Path, world_name: str, split: Split, num_scenes: int, seed: int) -> Path:
@@ -119,7 +118,7 @@ def split_dir(root: str | Path, world_name: str, split: Split, num_scenes: int, 
 def prepare_split(world: DictConfig, split: Split, num_scenes: int, seed: int, root: Path, workers: int, progress: bool) -> Path:
     """Generate a split into ``root`` or reuse the dataset already there (scenes are a pure
     function of (seed, split, index), so a folder with the same name and count is the same)."""
-    from idol_rl.worlds.commands import _families, scene_config
+    from idol_rl.worlds.config import families, scene_config
     from idol_rl.worlds.highway import generate_dataset
 
     out = split_dir(root, world.name, split, num_scenes, seed)
@@ -129,7 +128,7 @@ def prepare_split(world: DictConfig, split: Split, num_scenes: int, seed: int, r
             if manifest["num_scenes"] != num_scenes or manifest["seed"] != seed:
                 raise ValueError(f"'{out}' holds another dataset ({manifest['num_scenes']} scenes, seed {manifest['seed']})")
             return out
-        generate_dataset(out, num_scenes, split, seed, workers=workers, families=_families(world.families),
+        generate_dataset(out, num_scenes, split, seed, workers=workers, families=families(world.families),
                          config=scene_config(world), progress=progress)
     return out
 
@@ -275,11 +274,12 @@ RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "dat
                "train.checkpoint_every", "eval.")
 
 
-def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int) -> list[str]:
+def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int, *, record: bool = True) -> list[str]:
     """Refuse (ValueError, naming the keys) a resume whose training configuration differs from
     the checkpoint's ``saved`` one, unless ``cfg.resume_changes``: then the changes are
-    appended to ``run_dir/resumes.json`` and returned (the caller applies the new values from
-    the resumed step on)."""
+    returned (the caller applies the new values from the resumed step on) and, with
+    ``record`` (the main process), appended to ``run_dir/resumes.json``. Every process of a
+    distributed run calls it, so all of them refuse together."""
     if saved is None:
         print(f"note: the checkpoint in '{run_dir}' stores no run configuration (an older idol-rl); resuming unchecked", flush=True)
         return []
@@ -290,7 +290,7 @@ def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path
         raise ValueError(f"resume=true: the configuration differs from the checkpoint's in '{run_dir}' ({shown}); resume "
                          "with the checkpoint's values, or pass resume_changes=true to continue with the new ones "
                          "(recorded in resumes.json)")
-    if changes:
+    if changes and record:
         log = run_dir / "resumes.json"
         records = json.loads(log.read_text()) if log.is_file() else []
         dump_json(log, [*records, {"step": int(step), "changes": changes}])

@@ -213,10 +213,7 @@ def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer
 
 def finetune(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl finetune`` (configs/finetune.yaml)."""
-    from idol_rl.schema import check_finetune
-
     wall = time.perf_counter()
-    check_finetune(cfg)  # every key typed and in range before any work
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     source = load_checkpoint(cfg.checkpoint)

@@ -73,8 +73,7 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     With ``build=False`` (``idol-rl eval`` and ``finetune``, which read what the pretraining
     run left) nothing is built: a missing part is a FileNotFoundError naming it and the
     ``data.root`` it was looked for under."""
-    from idol_rl.cli import compose
-    from idol_rl.sensors.features import sensor_config
+    from idol_rl.sensors.features import configured_sensors
 
     root = Path(cfg.data.root)
     d = cfg.data
@@ -97,7 +96,7 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
         if not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
-    sensors = sensor_config(compose("features", ["dataset=unused", *sensor_overrides(OmegaConf.to_container(cfg.model))]))
+    sensors = configured_sensors(sensor_overrides(OmegaConf.to_container(cfg.model)))
     return {
         "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,
         "cache": load_metric_cache(cache_dir),
@@ -283,10 +282,7 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
 
 def pretrain(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl pretrain`` (configs/pretrain.yaml)."""
-    from idol_rl.schema import check_pretrain
-
     wall = time.perf_counter()
-    check_pretrain(cfg)  # every key typed and in range before any work
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     run_dir = Path(cfg.run_dir)
@@ -305,7 +301,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     cfg.data.root = str(Path(cfg.data.root).resolve())
     # a resume is checked against the checkpoint's configuration before any work
     state = load_checkpoint(ckpt_path) if bool(cfg.resume) and ckpt_path.is_file() else None
-    changes = check_resume(state.get("config"), cfg, run_dir, int(state["step"])) if state is not None and ddp.main else []
+    changes = check_resume(state.get("config"), cfg, run_dir, int(state["step"]), record=ddp.main) if state is not None else []
     if ddp.main and run_dir.exists() and not bool(cfg.resume) and any(run_dir.iterdir()):
         raise FileExistsError(f"run folder '{run_dir}' exists; pass resume=true to continue it or another run_dir=")
     t0 = time.perf_counter()

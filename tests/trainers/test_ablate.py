@@ -8,9 +8,9 @@ import json
 import pytest
 
 from idol_rl.cli import compose, main
+from idol_rl.commands.ablate import select_rows, variant_folder
+from idol_rl.commands.sweep import paired_differences, t_interval
 from idol_rl.modules.config import load_model_config
-from idol_rl.trainers.ablate import select_rows, variant_folder
-from idol_rl.trainers.sweep import paired_differences, t_interval
 from tests.trainers.test_sweep import TINY, shared_data_root
 
 

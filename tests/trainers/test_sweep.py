@@ -10,7 +10,7 @@ import pytest
 from scipy import stats
 
 from idol_rl.cli import compose, main
-from idol_rl.trainers.sweep import (
+from idol_rl.commands.sweep import (
     agent_rows,
     other_values,
     paired_differences,
@@ -186,7 +186,7 @@ def test_bad_overrides_name_the_key(tmp_path, capsys):
 
 
 def test_config_keys_are_read(tmp_path, monkeypatch):
-    import idol_rl.trainers.sweep as S
+    import idol_rl.commands.sweep as S
 
     cfg = compose("sweep")
     assert list(cfg) == ["run_dir", "seeds", "pretrain", "finetune"]

@@ -2,7 +2,7 @@
 
 Each row of ``configs/ablate.yaml`` (``rows``: label, the paper's navtest PDMS, pretrain
 overrides of ``configs/model`` switches) is run over the same seeds on the same data by
-:func:`idol_rl.trainers.sweep.run_sweep`, in ``run_dir/variants/<overrides>`` (rows with
+:func:`idol_rl.commands.sweep.run_sweep`, in ``run_dir/variants/<overrides>`` (rows with
 equal overrides share one run: IDM + 2 iterations, dual branch and MLN fusion are all the
 default planner). One table in the paper's layout follows (rows = variant): the planner's
 aggregate score and sub-metrics as mean ± half-width of the 95% Student-t interval over
@@ -20,7 +20,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
-from idol_rl.trainers.sweep import (
+from idol_rl.commands.sweep import (
     CONFIDENCE,
     PLANNER,
     aggregate_metric,

@@ -1,15 +1,17 @@
-"""``idol-rl generate``: scenes of a world into an on-disk dataset, with a summary table;
-``idol-rl validate``: check such a dataset and the caches next to it."""
+"""The data commands: ``idol-rl generate``, ``validate``, ``anchors``, ``cache`` and ``features``."""
 
 from __future__ import annotations
 
+import json
 import time
 from pathlib import Path
 
 import numpy as np
-from omegaconf import DictConfig, OmegaConf
+import torch
+from omegaconf import DictConfig
 
-from idol_rl.data.keys import CURRENT_INDEX, Family, ObjectClass, Split
+from idol_rl.data.keys import CURRENT_INDEX, ObjectClass, Split
+from idol_rl.worlds.config import families, scene_config
 
 
 def _split(name: str) -> Split:
@@ -17,31 +19,6 @@ def _split(name: str) -> Split:
         return Split[str(name).upper()]
     except KeyError:
         raise ValueError(f"split={name!r} is not one of {[s.name.lower() for s in Split]}") from None
-
-
-def _families(names) -> list[Family] | None:
-    if names is None:
-        return None
-    out = []
-    for n in names:
-        try:
-            out.append(Family[str(n).upper()])
-        except KeyError:
-            raise ValueError(f"world.families: {n!r} is not one of {[f.name.lower() for f in Family]}") from None
-    return out
-
-
-def scene_config(world: DictConfig):
-    """The world's SceneConfig from its ``scene`` block (every field must be given)."""
-    from dataclasses import fields
-
-    from idol_rl.worlds.highway import SceneConfig
-
-    given = OmegaConf.to_container(world.scene, resolve=True)
-    names = {f.name for f in fields(SceneConfig)}
-    if set(given) != names:
-        raise ValueError(f"world.scene: keys {sorted(set(given) ^ names)} do not match SceneConfig fields")
-    return SceneConfig(**given)
 
 
 def object_class_counts(scenes) -> dict[str, int]:
@@ -72,8 +49,8 @@ def format_table(manifest: dict, class_counts: dict[str, int], elapsed: float) -
 
 
 def generate(cfg: DictConfig) -> int:
+    from idol_rl.commands.schema import Generate, check_config
     from idol_rl.data import load_scenes
-    from idol_rl.schema import Generate, check_config
 
     check_config(cfg, Generate, groups=("world",))
 
@@ -86,7 +63,7 @@ def generate(cfg: DictConfig) -> int:
     start = time.perf_counter()
     out, manifest = generate_dataset(
         Path(cfg.out), int(cfg.num_scenes), split=_split(cfg.split), seed=int(cfg.seed), workers=int(cfg.workers),
-        families=_families(world.families), config=scene_config(world), overwrite=bool(cfg.overwrite),
+        families=families(world.families), config=scene_config(world), overwrite=bool(cfg.overwrite),
         progress=bool(cfg.progress))
     elapsed = time.perf_counter() - start
     scenes = load_scenes(out)
@@ -99,11 +76,9 @@ def validate_command(cfg: DictConfig) -> int:
     """``idol-rl validate dataset=DIR``: the dataset, its feature cache and its metric caches,
     each against its manifest's sizes and SHA-256, the key contract and finite values. Prints
     one row per folder; returns 1 if any check failed (each problem named on its own line)."""
-    import json
     import sys
 
-    import torch
-
+    from idol_rl.commands.schema import Validate, check_config
     from idol_rl.data import load_scenes, validate
     from idol_rl.data.dataset import FILES, MANIFEST, DatasetError
     from idol_rl.data.keys import SENSOR_KEYS
@@ -111,6 +86,7 @@ def validate_command(cfg: DictConfig) -> int:
     from idol_rl.sensors.features import features_path, load_features
     from idol_rl.sim.cache import META, MetricCacheError, load_metric_cache
 
+    check_config(cfg, Validate)
     dataset = Path(cfg.dataset)
     rows, problems = [], []
 
@@ -145,3 +121,79 @@ def validate_command(cfg: DictConfig) -> int:
     for line in problems:
         print(f"idol-rl validate: {line}", file=sys.stderr)
     return 1 if problems else 0
+
+
+def anchors(cfg: DictConfig) -> int:
+    """``idol-rl anchors dataset=DIR k=256 out=FILE [eval_dataset=DIR2]``: build, report the
+    coverage of the training trajectories (and of a held-out dataset's), write."""
+    from idol_rl.commands.schema import Anchors, check_config
+    from idol_rl.data import load_manifest
+    from idol_rl.data.anchors import anchor_coverage, build_anchors, expert_trajectories, format_coverage, save_anchors
+
+    check_config(cfg, Anchors)
+    out = Path(cfg.out)
+    if out.exists() and not bool(cfg.overwrite):
+        raise FileExistsError(f"anchor file '{out}' exists; pass overwrite=true to replace it")
+    anchors, manifest = build_anchors(Path(cfg.dataset), int(cfg.k), seed=int(cfg.seed), n_init=int(cfg.n_init),
+                                      max_iterations=int(cfg.max_iterations), tolerance=float(cfg.tolerance))
+    if cfg.eval_dataset is not None:
+        held_out = anchor_coverage(anchors, expert_trajectories(cfg.eval_dataset))
+        split = load_manifest(cfg.eval_dataset).get("split")
+        manifest["coverage_eval"] = {"path": str(cfg.eval_dataset), "split": split, **held_out}
+    save_anchors(out, anchors, manifest, overwrite=bool(cfg.overwrite))
+    print("training trajectories (in-sample):\n" + format_coverage(manifest["coverage"]))
+    if "coverage_eval" in manifest:
+        print(f"\nheld-out trajectories of '{cfg.eval_dataset}' (split {manifest['coverage_eval']['split']}):\n"
+              + format_coverage(manifest["coverage_eval"]))
+    print(f"\nk-means: k={manifest['k']} seed={manifest['seed']} inertia={manifest['inertia']:.3f} "
+          f"({manifest['iterations']} iterations)")
+    print(f"wrote {out}")
+    return 0
+
+
+def cache(cfg: DictConfig) -> int:
+    """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
+    from idol_rl.commands.schema import Cache, check_config
+    from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
+
+    check_config(cfg, Cache)
+    if int(cfg.threads) > 0:
+        torch.set_num_threads(int(cfg.threads))
+    start = time.perf_counter()
+    out = build_metric_cache(
+        cfg.dataset,
+        cfg.anchors,
+        version=str(cfg.version),
+        human_filter=bool(cfg.human_filter),
+        batch_size=int(cfg.batch_size),
+        out=cfg.out,
+        overwrite=bool(cfg.overwrite),
+        progress=bool(cfg.progress),
+    )
+    meta = json.loads((out / META).read_text())
+    td = load_metric_cache(out)
+    elapsed = time.perf_counter() - start
+    total = meta["num_scenes"] * meta["num_anchors"]
+    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
+    print("| metric | mean |\n|---|---:|")
+    for m in meta["metrics"]:
+        key = "score" if m in ("pdms", "epdms") else m
+        print(f"| {m} | {float(td['candidates', key].float().mean()):.4f} |")
+    return 0
+
+
+def features(cfg: DictConfig) -> int:
+    """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
+    from idol_rl.commands.schema import Features, check_config
+    from idol_rl.sensors.features import build_feature_cache, sensor_config
+
+    check_config(cfg, Features, groups=("lidar", "camera", "bev"))
+    sensors = sensor_config(cfg)
+    out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
+                                        workers=int(cfg.workers))
+    n, total = manifest["num_scenes"], manifest["seconds"]["total"]
+    rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
+    print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "
+          f"renders per second per process: {rates})")
+    print(f"wrote {out}")
+    return 0

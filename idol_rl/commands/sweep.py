@@ -16,7 +16,7 @@ and of its diagnostics.json (the reward-learning diagnostics: oracle, regret, he
 is aggregated over the seeds the same way.
 
 The statistics are the small pure functions :func:`t_interval` and
-:func:`paired_differences`; :func:`run_sweep` is the part :mod:`idol_rl.trainers.ablate`
+:func:`paired_differences`; :func:`run_sweep` is the part :mod:`idol_rl.commands.ablate`
 reuses.
 """
 
@@ -360,9 +360,9 @@ def run_stage(stage: str, cfg: DictConfig) -> tuple[dict[str, Any], dict[str, An
     ran = not finished(run_dir)
     if ran:
         if stage == "pretrain":
-            from idol_rl.trainers.pretrain import pretrain as entry
+            from idol_rl.commands.train import pretrain as entry
         else:
-            from idol_rl.trainers.finetune import finetune as entry
+            from idol_rl.commands.train import finetune as entry
         code = entry(cfg)
         if code:
             raise RuntimeError(f"{stage} in '{run_dir}' exited with code {code}")

@@ -12,10 +12,12 @@ def eval_command(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl eval`` (configs/eval.yaml)."""
     import torch
 
+    from idol_rl.commands.schema import Eval, check_config
     from idol_rl.trainers.common import load_checkpoint
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.trainers.pretrain import evaluate, prepare_data
 
+    check_config(cfg, Eval)
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     state = load_checkpoint(cfg.checkpoint)

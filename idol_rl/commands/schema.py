@@ -167,6 +167,59 @@ class Generate:
     progress: bool = MISSING
 
 
+@dataclass
+class Eval:
+    checkpoint: str = MISSING
+    out: str | None = MISSING
+    baselines: bool = MISSING
+    reward_candidates: str | None = field(default=MISSING, metadata={"choices": ("anchor", "candidate")})
+    batch_size: int = _int(ge=1)
+    ego_mlp_steps: int = _int(ge=0)
+    threads: int = _int(ge=0)
+    progress: bool = MISSING
+
+
+@dataclass
+class Cache:
+    dataset: str = MISSING
+    anchors: str = MISSING
+    version: str = _choice("v1", "v2")
+    human_filter: bool = MISSING
+    batch_size: int = _int(ge=1)
+    out: str | None = MISSING
+    overwrite: bool = MISSING
+    progress: bool = MISSING
+    threads: int = _int(ge=0)
+
+
+@dataclass
+class Anchors:
+    dataset: str = MISSING
+    k: int = _int(ge=1)
+    seed: int = _int(ge=0)
+    n_init: int = _int(ge=1)
+    max_iterations: int = _int(ge=1)
+    tolerance: float = _float(ge=0.0)
+    out: str = MISSING
+    overwrite: bool = MISSING
+    eval_dataset: str | None = MISSING
+
+
+@dataclass
+class Features:
+    """The top-level keys; the sensor blocks are typed by :class:`idol_rl.sensors.SensorConfig`."""
+
+    dataset: str = MISSING
+    overwrite: bool = MISSING
+    progress: bool = MISSING
+    workers: int = _int(ge=1)
+
+
+@dataclass
+class Validate:
+    dataset: str = MISSING
+
+
 def check_config(cfg: DictConfig, schema: type, groups: tuple[str, ...] = ()) -> None:
     """Type (as the schema's fields convert) and range-check the keys of ``cfg`` that ``schema``
     names, the config groups ``groups`` left to their own readers. Raises ValueError naming the
@@ -194,6 +247,8 @@ def _check_ranges(node: Any, prefix: str) -> None:
         meta = f.metadata
         if value is None or not meta:
             continue
+        if meta.get("choices") and not isinstance(value, str):
+            raise ValueError(f"key '{key}' must be one of {list(meta['choices'])}, got {value!r}")
         bad = ((meta.get("ge") is not None and value < meta["ge"]) and f">= {meta['ge']}"
                or (meta.get("gt") is not None and value <= meta["gt"]) and f"> {meta['gt']}"
                or (meta.get("le") is not None and value > meta["le"]) and f"<= {meta['le']}"
@@ -206,7 +261,7 @@ def check_pretrain(cfg: DictConfig) -> None:
     """Every key of a pretraining run, before any work: its own keys here, the groups by their readers."""
     from idol_rl.modules import load_model_config
     from idol_rl.objectives import IDOLLoss
-    from idol_rl.worlds.commands import scene_config
+    from idol_rl.worlds.config import scene_config
 
     check_config(cfg, Pretrain, groups=("world", "model", "loss", "buffer"))
     load_model_config(cfg.model)
