@@ -137,11 +137,10 @@ def foreign_entries(folder: Path, own: Iterable[str]) -> list[str]:
     return foreign
 
 
-def check_replaceable(out: Path, manifest_name: str, payload_of: Callable[[dict], Iterable[str]], what: str,
-                      derived: Iterable[str] = ()) -> None:
+def check_replaceable(out: Path, manifest_name: str, payload: Iterable[str], what: str, derived: Iterable[str] = ()) -> None:
     """Refuse (FileExistsError) to replace ``out`` unless idol-rl wrote every entry of it: a
     manifest ``manifest_name`` that is JSON with a ``format_version``, the files its table
-    lists (for a manifest written before the table: the patterns ``payload_of(manifest)``)
+    lists (for a manifest written before the table: the patterns ``payload``)
     and the ``derived`` entries."""
     file = out / manifest_name
     try:
@@ -153,7 +152,7 @@ def check_replaceable(out: Path, manifest_name: str, payload_of: Callable[[dict]
                               "refusing to replace it; remove it yourself or choose another folder")
     table = manifest.get(FILES)
     # the files the table lists, or (a manifest of before the table) the payload's patterns
-    own = [manifest_name, *derived, *(table if isinstance(table, dict) and table else payload_of(manifest))]
+    own = [manifest_name, *derived, *(table if isinstance(table, dict) and table else payload)]
     if foreign := foreign_entries(out, own):
         shown = ", ".join(f"'{f}'" for f in foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise FileExistsError(f"'{out}' holds entries idol-rl did not write ({shown}): refusing to replace the {what}; "
@@ -174,7 +173,7 @@ def remove_stale_temporaries(out: Path) -> list[Path]:
 
 @contextlib.contextmanager
 def staged_folder(out: str | os.PathLike, *, overwrite: bool, what: str, manifest_name: str = MANIFEST,
-                  payload_of: Callable[[dict], Iterable[str]] = lambda m: (), derived: Iterable[str] = ()) -> Iterator[Path]:
+                  payload: Iterable[str] = (), derived: Iterable[str] = ()) -> Iterator[Path]:
     """Build the folder ``out`` in a temporary sibling (yielded), then rename it into place.
 
     The lock of ``out`` is held throughout, so a second writer of the same folder waits and
@@ -186,7 +185,7 @@ def staged_folder(out: str | os.PathLike, *, overwrite: bool, what: str, manifes
         if out.exists():
             if not overwrite:
                 raise FileExistsError(f"{what} '{out}' exists; pass overwrite=true to replace it")
-            check_replaceable(out, manifest_name, payload_of, what, derived)
+            check_replaceable(out, manifest_name, payload, what, derived)
         remove_stale_temporaries(out)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
         try:
@@ -251,7 +250,7 @@ def save_scenes(scenes: TensorDictBase, out: str | os.PathLike, manifest: dict[s
 
 def staged_dataset(out: Path, *, overwrite: bool):
     """:func:`staged_folder` for a dataset folder (scenes, manifest and the derived entries)."""
-    return staged_folder(out, overwrite=overwrite, what="dataset folder", payload_of=lambda m: (SCENES,),
+    return staged_folder(out, overwrite=overwrite, what="dataset folder", payload=(SCENES,),
                          derived=DERIVED)
 
 
@@ -268,13 +267,20 @@ def load_manifest(path: str | os.PathLike) -> dict[str, Any]:
         raise DatasetError(f"dataset folder '{path}' does not exist")
     if not file.is_file():
         raise DatasetError(f"'{path}' is not a dataset: '{file}' is missing")
+    return read_manifest(file, FORMAT_VERSION, rebuild="generate the dataset again (overwrite=true replaces it)")
+
+
+def read_manifest(file: Path, version: int, *, rebuild: str, error: type[Exception] = DatasetError) -> dict[str, Any]:
+    """The JSON manifest ``file`` of a dataset or cache, refused (``error``, naming the file) when
+    it is not valid JSON or of another ``format_version`` than ``version`` (with ``rebuild``:
+    how to make it again)."""
     try:
         manifest = json.loads(file.read_text())
     except json.JSONDecodeError as err:
-        raise DatasetError(f"'{file}' is not valid JSON: {err}") from err
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"'{file}': format_version {manifest.get('format_version')!r}, this idol-rl reads {FORMAT_VERSION}; "
-                           "generate the dataset again (overwrite=true replaces it)")
+        raise error(f"'{file}' is not valid JSON: {err}") from err
+    if not isinstance(manifest, dict) or manifest.get("format_version") != version:
+        found = manifest.get("format_version") if isinstance(manifest, dict) else None
+        raise error(f"'{file}': format_version {found!r}, this idol-rl reads {version}; {rebuild}")
     return manifest
 
 

@@ -29,7 +29,15 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
-from idol_rl.data.dataset import DatasetError, check_files, load_manifest, load_scenes, staged_folder, write_manifest
+from idol_rl.data.dataset import (
+    DatasetError,
+    check_files,
+    load_manifest,
+    load_scenes,
+    read_manifest,
+    staged_folder,
+    write_manifest,
+)
 from idol_rl.data.keys import SENSOR_KEYS
 from idol_rl.data.validate import validate
 from idol_rl.data.workers import ordered_map
@@ -116,7 +124,7 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
     out = features_path(dataset)
     n = int(scenes.shape[0])
     timings: dict[str, float] = {}
-    with staged_folder(out, overwrite=overwrite, what="feature cache", payload_of=lambda m: (TENSORS,)) as tmp:
+    with staged_folder(out, overwrite=overwrite, what="feature cache", payload=(TENSORS,)) as tmp:
         start = time.perf_counter()
         first = render_features(scenes[0], cfg, timings)  # its shapes lay out the storage
         storage = first.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
@@ -167,13 +175,7 @@ def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *
     file = folder / MANIFEST
     if not file.is_file():
         raise DatasetError(f"no feature cache for '{dataset}': '{file}' is missing (run `idol-rl features dataset={dataset}`)")
-    try:
-        manifest = json.loads(file.read_text())
-    except json.JSONDecodeError as err:
-        raise DatasetError(f"'{file}' is not valid JSON: {err}") from err
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise DatasetError(f"'{file}': format_version {manifest.get('format_version')!r}, this idol-rl reads {FORMAT_VERSION}; "
-                           f"rebuild it (`idol-rl features dataset={dataset} overwrite=true`)")
+    manifest = read_manifest(file, FORMAT_VERSION, rebuild=f"rebuild it (`idol-rl features dataset={dataset} overwrite=true`)")
     expected = load_manifest(dataset)["num_scenes"]
     if manifest["num_scenes"] != expected:
         raise DatasetError(f"'{file}' holds {manifest['num_scenes']} scenes, the dataset '{dataset}' has {expected}")

@@ -38,6 +38,7 @@ from idol_rl.data.dataset import (
     folder_lock,
     load_manifest,
     load_scenes,
+    read_manifest,
     write_manifest,
 )
 from idol_rl.data.keys import PLAN_STEPS
@@ -134,7 +135,7 @@ def _build(final: Path, meta: dict[str, Any], scenes, anchor_tensor: torch.Tenso
     if final.exists():
         if not overwrite:
             raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
-        check_replaceable(final, META, lambda m: (LABELS, DONE), "metric cache")
+        check_replaceable(final, META, (LABELS, DONE), "metric cache")
     partial = final.with_name(f".{final.name}.partial")
     if partial.exists():
         try:
@@ -192,13 +193,8 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> Tenso
         partial = path.with_name(f".{path.name}.partial")
         hint = f" (an interrupted build is in '{partial}': run `idol-rl cache` again)" if partial.exists() else ""
         raise MetricCacheError(f"'{path}' is not a finished metric cache{hint}")
-    try:
-        meta = json.loads((path / META).read_text())
-    except json.JSONDecodeError as err:
-        raise MetricCacheError(f"'{path / META}' is not valid JSON: {err}") from err
-    if meta.get("format_version") != CACHE_FORMAT_VERSION:
-        raise MetricCacheError(f"'{path / META}': format_version {meta.get('format_version')!r}, this idol-rl reads "
-                               f"{CACHE_FORMAT_VERSION}; rebuild it (`idol-rl cache ... overwrite=true`)")
+    meta = read_manifest(path / META, CACHE_FORMAT_VERSION, rebuild="rebuild it (`idol-rl cache ... overwrite=true`)",
+                         error=MetricCacheError)
     check_files(path, meta, path / META, checksums=verify, error=MetricCacheError)
     # copy-on-write map: reads come from disk, a stray write never reaches the file
     labels = torch.from_numpy(np.load(path / LABELS, mmap_mode="c"))  # [N, K, M]

@@ -79,8 +79,9 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     d = cfg.data
     k = int(cfg.model.num_anchors)
     version = str(cfg.scorer_version)
+    parts = _data_parts(cfg)
     if not build:
-        for part in _data_parts(cfg):
+        for part in parts:
             if not part.exists():
                 where = f" (relative, so resolved against the current directory '{Path.cwd()}')" if not root.is_absolute() else ""
                 raise FileNotFoundError(f"'{part}' is missing: this command reads the pretraining run's data and builds none; "
@@ -88,11 +89,10 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     root.mkdir(parents=True, exist_ok=True)
     train = prepare_split(cfg.world, Split.TRAIN, int(d.train_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
     test = prepare_split(cfg.world, Split.TEST, int(d.test_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
-    anchor_file = train / f"anchors_k{k}_seed{int(d.seed)}.pt"
+    anchor_file, cache_dir = parts[2], parts[3]
     if not anchor_file.is_file():
         anchors, manifest = build_anchors(train, k, seed=int(d.seed))
         save_anchors(anchor_file, anchors, manifest)
-    cache_dir = default_cache_dir(train, anchor_file, version)
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
         if not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
