@@ -90,9 +90,7 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     train = prepare_split(cfg.world, Split.TRAIN, int(d.train_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
     test = prepare_split(cfg.world, Split.TEST, int(d.test_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
     anchor_file, cache_dir = parts[2], parts[3]
-    if not anchor_file.is_file():
-        anchors, manifest = build_anchors(train, k, seed=int(d.seed))
-        save_anchors(anchor_file, anchors, manifest)
+    prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
         if not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
@@ -103,6 +101,17 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
         "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
         "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
     }
+
+
+def prepare_anchors(train: Path, anchor_file: Path, k: int, seed: int) -> Path:
+    """The train split's anchor vocabulary, built once: runs started together wait on its lock,
+    one builds it and the others find its file (without the lock the second refused to
+    overwrite the first's file)."""
+    with folder_lock(anchor_file):
+        if not anchor_file.is_file():
+            anchors, manifest = build_anchors(train, k, seed=seed)
+            save_anchors(anchor_file, anchors, manifest)
+    return anchor_file
 
 
 def _data_parts(cfg: DictConfig) -> list[Path]:

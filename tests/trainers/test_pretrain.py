@@ -259,3 +259,38 @@ def test_resume_with_another_configuration_is_refused_unless_accepted_and_then_r
     record = json.loads((run / "resumes.json").read_text())
     assert [r["step"] for r in record] == [2] and any(c.startswith("train.lr") for c in record[0]["changes"])
     assert json.loads((run / "config.json").read_text())["train"]["lr"] == 1e-3
+
+
+def test_runs_started_together_build_the_anchors_once(tmp_path, monkeypatch):
+    """Two runs that reach the anchors at the same time: one builds them, the other waits on the
+    lock and reads the file (before the lock, the second found the first's file half-way and
+    refused to overwrite it; measured with three seeds started together)."""
+    import threading
+    import time
+
+    from idol_rl.trainers import pretrain as module
+
+    built = []
+
+    def slow_build(train, k, seed):
+        built.append(threading.get_ident())
+        time.sleep(0.5)  # the window in which the second run used to look
+        return torch.zeros(k, 8, 3), {"k": k, "seed": seed}
+
+    monkeypatch.setattr(module, "build_anchors", slow_build)
+    monkeypatch.setattr(module, "save_anchors", lambda path, anchors, manifest: torch.save(anchors, path))
+    anchor_file = tmp_path / "anchors_k4_seed0.pt"
+    errors = []
+
+    def run():
+        try:
+            module.prepare_anchors(tmp_path, anchor_file, 4, 0)
+        except Exception as err:  # noqa: BLE001 - the test reports any
+            errors.append(err)
+
+    threads = [threading.Thread(target=run) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(20)
+    assert not errors and len(built) == 1 and anchor_file.is_file()
