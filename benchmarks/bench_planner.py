@@ -32,8 +32,8 @@ PAPER_PARAMETERS = 69.36e6
 PAPER_FPS_RTX3090 = 17.65
 
 
-def build(name: str, device: str) -> IDOLPlanner:
-    cfg = load_model_config(name)
+def build(name: str, device: str, overrides: list[str] | None = None) -> IDOLPlanner:
+    cfg = load_model_config(name, overrides)
     torch.manual_seed(0)
     return IDOLPlanner.from_config(cfg, anchors=arc_anchors(cfg.num_anchors)).to(device)
 
@@ -115,6 +115,12 @@ def main(argv: list[str] | None = None) -> dict:
                   load_average_1min=load)
     print(f"idol_small CPU ({args.threads} threads, load average {load}): batch-1 latency {1e3 * lat:.1f} ms, batch-8 "
           f"throughput {8 / b8:.1f} scenes/s, training step (batch 8) {step:.3f} s wall, {step_cpu:.3f} CPU-s")
+    # reference, same run: the reward heads reading the 8 planned poses instead of the tracked path
+    plain = build("idol_small", "cpu", ["reward.path_tracking=false"])
+    plain_step, _ = time_train_step(plain, 8, "cpu", args.repeats, args.warmup)
+    result.update(idol_small_untracked_train_step_b8_s=round(plain_step, 3), path_tracking_step_ratio=round(step / plain_step, 3))
+    print(f"  reference without reward.path_tracking: training step {plain_step:.3f} s; path tracking costs x{step / plain_step:.2f}")
+    del plain
 
     if args.paper_cpu:
         paper = build("idol_paper", "cpu")

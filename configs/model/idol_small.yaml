@@ -63,6 +63,7 @@ reward:
   conv_layers: 1
   hidden: 32
   path_features: semantic      # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
+  path_tracking: true          # semantic: read the path the scorer's tracker drives (from the ego status), not the 8 planned poses
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

@@ -144,6 +144,10 @@ class RewardConfig:
     #: (the planner's own BEV class prediction under the ego box at each pose). The default
     #: lets checkpoints written before the key existed load as they were built.
     path_features: str = "none"
+    #: the path features read the path the scorer's tracker drives from the ego status
+    #: (:func:`idol_rl.modules.reward.tracked_path`; semantic: evidence at its 41 states at 10 Hz,
+    #: features at the plan's 8 times; latent: the 8) instead of the 8 planned poses (none: no path read, no effect). The default lets checkpoints written before the key existed load as they were built.
+    path_tracking: bool = False
     score: ScoreConfig = field(default_factory=ScoreConfig)
 
 

@@ -179,13 +179,14 @@ class IDOLPlanner(TensorDictModuleBase):
         rw = c.reward
         self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
                                   num_anchors=self.anchors.shape[0], path_features=rw.path_features, range_m=g.lidar_range_m,
-                                  bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m)
+                                  bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m, path_tracking=rw.path_tracking)
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size)
         # built last: the other steps' initial weights do not depend on whether it exists
         self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0], bev_x_range_m=g.bev_x_range_m,
-                                        bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m) if rw.score.selection > 0 else None)
+                                        bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m, path_tracking=rw.path_tracking)
+                          if rw.score.selection > 0 else None)
 
         self.in_keys = [CAMERA_KEY, LIDAR_KEY, EGO_STATUS_KEY]
         self.out_keys = [ANCHOR_KEY, OFFSET_KEY, TRAJECTORY_KEY, IMITATION_KEY, OFFSET_IMITATION_KEY,
@@ -296,8 +297,9 @@ class IDOLPlanner(TensorDictModuleBase):
             rollout_bev, rollout_query = self.world_model.rollout(work.get(LATENT_BEV), query, candidate)
             scored = TensorDict({LATENT_BEV: work.get(LATENT_BEV), LATENT_ROLLOUT_BEV: rollout_bev,
                                  LATENT_ROLLOUT_QUERY: rollout_query, LATENT_SCORED_TRAJECTORY: candidate}, batch_size=[])
-        if BEV_LOGITS_KEY in self.reward.in_keys:
-            scored.set(BEV_LOGITS_KEY, work.get(BEV_LOGITS_KEY))
+        for key in (BEV_LOGITS_KEY, EGO_STATUS_KEY):
+            if key in self.reward.in_keys:
+                scored.set(key, work.get(key))
         self.reward(scored)
         for key in self.reward.out_keys:
             work.set(key, scored.get(key))

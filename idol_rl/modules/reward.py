@@ -22,6 +22,9 @@ from idol_rl.modules.common import (
     mlp,
 )
 from idol_rl.modules.config import PATH_FEATURES
+from idol_rl.modules.encoders import EGO_STATUS_KEY
+from idol_rl.sim.comfort import comfort_v1
+from idol_rl.sim.tracker import NUM_STATE_FIELDS, StateIndex, simulate
 
 IMITATION_KEY = ("plan", "imitation_logit")
 SCORE_KEY = ("plan", "score")
@@ -91,6 +94,41 @@ EGO_BOX_POINTS = torch.tensor([[EGO_REAR_AXLE_TO_CENTER, 0.0]] + [
     [EGO_REAR_AXLE_TO_CENTER + sx * EGO_LENGTH / 2, sy * EGO_WIDTH / 2] for sx in (1, -1) for sy in (1, -1)])
 
 
+def tracked_states(trajectory: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+    """The states the simulator's tracker drives for each candidate, from the ego status alone.
+
+    The scorer does not score the 8 planned poses but the states its LQR tracker reaches at
+    10 Hz (:func:`idol_rl.sim.tracker.simulate`); between poses 5 m or more apart, and where
+    the plan asks for more than the ego's current motion allows, the two part (measured on
+    the default world: of the chosen plans that leave the road, a third do so only in the
+    tracked states). The tracker needs no map and no other agent, so the planner can run it
+    itself: it starts at the rear axle (the origin of the current frame) with the body
+    velocity and acceleration of ``("obs", "ego_status")``; the steering angle and yaw rate,
+    which the observation does not carry, start at zero.
+
+    trajectory [B or 1, K, 8, 3] (current rear-axle frame), ego_status [B, 8] ->
+    [B, K, 41, 11] float64 states (:class:`~idol_rl.sim.tracker.StateIndex`) at t = 0, 0.1,
+    ..., 4.0 s, without gradient."""
+    b = ego_status.shape[0]
+    traj = trajectory.detach().expand(b, *trajectory.shape[1:])  # [B, K, 8, 3]
+    k = traj.shape[1]
+    with torch.no_grad():
+        init = torch.zeros(b, NUM_STATE_FIELDS, dtype=torch.float64, device=traj.device)
+        init[:, StateIndex.VELOCITY_X : StateIndex.VELOCITY_Y + 1] = ego_status[:, 4:6].double()
+        init[:, StateIndex.ACCELERATION_X : StateIndex.ACCELERATION_Y + 1] = ego_status[:, 6:8].double()
+        states = simulate(init[:, None].expand(b, k, -1).reshape(b * k, -1), traj.reshape(b * k, *traj.shape[2:]).double())
+    return states.reshape(b, k, *states.shape[1:])  # [B, K, 41, 11]
+
+
+def tracked_path(trajectory: torch.Tensor, ego_status: torch.Tensor) -> torch.Tensor:
+    """The poses of :func:`tracked_states`: [B, K, 41, 3] (x, y, heading) in the trajectory's dtype."""
+    return tracked_states(trajectory, ego_status)[..., :3].to(trajectory.dtype)
+
+
+#: the tracked state at each plan pose's time (0.5 s steps of 10 Hz states)
+PLAN_TIME_STATES = slice(5, None, 5)
+
+
 class SemanticPathNet(nn.Module):
     """Features of the planner's own BEV semantic prediction under the ego box along a path.
 
@@ -101,18 +139,44 @@ class SemanticPathNet(nn.Module):
     at the box's centre and 4 corners (bilinear; the map covers ``x_range_m`` x
     ``y_range_m``, points outside read zero and are flagged), a shared MLP sees them with
     the pose (x, y in units of ``scale_m``, heading), and the per-pose features are max- and
-    mean-pooled over time. Nothing here reads the map: only the planner's own prediction.
+    mean-pooled over time. With ``track`` the path is the one the scorer's tracker drives
+    (:func:`tracked_states`, from the ego status): the evidence is read at all 41 tracked
+    states, the features at the 8 tracked states of the plan's times, and the evidence gains
+    a fourth scalar, whether those states pass NAVSIM's comfort bounds
+    (:func:`idol_rl.sim.comfort.comfort_v1`: comfort is a function of the ego's own motion,
+    which the tracker gives; on the default world it equals the scorer's label on every
+    candidate of 200 validation scenes, where the comfort head agreed on 92%). Nothing here
+    reads the map or the other agents: only the planner's own prediction and the ego's own
+    motion.
     """
 
-    def __init__(self, d_model: int, hidden: int, num_classes: int, x_range_m, y_range_m, scale_m: float) -> None:
+    def __init__(self, d_model: int, hidden: int, num_classes: int, x_range_m, y_range_m, scale_m: float, *,
+                 track: bool = False) -> None:
         super().__init__()
         self.x_range = (float(x_range_m[0]), float(x_range_m[1]))
         self.y_range = (float(y_range_m[0]), float(y_range_m[1]))
         self.scale_m = float(scale_m)
+        self.track = bool(track)
+        self.num_evidence = PATH_EVIDENCE + (1 if self.track else 0)  # [offroad, obstacle, in view(, comfortable)]
         self.register_buffer("box_points", EGO_BOX_POINTS.clone(), persistent=False)  # [5, 2]
         n = self.box_points.shape[0]
         self.pose_mlp = mlp(n * (num_classes + 1) + 3, hidden, d_model)
         self.out = nn.Linear(2 * d_model, d_model)
+
+    def read_path(self, bev_logits: torch.Tensor, trajectory: torch.Tensor, ego_status: torch.Tensor | None = None):
+        """Read the map along the path: the plan [B or 1, K, 8, 3], or with ``track`` its
+        tracked states (needs ``ego_status`` [B, 8]). Returns (path [B or 1, K, T, 3], read
+        [B, K, T, 5, C], in view [B, K, T, 5], evidence [B, K, ``num_evidence``])."""
+        if not self.track:
+            read, inside = self.read_under_box(bev_logits, trajectory)
+            return trajectory, read, inside, self.evidence(read, inside)
+        if ego_status is None:
+            raise ValueError(f"SemanticPathNet(track=True) needs the ego status {'.'.join(EGO_STATUS_KEY)} [B, 8] to track the path")
+        states = tracked_states(trajectory, ego_status)  # [B, K, 41, 11]
+        path = states[..., :3].to(trajectory.dtype)
+        read, inside = self.read_under_box(bev_logits, path)
+        comfortable = comfort_v1(states).to(read.dtype)  # [B, K]
+        return path, read, inside, torch.cat([self.evidence(read, inside), comfortable[..., None]], dim=-1)
 
     def box_points_xy(self, trajectory: torch.Tensor) -> torch.Tensor:
         """[..., T, 3] poses -> [..., T, 5, 2] the ego box's centre and corners (m)."""
@@ -137,15 +201,18 @@ class SemanticPathNet(nn.Module):
         inside = (norm.abs() <= 1).all(-1).to(read.dtype)  # [B, K, T, 5]
         return read, inside
 
-    def forward(self, bev_logits: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """bev_logits [B, C, H, W], trajectory [B or 1, K, T, 3] -> (features [B, K, d],
-        evidence [B, K, 3], :meth:`evidence`)."""
-        read, inside = self.read_under_box(bev_logits, trajectory)
-        traj = trajectory.expand(read.shape[0], *trajectory.shape[1:])
-        pose = torch.cat([traj[..., :2] / self.scale_m, traj[..., 2:3]], dim=-1)  # [B, K, T, 3]
-        h = self.pose_mlp(torch.cat([read.flatten(-2), inside, pose], dim=-1))  # [B, K, T, d]
+    def forward(self, bev_logits: torch.Tensor, trajectory: torch.Tensor,
+                ego_status: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """bev_logits [B, C, H, W], trajectory [B or 1, K, 8, 3] (and ego_status [B, 8] with
+        ``track``) -> (features [B, K, d], evidence [B, K, ``num_evidence``], :meth:`read_path`)."""
+        path, read, inside, evidence = self.read_path(bev_logits, trajectory, ego_status)  # [B or 1, K, T, 3], ..., [B, K, E]
+        if self.track:  # the per-pose features at the plan's 8 times
+            path, read, inside = path[:, :, PLAN_TIME_STATES], read[:, :, PLAN_TIME_STATES], inside[:, :, PLAN_TIME_STATES]
+        path = path.expand(read.shape[0], *path.shape[1:])
+        pose = torch.cat([path[..., :2] / self.scale_m, path[..., 2:3]], dim=-1)  # [B, K, 8, 3]
+        h = self.pose_mlp(torch.cat([read.flatten(-2), inside, pose], dim=-1))  # [B, K, 8, d]
         features = self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
-        return features, self.evidence(read, inside)
+        return features, evidence
 
     @staticmethod
     def evidence(read: torch.Tensor, inside: torch.Tensor) -> torch.Tensor:
@@ -161,7 +228,7 @@ class SemanticPathNet(nn.Module):
                             inside.mean(dim=(-2, -1))], dim=-1)
 
 
-#: number of evidence scalars SemanticPathNet.evidence gives per candidate
+#: number of evidence scalars SemanticPathNet.evidence gives per candidate (one more with ``track``)
 PATH_EVIDENCE = 3
 
 
@@ -179,36 +246,40 @@ class RewardModel(StepModule):
 
     in_keys: ("latent", "bev_tokens") [B, N, d], ("latent", "rollout_bev")
     [B, K, U + 1, N, d], ("latent", "rollout_query") [B, K, U + 1, d]; with path features
-    also ("latent", "scored_trajectory") [B or 1, K, 8, 3], and for ``semantic``
-    ("plan", "bev_logits") [B, 8, H_bev, W_bev].
+    also ("latent", "scored_trajectory") [B or 1, K, 8, 3], for ``semantic``
+    ("plan", "bev_logits") [B, 8, H_bev, W_bev], and with ``path_tracking`` (the path read
+    is the tracked one, :func:`tracked_path`) ("obs", "ego_status") [B, 8].
     out_keys: ("plan", "imitation_logit") [B, K], ("plan", "metric_logit", m) [B, K] for m in
     ``metrics``.
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
                  num_anchors: int | None = None, path_features: str = "none", range_m: float | None = None,
-                 bev_x_range_m=None, bev_y_range_m=None, in_keys=None, out_keys=None) -> None:
+                 bev_x_range_m=None, bev_y_range_m=None, path_tracking: bool = False, in_keys=None, out_keys=None) -> None:
         if path_features not in PATH_FEATURES:
             raise ValueError(f"RewardModel: path_features must be one of {PATH_FEATURES}, got '{path_features}'")
         if path_features != "none" and range_m is None:
             raise ValueError(f"RewardModel: path_features='{path_features}' needs range_m (the token grid's half extent)")
         if path_features == "semantic" and (bev_x_range_m is None or bev_y_range_m is None):
             raise ValueError("RewardModel: path_features='semantic' needs bev_x_range_m and bev_y_range_m (the BEV map's extent)")
+        self.path_tracking = bool(path_tracking) and path_features != "none"  # with none there is no path to track
         self.metrics = tuple(metrics)
         self.path_features = path_features
         if in_keys is None:
             in_keys = [LATENT_BEV, LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY]
             in_keys += [LATENT_SCORED_TRAJECTORY] if path_features != "none" else []
             in_keys += [BEV_LOGITS_KEY] if path_features == "semantic" else []
+            in_keys += [EGO_STATUS_KEY] if self.path_tracking else []
         super().__init__(in_keys, out_keys if out_keys is not None else [IMITATION_KEY] + [metric_key(m) for m in self.metrics])
         self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
         self.path_net: nn.Module | None = None
         if path_features == "latent":
             self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m)
         elif path_features == "semantic":
-            self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m)
+            self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m,
+                                            track=self.path_tracking)
             # one linear read-out of the path evidence per metric head, zero at the start
-            self.evidence_heads = nn.Linear(PATH_EVIDENCE, len(self.metrics))
+            self.evidence_heads = nn.Linear(self.path_net.num_evidence, len(self.metrics))
             nn.init.zeros_(self.evidence_heads.weight)
             nn.init.zeros_(self.evidence_heads.bias)
         self.fuse = mlp((5 if self.path_net is not None else 4) * d_model, hidden, d_model)
@@ -258,7 +329,8 @@ class RewardModel(StepModule):
                 nn.init.zeros_(head[-1].bias)
 
     def score_features(self, bev: torch.Tensor, rollout_bev: torch.Tensor, rollout_query: torch.Tensor,
-                       trajectory: torch.Tensor | None = None, bev_logits: torch.Tensor | None = None):
+                       trajectory: torch.Tensor | None = None, bev_logits: torch.Tensor | None = None,
+                       ego_status: torch.Tensor | None = None):
         b, k = rollout_query.shape[:2]
         current = self.bev_net(bev).unsqueeze(1).expand(b, k, -1)  # [B, K, d]
         future = self.bev_net(rollout_bev[:, :, -1].flatten(0, 1)).reshape(b, k, -1)  # [B, K, d]
@@ -270,9 +342,13 @@ class RewardModel(StepModule):
             if self.path_features == "semantic":
                 if bev_logits is None:
                     raise ValueError(f"RewardModel: path_features='semantic' needs the BEV prediction {'.'.join(BEV_LOGITS_KEY)}")
-                features, evidence = self.path_net(bev_logits, trajectory)  # [B, K, d], [B, K, E]
+                features, evidence = self.path_net(bev_logits, trajectory, ego_status)  # [B, K, d], [B, K, E]
                 parts.append(features)
             else:
+                if self.path_tracking:  # the tracked states at the plan's 8 times
+                    if ego_status is None:
+                        raise ValueError(f"RewardModel: path_tracking needs the ego status {'.'.join(EGO_STATUS_KEY)} [B, 8]")
+                    trajectory = tracked_path(trajectory, ego_status)[:, :, PLAN_TIME_STATES]  # [B, K, 8, 3]
                 parts.append(self.path_net(bev, trajectory))  # [B, K, d]
         h = self.fuse(torch.cat(parts, dim=-1))  # [B, K, d]
         imitation = self.imitation_head(h).squeeze(-1)  # [B, K]
@@ -289,7 +365,10 @@ class RewardModel(StepModule):
 
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        imitation, metric_logits = self.score_features(*(tensordict.get(k) for k in self.in_keys))
+        inputs = [tensordict.get(k) for k in self.in_keys]
+        if self.path_tracking and self.path_features == "latent":  # no BEV logits between the trajectory and the ego status
+            inputs.insert(-1, None)
+        imitation, metric_logits = self.score_features(*inputs)
         tensordict.set(self.out_keys[0], imitation)
         for m, key in zip(self.metrics, self.out_keys[1:], strict=True):
             tensordict.set(key, metric_logits[m])

@@ -27,8 +27,9 @@ from torch import nn
 from idol_rl.data.keys import NUM_BEV_CLASSES
 from idol_rl.modules.bev_decoder import BEV_LOGITS_KEY
 from idol_rl.modules.common import LATENT_PLAN_FEATURE, StepModule, mlp
+from idol_rl.modules.encoders import EGO_STATUS_KEY
 from idol_rl.modules.planning import TRAJECTORY_KEY
-from idol_rl.modules.reward import IMITATION_KEY, PATH_EVIDENCE, SemanticPathNet, metric_key
+from idol_rl.modules.reward import IMITATION_KEY, SemanticPathNet, metric_key
 
 SELECTION_LOGIT_KEY = ("plan", "selection_logit")
 
@@ -49,35 +50,53 @@ class SelectionHead(StepModule):
 
     in_keys: ("latent", "plan_feature") [B, K, d], ("plan", "imitation_logit") [B, K],
     ("plan", "metric_logit", m) [B, K] for m in ``metrics``, ("plan", "bev_logits")
-    [B, 8, H_bev, W_bev], ("plan", "trajectory") [B, K, 8, 3].
+    [B, 8, H_bev, W_bev], ("plan", "trajectory") [B, K, 8, 3], and with ``path_tracking``
+    ("obs", "ego_status") [B, 8].
     out_keys: ("plan", "selection_logit") [B, K].
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], hidden: int, num_anchors: int, *, bev_x_range_m: Sequence[float],
-                 bev_y_range_m: Sequence[float], scale_m: float) -> None:
+                 bev_y_range_m: Sequence[float], scale_m: float, path_tracking: bool = False) -> None:
         self.metrics = tuple(metrics)
-        super().__init__([LATENT_PLAN_FEATURE, IMITATION_KEY, *(metric_key(m) for m in self.metrics), BEV_LOGITS_KEY, TRAJECTORY_KEY],
-                         [SELECTION_LOGIT_KEY])
-        self.path = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, scale_m)
-        self.net = mlp(2 * d_model + 1 + len(self.metrics) + PATH_EVIDENCE, hidden, 1)
+        keys = [LATENT_PLAN_FEATURE, IMITATION_KEY, *(metric_key(m) for m in self.metrics), BEV_LOGITS_KEY, TRAJECTORY_KEY]
+        super().__init__(keys + ([EGO_STATUS_KEY] if path_tracking else []), [SELECTION_LOGIT_KEY])
+        self.path = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, scale_m, track=path_tracking)
+        self.net = mlp(2 * d_model + 1 + len(self.metrics) + self.path.num_evidence, hidden, 1)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.anchor_bias = nn.Parameter(torch.zeros(int(num_anchors)))  # [K]
         self.register_load_state_dict_pre_hook(_fill_untrained_head)
 
     def logit(self, feature: torch.Tensor, imitation_logit: torch.Tensor, *rest: torch.Tensor) -> torch.Tensor:
-        *metric_logits, bev_logits, trajectory = rest
+        ego_status = rest[-1] if self.path.track else None
+        *metric_logits, bev_logits, trajectory = rest[:-1] if self.path.track else rest
         k = feature.shape[1]
         if self.anchor_bias.shape[0] != k:
             raise ValueError(f"SelectionHead: {k} candidates per scene, but the per-anchor bias has {self.anchor_bias.shape[0]}")
         probs = [torch.sigmoid(v.detach()) for v in metric_logits]  # each [B, K]
-        path, evidence = self.path(bev_logits.detach(), trajectory.detach())  # [B, K, d], [B, K, 3]
+        path, evidence = self.path(bev_logits.detach(), trajectory.detach(), ego_status)  # [B, K, d], [B, K, E]
         inputs = torch.cat([feature.detach(), path, imitation_logit.detach().log_softmax(-1)[..., None],
                             torch.stack(probs, -1), evidence], dim=-1)  # [B, K, 2 d + 1 + M + 3]
         return self.net(inputs).squeeze(-1) + self.anchor_bias  # [B, K]
 
+    @property
+    def untrained(self) -> bool:
+        """Whether the head's output is zero for any input (its last layer and per-anchor bias are zero)."""
+        return not (self.net[-1].weight.any() or self.net[-1].bias.any() or self.anchor_bias.any())
+
+    @property
+    def learning(self) -> bool:
+        """Whether a backward pass would reach the head (gradients on, a parameter requires them)."""
+        return torch.is_grad_enabled() and any(p.requires_grad for p in self.parameters())
+
     @dispatch(auto_batch_size=False)
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if self.untrained and not self.learning:
+            # the logit is zero whatever the inputs: skip the path tracking and the MLP (pretraining, where no
+            # term trains the head, and every evaluation of a planner that was not fine-tuned); the same output
+            score_like = tensordict.get(self.in_keys[1])  # the imitation logit [B, K]
+            tensordict.set(self.out_keys[0], torch.zeros_like(score_like))
+            return tensordict
         tensordict.set(self.out_keys[0], self.logit(*(tensordict.get(k) for k in self.in_keys)))
         return tensordict
 

@@ -63,6 +63,8 @@ from idol_rl.trainers.common import (
 )
 from idol_rl.trainers.reward_stage import train_reward_stage
 
+#: the loss terms whose gradient reaches the selection head (they read the fused score it adds to)
+SELECTION_TERMS = ("policy", "group_selection")
 FEATURE_KEYS = (("obs", "camera"), ("obs", "lidar"), ("target", "bev_semantic"), ("target", "bev_semantic_future"))
 SCENE_KEYS = (("obs", "ego_status"),)
 
@@ -151,7 +153,7 @@ def label_priors(rows: TensorDict, metrics, *, tau: float, squared: bool) -> tup
     return means, torch.softmax(-d / tau, dim=-1).mean(0)
 
 
-def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features=None) -> None:
+def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features=None, ego_status: torch.Tensor | None = None) -> None:
     """Head initialisation from the metric cache (configs/pretrain.yaml ``init``).
 
     Why: AdamW moves each parameter by about lr per step, so at the paper's lr 2e-4 a 300-step
@@ -165,7 +167,8 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features
     an off-road one. ``zero_output``: the heads' last layers start at zero (the prior is the
     whole initial score). ``zero_offsets``: the offset head's last layer starts at zero, so
     candidates start at the anchors the metric cache scored. ``evidence_prior`` (semantic path
-    features; ``features``: the train split's feature cache): :func:`fit_evidence_prior`.
+    features; ``features``: the train split's feature cache, ``ego_status`` its scenes' ego
+    status for ``model.reward.path_tracking``): :func:`fit_evidence_prior`.
     """
     init = cfg.init
     if bool(init.anchor_prior):
@@ -180,7 +183,7 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features
                              "set one of them, e.g. init.evidence_prior=false for model=idol_paper")
         if features is None:
             raise ValueError("init.evidence_prior=true needs the train split's feature cache (its BEV targets)")
-        fit_evidence_prior(planner, rows, features)
+        fit_evidence_prior(planner, rows, features, ego_status=ego_status)
     if bool(init.zero_offsets):
         with torch.no_grad():
             torch.nn.init.zeros_(planner.planning.offset_head[-1].weight)
@@ -188,21 +191,30 @@ def init_heads(planner: IDOLPlanner, rows: TensorDict, cfg: DictConfig, features
 
 
 @torch.no_grad()
-def target_path_evidence(planner: IDOLPlanner, features, batch_size: int = 32) -> torch.Tensor:
+def target_path_evidence(planner: IDOLPlanner, features, batch_size: int = 32, ego_status: torch.Tensor | None = None) -> torch.Tensor:
     """[N, K, E] the path evidence of every anchor on every training scene, read from the
-    scene's BEV semantic *target* (a one-hot map where the planner will read its prediction)."""
+    scene's BEV semantic *target* (a one-hot map where the planner will read its prediction)
+    along the path the planner reads (with ``model.reward.path_tracking`` the tracked one,
+    which needs the scenes' ``ego_status`` [N, 8])."""
     net = planner.reward.path_net
     target = features["target", "bev_semantic"]
+    n = int(target.shape[0])
+    if net.track and (ego_status is None or tuple(ego_status.shape) != (n, 8)):
+        got = None if ego_status is None else list(ego_status.shape)
+        raise ValueError(f"target_path_evidence: model.reward.path_tracking reads the tracked path, which needs the train "
+                         f"scenes' obs.ego_status [{n}, 8], got {got}")
     anchors = planner.anchors[None]  # [1, K, 8, 3]
     out = []
-    for start in range(0, int(target.shape[0]), batch_size):
+    for start in range(0, n, batch_size):
         cls = target[start : start + batch_size].as_subclass(torch.Tensor).long().clamp_min(0)  # [b, H, W]
         onehot = torch.nn.functional.one_hot(cls, NUM_BEV_CLASSES).permute(0, 3, 1, 2).float()  # [b, C, H, W]
-        out.append(net.evidence(*net.read_under_box(torch.log(onehot.clamp_min(1e-6)), anchors)))  # [b, K, E]
+        status = None if ego_status is None else ego_status[start : start + batch_size].as_subclass(torch.Tensor).float()
+        out.append(net.read_path(torch.log(onehot.clamp_min(1e-6)), anchors, status)[-1])  # [b, K, E]
     return torch.cat(out)
 
 
-def fit_evidence_prior(planner: IDOLPlanner, rows: TensorDict, features, *, ridge: float = 1e-3, iterations: int = 200) -> dict:
+def fit_evidence_prior(planner: IDOLPlanner, rows: TensorDict, features, *, ridge: float = 1e-3, iterations: int = 200,
+                       ego_status: torch.Tensor | None = None) -> dict:
     """Refit every metric head's per-anchor prior jointly with the weights of its path-evidence
     read-out (empirical Bayes, as the anchor prior itself).
 
@@ -217,7 +229,7 @@ def fit_evidence_prior(planner: IDOLPlanner, rows: TensorDict, features, *, ridg
     as its per-anchor prior and ``w_m`` as its evidence read-out, and at test time reads the
     evidence from its own BEV prediction. A small ridge keeps ``b`` near the plain prior.
     Returns {metric: {"weight": [E], "bias_shift_mean": float}} for the logs."""
-    evidence = target_path_evidence(planner, features)  # [N, K, E]
+    evidence = target_path_evidence(planner, features, ego_status=ego_status)  # [N, K, E]
     valid = rows["candidates", "label_valid"].float()
     reward = planner.reward
     report = {}
@@ -328,9 +340,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
 
     seed_everything(int(cfg.seed))  # the same initial weights on every rank
     planner = build_planner(cfg, data["anchors"])
+    if planner.selection is not None and not any(float(cfg.loss.weights.get(t, 0.0)) for t in SELECTION_TERMS):
+        planner.selection.requires_grad_(False)  # no term trains it: it stays at zero output, which the planner then skips
     train_scenes = load_scenes(data["train"])
     rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
-    init_heads(planner, rows, cfg, data["train_features"])  # the same on every rank (same rows)
+    # the same on every rank (same rows)
+    init_heads(planner, rows, cfg, data["train_features"], ego_status=train_scenes["obs", "ego_status"].as_subclass(torch.Tensor))
     loss_fn = IDOLLoss.from_config(cfg.loss)
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(reward_lr_groups(planner, cfg.train), cfg.train, steps)

@@ -105,6 +105,51 @@ def test_semantic_path_reads_the_prediction_under_the_ego_box():
     assert bool(inside[:2].eq(1).all()) and bool(inside[2].eq(0).all()) and bool(read[2].eq(0).all())
 
 
+def test_tracked_path_reads_where_the_tracker_drives():
+    """A plan that stops at x = 20 m from 20 m/s: the scorer's tracker overshoots it (7 m here),
+    so with road only up to x = 27 m the planned poses read road all the way while the tracked
+    path leaves the road. ``track`` reads the tracked path from the ego status alone (and
+    whether it is comfortable, as the scorer's comfort of those states): the
+    first state is the rear axle at the origin, nothing carries a gradient, the same inputs
+    give the same path, and a missing ego status is an error that names the key."""
+    from idol_rl.modules.reward import PLAN_TIME_STATES, SemanticPathNet, tracked_path
+    from idol_rl.sim.comfort import comfort_v1
+    from idol_rl.sim.tracker import NUM_STATE_FIELDS, simulate
+
+    t = torch.arange(1, 9) * 0.5
+    plan = torch.zeros(1, 1, 8, 3)
+    plan[0, 0, :, 0] = torch.where(t < 2.0, 20 * t - 5 * t * t, torch.tensor(20.0))  # [8] m
+    plan.requires_grad_(True)
+    ego = torch.tensor([[0.0, 1.0, 0.0, 0.0, 20.0, 0.0, 0.0, 0.0]])  # straight, 20 m/s, no acceleration
+    path = tracked_path(plan, ego)  # [1, 1, 41, 3]
+    assert path.shape == (1, 1, 41, 3) and not path.requires_grad
+    torch.testing.assert_close(path[0, 0, 0], torch.zeros(3))
+    assert float(path[..., 0].max()) > float(plan[..., 0].max()) + 5.0  # the overshoot
+    init = torch.zeros(1, NUM_STATE_FIELDS, dtype=torch.float64)
+    init[0, 3] = 20.0
+    torch.testing.assert_close(path[0, 0], simulate(init, plan[0].detach().double())[0, :, :3].float())  # the scorer's tracker
+    torch.testing.assert_close(path[:, :, PLAN_TIME_STATES].shape, (1, 1, 8, 3))
+    assert torch.equal(path, tracked_path(plan, ego))
+
+    logits = torch.full((1, 8, 64, 64), -20.0)  # x in [0, 64) at 1 m/px, y in [-32, 32)
+    logits[0, 1, :27] = 20.0  # road up to x = 27 m
+    logits[0, 0, 27:] = 20.0  # background beyond
+    planned = SemanticPathNet(4, 8, 8, [0.0, 64.0], [-32.0, 32.0], 64.0)
+    tracked = SemanticPathNet(4, 8, 8, [0.0, 64.0], [-32.0, 32.0], 64.0, track=True)
+    tracked.load_state_dict(planned.state_dict())
+    _, ev_plan = planned(logits, plan.detach())
+    _, ev_track = tracked(logits, plan.detach(), ego)
+    assert float(ev_plan[0, 0, 0]) < 0.01 and float(ev_track[0, 0, 0]) > 0.99  # off-road evidence
+    # the tracked path adds whether it is comfortable: the scorer's comfort of the same states
+    assert ev_plan.shape[-1] == planned.num_evidence == 3 and ev_track.shape[-1] == tracked.num_evidence == 4
+    assert float(ev_track[0, 0, 3]) == float(comfort_v1(simulate(init, plan[0].detach().double()))[0])
+    fast = ego.clone()
+    fast[0, 4] = 30.0  # 10 m/s faster than the plan's first segment: a hard braking the bounds refuse
+    assert float(tracked(logits, plan.detach(), fast)[1][0, 0, 3]) == 0.0
+    with pytest.raises(ValueError, match="obs.ego_status"):
+        tracked(logits, plan.detach())
+
+
 def test_configs_of_fceb916_load_or_fail_clearly():
     """reward.trajectory_features (fceb916) is reward.path_features now: false loads as none,
     true (other weight names) is refused with a message that says what to do."""

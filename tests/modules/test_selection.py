@@ -60,3 +60,28 @@ def test_logit_moves_the_selection_and_trains_the_head_alone():
     with torch.no_grad():
         planner.selection.anchor_bias[5] = 100.0
     assert (_plan(planner, obs)["plan", "score"].argmax(-1) == 5).all()
+
+
+def test_a_zero_head_nothing_trains_is_skipped_with_the_same_output(monkeypatch):
+    """Untrained and out of reach of any gradient (no_grad, or frozen as pretraining freezes it):
+    the planner skips the head (its path tracking is the cost) and writes the zero logit it
+    would have given; a head that learns, or has learnt, is run."""
+    planner = build()
+    obs = make_obs(planner.config, 2)
+    computed = _plan(planner, obs)
+    calls = []
+    original = type(planner.selection).logit
+    monkeypatch.setattr(type(planner.selection), "logit", lambda self, *a: calls.append(1) or original(self, *a))
+    skipped = _plan(planner, obs)
+    assert not calls and torch.equal(skipped["plan", "selection_logit"], computed["plan", "selection_logit"])
+    assert torch.equal(skipped["plan", "score"], computed["plan", "score"])
+    planner.train()
+    planner(obs.clone())  # gradients on, the head's parameters require them: it runs
+    assert len(calls) == 1
+    planner.selection.requires_grad_(False)
+    planner(obs.clone())  # frozen and untrained: skipped
+    assert len(calls) == 1
+    with torch.no_grad():
+        planner.selection.anchor_bias[3] = 0.5  # trained: it runs even without gradients
+    _plan(planner, obs)
+    assert len(calls) == 2

@@ -67,11 +67,13 @@ def test_evidence_prior_learns_where_a_turning_anchor_is_on_the_road():
     from idol_rl.trainers.pretrain import target_path_evidence
 
     anchors = arc_anchors(16)
-    planner = IDOLPlanner.from_config("idol_small", anchors)  # path_features semantic by default
+    # path_features semantic by default; the planned poses here (the tracked path: test_path_features.py)
+    planner = IDOLPlanner.from_config("idol_small", anchors, overrides=["reward.path_tracking=false"])
     assert planner.config.reward.path_features == "semantic"
     n = 16
-    target = torch.ones(n, 32, 64, dtype=torch.int64)  # road
-    target[8:, :, 35:] = 0  # background on y > 3 m (the ego box reaches y = +-1.15 m)
+    (h, w), (y0, y1) = planner.config.geometry.bev_size, planner.config.geometry.bev_y_range_m
+    target = torch.ones(n, h, w, dtype=torch.int64)  # road
+    target[8:, :, int((3.0 - y0) / (y1 - y0) * w):] = 0  # background on y > 3 m (the ego box reaches y = +-1.15 m)
     features = TensorDict({"target": {"bev_semantic": target}}, batch_size=[n])
     evidence = target_path_evidence(planner, features)  # [N, K, 3]
     offroad = evidence[..., 0]
