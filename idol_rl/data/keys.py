@@ -281,6 +281,8 @@ PLAN_KEYS: tuple[KeySpec, ...] = (
     KeySpec(("plan", "latent_bev_change"), ("K", "U", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Norm of the change of each latent BEV token between imagined states (for pictures)."),
     KeySpec(("plan", "idm_spatial_map"), ("K", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Magnitude of the inverse dynamics model's spatial map S (for pictures)."),
     KeySpec(("plan", "refinement_attention"), ("K", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Cross-attention weights of the last refinement iteration over S (for pictures)."),
+    KeySpec(("plan", "idm_spatial_map_iterations"), ("K", "L", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Magnitude of S after each of the L refinement iterations (only after IDOLPlanner.record_iterations; for pictures)."),
+    KeySpec(("plan", "latent_bev_change_iterations"), ("K", "L", "U", "G_tok", "G_tok"), _F, "-", "BEV token grid", "Latent BEV change of the world model's rollout in each refinement iteration (only after IDOLPlanner.record_iterations; for pictures)."),
 ) + tuple(
     KeySpec(("plan", "metric_logit", m), ("K",), _F, "-", "-", f"Logit of the sigmoid head predicting '{m}' per candidate.") for m in ALL_METRICS
 )

@@ -46,6 +46,10 @@ ascending, as the LiDAR grid):
 * ("plan", "refinement_attention") [B, K, G, G]: the last iteration's cross-attention
   weights of each candidate's query over the cells of S, averaged over heads (only with the
   spatial branch on).
+* Only after :meth:`IDOLPlanner.record_iterations` (off by default; nothing else changes):
+  ("plan", "idm_spatial_map_iterations") [B, K, L, G, G], the same norm of S after each of
+  the L refinement iterations (with the IDM on), and ("plan", "latent_bev_change_iterations")
+  [B, K, L, U, G, G], the latent change of the world model's rollout of each iteration.
 
 Which candidates the reward heads see is one explicit argument, ``reward_candidates``:
 ``"anchor"`` scores the raw anchors through the last closed-loop rollout (their simulator
@@ -96,6 +100,8 @@ BEV_FUTURE_LOGITS_KEY = ("plan", "bev_future_logits")
 LATENT_BEV_CHANGE_KEY = ("plan", "latent_bev_change")
 IDM_SPATIAL_MAP_KEY = ("plan", "idm_spatial_map")
 REFINEMENT_ATTENTION_KEY = ("plan", "refinement_attention")
+IDM_SPATIAL_MAP_ITERATIONS_KEY = ("plan", "idm_spatial_map_iterations")
+LATENT_BEV_CHANGE_ITERATIONS_KEY = ("plan", "latent_bev_change_iterations")
 
 
 class PlannerInputError(ValueError):
@@ -198,6 +204,18 @@ class IDOLPlanner(TensorDictModuleBase):
             self.out_keys.append(IDM_SPATIAL_MAP_KEY)
             if r.spatial_branch:
                 self.out_keys.append(REFINEMENT_ATTENTION_KEY)
+        self._iteration_keys: list = []  # see record_iterations
+
+    def record_iterations(self, on: bool = True) -> IDOLPlanner:
+        """Also write the per-iteration picture keys (module docstring) from the next call on,
+        or stop writing them; the other outputs are the same either way. Returns the planner."""
+        for key in self._iteration_keys:
+            self.out_keys.remove(key)
+        self._iteration_keys = []
+        if on and self.refinement:
+            self._iteration_keys = [LATENT_BEV_CHANGE_ITERATIONS_KEY] + ([IDM_SPATIAL_MAP_ITERATIONS_KEY] if self.idm is not None else [])
+            self.out_keys.extend(self._iteration_keys)
+        return self
 
     # ------------------------------------------------------------------------------------
     @classmethod
@@ -255,6 +273,17 @@ class IDOLPlanner(TensorDictModuleBase):
                 raise PlannerInputError(f"IDOLPlanner: key 'plan.future_index' holds values outside [0, {k})")
         return bsz
 
+    def _record_iteration(self, work: TensorDictBase, iterations: dict[tuple, list[torch.Tensor]]) -> None:
+        """Append this refinement iteration's picture maps (detached) to ``iterations``."""
+        g = self.grid
+        with torch.no_grad():
+            rollout = work.get(LATENT_ROLLOUT_BEV)  # [B, K, U + 1, N, d]
+            change = (rollout[:, :, 1:] - rollout[:, :, :-1]).norm(dim=-1)  # [B, K, U, N]
+            iterations[LATENT_BEV_CHANGE_ITERATIONS_KEY].append(change.reshape(*change.shape[:3], g, g))
+            if IDM_SPATIAL_MAP_ITERATIONS_KEY in iterations:
+                spatial = work.get(LATENT_IDM_SPATIAL).norm(dim=-1)  # [B, K, N]
+                iterations[IDM_SPATIAL_MAP_ITERATIONS_KEY].append(spatial.reshape(*spatial.shape[:2], g, g))
+
     @property
     def active_reward_candidates(self) -> str:
         """What the reward heads see in the current mode (train / eval)."""
@@ -277,11 +306,14 @@ class IDOLPlanner(TensorDictModuleBase):
         if not self.refinement:
             self.world_model(work)
             work.set(LATENT_QUERY_REFINED, work.get(LATENT_QUERY0))
+        iterations: dict[tuple, list[torch.Tensor]] = {key: [] for key in self._iteration_keys}
         for it, block in enumerate(self.refinement):
             if it >= 1:
                 self.reanchor[it - 1](work)  # e_in^(l) = MLN_cl(e^(0), e_bar^(l-1))
             self.world_model(work)  # rollout from e_in^(l)
             self.idm(work)
+            if iterations:
+                self._record_iteration(work, iterations)
             block(work)
         # 6: planning decoder -> offsets and candidates
         self.planning(work)
@@ -334,6 +366,9 @@ class IDOLPlanner(TensorDictModuleBase):
                 if REFINEMENT_ATTENTION_KEY in self.out_keys:
                     att = work.get(LATENT_ATTENTION)  # [B, K, N]
                     work.set(REFINEMENT_ATTENTION_KEY, att.reshape(*att.shape[:2], g, g))
+            for key, maps in iterations.items():
+                stacked = torch.stack(maps, dim=2)  # [B, K, L, ...]
+                work.set(key, stacked.expand(bsz, *stacked.shape[1:]))
 
         k = self.anchors.shape[0]
         for key in self.out_keys:

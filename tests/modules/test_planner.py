@@ -420,3 +420,26 @@ def test_a_few_steps_fit_a_fixed_batch():
         assert last[k] < first[k], (k, first[k], last[k])
     # soft sub-metric labels have an entropy floor; offsets and the BEV map fit fast
     assert last["offset"] < 0.5 * first["offset"] and last["bev"] < 0.5 * first["bev"]
+
+
+def test_record_iterations_adds_per_iteration_maps_and_changes_nothing_else(small):
+    """The picture keys of each refinement iteration (issue 14): written only when asked, the
+    last iteration's equal to the default maps, every default output bit-identical."""
+    small.eval()
+    c = small.config
+    k, u, g, iters = c.num_anchors, c.world_model.steps, small.grid, c.refinement.iterations
+    with torch.no_grad():
+        plain = small(make_obs(c, 2, seed=4))
+        small.record_iterations()
+        try:
+            rich = small(make_obs(c, 2, seed=4))
+        finally:
+            small.record_iterations(False)
+        again = small(make_obs(c, 2, seed=4))
+    assert set(again.keys(True, True)) == set(plain.keys(True, True))
+    for key in plain.keys(True, True):
+        assert torch.equal(plain.get(key), rich.get(key)), key
+    spatial, change = rich["plan", "idm_spatial_map_iterations"], rich["plan", "latent_bev_change_iterations"]
+    assert spatial.shape == (2, k, iters, g, g) and change.shape == (2, k, iters, u, g, g)
+    torch.testing.assert_close(spatial[:, :, -1], plain["plan", "idm_spatial_map"])
+    validate(rich, PLAN_KEYS)
