@@ -4,6 +4,7 @@ from idol_rl.evaluation.agents import (
     PDM_CLOSED,
     EgoStatusMLP,
     PlannerAgent,
+    chosen_candidate,
     constant_velocity,
     evaluate_agents,
     format_table,
@@ -28,7 +29,7 @@ from idol_rl.evaluation.diagnostics import (
 )
 
 __all__ = [
-    "PDM_CLOSED", "EgoStatusMLP", "Evaluation", "PlannerAgent", "auc", "average_ranks", "brier", "constant_velocity", "diagnose",
+    "PDM_CLOSED", "EgoStatusMLP", "Evaluation", "PlannerAgent", "auc", "average_ranks", "brier", "chosen_candidate", "constant_velocity", "diagnose",
     "evaluate_agents", "format_table", "head_diagnostics", "human_log", "mean_scores", "planner_agent", "planner_diagnostics",
     "scene_batches", "score_scenes", "selection_diagnostics", "spearman", "train_ego_mlp", "write_report",
 ]

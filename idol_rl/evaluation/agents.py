@@ -140,12 +140,7 @@ def _score_candidates(out: TensorDictBase, batch: TensorDictBase, scorer: PDMSco
     traj = out.get(("plan", "trajectory")).float()  # [B, K, 8, 3]
     result = scorer(batch, traj, pdm_closed=pdm)  # [B, K]
     b = traj.shape[0]
-    # the candidate the planner executes: ("plan", "selected") among the candidates (the best
-    # scored of those equal to it: the argmax of ("plan", "score") as ScoreFusion.select picks)
-    match = (traj == out.get(("plan", "selected")).float()[:, None]).flatten(2).all(-1)  # [B, K]
-    if not bool(match.any(-1).all()):
-        raise ValueError("score_scenes: ('plan', 'selected') is not one of the candidates ('plan', 'trajectory') in every scene")
-    chosen = torch.where(match, out.get(("plan", "score")), -torch.inf).argmax(-1)  # [B]
+    chosen = chosen_candidate(out)  # [B]
     rows = torch.arange(b)
     td = TensorDict({m: result[m][rows, chosen].float() for m in keys}, batch_size=[b])
     td.set("chosen", chosen)
@@ -155,6 +150,17 @@ def _score_candidates(out: TensorDictBase, batch: TensorDictBase, scorer: PDMSco
     for key in (*PLAN_OUTPUT_KEYS, *(("plan", "metric_logit", m) for m in logits.keys())):
         td.set(key, out.get(key).float())
     return td
+
+
+def chosen_candidate(out: TensorDictBase) -> torch.Tensor:
+    """The index [B] int64 of the candidate a planner executes: ("plan", "selected") among its
+    candidates ("plan", "trajectory") [B, K, 8, 3] (the best scored of those equal to it: the
+    argmax of ("plan", "score"), as ScoreFusion.select picks)."""
+    traj = out.get(("plan", "trajectory")).float()
+    match = (traj == out.get(("plan", "selected")).float()[:, None]).flatten(2).all(-1)  # [B, K]
+    if not bool(match.any(-1).all()):
+        raise ValueError("score_scenes: ('plan', 'selected') is not one of the candidates ('plan', 'trajectory') in every scene")
+    return torch.where(match, out.get(("plan", "score")), -torch.inf).argmax(-1)
 
 
 def evaluate_agents(scenes: TensorDictBase, features: TensorDictBase | None, agents: Mapping[str, Agent], scorer: PDMScorer,

@@ -1,0 +1,27 @@
+"""Pictures of scenes, planner internals and runs (matplotlib, Agg, no display).
+
+* :func:`explain_scenes` gathers what a scene's pictures show (:class:`SceneEvidence`);
+* :func:`scene_bev`: the bird's-eye scene with the candidates, the chosen / oracle / human /
+  PDM-Closed plans, their sub-metrics and the chosen plan's tracked ego boxes and events;
+* :func:`inputs_panel`: the camera and LiDAR the planner saw, BEV semantics predicted vs
+  target (current and future), the world model's latent changes and the IDM's spatial map
+  per refinement iteration;
+* :func:`training_curves` (a run's csv logs) and :func:`submetric_bars` (report.json);
+* :func:`select_scenes`: scene indices by count, list, ``worst:N`` or ``regret:N``.
+
+Each picture function returns a figure, or with ``path`` writes a PNG atomically and returns
+the path, so a report can embed the figures or the files.
+"""
+
+from idol_rl.viz.common import COLOURS, DPI, save_figure
+from idol_rl.viz.curves import read_scalars, submetric_bars, training_curves
+from idol_rl.viz.events import step_events
+from idol_rl.viz.evidence import PLAN_NAMES, PlanEvidence, SceneEvidence, explain_scenes
+from idol_rl.viz.internals import inputs_panel
+from idol_rl.viz.scene import scene_bev
+from idol_rl.viz.select import parse_scene_selector, select_scenes
+
+__all__ = [
+    "COLOURS", "DPI", "PLAN_NAMES", "PlanEvidence", "SceneEvidence", "explain_scenes", "inputs_panel", "parse_scene_selector",
+    "read_scalars", "save_figure", "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves",
+]
