@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "finetune": ("idol_rl.commands.train:finetune", "reward fine-tuning: collector runs the planner, online scores feed the objective"),
     "eval": ("idol_rl.commands.evaluate:eval_command", "PDMS table of a trained planner and the baselines on its test split"),
     "sweep": ("idol_rl.commands.sweep:sweep", "N seeds of pretrain (and finetune) on the same data: means, 95% intervals, paired differences"),
+    "viz": ("idol_rl.commands.viz:viz", "pictures of a trained run: BEV scenes with candidates, planner internals, training curves, sub-metrics"),
     "ablate": ("idol_rl.commands.ablate:ablate", "the paper's ablations as model switches, N seeds each, one table with 95% intervals"),
 }
 

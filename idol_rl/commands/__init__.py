@@ -10,6 +10,7 @@ library never imports this package nor :mod:`idol_rl.cli` (tests/test_layers.py 
 - :mod:`~idol_rl.commands.data`: ``generate``, ``validate``, ``anchors``, ``cache``, ``features``
 - :mod:`~idol_rl.commands.train`: ``pretrain``, ``finetune``
 - :mod:`~idol_rl.commands.evaluate`: ``eval``
+- :mod:`~idol_rl.commands.viz`: ``viz`` (pictures of a run)
 - :mod:`~idol_rl.commands.sweep`, :mod:`~idol_rl.commands.ablate`: N seeds of the training
   commands, their statistics and tables
 """

@@ -220,6 +220,26 @@ class Validate:
     dataset: str = MISSING
 
 
+#: the pictures of ``idol-rl viz``
+PICTURES = ("bev", "inputs", "curves", "submetrics")
+
+
+@dataclass
+class Viz:
+    """``scenes`` (N, a list of indices, ``worst:N`` or ``regret:N``) is checked against the
+    run's test split by :func:`idol_rl.viz.parse_scene_selector`."""
+
+    checkpoint: str = MISSING
+    out: str | None = MISSING
+    scenes: Any = MISSING
+    pictures: list[str] = field(default=MISSING, metadata={"choices": PICTURES})
+    report: str | None = MISSING
+    reward_candidates: str | None = field(default=MISSING, metadata={"choices": ("anchor", "candidate")})
+    batch_size: int = _int(ge=1)
+    dpi: int = _int(ge=10, le=1200)
+    threads: int = _int(ge=0)
+
+
 def check_config(cfg: DictConfig, schema: type, groups: tuple[str, ...] = ()) -> None:
     """Type (as the schema's fields convert) and range-check the keys of ``cfg`` that ``schema``
     names, the config groups ``groups`` left to their own readers. Raises ValueError naming the
@@ -246,6 +266,11 @@ def _check_ranges(node: Any, prefix: str) -> None:
             continue
         meta = f.metadata
         if value is None or not meta:
+            continue
+        if isinstance(value, list) and meta.get("choices"):
+            bad = [v for v in value if v not in meta["choices"]]
+            if bad or not value:
+                raise ValueError(f"key '{key}' must be a non-empty list of {list(meta['choices'])}, got {value!r}")
             continue
         if meta.get("choices") and not isinstance(value, str):
             raise ValueError(f"key '{key}' must be one of {list(meta['choices'])}, got {value!r}")
