@@ -43,8 +43,10 @@ def inputs_panel(evidence: SceneEvidence, path: str | os.PathLike | None = None,
     there as a PNG (atomically) and return the path; otherwise return the figure."""
     rows = _rows(evidence)
     cols = max(len(r[1]) for r in rows)
-    fig = Figure(figsize=(3.0 * cols, 2.9 * len(rows) + 0.6), layout="constrained")
-    grid = fig.add_gridspec(len(rows), cols)
+    # the BEV semantic maps are half as tall as wide (x 0 .. 32 m, y -32 .. 32 m by default)
+    heights = [0.62 if title.startswith("BEV") else 1.0 for title, _ in rows]
+    fig = Figure(figsize=(3.0 * cols, 2.9 * sum(heights) + 0.6), layout="constrained")
+    grid = fig.add_gridspec(len(rows), cols, height_ratios=heights)
     for r, (title, panels) in enumerate(rows):
         for c, (span, draw) in enumerate(_placed(panels, cols)):
             ax = fig.add_subplot(grid[r, span])
@@ -140,6 +142,7 @@ def _classes(classes: torch.Tensor, x_range, y_range, title: str):
 def _token_map(values: torch.Tensor, square, title: str, path: torch.Tensor):
     def draw(ax):
         _map(ax, values.float(), square, square, title, cmap="magma")
+        ax.figure.colorbar(ax.images[-1], ax=ax, fraction=0.05, pad=0.02).ax.tick_params(labelsize=6)
         xy = np.concatenate([np.zeros((1, 2)), path[:, :2].float().numpy()])
         ax.plot(*to_plot(xy), color=COLOURS["chosen"], lw=1.5)
         ax.set_xlim(-square[1], -square[0])

@@ -6,7 +6,8 @@
 * the map: the drivable area of the lane corridors (rasterised by the sensors' own
   :func:`idol_rl.sensors.map_raster.drivable_mask`), the area polygons by kind
   (intersections, roundabout sectors, car parks), lane centrelines, the route, and the
-  traffic-light polygons (red at t = 0: red, else green). The scene contract has no
+  traffic-light polygons (red at t = 0: red, else green; filled where on the route, as TLC
+  reads them). The scene contract has no
   crosswalk layer, so none is drawn;
 * the objects at t = 0 as boxes, with their logged future tracks;
 * the K candidates coloured by the planner's predicted (fused) score, the chosen candidate,
@@ -111,10 +112,12 @@ def _draw_map(ax, scene, lo: np.ndarray, hi: np.ndarray) -> None:
     route = scene["world", "route"]
     ax.plot(*to_plot(route["centerline"][route["valid"]]), color=ROUTE_COLOUR, lw=5, alpha=0.45, solid_capstyle="round", zorder=1.5, label="route")
     lights = scene["world", "lights"]
-    for poly, vv, red, ok in zip(lights["polygon"], lights["vertex_valid"], lights["red"][:, 0].tolist(), lights["valid"].tolist(), strict=True):
-        if ok and int(vv.sum()) >= 3:
-            ax.add_patch(Polygon(np.stack(to_plot(poly[vv]), -1), closed=True, facecolor="#e31a1c" if red else "#33a02c", alpha=0.45,
-                                 edgecolor="none", zorder=1.6))
+    for poly, vv, red, on_route, ok in zip(lights["polygon"], lights["vertex_valid"], lights["red"][:, 0].tolist(),
+                                           lights["on_route"].tolist(), lights["valid"].tolist(), strict=True):
+        if ok and int(vv.sum()) >= 3:  # the lights TLC reads (on the route) filled, the others outlined
+            colour = "#e31a1c" if red else "#33a02c"
+            ax.add_patch(Polygon(np.stack(to_plot(poly[vv]), -1), closed=True, facecolor=colour if on_route else "none",
+                                 alpha=0.4 if on_route else 0.5, edgecolor=colour, lw=0.6, zorder=1.6))
 
 
 def _draw_objects(ax, scene) -> None:
@@ -149,16 +152,17 @@ def _draw_candidates(ax, evidence: SceneEvidence) -> Normalize | None:
 
 
 def _draw_plans(ax, evidence: SceneEvidence) -> None:
-    styles = {"chosen": dict(lw=3.0, zorder=9), "oracle": dict(lw=2.4, zorder=8), "human": dict(lw=2.4, zorder=7),
-              "pdm_closed": dict(lw=1.8, ls="--", zorder=6)}
+    # widths decrease up the stack, so plans that coincide stay visible as nested bands
+    styles = {"human": dict(lw=6.0, zorder=6), "oracle": dict(lw=3.8, marker="o", ms=4.5, zorder=7),
+              "chosen": dict(lw=2.2, marker="o", ms=3.0, zorder=8), "pdm_closed": dict(lw=1.4, ls="--", zorder=8.5)}
     boxed = "chosen" if "chosen" in evidence.plans else "human"
     extra = iter(("#17becf", "#bcbd22", "#7f7f7f", "#9467bd"))
     for name, plan in evidence.plans.items():
         colour = COLOURS.get(name) or next(extra, "#7f7f7f")
-        style = styles.get(name, dict(lw=2.0, ls="-.", zorder=6))
+        style = styles.get(name, dict(lw=2.0, ls="-.", zorder=8.5))
         if name == boxed:
             _draw_ego_boxes(ax, plan.states, colour)
-        ax.plot(*to_plot(_with_origin(plan.trajectory)), color=colour, marker="o", ms=3.5, label=PLAN_LABELS.get(name, name), **style)
+        ax.plot(*to_plot(_with_origin(plan.trajectory)), color=colour, label=PLAN_LABELS.get(name, name), **style)
         end = to_plot(plan.trajectory[-1])
         if name != "pdm_closed":
             ax.annotate(f"{PLAN_LABELS.get(name, name).split(' ')[0]} {plan.metrics[evidence.aggregate]:.2f}", end, xytext=(6, 4),
