@@ -73,4 +73,11 @@ def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = DPI) -> Path
         atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
     finally:
         fig.clear()
+    path.chmod(0o666 & ~_umask())  # a picture is for others to read (the temporary file was private)
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask

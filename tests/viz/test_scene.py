@@ -4,6 +4,9 @@ and the inputs / internals page."""
 
 from __future__ import annotations
 
+import os
+import stat
+
 import numpy as np
 import pytest
 import torch
@@ -78,6 +81,9 @@ def test_scene_bev_shows_the_plans_and_the_off_road_marker(evidence, viz_world, 
     for name in ("chosen", "oracle", "human", "off_road"):
         assert pixels_of(path, COLOURS[name], width=MAP) > 30, name
     assert list(tmp_path.iterdir()) == [path]  # no temporary file left
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask  # as open() would make it, not the temporary file's 0600
     # the human plan alone stays on the road: no off-road marker
     on_road = explain_scenes(viz_world["batch"][1:], viz_world["scorer"])[0]
     assert not bool(on_road.plans["human"].off_road.any())

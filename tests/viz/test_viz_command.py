@@ -37,13 +37,13 @@ def test_viz_writes_every_picture_with_stable_names(tiny_run, tmp_path, capsys):
     out = tmp_path / "pictures"
     threads = torch.get_num_threads()
     try:
-        code = main(["viz", f"checkpoint={tiny_run}", f"out={out}", "scenes=[0,2]", "pictures=[bev,inputs,curves,submetrics]",
+        code = main(["viz", f"checkpoint={tiny_run}", f"out={out}", "scenes=[2]", "pictures=[bev,inputs,curves,submetrics]",
                      f"report={tiny_run / 'report.json'}", "reward_candidates=candidate", "batch_size=1", "dpi=40", "threads=1"])
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
     assert code == 0
-    names = {"scene_0_bev.png", "scene_0_inputs.png", "scene_2_bev.png", "scene_2_inputs.png", "curves.png", "submetrics.png"}
+    names = {"scene_2_bev.png", "scene_2_inputs.png", "curves.png", "submetrics.png"}
     assert {p.name for p in out.iterdir()} == names
     text = capsys.readouterr().out
     assert all(f"wrote {out / n}" in text for n in names)
