@@ -273,6 +273,11 @@ class IDOLPlanner(TensorDictModuleBase):
                 raise PlannerInputError(f"IDOLPlanner: key 'plan.future_index' holds values outside [0, {k})")
         return bsz
 
+    @property
+    def recording_iterations(self) -> bool:
+        """Whether the per-iteration picture keys are written (:meth:`record_iterations`)."""
+        return bool(self._iteration_keys)
+
     def _record_iteration(self, work: TensorDictBase, iterations: dict[tuple, list[torch.Tensor]]) -> None:
         """Append this refinement iteration's picture maps (detached) to ``iterations``."""
         g = self.grid

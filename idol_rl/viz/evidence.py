@@ -130,7 +130,7 @@ def explain_scenes(batch: TensorDictBase, scorer: PDMScorer, planner=None, *, in
 def _plan(planner, batch: TensorDictBase) -> TensorDictBase:
     """The planner's outputs on ``batch`` in eval mode, with the per-iteration picture keys,
     the imagined futures decoded for the anchor nearest the expert."""
-    was_training = planner.training
+    was_training, was_recording = planner.training, planner.recording_iterations
     planner.eval()
     planner.record_iterations(True)
     try:
@@ -139,5 +139,5 @@ def _plan(planner, batch: TensorDictBase) -> TensorDictBase:
         with torch.no_grad():
             return planner(inputs)
     finally:
-        planner.record_iterations(False)
+        planner.record_iterations(was_recording)
         planner.train(was_training)

@@ -430,7 +430,9 @@ def test_record_iterations_adds_per_iteration_maps_and_changes_nothing_else(smal
     k, u, g, iters = c.num_anchors, c.world_model.steps, small.grid, c.refinement.iterations
     with torch.no_grad():
         plain = small(make_obs(c, 2, seed=4))
+        assert not small.recording_iterations
         small.record_iterations()
+        assert small.recording_iterations
         try:
             rich = small(make_obs(c, 2, seed=4))
         finally:

@@ -69,7 +69,8 @@ def test_explain_scenes_gathers_every_plan(evidence, viz_world):
     assert torch.equal(e.plans["chosen"].trajectory, e.output["plan", "trajectory"][e.chosen])
     assert e.plans["off road"].metrics["dac"] == 0.0 and bool(e.plans["off road"].off_road.any())
     assert e.output["plan", "idm_spatial_map_iterations"].shape[1] == viz_world["planner"].config.refinement.iterations
-    assert viz_world["planner"].out_keys.count(("plan", "idm_spatial_map_iterations")) == 0  # switched off again
+    assert not viz_world["planner"].recording_iterations  # switched off again
+    assert ("plan", "idm_spatial_map_iterations") not in viz_world["planner"].out_keys
     with pytest.raises(ValueError, match="clashes"):
         explain_scenes(viz_world["batch"], viz_world["scorer"], extra_plans={"human": sideways(viz_world["batch"])})
 
