@@ -7,8 +7,10 @@
   :func:`idol_rl.sensors.map_raster.drivable_mask`), the area polygons by kind
   (intersections, roundabout sectors, car parks), lane centrelines, the route, and the
   traffic-light polygons (red at t = 0: red, else green; filled where on the route, as TLC
-  reads them). The scene contract has no
-  crosswalk layer, so none is drawn;
+  reads them). The scene contract has no crosswalk layer, so none is drawn. The raster
+  (0.2 m) can hide a crack of a few centimetres between a lane corridor and an area polygon
+  that the scorer (and :mod:`idol_rl.viz.events`) does see: an off-road marker on what looks
+  like road is one;
 * the objects at t = 0 as boxes, with their logged future tracks;
 * the K candidates coloured by the planner's predicted (fused) score, the chosen candidate,
   the oracle (the best true aggregate of the K), the human (expert) trajectory and
