@@ -2,8 +2,9 @@
 
 :func:`measure` takes the simulated states of P proposals per scene and returns every raw
 sub-metric (before EP normalisation and aggregation) as [B, P] tensors. Each proposal is
-measured on its own (its own ignore list of not-at-fault objects), so metrics of a
-candidate never depend on the other candidates of the batch (SCORER.md section 2b).
+measured on its own (its own NC and TTC ignore lists of not-at-fault objects, kept apart as
+in NAVSIM), so metrics of a candidate never depend on the other candidates of the batch
+(SCORER.md section 2b).
 """
 
 from __future__ import annotations
@@ -247,11 +248,14 @@ def measure(
         nc = torch.ones(b * p, dtype=gdtype, device=device)
         nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty.reshape(-1)[bm[counted]], reduce="amin")
         nc = nc.reshape(b, p)
-        # SCORER.md: a not-at-fault object is ignored "for the rest of that proposal (also by
-        # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
 
-        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
-        for k, shift, (ib, ip, it, im) in ttc_pairs:
+        # TTC keeps its own ignore list, empty at the start of each proposal (NAVSIM's
+        # _calculate_ttc: steps outer, offsets inner): an object found not at fault at
+        # (t, k) is skipped at every later (step, offset) in that order; an at-fault contact
+        # before it counts. NC's list does not reach TTC.
+        n_off = len(TTC_OFFSETS)
+        t_pair, t_order, t_fault = [], [], []
+        for j, (k, shift, (ib, ip, it, im)) in enumerate(ttc_pairs):
             es, bm = ego_step(ib, ip, it), ib * m + im
             o_i = bm * h_obj + it + k
             o_xy = o_flat.index_select(0, o_i)[:, :2]
@@ -261,8 +265,16 @@ def measure(
             )
             ang = angle_to(take(rear, es), take(heading, es), o_xy)
             fault = (ang < AHEAD_ANGLE) | (fault_area.index_select(0, es) & (ang <= BEHIND_ANGLE))
-            ok = inter & fault & (take(speed, es) >= TTC_STOPPED_SPEED) & (it < first_nf.index_select(0, (ib * p + ip) * m + im))
-            hit[(ib * p + ip)[ok]] = True
+            checked = inter & (take(speed, es) >= TTC_STOPPED_SPEED)  # a slow ego: skipped, not listed
+            t_pair.append(((ib * p + ip) * m + im)[checked])
+            t_order.append((it * n_off + j)[checked])
+            t_fault.append(fault[checked])
+        t_pair, t_order, t_fault = torch.cat(t_pair), torch.cat(t_order), torch.cat(t_fault)
+        first_nf_ttc = torch.full((b * p * m,), ttc_steps * n_off, dtype=torch.long, device=device)
+        first_nf_ttc.scatter_reduce_(0, t_pair[~t_fault], t_order[~t_fault], reduce="amin")
+        ok = t_fault & (t_order < first_nf_ttc.index_select(0, t_pair))
+        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
+        hit[t_pair[ok] // m] = True
         hit = hit.reshape(b, p)
         ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
     out["nc"] = nc.to(dtype)

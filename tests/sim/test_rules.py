@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 import torch
 
-from idol_rl.data.keys import AreaKind, ObjectClass
+from idol_rl.data.keys import CURRENT_INDEX, NUM_LOG, AreaKind, ObjectClass
 from idol_rl.sim import PDMScorer
 from tests.sim.builders import LANE_WIDTH, SceneBuilder, constant_plan, junction, polyline, stack_scenes, straight_road
+from tests.sim.reference import score_reference
 
 
 def score(version, builders, plans, **kw):
@@ -181,3 +182,60 @@ def test_ttc_ahead_vs_behind():
     out = score("v1", [ahead, behind], [constant_plan(3.0)])
     assert out["nc"][:, 0].tolist() == [1.0, 1.0]
     assert out["ttc"][:, 0].tolist() == [0.0, 1.0]
+
+
+# --------------------------------------------------------------------------------------
+# TTC's own ignore list (NAVSIM's _calculate_ttc: steps outer, offsets inner)
+# --------------------------------------------------------------------------------------
+def score_both(version, builder, plan):
+    """The batched scorer and the shapely reference on one scene and plan: {metric: (ours, ref)}."""
+    scenes = stack_scenes([builder])
+    scorer = PDMScorer(version)
+    pdm = scorer.pdm_closed(scenes)
+    ours = scorer(scenes, plan[None, None], pdm_closed=pdm)
+    ref = score_reference(scenes[0], plan, pdm[0], version)
+    return {k: (ours[k].item(), ref[k]) for k in scorer.metric_keys}
+
+
+def _car_seen_at(builder, centres: dict, speed: float = 9.0) -> None:
+    """A 2 m x 2 m car (heading 0, moving at ``speed``) seen only at the horizon steps of
+    ``centres`` ({step: (x, y) box centre})."""
+    pose, vel, valid = np.zeros((NUM_LOG, 3)), np.zeros((NUM_LOG, 2)), np.zeros(NUM_LOG, bool)
+    for t, xy in centres.items():
+        pose[CURRENT_INDEX + t, :2], vel[CURRENT_INDEX + t, 0], valid[CURRENT_INDEX + t] = xy, speed, True
+    builder.add_object_log(pose, vel, size=(2.0, 2.0, 1.6), valid=valid)
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_nc_ignore_list_does_not_reach_ttc(version):
+    """A parked car overlapping the front of an ego crawling at 3 cm/s: NC finds it not at
+    fault (ego <= 5 cm/s) at t = 0, TTC checks it all the same (ego >= 5 mm/s, car ahead)."""
+    bd = straight_road(0.03, lanes=1)
+    bd.add_object(6.0, 0.0, 0.0, 0.0)  # 4.5 m long: rear at 3.75 m, ego front at 4.05 m
+    m = score_both(version, bd, constant_plan(0.03))
+    assert m["nc"] == (1.0, 1.0)
+    assert m["ttc"] == (0.0, 0.0)  # with NC's list reaching TTC: 1
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_ttc_lists_an_object_it_finds_not_at_fault_offsets_inner(version):
+    """Ego at 1 m/s. Step 0, offset 0.6 s: the car (seen at t = 0.6 s) beside the ego box,
+    34 deg off its heading, one lane: not at fault, on TTC's list. Offset 0.9 s of the same
+    step: the car (t = 0.9 s) 19 deg off: would be at fault, but it is listed."""
+    bd = straight_road(1.0, lanes=2)
+    _car_seen_at(bd, {6: (3.0, 2.0), 9: (5.8, 2.0)})
+    m = score_both(version, bd, constant_plan(1.0))
+    assert m["nc"] == (1.0, 1.0)  # t = 0.6 s: lateral contact inside one lane
+    assert m["ttc"] == (1.0, 1.0)  # without TTC's own list: 0
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_ttc_lists_an_object_it_finds_not_at_fault_steps_outer(version):
+    """Step 0, offset 0.9 s: the car (seen at t = 0.9 s) beside the ego, not at fault, listed.
+    Step 1, offset 0: the car (t = 0.1 s) ahead, overlapping: later in NAVSIM's order, so
+    skipped (offsets outer, or no TTC list, would make TTC 0). NC meets it head-on at t = 0.1 s."""
+    bd = straight_road(1.0, lanes=2)
+    _car_seen_at(bd, {1: (4.5, 0.0), 9: (3.0, 2.0)})
+    m = score_both(version, bd, constant_plan(1.0))
+    assert m["nc"] == (0.0, 0.0)
+    assert m["ttc"] == (1.0, 1.0)

@@ -11,8 +11,10 @@ Conventions: poses are rear-axle (x, y, heading) in the current rear-axle frame 
 Readings of the spec where it leaves a choice (a disagreement with the batched scorer on one
 of these is a question for the spec, not a bug of either side):
 
-* An object NC finds not at fault at step s is skipped by NC after that check and by TTC at
-  ego steps t >= s; TTC does not add objects to the list itself.
+* NC and TTC keep separate ignore lists, each empty at the start of the proposal: an object NC
+  finds not at fault is skipped by NC after that check; an object TTC finds not at fault at
+  (step t, offset k) is skipped by TTC at every later (step, offset), steps outer and offsets
+  inner (NAVSIM's ``_calculate_ttc``).
 * "Stopped" objects: speed at the first valid step in t = 0 .. 40; centroid = box centre at
   the step tested.
 * Point tests (corners, centre, rear axle) are strict interior (``shapely.contains_xy``);
@@ -43,7 +45,8 @@ from .tracker import HEADING, NUM_STATES, VX, VY, X, Y, initial_state, track
 
 # Thresholds (SCORER.md section 2).
 EGO_STOPPED_SPEED = 0.05  # [m/s] NC rule 1 (<=)
-TRACK_STOPPED_SPEED = 5e-3  # [m/s] NC rule 2 (<=), TTC ego speed (<)
+TRACK_STOPPED_SPEED = 5e-3  # [m/s] NC rule 2 (<=)
+TTC_STOPPED_SPEED = 5e-3  # [m/s] TTC: an ego slower than this (<) is skipped
 BEHIND_ANGLE = np.deg2rad(150.0)
 AHEAD_ANGLE = np.deg2rad(20.0)
 DDC_WINDOW = 10  # steps (1 s)
@@ -138,14 +141,10 @@ def _first_appearance(geo: SceneGeometry, obj: int) -> int:
 # ----------------------------------------------------------------------------------------
 # Sub-metrics
 # ----------------------------------------------------------------------------------------
-def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, dict[int, int]]:
-    """NC, and the objects found not at fault mapped to the step they were found at.
-
-    Such an object is ignored for the rest of the proposal: by NC from the next check on and by
-    TTC from that ego step on.
-    """
+def no_at_fault_collision(geo, states, corners, areas) -> float:
+    """NC; an object found not at fault is ignored by NC for the rest of the proposal."""
     ego_polys = shapely.polygons(corners)  # [41]
-    ignored: dict[int, int] = {}
+    ignored: set[int] = set()
     score = 1.0
     for t in range(NUM_STATES):
         idx, polys = geo.objects_at(t)
@@ -174,8 +173,8 @@ def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, dict[int,
                 value = 0.0 if int(geo.obj_class[obj]) in keys.AGENT_CLASSES else 0.5
                 score = min(score, value)
             else:
-                ignored[obj] = t
-    return score, ignored
+                ignored.add(obj)
+    return score
 
 
 def driving_direction(centres: np.ndarray, areas: EgoAreas, version: str) -> float:
@@ -210,13 +209,13 @@ def raw_progress(geo: SceneGeometry, centres: np.ndarray) -> float:
     return max(end - start, 0.0)
 
 
-def time_to_collision(geo, states, corners, areas, ignored: dict[int, int], version: str) -> float:
-    """TTC in {0, 1}. At ego step t an object is skipped when NC found it not at fault at a step
-    <= t (SCORER.md: "ignored for the rest of that proposal (also by TTC)")."""
+def time_to_collision(geo, states, corners, areas, version: str) -> float:
+    """TTC in {0, 1}, with TTC's own ignore list (empty at the start; NC's does not reach it)."""
     speeds = np.hypot(states[:, VX], states[:, VY])
     direction = np.stack([np.cos(states[:, HEADING]), np.sin(states[:, HEADING])], axis=-1)  # [41, 2]
+    ignored: set[int] = set()
     for t in range(TTC_LAST_STEP[version] + 1):
-        if speeds[t] < TRACK_STOPPED_SPEED:
+        if speeds[t] < TTC_STOPPED_SPEED:
             continue
         ego_in_risky_area = bool(
             areas.multiple_lanes[t] or areas.non_drivable[t] or areas.rear_axle_in_intersection[t]
@@ -229,12 +228,13 @@ def time_to_collision(geo, states, corners, areas, ignored: dict[int, int], vers
             hits = np.flatnonzero(shapely.intersects(shapely.polygons(shifted), polys))
             for h in hits:
                 obj = int(idx[h])
-                if ignored.get(obj, NUM_STATES) <= t:
+                if obj in ignored:
                     continue
                 centroid = geo.obj_pose[obj, keys.CURRENT_INDEX + t + k, :2]
                 angle = _relative_angle(states[t, :3], centroid)
                 if angle < AHEAD_ANGLE or (ego_in_risky_area and angle <= BEHIND_ANGLE):
-                    return 0.0
+                    return 0.0  # TTC is 0 from here on whatever the list holds later
+                ignored.add(obj)
     return 1.0
 
 
@@ -262,14 +262,14 @@ def _proposal_metrics(
     """
     corners, centres = ego_geometry(states)
     areas = ego_areas(geo, corners, centres, states[:, [X, Y]])
-    nc, ignored = no_at_fault_collision(geo, states, corners, areas)
+    nc = no_at_fault_collision(geo, states, corners, areas)
     m = {"nc": nc, "dac": 0.0 if areas.non_drivable.any() else 1.0}
     if version == "v2":
         m["ddc"] = driving_direction(centres, areas, version)
         m["tlc"] = traffic_light(geo, corners)
     if normaliser_only:
         return m, raw_progress(geo, centres)
-    m["ttc"] = time_to_collision(geo, states, corners, areas, ignored, version)
+    m["ttc"] = time_to_collision(geo, states, corners, areas, version)
     if version == "v1":
         m["comfort"] = comfort_v1(states)
     else:

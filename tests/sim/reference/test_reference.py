@@ -266,7 +266,7 @@ def test_lateral_contact_inside_one_lane_is_not_at_fault():
     scene = make_scene(lanes=TWO_LANES, objects=[moving_object(keys.EGO_REAR_AXLE_TO_CENTER, y, 0.0, 10.0)])
     out = score(scene, constant_speed_plan(10.0))
     assert out["nc"] == 1.0
-    assert out["ttc"] == 1.0  # ignored by TTC once NC found it not at fault
+    assert out["ttc"] == 1.0  # TTC finds it beside the ego (one lane): not at fault, on TTC's own list
 
 
 def test_lateral_contact_while_straddling_lanes_is_at_fault():
@@ -404,8 +404,9 @@ def test_ttc_side_object_counts_only_in_a_risky_area():
     assert open_road["ttc"] == 1.0 and in_junction["ttc"] == 0.0
 
 
-def test_ttc_skips_objects_nc_found_not_at_fault():
-    # Side contact inside one lane: not at fault, then ignored by TTC; straddling: both fail.
+def test_ttc_skips_objects_it_found_not_at_fault():
+    # Side contact inside one lane: not at fault for NC and, on its own list, for TTC;
+    # straddling: both fail.
     y = keys.EGO_WIDTH / 2 + 1.0 - 0.05
     for y_ego, expect in ((0.0, 1.0), (1.75, 0.0)):
         neighbour = moving_object(keys.EGO_REAR_AXLE_TO_CENTER, y_ego + y, 0.0, 10.0)
