@@ -36,8 +36,8 @@ from idol_rl.sim.tracker import StateIndex, box_centre
 EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault
 TRACK_STOPPED_SPEED = 5e-3  # NC: an agent at or below this speed is static
 TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped
-BEHIND_ANGLE = math.radians(150.0)
-AHEAD_ANGLE = math.radians(20.0)
+BEHIND_ANGLE = math.radians(150.0)  # nuPlan v1.2 is_agent_behind's default
+AHEAD_ANGLE = math.radians(30.0)  # TTC: nuPlan v1.2 is_agent_ahead's default cone (NAVSIM passes none)
 TTC_OFFSETS = (0, 3, 6, 9)  # 0, 0.3, 0.6, 0.9 s
 DDC_HORIZON = 10  # window [t - 10, t] of 0.1 s steps
 DDC_COMPLIANCE = 2.0

@@ -239,3 +239,17 @@ def test_ttc_lists_an_object_it_finds_not_at_fault_steps_outer(version):
     m = score_both(version, bd, constant_plan(1.0))
     assert m["nc"] == (0.0, 0.0)
     assert m["ttc"] == (1.0, 1.0)
+
+
+@pytest.mark.parametrize(("x", "ttc"), [(3.0, 0.0), (2.0, 1.0)])
+def test_ttc_ahead_cone_is_30_degrees(x, ttc):
+    """A pedestrian walking at the ego's 2 m/s beside its front left, brushing its flank, its
+    centre 25 deg (x = 3.0 m) or 35 deg (x = 2.0 m) off the heading from the rear axle: ahead
+    within nuPlan v1.2's 30 deg cone, or beside (not at fault in one lane, then listed). NC: a
+    lateral contact inside one lane, not at fault."""
+    bd = straight_road(2.0, lanes=2)
+    bd.add_object(x, 1.4, 0.0, 2.0, size=(0.6, 0.6, 1.8), cls=ObjectClass.PEDESTRIAN)
+    m = score_both("v1", bd, constant_plan(2.0))
+    assert math.degrees(math.atan2(1.4, x)) == pytest.approx({3.0: 25.0, 2.0: 35.0}[x], abs=0.1)
+    assert m["nc"] == (1.0, 1.0)
+    assert m["ttc"] == (ttc, ttc)  # a 20 deg cone: 1 for both

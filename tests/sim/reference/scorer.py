@@ -48,7 +48,7 @@ EGO_STOPPED_SPEED = 0.05  # [m/s] NC rule 1 (<=)
 TRACK_STOPPED_SPEED = 5e-3  # [m/s] NC rule 2 (<=)
 TTC_STOPPED_SPEED = 5e-3  # [m/s] TTC: an ego slower than this (<) is skipped
 BEHIND_ANGLE = np.deg2rad(150.0)
-AHEAD_ANGLE = np.deg2rad(20.0)
+AHEAD_ANGLE = np.deg2rad(30.0)  # TTC (<): nuPlan v1.2 is_agent_ahead default
 DDC_WINDOW = 10  # steps (1 s)
 DDC_COMPLIANT, DDC_VIOLATION = 2.0, 6.0  # [m]
 PROGRESS_MIN = 5.0  # [m] EP normaliser threshold

@@ -392,14 +392,15 @@ def test_ttc_slower_vehicle_ahead_vs_faster_vehicle_behind():
 
 
 def test_ttc_side_object_counts_only_in_a_risky_area():
-    # A vehicle crossing from the left at 3 m/s passes just behind the ego (no contact); the
-    # 0.9 s projection meets it beside the ego (not ahead, not behind): at fault only when
-    # the ego's rear axle is in an intersection (or it straddles lanes / leaves the road).
+    # An ego at 3 m/s; a vehicle crossing from the left at 3 m/s brushes its front left at
+    # t = 2.3 s (lateral, one lane: NC 1). TTC meets it first at step 1.4 s, offset 0.9 s,
+    # 39 deg off the heading (beside: not within the 30 deg cone, not behind): at fault only
+    # when the ego's rear axle is in an intersection (or it straddles lanes / leaves the road).
     wide = [straight_lane(0.0, width=30.0)]
-    crossing = moving_object(22.0, 10.0, -np.pi / 2, 3.0)
-    open_road = score(make_scene(lanes=wide, objects=[crossing]), constant_speed_plan(10.0))
-    junction = make_scene(lanes=wide, objects=[crossing], areas=[Area(box(-60, -15, 120, 15), keys.AreaKind.INTERSECTION)])
-    in_junction = score(junction, constant_speed_plan(10.0))
+    crossing = moving_object(8.0, 10.0, -np.pi / 2, 3.0)
+    open_road = score(make_scene(lanes=wide, objects=[crossing], ego_speed=3.0), constant_speed_plan(3.0))
+    junction = make_scene(lanes=wide, objects=[crossing], ego_speed=3.0, areas=[Area(box(-60, -15, 120, 15), keys.AreaKind.INTERSECTION)])
+    in_junction = score(junction, constant_speed_plan(3.0))
     assert open_road["nc"] == 1.0 and in_junction["nc"] == 1.0
     assert open_road["ttc"] == 1.0 and in_junction["ttc"] == 0.0
 
