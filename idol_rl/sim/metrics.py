@@ -33,9 +33,9 @@ from idol_rl.sim.geometry import (
 from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, MapIndex, simplify_polylines
 from idol_rl.sim.tracker import StateIndex, box_centre
 
-EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault
-TRACK_STOPPED_SPEED = 5e-3  # NC: an agent at or below this speed is static
-TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped
+EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault (NAVSIM get_collision_type)
+TRACK_STOPPED_SPEED = 5e-2  # NC: an agent at or below this speed is static (nuPlan v1.2 is_track_stopped)
+TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped (NAVSIM PDMScorerConfig.stopped_speed_threshold)
 BEHIND_ANGLE = math.radians(150.0)  # nuPlan v1.2 is_agent_behind's default
 AHEAD_ANGLE = math.radians(30.0)  # TTC: nuPlan v1.2 is_agent_ahead's default cone (NAVSIM passes none)
 TTC_OFFSETS = (0, 3, 6, 9)  # 0, 0.3, 0.6, 0.9 s

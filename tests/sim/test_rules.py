@@ -50,6 +50,17 @@ def test_rear_ended_while_stopped_is_not_at_fault():
     assert out["ttc"].item() == 1.0  # a standing ego is never TTC-at-fault
 
 
+@pytest.mark.parametrize(("creep", "nc"), [(0.03, 0.0), (0.08, 1.0)])
+def test_track_stopped_threshold_is_5_cm_per_s(creep, nc):
+    """A car creeping forward at ``creep`` m/s overlaps the ego's rear at t = 0 (the ego at
+    10 m/s drives away from it): a rear contact, not at fault, unless the car counts as
+    stopped (<= 5e-2 m/s, nuPlan v1.2 is_track_stopped): then at fault."""
+    bd = straight_road(10.0, lanes=1)
+    bd.add_object(-3.0, 0.0, 0.0, creep)  # 4.5 m long: front at -0.75 m, ego rear at -1.127 m
+    m = score_both("v1", bd, constant_plan(10.0))
+    assert m["nc"] == (nc, nc)  # a 5e-3 threshold: 1 for both
+
+
 def _side_swipe(builder: SceneBuilder) -> None:
     """A car alongside the ego (same speed) drifting from the left into its flank."""
     t = (np.arange(66) - 15) * 0.1

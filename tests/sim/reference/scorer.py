@@ -45,7 +45,7 @@ from .tracker import HEADING, NUM_STATES, VX, VY, X, Y, initial_state, track
 
 # Thresholds (SCORER.md section 2).
 EGO_STOPPED_SPEED = 0.05  # [m/s] NC rule 1 (<=)
-TRACK_STOPPED_SPEED = 5e-3  # [m/s] NC rule 2 (<=)
+TRACK_STOPPED_SPEED = 5e-2  # [m/s] NC rule 2 (<=): nuPlan v1.2 is_track_stopped
 TTC_STOPPED_SPEED = 5e-3  # [m/s] TTC: an ego slower than this (<) is skipped
 BEHIND_ANGLE = np.deg2rad(150.0)
 AHEAD_ANGLE = np.deg2rad(30.0)  # TTC (<): nuPlan v1.2 is_agent_ahead default
