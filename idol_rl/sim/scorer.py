@@ -106,9 +106,7 @@ class PDMScorer:
         ego = scenes["world", "ego"]
         b, k = trajectories.shape[:2]
         d = self.dtype
-        init = initial_state_from_log(
-            ego["pose"].to(d), ego["velocity"].to(d), ego["acceleration"].to(d), ego["yaw_rate"].to(d), ego["steering_angle"].to(d), log_index
-        )  # [B, 11]
+        init = initial_state_from_log(ego["pose"].to(d), ego["velocity"].to(d), ego["acceleration"].to(d), log_index)  # [B, 11]
         init = init[:, None].expand(b, k, -1).reshape(b * k, -1)
         states = simulate(init, trajectories.to(d).reshape(b * k, PLAN_STEPS, 3), self.tracker)
         return states.reshape(b, k, *states.shape[1:])

@@ -205,27 +205,18 @@ def _lateral_lqr(
     return -num / den
 
 
-def initial_state_from_log(
-    pose: torch.Tensor,
-    velocity: torch.Tensor,
-    acceleration: torch.Tensor,
-    yaw_rate: torch.Tensor,
-    steering: torch.Tensor,
-    index: int,
-    dt: float = SIM_DT,
-) -> torch.Tensor:
-    """The [N, 11] ego state at log ``index`` from the logged ego tensors ([N, T, ...]).
+def initial_state_from_log(pose: torch.Tensor, velocity: torch.Tensor, acceleration: torch.Tensor, index: int) -> torch.Tensor:
+    """The [N, 11] start state at log ``index`` from the logged ego tensors ([N, T, ...]).
 
-    Steering rate and yaw acceleration are not logged: 0, as nuPlan's log states carry no
-    angular acceleration (it only enters the box-centre shift of HC).
+    Pose, body velocity and body acceleration come from the log; steering angle, steering
+    rate, yaw rate and yaw acceleration are 0, as NAVSIM builds the ego state
+    (``EgoState.build_from_rear_axle(..., tire_steering_angle=0.0)`` with the default
+    angular velocity and acceleration 0: navsim_scenario.py / navsim_scenario_utils.py).
     """
     state = torch.zeros(pose.shape[0], NUM_STATE_FIELDS, dtype=pose.dtype, device=pose.device)
     state[:, 0:3] = pose[:, index]
     state[:, 3:5] = velocity[:, index]
     state[:, 5:7] = acceleration[:, index]
-    state[:, StateIndex.STEERING_ANGLE] = steering[:, index]
-    state[:, StateIndex.YAW_RATE] = yaw_rate[:, index]
-    del dt
     return state
 
 

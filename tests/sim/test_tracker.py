@@ -7,6 +7,8 @@ import math
 import numpy as np
 import torch
 
+from idol_rl.data.keys import NUM_LOG
+from idol_rl.sim import PDMScorer
 from idol_rl.sim.tracker import (
     StateIndex,
     TrackerConfig,
@@ -15,6 +17,8 @@ from idol_rl.sim.tracker import (
     interpolate_plan,
     simulate,
 )
+from tests.sim.builders import constant_plan, stack_scenes, straight_road
+from tests.sim.reference import simulate_reference
 
 CFG = TrackerConfig()
 
@@ -124,3 +128,20 @@ def test_stop_plan_stops_and_offset_plan_converges():
     states = simulate(_state(10.0), side)
     assert abs(states[0, -1, 1].item() - 1.0) < 0.2  # settles (with overshoot) on the offset
     assert states[0, :, StateIndex.STEERING_ANGLE].abs().max() <= math.pi / 3 + 1e-12
+
+
+def test_start_state_has_zero_steering_and_yaw_rate():
+    """NAVSIM builds the start state from the log with steering angle, yaw rate and yaw
+    acceleration 0 (navsim_scenario_utils.py): a logged 0.2 rad/s and 0.06 rad do not enter."""
+    bd = straight_road(10.0, lanes=1)
+    bd.set_ego_log(bd.ego_pose, bd.ego_vel, bd.ego_acc, yaw_rate=np.full(NUM_LOG, 0.2), steering=np.full(NUM_LOG, 0.06))
+    scenes = stack_scenes([bd])
+    plan = constant_plan(10.0)
+    ours = PDMScorer("v1").simulate(scenes, plan[None, None])[0, 0].numpy()
+    ref = simulate_reference(scenes[0], plan)
+    for states in (ours, ref):
+        zero = [StateIndex.STEERING_ANGLE, StateIndex.STEERING_RATE, StateIndex.YAW_RATE, StateIndex.YAW_ACCELERATION]
+        assert np.all(states[0, zero] == 0.0)
+        assert states[0, StateIndex.VELOCITY_X] == 10.0
+        assert np.abs(states[:, StateIndex.Y]).max() < 1e-9  # the straight plan is tracked exactly
+    np.testing.assert_allclose(ours, ref, atol=1e-9)

@@ -20,8 +20,8 @@ of these is a question for the spec, not a bug of either side):
 * Point tests (corners, centre, rear axle) are strict interior (``shapely.contains_xy``);
   polygon tests (collisions, red lights, the front bumper) are ``intersects`` (touching counts).
 * "In an intersection": the box centre for DDC (v2) and LK, the rear axle for TTC.
-* State fields the log lacks (steering rate, yaw acceleration) are 0, at the tracker's initial
-  state and in the logged past of HC.
+* The tracker's start state has steering angle, steering rate, yaw rate and yaw acceleration 0
+  (as NAVSIM builds it from the log); the logged past of HC lacks the yaw acceleration: 0.
 * HC moves the acceleration to the box centre along x only, a_x + 1.461 (w^2 + alpha) (nuPlan's
   convention); a_y is unchanged. EC uses the rear-axle accelerations of the states.
 * EC features are filtered over each plan's own 41 states, then compared on the overlap.

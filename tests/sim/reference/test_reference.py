@@ -102,7 +102,9 @@ def test_tracker_follows_straight_constant_speed_reference():
     assert np.abs(states[:, 3] - 12.0).max() < 0.01
 
 
-def test_tracker_follows_an_arc_it_starts_on():
+def test_tracker_follows_an_arc_from_straight_wheels():
+    # The log drives the arc, but NAVSIM starts the tracker with steering angle and yaw rate
+    # 0: the ego falls up to ~0.8 m outside the arc in the first 2 s, then closes in.
     radius, v = 50.0, 10.0
     t = np.arange(1, 9) * 0.5
     th = v * t / radius
@@ -112,9 +114,10 @@ def test_tracker_follows_an_arc_it_starts_on():
     states = simulate_reference(scene, arc)
     th41 = v * np.arange(41) * 0.1 / radius
     expect = np.stack([radius * np.sin(th41), radius * (1 - np.cos(th41))], axis=-1)
-    # The reference is made of 0.5 s chords (6 cm inside the arc): decimetres, not metres.
-    assert np.abs(states[:, :2] - expect).max() < 0.15
-    assert np.abs(states[:, 7] - steer).max() < 0.01
+    err = np.linalg.norm(states[:, :2] - expect, axis=-1)
+    assert states[0, 7] == 0.0 and states[0, 9] == 0.0
+    assert err.max() < 0.8 and err[-1] < 0.4
+    assert np.abs(states[20:, 7] - steer).max() < 0.03  # steering settles near the arc's
 
 
 def test_tracker_brings_a_stopped_ego_to_rest_with_the_stopping_controller():

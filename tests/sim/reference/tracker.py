@@ -164,13 +164,12 @@ def _bicycle_step(state: np.ndarray, accel_cmd: float, steer_rate_cmd: float) ->
 
 
 def initial_state(ego: dict, index: int) -> np.ndarray:
-    """Logged ego state at log ``index`` (steering rate and yaw acceleration are not logged: 0)."""
+    """Start state at log ``index``: logged pose, velocity and acceleration; steering angle,
+    steering rate, yaw rate and yaw acceleration 0 (NAVSIM's ego state from the log)."""
     s = np.zeros(NUM_STATE_FIELDS)
     s[[X, Y, HEADING]] = ego["pose"][index]
     s[[VX, VY]] = ego["velocity"][index]
     s[[AX, AY]] = ego["acceleration"][index]
-    s[STEER] = ego["steering_angle"][index]
-    s[YAW_RATE] = ego["yaw_rate"][index]
     return s
 
 
