@@ -358,7 +358,9 @@ def measure(
 def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     """Logged ego states at t = -1.5 .. -0.2 s ([B, 14, 11]) for history comfort.
 
-    Yaw acceleration is not logged: 0 (as nuPlan log states).
+    Pose, body velocity and acceleration from the log; steering angle, yaw rate and yaw
+    acceleration 0, as NAVSIM builds every ego state of the log (ego_status_to_ego_state:
+    tire_steering_angle=0.0, angular velocity and acceleration left at 0).
     """
     ego = scenes["world", "ego"]
     sl = slice(0, NUM_HISTORY_COMFORT)
@@ -368,7 +370,5 @@ def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     s[..., 0:3] = pose
     s[..., 3:5] = ego["velocity"].to(dtype)[:, sl]
     s[..., 5:7] = ego["acceleration"].to(dtype)[:, sl]
-    s[..., StateIndex.STEERING_ANGLE] = ego["steering_angle"].to(dtype)[:, sl]
-    s[..., StateIndex.YAW_RATE] = ego["yaw_rate"].to(dtype)[:, sl]
     assert NUM_PAST >= NUM_HISTORY_COMFORT
     return s

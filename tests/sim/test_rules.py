@@ -138,6 +138,16 @@ def test_hard_brake_is_uncomfortable(version, key):
     assert out[key][0].tolist() == [1.0, 1.0, 0.0]
 
 
+def test_hc_past_has_zero_yaw_rate():
+    """A logged yaw rate of 1.5 rad/s on a straight past (the poses do not turn) would move the
+    past accelerations to the box centre by 1.461 x 1.5^2 = 3.3 m/s^2 (> 2.40): NAVSIM's past
+    ego states carry no yaw rate, so HC stays 1."""
+    bd = straight_road(10.0, lanes=1)
+    bd.set_ego_log(bd.ego_pose, bd.ego_vel, bd.ego_acc, yaw_rate=np.full(NUM_LOG, 1.5))
+    m = score_both("v2", bd, constant_plan(10.0))
+    assert m["hc"] == (1.0, 1.0)  # with the logged yaw rate: 0
+
+
 def test_lane_offset_held_is_lk_zero():
     bd = straight_road(10.0, lanes=2)
     out = score("v2", bd, [constant_plan(10.0), constant_plan(10.0, y=0.3), constant_plan(10.0, y=0.9)])

@@ -76,15 +76,15 @@ def comfort_v1(states: np.ndarray) -> float:
 def past_ego_series(ego: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Logged ego at t = -1.5 .. -0.2 s (14 samples): heading, a_x, a_y, yaw rate, yaw acceleration.
 
-    The yaw acceleration is not logged: it is 0, as for the initial state of the tracker
-    (one rule for every field the log lacks).
+    Yaw rate and yaw acceleration are 0, as in the tracker's start state: NAVSIM's ego states
+    from the log carry no angular velocity or acceleration.
     """
     lo, hi = keys.CURRENT_INDEX - 15, keys.CURRENT_INDEX - 1  # log indices of -1.5 s and -0.1 s
     return (
         ego["pose"][lo:hi, 2],
         ego["acceleration"][lo:hi, 0],
         ego["acceleration"][lo:hi, 1],
-        ego["yaw_rate"][lo:hi],
+        np.zeros(hi - lo),
         np.zeros(hi - lo),
     )
 

@@ -21,7 +21,7 @@ of these is a question for the spec, not a bug of either side):
   polygon tests (collisions, red lights, the front bumper) are ``intersects`` (touching counts).
 * "In an intersection": the box centre for DDC (v2) and LK, the rear axle for TTC.
 * The tracker's start state has steering angle, steering rate, yaw rate and yaw acceleration 0
-  (as NAVSIM builds it from the log); the logged past of HC lacks the yaw acceleration: 0.
+  (as NAVSIM builds it from the log), and so has the logged past of HC.
 * HC moves the acceleration to the box centre along x only, a_x + 1.461 (w^2 + alpha) (nuPlan's
   convention); a_y is unchanged. EC uses the rear-axle accelerations of the states.
 * EC features are filtered over each plan's own 41 states, then compared on the overlap.

@@ -469,16 +469,17 @@ def test_hc_sees_the_logged_past():
 
 
 def test_hc_shifts_accelerations_to_the_box_centre():
-    # A logged yaw rate of 1.4 rad/s before t = 0 (rear-axle acceleration 0): at the box centre
-    # a_x = 1.461 * 1.4^2 = 2.86 m/s^2 > 2.40 for several samples, so HC fails; v1 comfort
-    # (no past, rear axle) does not see it.
-    yaw_rate = np.zeros(keys.NUM_LOG)
-    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.4
-    scene = make_scene(ego_yaw_rate=yaw_rate)
-    assert score(scene, constant_speed_plan(10.0), version="v2")["hc"] == 0.0
-    assert score(scene, constant_speed_plan(10.0), version="v1")["comfort"] == 1.0
-    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.0  # 1.46 m/s^2: within bounds
-    assert score(make_scene(ego_yaw_rate=yaw_rate), constant_speed_plan(10.0), version="v2")["hc"] == 1.0
+    # HC moves a_x to the box centre with the states' yaw-rate field (the logged past carries
+    # none: 0): where it reads 1.4 rad/s, a_x = 1.461 * 1.4^2 = 2.86 m/s^2 > 2.40, so HC
+    # fails; v1 comfort (rear axle) does not see it. 1.0 rad/s: 1.46 m/s^2, within bounds.
+    scene = make_scene()
+    ego = scene_arrays(scene)["world"]["ego"]
+    states = simulate_reference(scene, constant_speed_plan(10.0))
+    states[5:20, 9] = 1.4
+    assert ref.history_comfort(states, ego) == 0.0
+    assert ref.comfort_v1(states) == 1.0
+    states[5:20, 9] = 1.0
+    assert ref.history_comfort(states, ego) == 1.0
 
 
 def test_lane_offset_held_fails_lane_keeping():
