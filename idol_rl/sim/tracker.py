@@ -52,6 +52,11 @@ class TrackerConfig:
     r_lateral: float = 1.0
     horizon: int = 10
     jerk_penalty: float = 1e-4
+    #: False (default): the speed fit's regulariser is NAVSIM's matrix as its code computes it
+    #: (:func:`navsim_banded_difference`: -I with one +1, i.e. it penalises the accelerations
+    #: themselves but for the last difference). True: a first-difference matrix (the jerk, as
+    #: NAVSIM's docstring intends; scores then differ from NAVSIM's).
+    true_jerk_difference: bool = False
     curvature_rate_penalty: float = 1e-2
     initial_curvature_penalty: float = 1e-10
     stopping_gain: float = 0.5
@@ -88,19 +93,31 @@ def interpolate_plan(initial_pose: torch.Tensor, plan: torch.Tensor, substeps: i
     return torch.cat([inner.flatten(1, 2), poses[:, -1:]], dim=1)
 
 
-def _banded_difference(rows: int, dtype, device) -> torch.Tensor:
+def navsim_banded_difference(rows: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
+    """[rows, rows + 1] NAVSIM's ``_make_banded_difference_matrix`` (batch_lqr_utils.py) as
+    it computes: the +1 band is written first, then the -1 band's slice ``[:, :-1] = -I``
+    overwrites every column but the last, so the matrix is -I with a single +1 at
+    (rows - 1, rows) (NAVSIM issues 52 and 136)."""
+    band = torch.zeros(rows, rows + 1, dtype=dtype, device=device)
+    eye = torch.eye(rows, dtype=dtype, device=device)
+    band[:, 1:] = eye
+    band[:, :-1] = -eye
+    return band
+
+
+def true_banded_difference(rows: int, dtype=torch.float64, device="cpu") -> torch.Tensor:
     """[rows, rows + 1] first-difference matrix (row i: -1 at i, +1 at i + 1)."""
     eye = torch.eye(rows + 1, dtype=dtype, device=device)
     return eye[1:] - eye[:-1]
 
 
 @functools.lru_cache(maxsize=8)
-def _velocity_operator(m: int, dt: float, jerk_penalty: float, dtype: torch.dtype, device: str) -> torch.Tensor:
+def _velocity_operator(m: int, dt: float, jerk_penalty: float, true_difference: bool, dtype: torch.dtype, device: str) -> torch.Tensor:
     """[M, M] map from projected displacements to [v0, accelerations] (regularised LSQ)."""
     idx = torch.arange(m, dtype=torch.float64)
     base = ((idx[None, :] >= 1) & (idx[None, :] <= idx[:, None])).double() * dt * dt  # [M, M]
     base[:, 0] = dt
-    band = _banded_difference(m - 2, torch.float64, "cpu")
+    band = (true_banded_difference if true_difference else navsim_banded_difference)(m - 2)
     reg = torch.cat([torch.zeros(m - 2, 1, dtype=torch.float64), band], dim=1)
     normal = base.T @ base + jerk_penalty * (reg.T @ reg)
     return torch.linalg.solve(normal, base.T).to(dtype=dtype, device=device)
@@ -126,9 +143,10 @@ def fit_velocity_and_curvature(poses: torch.Tensor, cfg: TrackerConfig) -> tuple
 
     # Speed: unknowns [v0, a_0 .. a_{M-2}]; displacement_i = (v0 + dt sum_{j<i} a_j) dt (cos, sin).
     # Since cos^2 + sin^2 = 1 the normal matrix does not depend on the headings: the fit is
-    # one constant linear map of the displacements projected on the reference headings.
+    # one constant linear map of the displacements projected on the reference headings. The
+    # regulariser is NAVSIM's matrix (or, opted in, a true difference: TrackerConfig).
     proj = torch.cos(heading) * xy_disp[..., 0] + torch.sin(heading) * xy_disp[..., 1]  # [N, M]
-    x = proj @ _velocity_operator(m, dt, cfg.jerk_penalty, dtype, str(device)).T  # [N, M]
+    x = proj @ _velocity_operator(m, dt, cfg.jerk_penalty, cfg.true_jerk_difference, dtype, str(device)).T  # [N, M]
     velocity = torch.cat([x[:, :1], x[:, :1] + dt * torch.cumsum(x[:, 1:], dim=1)], dim=1)  # [N, M]
 
     # Curvature: unknowns [k0, kr_1 .. kr_{M-1}] with heading_disp_i = v_i dt kappa_i,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from idol_rl.data.keys import NUM_LOG
@@ -15,7 +16,9 @@ from idol_rl.sim.tracker import (
     _lateral_lqr,
     fit_velocity_and_curvature,
     interpolate_plan,
+    navsim_banded_difference,
     simulate,
+    true_banded_difference,
 )
 from tests.sim.builders import constant_plan, stack_scenes, straight_road
 from tests.sim.reference import simulate_reference
@@ -23,33 +26,52 @@ from tests.sim.reference import simulate_reference
 CFG = TrackerConfig()
 
 
-def _naive_profiles(poses: np.ndarray, cfg: TrackerConfig):
-    """NAVSIM's regularised least squares written with explicit design matrices and pinv."""
+def _navsim_banded_difference(number_rows: int, true_difference: bool = False) -> np.ndarray:
+    """NAVSIM's _make_banded_difference_matrix (batch_lqr_utils.py, v1.1 and v2.2) verbatim,
+    or the first-difference matrix its docstring describes."""
+    if true_difference:
+        return -np.eye(number_rows, number_rows + 1) + np.eye(number_rows, number_rows + 1, k=1)
+    banded_matrix = np.zeros((number_rows, number_rows + 1), dtype=np.float64)
+    eye = np.eye(number_rows, dtype=np.float64)
+    banded_matrix[:, 1:] = eye
+    banded_matrix[:, :-1] = -eye
+    return banded_matrix
+
+
+def _navsim_profiles(poses: np.ndarray, cfg: TrackerConfig, true_difference: bool = False):
+    """NAVSIM's get_velocity_curvature_profiles_with_derivatives_from_poses (batch_lqr_utils.py)
+    line by line for a batch of one: design matrices, pinv, profiles by integration."""
     dt = cfg.dt
-    disp = np.diff(poses[:, :2], axis=0)
-    heading = poses[:-1, 2]
-    dh = np.diff(poses[:, 2])
-    dh = (dh + np.pi) % (2 * np.pi) - np.pi
-    m = len(disp)
-    a = np.zeros((2 * m, m))
-    for i, h in enumerate(heading):
-        a[2 * i : 2 * i + 2, 0] = np.array([np.cos(h), np.sin(h)]) * dt
-        if i > 0:
-            a[2 * i : 2 * i + 2, 1 : 1 + i] = np.array([[np.cos(h)], [np.sin(h)]]) * dt**2
-    band = -np.eye(m - 1)[:-1] + np.eye(m - 1, k=1)[:-1]
-    r = np.block([np.zeros((m - 2, 1)), band])
-    x = np.linalg.pinv(a.T @ a + cfg.jerk_penalty * r.T @ r) @ a.T @ disp.flatten()
-    v = np.concatenate([[x[0]], x[0] + dt * np.cumsum(x[1:])])
-    ak = np.tri(m)
-    ak[:, 0] = v * dt
-    for i, vel in enumerate(v):
-        if i:
-            ak[i, 1:] *= vel * dt**2
-    q = cfg.curvature_rate_penalty * np.eye(m)
+    poses = poses[None]
+    differences = np.diff(poses, axis=1)
+    xy_displacements = differences[..., :2]
+    heading_displacements = np.arctan2(np.sin(differences[..., 2]), np.cos(differences[..., 2]))
+    # _fit_initial_velocity_and_acceleration_profile
+    num_displacements = xy_displacements.shape[1]
+    y = xy_displacements.reshape(1, -1)
+    a_column = np.zeros(y.shape)
+    a_column[:, 0::2] = np.cos(poses[:, :-1, 2])
+    a_column[:, 1::2] = np.sin(poses[:, :-1, 2])
+    a = np.repeat(a_column[..., None] * dt**2, num_displacements, axis=2)
+    a[..., 0] = a_column * dt
+    mask = np.repeat(np.triu(np.ones((num_displacements, num_displacements), dtype=bool), k=1), 2, axis=0)
+    a[:, mask] = 0.0
+    banded = _navsim_banded_difference(num_displacements - 2, true_difference)
+    r = np.block([np.zeros((len(banded), 1)), banded])[None]
+    a_t, r_t = a.transpose(0, 2, 1), r.transpose(0, 2, 1)
+    x = np.einsum("bij,bj->bi", np.linalg.pinv(a_t @ a + cfg.jerk_penalty * r_t @ r) @ a_t, y)
+    v = x[:, :1] + np.pad(np.cumsum(x[:, 1:] * dt, axis=-1), [(0, 0), (1, 0)])
+    # _fit_initial_curvature_and_curvature_rate_profile
+    dim = heading_displacements.shape[1]
+    a = np.tri(dim)[None].copy()
+    a[:, :, 0] = v * dt
+    a[:, 1:, 1:] *= (v * dt**2)[:, None, 1:].transpose(0, 2, 1)
+    q = cfg.curvature_rate_penalty * np.eye(dim)
     q[0, 0] = cfg.initial_curvature_penalty
-    xk = np.linalg.pinv(ak.T @ ak + q) @ ak.T @ dh
-    k = np.concatenate([[xk[0]], xk[0] + dt * np.cumsum(xk[1:])])
-    return v, k
+    a_t = a.transpose(0, 2, 1)
+    xk = np.einsum("bij,bj->bi", np.linalg.pinv(a_t @ a + q) @ a_t, heading_displacements)
+    k = xk[:, :1] + np.pad(np.cumsum(xk[:, 1:] * dt, axis=-1), [(0, 0), (1, 0)])
+    return v[0], k[0]
 
 
 def _naive_lateral(state, v_prof, k_prof, cfg: TrackerConfig) -> float:
@@ -71,18 +93,46 @@ def _naive_lateral(state, v_prof, k_prof, cfg: TrackerConfig) -> float:
     return float((-np.linalg.pinv(b_tot.T @ q @ b_tot + cfg.r_lateral) @ b_tot.T @ q @ err)[0])
 
 
-def test_profiles_match_the_explicit_least_squares():
-    rng = np.random.default_rng(0)
+def _random_reference(rng) -> np.ndarray:
     t = np.arange(41) * 0.1
-    for _ in range(3):
-        v0, acc, yaw = rng.uniform(0, 15), rng.uniform(-2, 2), rng.uniform(-0.3, 0.3)
-        s = v0 * t + 0.5 * acc * t**2
-        h = yaw * t + rng.normal(0, 0.01, size=41)
-        poses = np.stack([np.cumsum(np.gradient(s) * np.cos(h)), np.cumsum(np.gradient(s) * np.sin(h)), h], -1)
-        v, k = fit_velocity_and_curvature(torch.as_tensor(poses)[None], CFG)
-        v_ref, k_ref = _naive_profiles(poses, CFG)
+    v0, acc, yaw = rng.uniform(0, 15), rng.uniform(-2, 2), rng.uniform(-0.3, 0.3)
+    s = v0 * t + 0.5 * acc * t**2
+    h = yaw * t + rng.normal(0, 0.01, size=41)
+    return np.stack([np.cumsum(np.gradient(s) * np.cos(h)), np.cumsum(np.gradient(s) * np.sin(h)), h], -1)
+
+
+def test_navsim_banded_difference_is_minus_identity_with_one_plus_one():
+    want = np.zeros((4, 5))
+    want[np.arange(4), np.arange(4)] = -1.0
+    want[3, 4] = 1.0
+    assert np.array_equal(navsim_banded_difference(4).numpy(), want)
+    assert np.array_equal(navsim_banded_difference(4).numpy(), _navsim_banded_difference(4))
+    assert np.array_equal(true_banded_difference(4).numpy(), _navsim_banded_difference(4, true_difference=True))
+
+
+@pytest.mark.parametrize("true_difference", [False, True])
+def test_profiles_match_navsims_least_squares(true_difference):
+    """The default fit is NAVSIM's (its quirky regulariser included) to < 1e-6; the opt-in
+    true_jerk_difference is the same least squares with a first-difference matrix."""
+    cfg = TrackerConfig(true_jerk_difference=true_difference)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        poses = _random_reference(rng)
+        v, k = fit_velocity_and_curvature(torch.as_tensor(poses)[None], cfg)
+        v_ref, k_ref = _navsim_profiles(poses, cfg, true_difference)
         np.testing.assert_allclose(v[0].numpy(), v_ref, atol=1e-7)
         np.testing.assert_allclose(k[0].numpy(), k_ref, atol=1e-7)
+
+
+def test_navsim_regulariser_changes_the_speed_fit():
+    """The two regularisers give speed profiles apart by more than 1e-3 m/s on a braking and
+    turning reference: the choice is not a rounding matter (the old default, a true
+    difference matrix, fails the test above by that much)."""
+    rng = np.random.default_rng(0)
+    poses = torch.as_tensor(_random_reference(rng))[None]
+    v_navsim, _ = fit_velocity_and_curvature(poses, CFG)
+    v_true, _ = fit_velocity_and_curvature(poses, TrackerConfig(true_jerk_difference=True))
+    assert (v_navsim - v_true).abs().max() > 1e-3
 
 
 def test_lateral_lqr_closed_form_matches_matrix_loop():
@@ -145,3 +195,11 @@ def test_start_state_has_zero_steering_and_yaw_rate():
         assert states[0, StateIndex.VELOCITY_X] == 10.0
         assert np.abs(states[:, StateIndex.Y]).max() < 1e-9  # the straight plan is tracked exactly
     np.testing.assert_allclose(ours, ref, atol=1e-9)
+
+
+def test_true_jerk_difference_reaches_the_scorer():
+    scenes = stack_scenes([straight_road(10.0, lanes=1)])
+    plan = constant_plan(10.0, -2.0)[None, None]
+    navsim = PDMScorer("v1").simulate(scenes, plan)
+    true_difference = PDMScorer("v1", tracker=TrackerConfig(true_jerk_difference=True)).simulate(scenes, plan)
+    assert (navsim - true_difference).abs().max() > 1e-3

@@ -63,8 +63,9 @@ def fit_speed_and_curvature(poses: np.ndarray, dt: float = SIM_DT) -> tuple[np.n
 
     Speed: unknowns are the initial speed v_0 and N-2 accelerations; the speed before step i
     is v_i = v_0 + dt * sum_{j<i} a_j and the displacement between poses i and i+1 is
-    predicted as dt * v_i * (cos h_i, sin h_i). The jerk penalty weighs squared differences of
-    consecutive accelerations.
+    predicted as dt * v_i * (cos h_i, sin h_i). The jerk penalty weighs the squared
+    accelerations a_0 .. a_{M-4} and the squared difference a_{M-2} - a_{M-3} (NAVSIM's
+    banded matrix after its overwrite), not every consecutive difference.
 
     Curvature: unknowns are the initial curvature k_0 and N-2 curvature rates; the heading
     change of step i is predicted as dt * v_i * k_i with k_i = k_0 + dt * sum_{j<i} r_j. The
@@ -87,10 +88,12 @@ def fit_speed_and_curvature(poses: np.ndarray, dt: float = SIM_DT) -> tuple[np.n
     design = np.empty((2 * n_steps, n_steps))
     design[0::2] = (dt * np.cos(heads))[:, None] * integ
     design[1::2] = (dt * np.sin(heads))[:, None] * integ
+    # NAVSIM's jerk regulariser as its code computes it (SCORER.md section 0): every
+    # acceleration but the last two is penalised itself, and the last two by their difference.
     jerk = np.zeros((n_steps - 2, n_steps))
     for i in range(n_steps - 2):
         jerk[i, i + 1] = -1.0
-        jerk[i, i + 2] = 1.0
+    jerk[-1, -1] = 1.0
     normal = design.T @ design + JERK_PENALTY * jerk.T @ jerk
     sol = np.linalg.solve(normal, design.T @ d_xy.reshape(-1))
     speeds = integ @ sol  # [M]
