@@ -81,12 +81,15 @@ def main(argv=None) -> dict:
     rate = n / best
     end_to_end = n / (best + pdm_s)
 
-    from tests.sim.reference import score_reference
+    from tests.sim.reference import score_reference, score_reference_human_filtered
 
     pairs = [(i % args.scenes, (i * 7919) % args.anchors) for i in range(args.reference)]
     scenes_cpu, pdm_cpu = scenes, pdm.cpu()
     t0 = time.perf_counter()
-    ref_out = [score_reference(scenes_cpu[b], plans[b, k], pdm_cpu[b], args.version) for b, k in pairs]
+    if scorer.human_filter:  # v2: NAVSIM's default, as the scorer's
+        ref_out = [score_reference_human_filtered(scenes_cpu[b], plans[b, k], pdm_cpu[b]) for b, k in pairs]
+    else:
+        ref_out = [score_reference(scenes_cpu[b], plans[b, k], pdm_cpu[b], args.version) for b, k in pairs]
     ref_s = time.perf_counter() - t0
     ref_rate = len(pairs) / ref_s
     agg = scorer.aggregate_key
@@ -94,7 +97,7 @@ def main(argv=None) -> dict:
 
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"world={args.world} version={args.version} scenes={args.scenes} anchors={args.anchors} max objects={objects} "
-          f"device={device} threads={torch.get_num_threads()} load average={load:.2f}")
+          f"device={device} threads={torch.get_num_threads()} human_filter={scorer.human_filter} load average={load:.2f}")
     print(f"batched scorer : {rate:10.1f} proposals/s  (best of {args.repeats}: {best:.3f} s for {n}; runs {[round(t, 3) for t in times]})")
     print(f"  + PDM-Closed : {end_to_end:10.1f} proposals/s  (PDM-Closed {pdm_s:.3f} s for {args.scenes} scenes x 15 proposals)")
     print(f"reference      : {ref_rate:10.1f} proposals/s  ({len(pairs)} proposals in {ref_s:.2f} s; {same}/{len(pairs)} agree on {agg})")

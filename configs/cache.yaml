@@ -6,7 +6,7 @@
 dataset: ???          # dataset folder written by `idol-rl generate`
 anchors: ???          # anchor file: `idol-rl anchors` output or any torch.save'd [K, 8, 3] tensor
 version: v2           # v1 (PDMS: nc dac ep ttc comfort) or v2 (EPDMS: nc dac ddc tlc ep ttc lk hc ec)
-human_filter: false   # v2: lift sub-metrics the logged human fails (NAVSIM's EPDMS filter)
+human_filter: null    # v2: lift sub-metrics the logged human fails (NAVSIM's EPDMS filter); null: NAVSIM's default (on for v2, off for v1)
 batch_size: 8         # scenes per scoring call (x K anchors proposals)
 out: null             # cache folder; null: DATASET/metric_cache_<anchors file stem>_<version>
 overwrite: false      # rebuild a finished cache of the same name

@@ -164,7 +164,7 @@ def cache(cfg: DictConfig) -> int:
         cfg.dataset,
         cfg.anchors,
         version=str(cfg.version),
-        human_filter=bool(cfg.human_filter),
+        human_filter=None if cfg.human_filter is None else bool(cfg.human_filter),
         batch_size=int(cfg.batch_size),
         out=cfg.out,
         overwrite=bool(cfg.overwrite),

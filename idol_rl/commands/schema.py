@@ -184,7 +184,7 @@ class Cache:
     dataset: str = MISSING
     anchors: str = MISSING
     version: str = _choice("v1", "v2")
-    human_filter: bool = MISSING
+    human_filter: bool | None = MISSING
     batch_size: int = _int(ge=1)
     out: str | None = MISSING
     overwrite: bool = MISSING

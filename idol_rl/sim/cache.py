@@ -83,7 +83,7 @@ def build_metric_cache(
     anchors: str | os.PathLike,
     *,
     version: str = "v2",
-    human_filter: bool = False,
+    human_filter: bool | None = None,
     batch_size: int = 8,
     out: str | os.PathLike | None = None,
     overwrite: bool = False,
@@ -95,7 +95,8 @@ def build_metric_cache(
     Args:
         dataset: dataset folder (``idol-rl generate``).
         anchors: anchor file ([K, 8, 3]).
-        version, human_filter: scorer options (``PDMScorer``).
+        version, human_filter: scorer options (``PDMScorer``; human_filter None: its default,
+            NAVSIM's: on for v2).
         batch_size: scenes per scoring call.
         out: cache folder (default :func:`default_cache_dir`).
         overwrite: replace a finished cache with the same name.

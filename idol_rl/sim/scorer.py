@@ -55,7 +55,9 @@ class PDMScorer:
         version: "v1" (PDMS: nc, dac, ep, ttc, comfort) or "v2" (EPDMS: nc, dac, ddc, tlc,
             ep, ttc, lk, hc, ec).
         human_filter: v2 only; lift every sub-metric that is 0 for the logged human
-            trajectory (scored alone) to 1 before aggregation (SCORER.md section 3).
+            trajectory (scored alone, without its logged past: its HC is always 1) to 1
+            before aggregation (SCORER.md section 3). None (default): NAVSIM's default, on
+            for v2 (pdm_scorer.yaml human_penalty_filter: True) and off for v1.
         dtype: computation dtype (float64 matches NAVSIM's numpy code; outputs are float32).
         cell: map-index grid cell (m); a speed knob, results do not depend on it.
         tracker: LQR / bicycle parameters; idm: PDM-Closed parameters.
@@ -72,7 +74,7 @@ class PDMScorer:
         self,
         version: str = "v1",
         *,
-        human_filter: bool = False,
+        human_filter: bool | None = None,
         dtype: torch.dtype = torch.float64,
         cell: float = 1.0,
         tracker: TrackerConfig | None = None,
@@ -80,10 +82,12 @@ class PDMScorer:
     ):
         if version not in VERSIONS:
             raise ValueError(f"PDMScorer version must be one of {VERSIONS}, got {version!r}")
+        if human_filter is None:
+            human_filter = version == "v2"
         if human_filter and version != "v2":
             raise ValueError("the human filter is part of EPDMS (version='v2')")
         self.version = version
-        self.human_filter = human_filter
+        self.human_filter = bool(human_filter)
         self.dtype = dtype
         self.cell = cell
         self.tracker = tracker or TrackerConfig()
@@ -148,6 +152,7 @@ class PDMScorer:
         *,
         pdm_closed: torch.Tensor | None = None,
         previous_trajectory: torch.Tensor | None = None,
+        synthetic: torch.Tensor | None = None,
         return_states: bool = False,
     ) -> TensorDict:
         """Score candidates; see the class docstring.
@@ -160,6 +165,9 @@ class PDMScorer:
                 [B, 8, 3]: its poses for t = 0.0 .. 3.5 s in the current rear-axle frame,
                 simulated from the logged ego state at t = -0.5 s. Without it EC = 1 and its
                 weight drops out (divisor 14).
+            synthetic: optional [B] bool, the scenes that are synthetic (two-stage stage-2)
+                ones: NAVSIM applies the human filter to original scenes only. Default: all
+                scenes original.
             return_states: also return the simulated ``states`` [B, K, 41, 11].
         """
         scenes = self._prepare(scenes)
@@ -202,7 +210,13 @@ class PDMScorer:
         metrics = self._finish({n: v[:, :k] for n, v in raw.items()}, ref_p, ref_m)
         if self.human_filter:
             human_raw = {n: v[:, k + 1 : k + 2] for n, v in raw.items()}
+            # NAVSIM scores the human alone and without its logged past, so its HC is 1
+            # (_calculate_history_comfort without a past trajectory): HC is never lifted.
+            human_raw["hc"] = torch.ones_like(human_raw["hc"])
             human = self._finish(human_raw, human_raw["progress"], multiplier(human_raw, self.version))
+            if synthetic is not None:  # no filter on synthetic scenes: nothing counts as failed
+                keep = torch.as_tensor(synthetic, dtype=torch.bool, device=device).reshape(b, 1)
+                human = {n: torch.where(keep, torch.ones_like(v), v) for n, v in human.items()}
             metrics = human_filter(metrics, human)
         score = aggregate(metrics, self.version, with_ec=previous_trajectory is not None)
         out = {key: metrics[key].float() for key in self.metric_keys}

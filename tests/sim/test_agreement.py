@@ -19,7 +19,7 @@ from idol_rl.data.keys import CURRENT_INDEX, PLAN_STEPS, PLAN_STRIDE
 from idol_rl.sim import PDMScorer
 from idol_rl.sim.metrics import ego_boxes
 from tests.sim.builders import random_plans, random_scene, stack_scenes
-from tests.sim.reference import score_reference
+from tests.sim.reference import score_reference, score_reference_human_filtered
 
 AGREEMENT = 0.995
 TOLERANCE = {"ep": 1e-3, "pdms": 1e-3, "epdms": 1e-3}  # continuous values; the rest are exact
@@ -79,10 +79,13 @@ def kinks(scene) -> torch.Tensor:
     return c[:, 1:-1][sharp]
 
 
-def compare(version: str, scenes, plans: torch.Tensor, *, previous: torch.Tensor | None = None, label: str = "") -> dict[str, tuple[int, int]]:
+def compare(version: str, scenes, plans: torch.Tensor, *, previous: torch.Tensor | None = None, label: str = "",
+            human_filter: bool = False) -> dict[str, tuple[int, int]]:
     """Per metric (agreeing pairs, compared pairs) over the pairs away from centreline kinks;
-    prints those figures and the ones of all pairs."""
-    scorer = PDMScorer(version)
+    prints those figures and the ones of all pairs. ``human_filter``: v2 with NAVSIM's human
+    filter on both sides (else off: every sub-metric as the proposal scores it)."""
+    scorer = PDMScorer(version, human_filter=human_filter)
+    reference = score_reference_human_filtered if human_filter else score_reference
     pdm = scorer.pdm_closed(scenes)
     plans = torch.cat([plans, pdm[:, None]], 1)  # PDM-Closed scored as a candidate too
     b, k = plans.shape[:2]
@@ -101,7 +104,8 @@ def compare(version: str, scenes, plans: torch.Tensor, *, previous: torch.Tensor
             near = torch.cdist(corners[i], kk[None].expand(k, -1, -1)).amin((1, 2)) < KINK_MARGIN
             near |= near[-1].clone()  # PDM-Closed (the last row) normalises every EP of the scene
         for j in range(k):
-            ref = score_reference(scene, plans[i, j], pdm[i], version, None if previous is None else previous[i])
+            prev = None if previous is None else previous[i]
+            ref = reference(scene, plans[i, j], pdm[i], prev) if human_filter else reference(scene, plans[i, j], pdm[i], version, prev)
             for m in keys:
                 ok = abs(float(ref[m]) - float(ours[m][i, j])) <= TOLERANCE.get(m, 1e-6)
                 agree_all[m] += ok
@@ -128,6 +132,16 @@ def test_agreement_on_hand_built_scenes(version):
     previous = previous_plans(scenes) if version == "v2" else None
     counts = compare(version, scenes, plans, previous=previous, label="hand-built")
     assert all(c == 132 for _, c in counts.values())  # the hand-built maps have no kinks
+    assert min(a / c for a, c in counts.values()) >= AGREEMENT, counts
+
+
+def test_agreement_with_the_human_filter_on_hand_built_scenes():
+    """v2 as NAVSIM scores it by default: the human filter on, the human scored alone and
+    without its past."""
+    rng = np.random.default_rng(13)
+    scenes = stack_scenes([random_scene(rng, i) for i in range(12)])
+    plans = proposals(scenes, rng, 10)
+    counts = compare("v2", scenes, plans, previous=previous_plans(scenes), label="hand-built, human filter", human_filter=True)
     assert min(a / c for a, c in counts.values()) >= AGREEMENT, counts
 
 

@@ -11,15 +11,16 @@ import torch
 from idol_rl.data.keys import CURRENT_INDEX, NUM_LOG, AreaKind, ObjectClass
 from idol_rl.sim import PDMScorer
 from tests.sim.builders import LANE_WIDTH, SceneBuilder, constant_plan, junction, polyline, stack_scenes, straight_road
-from tests.sim.reference import score_reference
+from tests.sim.reference import score_reference, score_reference_human_filtered
 
 
 def score(version, builders, plans, **kw):
-    """Score plans [K, 8, 3] (same for every scene) on the scenes of ``builders``."""
+    """Score plans [K, 8, 3] (same for every scene) on the scenes of ``builders``, without the
+    human filter (the logged human drives most of these scenes' infractions too)."""
     scenes = stack_scenes(builders if isinstance(builders, list) else [builders])
     plans = torch.stack(plans) if isinstance(plans, list) else plans
     trajs = plans[None].expand(scenes.batch_size[0], -1, -1, -1).contiguous()
-    return PDMScorer(version)(scenes, trajs, **kw)
+    return PDMScorer(version, human_filter=False)(scenes, trajs, **kw)
 
 
 # --------------------------------------------------------------------------------------
@@ -164,7 +165,7 @@ def test_lane_offset_inside_an_intersection_is_skipped():
 @pytest.mark.parametrize("version", ["v1", "v2"])
 def test_ep_against_pdm_closed(version):
     bd = straight_road(10.0, lanes=1)
-    scorer = PDMScorer(version)
+    scorer = PDMScorer(version, human_filter=False)
     scenes = stack_scenes([bd])
     pdm = scorer.pdm_closed(scenes)  # [1, 8, 3]
     plans = torch.stack([pdm[0], constant_plan(5.0), constant_plan(20.0)])[None]
@@ -209,9 +210,10 @@ def test_ttc_ahead_vs_behind():
 # TTC's own ignore list (NAVSIM's _calculate_ttc: steps outer, offsets inner)
 # --------------------------------------------------------------------------------------
 def score_both(version, builder, plan):
-    """The batched scorer and the shapely reference on one scene and plan: {metric: (ours, ref)}."""
+    """The batched scorer and the shapely reference on one scene and plan, without the human
+    filter: {metric: (ours, ref)}."""
     scenes = stack_scenes([builder])
-    scorer = PDMScorer(version)
+    scorer = PDMScorer(version, human_filter=False)
     pdm = scorer.pdm_closed(scenes)
     ours = scorer(scenes, plan[None, None], pdm_closed=pdm)
     ref = score_reference(scenes[0], plan, pdm[0], version)
@@ -274,3 +276,30 @@ def test_ttc_ahead_cone_is_30_degrees(x, ttc):
     assert math.degrees(math.atan2(1.4, x)) == pytest.approx({3.0: 25.0, 2.0: 35.0}[x], abs=0.1)
     assert m["nc"] == (1.0, 1.0)
     assert m["ttc"] == (ttc, ttc)  # a 20 deg cone: 1 for both
+
+
+# --------------------------------------------------------------------------------------
+# The human filter (v2): NAVSIM's default, the human scored without its past
+# --------------------------------------------------------------------------------------
+def test_human_filter_is_navsims_default_for_v2():
+    assert PDMScorer("v2").human_filter and not PDMScorer("v2", human_filter=False).human_filter
+    assert not PDMScorer("v1").human_filter
+
+
+def test_human_filter_scores_the_human_without_its_past():
+    """A logged past accelerating at 3 m/s^2 (> 2.40) makes HC 0 for every plan, the human's
+    too if it were scored with its past. NAVSIM scores the human without it (HC 1), so the
+    agent's HC is not lifted."""
+    bd = straight_road(10.0, lanes=1)
+    acc = np.zeros((NUM_LOG, 2))
+    acc[:CURRENT_INDEX, 0] = 3.0
+    bd.set_ego_log(bd.ego_pose, bd.ego_vel, acc)
+    scenes, plan = stack_scenes([bd]), constant_plan(10.0)
+    scorer = PDMScorer("v2")
+    pdm = scorer.pdm_closed(scenes)
+    out = scorer(scenes, plan[None, None], pdm_closed=pdm)
+    ref = score_reference_human_filtered(scenes[0], plan, pdm[0])
+    assert out["hc"].item() == ref["hc"] == 0.0  # the human scored with its past: lifted to 1
+    assert out["epdms"].item() == pytest.approx(ref["epdms"], abs=1e-6)
+    m = {k: out[k].item() for k in ("ep", "ttc", "lk")}
+    assert out["epdms"].item() == pytest.approx((5 * m["ep"] + 5 * m["ttc"] + 2 * m["lk"]) / 14, abs=1e-6)  # HC 0, no EC

@@ -114,11 +114,15 @@ def test_human_filter_lifts_metrics_the_human_fails():
     bd.expert = constant_plan(10.0, heading=0.05).numpy()  # the logged human leaves the road
     scenes = stack_scenes([bd])
     plans = torch.stack([constant_plan(10.0, heading=0.05), constant_plan(10.0)])[None]
-    plain = PDMScorer("v2")(scenes, plans)
-    lifted = PDMScorer("v2", human_filter=True)(scenes, plans)
+    plain = PDMScorer("v2", human_filter=False)(scenes, plans)
+    lifted = PDMScorer("v2")(scenes, plans)  # on by default for v2, as NAVSIM's scorer config
     assert plain["dac"][0].tolist() == [0.0, 1.0]
     assert lifted["dac"][0].tolist() == [1.0, 1.0]
     assert lifted["epdms"][0, 0] > plain["epdms"][0, 0]
+    # NAVSIM filters original scenes only: a synthetic (stage-2) scene keeps its metrics.
+    stage2 = PDMScorer("v2")(scenes, plans, synthetic=torch.tensor([True]))
+    assert stage2["dac"][0].tolist() == [0.0, 1.0]
+    torch.testing.assert_close(stage2["epdms"], plain["epdms"])
 
 
 def test_two_stage_weights_and_score():

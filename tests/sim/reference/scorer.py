@@ -254,11 +254,13 @@ def lane_keeping(geo: SceneGeometry, centres: np.ndarray, areas: EgoAreas) -> fl
 # One proposal, two proposals, aggregation
 # ----------------------------------------------------------------------------------------
 def _proposal_metrics(
-    geo, arrays, states, version, previous_states=None, normaliser_only: bool = False
+    geo, arrays, states, version, previous_states=None, normaliser_only: bool = False, history: bool = True
 ) -> tuple[dict[str, float], float]:
     """Every sub-metric except EP, and the raw progress [m].
 
     ``normaliser_only``: just the multiplicative metrics (what PDM-Closed contributes to EP).
+    ``history``: False scores without the logged past, as NAVSIM scores the human for its
+    filter: HC is then 1 (NAVSIM computes no comfort without a past trajectory).
     """
     corners, centres = ego_geometry(states)
     areas = ego_areas(geo, corners, centres, states[:, [X, Y]])
@@ -274,7 +276,7 @@ def _proposal_metrics(
         m["comfort"] = comfort_v1(states)
     else:
         m["lk"] = lane_keeping(geo, centres, areas)
-        m["hc"] = history_comfort(states, arrays["world"]["ego"])
+        m["hc"] = history_comfort(states, arrays["world"]["ego"]) if history else 1.0
         m["ec"] = 1.0 if previous_states is None else extended_comfort(states, previous_states)
     return m, raw_progress(geo, centres)
 
@@ -318,13 +320,13 @@ def _prepare(scene):
     return arrays, geo
 
 
-def _score_pair(arrays, geo, plan, pdm_plan, version, previous=None):
+def _score_pair(arrays, geo, plan, pdm_plan, version, previous=None, history: bool = True):
     ego = arrays["world"]["ego"]
     states = track(initial_state(ego, keys.CURRENT_INDEX), plan)
     prev_states = None
     if previous is not None:
         prev_states = track(initial_state(ego, keys.CURRENT_INDEX - keys.PLAN_STRIDE), previous)
-    m, raw = _proposal_metrics(geo, arrays, states, version, prev_states)
+    m, raw = _proposal_metrics(geo, arrays, states, version, prev_states, history=history)
     pdm_states = track(initial_state(ego, keys.CURRENT_INDEX), pdm_plan)
     m_pdm, raw_pdm = _proposal_metrics(geo, arrays, pdm_states, version, normaliser_only=True)
     product = _product(m, version)
@@ -374,12 +376,13 @@ def score_reference(
     return out
 
 
-def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_trajectory=None) -> dict:
+def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_trajectory=None, synthetic: bool = False) -> dict:
     """v2 EPDMS with NAVSIM's human filter.
 
-    The scene's expert trajectory is scored alone against PDM-Closed; every sub-metric among
-    NC, DAC, DDC, TLC, EP, TTC, LK, HC that is exactly 0 for the human is set to 1 for the
-    agent, then the product and weighted sum are recomputed.
+    The scene's expert trajectory is scored alone and without the logged past (its HC is 1);
+    every sub-metric among NC, DAC, DDC, TLC, EP, TTC, LK, HC that is exactly 0 for the human
+    is set to 1 for the agent, then the product and weighted sum are recomputed. A
+    ``synthetic`` (two-stage stage-2) scene is not filtered.
     """
     plan = _plan_array(trajectory, "trajectory")
     pdm_plan = _plan_array(pdm_closed, "pdm_closed")
@@ -387,8 +390,10 @@ def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_traje
     previous = None if previous_trajectory is None else _plan_array(previous_trajectory, "previous_trajectory")
     arrays, geo = _prepare(scene)
     m, _ = _score_pair(arrays, geo, plan, pdm_plan, "v2", previous)
-    human, _ = _score_pair(arrays, geo, human_plan, pdm_plan, "v2")
-    for name in HUMAN_FILTERED:
-        if human[name] == 0.0:
-            m[name] = 1.0
+    if not synthetic:
+        # Alone: EP normalised by the human's own progress (PDM-Closed is not in its run).
+        human, _ = _score_pair(arrays, geo, human_plan, human_plan, "v2", history=False)
+        for name in HUMAN_FILTERED:
+            if human[name] == 0.0:
+                m[name] = 1.0
     return _ordered(m, "v2", previous is not None)
