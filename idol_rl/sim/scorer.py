@@ -184,6 +184,10 @@ class PDMScorer:
                 previous_trajectory = previous_trajectory[:, None].expand(b, k, PLAN_STEPS, 3)
             elif previous_trajectory.shape[1] != k:
                 raise ValueError(f"'previous_trajectory': expected shape [B, K, 8, 3] with K={k}, got {list(previous_trajectory.shape)}")
+        if synthetic is not None:
+            synthetic = torch.as_tensor(synthetic, device=device)
+            if synthetic.dtype != torch.bool or tuple(synthetic.shape) != (b,):
+                raise ValueError(f"'synthetic': expected a bool tensor of shape [{b}], got {synthetic.dtype} {list(synthetic.shape)}")
         if pdm_closed is None:
             pdm_closed = self.pdm_closed(scenes)
         else:
@@ -215,8 +219,7 @@ class PDMScorer:
             human_raw["hc"] = torch.ones_like(human_raw["hc"])
             human = self._finish(human_raw, human_raw["progress"], multiplier(human_raw, self.version))
             if synthetic is not None:  # no filter on synthetic scenes: nothing counts as failed
-                keep = torch.as_tensor(synthetic, dtype=torch.bool, device=device).reshape(b, 1)
-                human = {n: torch.where(keep, torch.ones_like(v), v) for n, v in human.items()}
+                human = {n: torch.where(synthetic[:, None], torch.ones_like(v), v) for n, v in human.items()}
             metrics = human_filter(metrics, human)
         score = aggregate(metrics, self.version, with_ec=previous_trajectory is not None)
         out = {key: metrics[key].float() for key in self.metric_keys}

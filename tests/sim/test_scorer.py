@@ -123,6 +123,8 @@ def test_human_filter_lifts_metrics_the_human_fails():
     stage2 = PDMScorer("v2")(scenes, plans, synthetic=torch.tensor([True]))
     assert stage2["dac"][0].tolist() == [0.0, 1.0]
     torch.testing.assert_close(stage2["epdms"], plain["epdms"])
+    with pytest.raises(ValueError, match="synthetic"):
+        PDMScorer("v2")(scenes, plans, synthetic=torch.tensor([1, 0]))
 
 
 def test_two_stage_weights_and_score():
