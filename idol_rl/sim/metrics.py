@@ -2,8 +2,9 @@
 
 :func:`measure` takes the simulated states of P proposals per scene and returns every raw
 sub-metric (before EP normalisation and aggregation) as [B, P] tensors. Each proposal is
-measured on its own (its own ignore list of not-at-fault objects), so metrics of a
-candidate never depend on the other candidates of the batch (SCORER.md section 2b).
+measured on its own (its own NC and TTC ignore lists of not-at-fault objects, kept apart as
+in NAVSIM), so metrics of a candidate never depend on the other candidates of the batch
+(SCORER.md section 2b).
 """
 
 from __future__ import annotations
@@ -32,11 +33,11 @@ from idol_rl.sim.geometry import (
 from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, MapIndex, simplify_polylines
 from idol_rl.sim.tracker import StateIndex, box_centre
 
-EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault
-TRACK_STOPPED_SPEED = 5e-3  # NC: an agent at or below this speed is static
-TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped
-BEHIND_ANGLE = math.radians(150.0)
-AHEAD_ANGLE = math.radians(20.0)
+EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault (NAVSIM get_collision_type)
+TRACK_STOPPED_SPEED = 5e-2  # NC: an agent at or below this speed is static (nuPlan v1.2 is_track_stopped)
+TTC_STOPPED_SPEED = 5e-3  # TTC: ego below this speed is skipped (NAVSIM PDMScorerConfig.stopped_speed_threshold)
+BEHIND_ANGLE = math.radians(150.0)  # nuPlan v1.2 is_agent_behind's default
+AHEAD_ANGLE = math.radians(30.0)  # TTC: nuPlan v1.2 is_agent_ahead's default cone (NAVSIM passes none)
 TTC_OFFSETS = (0, 3, 6, 9)  # 0, 0.3, 0.6, 0.9 s
 DDC_HORIZON = 10  # window [t - 10, t] of 0.1 s steps
 DDC_COMPLIANCE = 2.0
@@ -247,11 +248,14 @@ def measure(
         nc = torch.ones(b * p, dtype=gdtype, device=device)
         nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty.reshape(-1)[bm[counted]], reduce="amin")
         nc = nc.reshape(b, p)
-        # SCORER.md: a not-at-fault object is ignored "for the rest of that proposal (also by
-        # TTC)": by TTC from the ego step of NC's first not-at-fault contact on.
 
-        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
-        for k, shift, (ib, ip, it, im) in ttc_pairs:
+        # TTC keeps its own ignore list, empty at the start of each proposal (NAVSIM's
+        # _calculate_ttc: steps outer, offsets inner): an object found not at fault at
+        # (t, k) is skipped at every later (step, offset) in that order; an at-fault contact
+        # before it counts. NC's list does not reach TTC.
+        n_off = len(TTC_OFFSETS)
+        t_pair, t_order, t_fault = [], [], []
+        for j, (k, shift, (ib, ip, it, im)) in enumerate(ttc_pairs):
             es, bm = ego_step(ib, ip, it), ib * m + im
             o_i = bm * h_obj + it + k
             o_xy = o_flat.index_select(0, o_i)[:, :2]
@@ -261,8 +265,16 @@ def measure(
             )
             ang = angle_to(take(rear, es), take(heading, es), o_xy)
             fault = (ang < AHEAD_ANGLE) | (fault_area.index_select(0, es) & (ang <= BEHIND_ANGLE))
-            ok = inter & fault & (take(speed, es) >= TTC_STOPPED_SPEED) & (it < first_nf.index_select(0, (ib * p + ip) * m + im))
-            hit[(ib * p + ip)[ok]] = True
+            checked = inter & (take(speed, es) >= TTC_STOPPED_SPEED)  # a slow ego: skipped, not listed
+            t_pair.append(((ib * p + ip) * m + im)[checked])
+            t_order.append((it * n_off + j)[checked])
+            t_fault.append(fault[checked])
+        t_pair, t_order, t_fault = torch.cat(t_pair), torch.cat(t_order), torch.cat(t_fault)
+        first_nf_ttc = torch.full((b * p * m,), ttc_steps * n_off, dtype=torch.long, device=device)
+        first_nf_ttc.scatter_reduce_(0, t_pair[~t_fault], t_order[~t_fault], reduce="amin")
+        ok = t_fault & (t_order < first_nf_ttc.index_select(0, t_pair))
+        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
+        hit[t_pair[ok] // m] = True
         hit = hit.reshape(b, p)
         ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
     out["nc"] = nc.to(dtype)
@@ -346,7 +358,9 @@ def measure(
 def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     """Logged ego states at t = -1.5 .. -0.2 s ([B, 14, 11]) for history comfort.
 
-    Yaw acceleration is not logged: 0 (as nuPlan log states).
+    Pose, body velocity and acceleration from the log; steering angle, yaw rate and yaw
+    acceleration 0, as NAVSIM builds every ego state of the log (ego_status_to_ego_state:
+    tire_steering_angle=0.0, angular velocity and acceleration left at 0).
     """
     ego = scenes["world", "ego"]
     sl = slice(0, NUM_HISTORY_COMFORT)
@@ -356,7 +370,5 @@ def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
     s[..., 0:3] = pose
     s[..., 3:5] = ego["velocity"].to(dtype)[:, sl]
     s[..., 5:7] = ego["acceleration"].to(dtype)[:, sl]
-    s[..., StateIndex.STEERING_ANGLE] = ego["steering_angle"].to(dtype)[:, sl]
-    s[..., StateIndex.YAW_RATE] = ego["yaw_rate"].to(dtype)[:, sl]
     assert NUM_PAST >= NUM_HISTORY_COMFORT
     return s

@@ -8,17 +8,19 @@ import numpy as np
 import pytest
 import torch
 
-from idol_rl.data.keys import AreaKind, ObjectClass
+from idol_rl.data.keys import CURRENT_INDEX, NUM_LOG, AreaKind, ObjectClass
 from idol_rl.sim import PDMScorer
 from tests.sim.builders import LANE_WIDTH, SceneBuilder, constant_plan, junction, polyline, stack_scenes, straight_road
+from tests.sim.reference import score_reference, score_reference_human_filtered
 
 
 def score(version, builders, plans, **kw):
-    """Score plans [K, 8, 3] (same for every scene) on the scenes of ``builders``."""
+    """Score plans [K, 8, 3] (same for every scene) on the scenes of ``builders``, without the
+    human filter (the logged human drives most of these scenes' infractions too)."""
     scenes = stack_scenes(builders if isinstance(builders, list) else [builders])
     plans = torch.stack(plans) if isinstance(plans, list) else plans
     trajs = plans[None].expand(scenes.batch_size[0], -1, -1, -1).contiguous()
-    return PDMScorer(version)(scenes, trajs, **kw)
+    return PDMScorer(version, human_filter=False)(scenes, trajs, **kw)
 
 
 # --------------------------------------------------------------------------------------
@@ -47,6 +49,17 @@ def test_rear_ended_while_stopped_is_not_at_fault():
     out = score("v1", bd, [constant_plan(0.0)])
     assert out["nc"].item() == 1.0
     assert out["ttc"].item() == 1.0  # a standing ego is never TTC-at-fault
+
+
+@pytest.mark.parametrize(("creep", "nc"), [(0.03, 0.0), (0.08, 1.0)])
+def test_track_stopped_threshold_is_5_cm_per_s(creep, nc):
+    """A car creeping forward at ``creep`` m/s overlaps the ego's rear at t = 0 (the ego at
+    10 m/s drives away from it): a rear contact, not at fault, unless the car counts as
+    stopped (<= 5e-2 m/s, nuPlan v1.2 is_track_stopped): then at fault."""
+    bd = straight_road(10.0, lanes=1)
+    bd.add_object(-3.0, 0.0, 0.0, creep)  # 4.5 m long: front at -0.75 m, ego rear at -1.127 m
+    m = score_both("v1", bd, constant_plan(10.0))
+    assert m["nc"] == (nc, nc)  # a 5e-3 threshold: 1 for both
 
 
 def _side_swipe(builder: SceneBuilder) -> None:
@@ -126,6 +139,16 @@ def test_hard_brake_is_uncomfortable(version, key):
     assert out[key][0].tolist() == [1.0, 1.0, 0.0]
 
 
+def test_hc_past_has_zero_yaw_rate():
+    """A logged yaw rate of 1.5 rad/s on a straight past (the poses do not turn) would move the
+    past accelerations to the box centre by 1.461 x 1.5^2 = 3.3 m/s^2 (> 2.40): NAVSIM's past
+    ego states carry no yaw rate, so HC stays 1."""
+    bd = straight_road(10.0, lanes=1)
+    bd.set_ego_log(bd.ego_pose, bd.ego_vel, bd.ego_acc, yaw_rate=np.full(NUM_LOG, 1.5))
+    m = score_both("v2", bd, constant_plan(10.0))
+    assert m["hc"] == (1.0, 1.0)  # with the logged yaw rate: 0
+
+
 def test_lane_offset_held_is_lk_zero():
     bd = straight_road(10.0, lanes=2)
     out = score("v2", bd, [constant_plan(10.0), constant_plan(10.0, y=0.3), constant_plan(10.0, y=0.9)])
@@ -142,7 +165,7 @@ def test_lane_offset_inside_an_intersection_is_skipped():
 @pytest.mark.parametrize("version", ["v1", "v2"])
 def test_ep_against_pdm_closed(version):
     bd = straight_road(10.0, lanes=1)
-    scorer = PDMScorer(version)
+    scorer = PDMScorer(version, human_filter=False)
     scenes = stack_scenes([bd])
     pdm = scorer.pdm_closed(scenes)  # [1, 8, 3]
     plans = torch.stack([pdm[0], constant_plan(5.0), constant_plan(20.0)])[None]
@@ -181,3 +204,102 @@ def test_ttc_ahead_vs_behind():
     out = score("v1", [ahead, behind], [constant_plan(3.0)])
     assert out["nc"][:, 0].tolist() == [1.0, 1.0]
     assert out["ttc"][:, 0].tolist() == [0.0, 1.0]
+
+
+# --------------------------------------------------------------------------------------
+# TTC's own ignore list (NAVSIM's _calculate_ttc: steps outer, offsets inner)
+# --------------------------------------------------------------------------------------
+def score_both(version, builder, plan):
+    """The batched scorer and the shapely reference on one scene and plan, without the human
+    filter: {metric: (ours, ref)}."""
+    scenes = stack_scenes([builder])
+    scorer = PDMScorer(version, human_filter=False)
+    pdm = scorer.pdm_closed(scenes)
+    ours = scorer(scenes, plan[None, None], pdm_closed=pdm)
+    ref = score_reference(scenes[0], plan, pdm[0], version)
+    return {k: (ours[k].item(), ref[k]) for k in scorer.metric_keys}
+
+
+def _car_seen_at(builder, centres: dict, speed: float = 9.0) -> None:
+    """A 2 m x 2 m car (heading 0, moving at ``speed``) seen only at the horizon steps of
+    ``centres`` ({step: (x, y) box centre})."""
+    pose, vel, valid = np.zeros((NUM_LOG, 3)), np.zeros((NUM_LOG, 2)), np.zeros(NUM_LOG, bool)
+    for t, xy in centres.items():
+        pose[CURRENT_INDEX + t, :2], vel[CURRENT_INDEX + t, 0], valid[CURRENT_INDEX + t] = xy, speed, True
+    builder.add_object_log(pose, vel, size=(2.0, 2.0, 1.6), valid=valid)
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_nc_ignore_list_does_not_reach_ttc(version):
+    """A parked car overlapping the front of an ego crawling at 3 cm/s: NC finds it not at
+    fault (ego <= 5 cm/s) at t = 0, TTC checks it all the same (ego >= 5 mm/s, car ahead)."""
+    bd = straight_road(0.03, lanes=1)
+    bd.add_object(6.0, 0.0, 0.0, 0.0)  # 4.5 m long: rear at 3.75 m, ego front at 4.05 m
+    m = score_both(version, bd, constant_plan(0.03))
+    assert m["nc"] == (1.0, 1.0)
+    assert m["ttc"] == (0.0, 0.0)  # with NC's list reaching TTC: 1
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_ttc_lists_an_object_it_finds_not_at_fault_offsets_inner(version):
+    """Ego at 1 m/s. Step 0, offset 0.6 s: the car (seen at t = 0.6 s) beside the ego box,
+    34 deg off its heading, one lane: not at fault, on TTC's list. Offset 0.9 s of the same
+    step: the car (t = 0.9 s) 19 deg off: would be at fault, but it is listed."""
+    bd = straight_road(1.0, lanes=2)
+    _car_seen_at(bd, {6: (3.0, 2.0), 9: (5.8, 2.0)})
+    m = score_both(version, bd, constant_plan(1.0))
+    assert m["nc"] == (1.0, 1.0)  # t = 0.6 s: lateral contact inside one lane
+    assert m["ttc"] == (1.0, 1.0)  # without TTC's own list: 0
+
+
+@pytest.mark.parametrize("version", ["v1", "v2"])
+def test_ttc_lists_an_object_it_finds_not_at_fault_steps_outer(version):
+    """Step 0, offset 0.9 s: the car (seen at t = 0.9 s) beside the ego, not at fault, listed.
+    Step 1, offset 0: the car (t = 0.1 s) ahead, overlapping: later in NAVSIM's order, so
+    skipped (offsets outer, or no TTC list, would make TTC 0). NC meets it head-on at t = 0.1 s."""
+    bd = straight_road(1.0, lanes=2)
+    _car_seen_at(bd, {1: (4.5, 0.0), 9: (3.0, 2.0)})
+    m = score_both(version, bd, constant_plan(1.0))
+    assert m["nc"] == (0.0, 0.0)
+    assert m["ttc"] == (1.0, 1.0)
+
+
+@pytest.mark.parametrize(("x", "ttc"), [(3.0, 0.0), (2.0, 1.0)])
+def test_ttc_ahead_cone_is_30_degrees(x, ttc):
+    """A pedestrian walking at the ego's 2 m/s beside its front left, brushing its flank, its
+    centre 25 deg (x = 3.0 m) or 35 deg (x = 2.0 m) off the heading from the rear axle: ahead
+    within nuPlan v1.2's 30 deg cone, or beside (not at fault in one lane, then listed). NC: a
+    lateral contact inside one lane, not at fault."""
+    bd = straight_road(2.0, lanes=2)
+    bd.add_object(x, 1.4, 0.0, 2.0, size=(0.6, 0.6, 1.8), cls=ObjectClass.PEDESTRIAN)
+    m = score_both("v1", bd, constant_plan(2.0))
+    assert math.degrees(math.atan2(1.4, x)) == pytest.approx({3.0: 25.0, 2.0: 35.0}[x], abs=0.1)
+    assert m["nc"] == (1.0, 1.0)
+    assert m["ttc"] == (ttc, ttc)  # a 20 deg cone: 1 for both
+
+
+# --------------------------------------------------------------------------------------
+# The human filter (v2): NAVSIM's default, the human scored without its past
+# --------------------------------------------------------------------------------------
+def test_human_filter_is_navsims_default_for_v2():
+    assert PDMScorer("v2").human_filter and not PDMScorer("v2", human_filter=False).human_filter
+    assert not PDMScorer("v1").human_filter
+
+
+def test_human_filter_scores_the_human_without_its_past():
+    """A logged past accelerating at 3 m/s^2 (> 2.40) makes HC 0 for every plan, the human's
+    too if it were scored with its past. NAVSIM scores the human without it (HC 1), so the
+    agent's HC is not lifted."""
+    bd = straight_road(10.0, lanes=1)
+    acc = np.zeros((NUM_LOG, 2))
+    acc[:CURRENT_INDEX, 0] = 3.0
+    bd.set_ego_log(bd.ego_pose, bd.ego_vel, acc)
+    scenes, plan = stack_scenes([bd]), constant_plan(10.0)
+    scorer = PDMScorer("v2")
+    pdm = scorer.pdm_closed(scenes)
+    out = scorer(scenes, plan[None, None], pdm_closed=pdm)
+    ref = score_reference_human_filtered(scenes[0], plan, pdm[0])
+    assert out["hc"].item() == ref["hc"] == 0.0  # the human scored with its past: lifted to 1
+    assert out["epdms"].item() == pytest.approx(ref["epdms"], abs=1e-6)
+    m = {k: out[k].item() for k in ("ep", "ttc", "lk")}
+    assert out["epdms"].item() == pytest.approx((5 * m["ep"] + 5 * m["ttc"] + 2 * m["lk"]) / 14, abs=1e-6)  # HC 0, no EC

@@ -11,15 +11,17 @@ Conventions: poses are rear-axle (x, y, heading) in the current rear-axle frame 
 Readings of the spec where it leaves a choice (a disagreement with the batched scorer on one
 of these is a question for the spec, not a bug of either side):
 
-* An object NC finds not at fault at step s is skipped by NC after that check and by TTC at
-  ego steps t >= s; TTC does not add objects to the list itself.
+* NC and TTC keep separate ignore lists, each empty at the start of the proposal: an object NC
+  finds not at fault is skipped by NC after that check; an object TTC finds not at fault at
+  (step t, offset k) is skipped by TTC at every later (step, offset), steps outer and offsets
+  inner (NAVSIM's ``_calculate_ttc``).
 * "Stopped" objects: speed at the first valid step in t = 0 .. 40; centroid = box centre at
   the step tested.
 * Point tests (corners, centre, rear axle) are strict interior (``shapely.contains_xy``);
   polygon tests (collisions, red lights, the front bumper) are ``intersects`` (touching counts).
 * "In an intersection": the box centre for DDC (v2) and LK, the rear axle for TTC.
-* State fields the log lacks (steering rate, yaw acceleration) are 0, at the tracker's initial
-  state and in the logged past of HC.
+* The tracker's start state has steering angle, steering rate, yaw rate and yaw acceleration 0
+  (as NAVSIM builds it from the log), and so has the logged past of HC.
 * HC moves the acceleration to the box centre along x only, a_x + 1.461 (w^2 + alpha) (nuPlan's
   convention); a_y is unchanged. EC uses the rear-axle accelerations of the states.
 * EC features are filtered over each plan's own 41 states, then compared on the overlap.
@@ -43,9 +45,10 @@ from .tracker import HEADING, NUM_STATES, VX, VY, X, Y, initial_state, track
 
 # Thresholds (SCORER.md section 2).
 EGO_STOPPED_SPEED = 0.05  # [m/s] NC rule 1 (<=)
-TRACK_STOPPED_SPEED = 5e-3  # [m/s] NC rule 2 (<=), TTC ego speed (<)
+TRACK_STOPPED_SPEED = 5e-2  # [m/s] NC rule 2 (<=): nuPlan v1.2 is_track_stopped
+TTC_STOPPED_SPEED = 5e-3  # [m/s] TTC: an ego slower than this (<) is skipped
 BEHIND_ANGLE = np.deg2rad(150.0)
-AHEAD_ANGLE = np.deg2rad(20.0)
+AHEAD_ANGLE = np.deg2rad(30.0)  # TTC (<): nuPlan v1.2 is_agent_ahead default
 DDC_WINDOW = 10  # steps (1 s)
 DDC_COMPLIANT, DDC_VIOLATION = 2.0, 6.0  # [m]
 PROGRESS_MIN = 5.0  # [m] EP normaliser threshold
@@ -138,14 +141,10 @@ def _first_appearance(geo: SceneGeometry, obj: int) -> int:
 # ----------------------------------------------------------------------------------------
 # Sub-metrics
 # ----------------------------------------------------------------------------------------
-def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, dict[int, int]]:
-    """NC, and the objects found not at fault mapped to the step they were found at.
-
-    Such an object is ignored for the rest of the proposal: by NC from the next check on and by
-    TTC from that ego step on.
-    """
+def no_at_fault_collision(geo, states, corners, areas) -> float:
+    """NC; an object found not at fault is ignored by NC for the rest of the proposal."""
     ego_polys = shapely.polygons(corners)  # [41]
-    ignored: dict[int, int] = {}
+    ignored: set[int] = set()
     score = 1.0
     for t in range(NUM_STATES):
         idx, polys = geo.objects_at(t)
@@ -174,8 +173,8 @@ def no_at_fault_collision(geo, states, corners, areas) -> tuple[float, dict[int,
                 value = 0.0 if int(geo.obj_class[obj]) in keys.AGENT_CLASSES else 0.5
                 score = min(score, value)
             else:
-                ignored[obj] = t
-    return score, ignored
+                ignored.add(obj)
+    return score
 
 
 def driving_direction(centres: np.ndarray, areas: EgoAreas, version: str) -> float:
@@ -210,13 +209,13 @@ def raw_progress(geo: SceneGeometry, centres: np.ndarray) -> float:
     return max(end - start, 0.0)
 
 
-def time_to_collision(geo, states, corners, areas, ignored: dict[int, int], version: str) -> float:
-    """TTC in {0, 1}. At ego step t an object is skipped when NC found it not at fault at a step
-    <= t (SCORER.md: "ignored for the rest of that proposal (also by TTC)")."""
+def time_to_collision(geo, states, corners, areas, version: str) -> float:
+    """TTC in {0, 1}, with TTC's own ignore list (empty at the start; NC's does not reach it)."""
     speeds = np.hypot(states[:, VX], states[:, VY])
     direction = np.stack([np.cos(states[:, HEADING]), np.sin(states[:, HEADING])], axis=-1)  # [41, 2]
+    ignored: set[int] = set()
     for t in range(TTC_LAST_STEP[version] + 1):
-        if speeds[t] < TRACK_STOPPED_SPEED:
+        if speeds[t] < TTC_STOPPED_SPEED:
             continue
         ego_in_risky_area = bool(
             areas.multiple_lanes[t] or areas.non_drivable[t] or areas.rear_axle_in_intersection[t]
@@ -229,12 +228,13 @@ def time_to_collision(geo, states, corners, areas, ignored: dict[int, int], vers
             hits = np.flatnonzero(shapely.intersects(shapely.polygons(shifted), polys))
             for h in hits:
                 obj = int(idx[h])
-                if ignored.get(obj, NUM_STATES) <= t:
+                if obj in ignored:
                     continue
                 centroid = geo.obj_pose[obj, keys.CURRENT_INDEX + t + k, :2]
                 angle = _relative_angle(states[t, :3], centroid)
                 if angle < AHEAD_ANGLE or (ego_in_risky_area and angle <= BEHIND_ANGLE):
-                    return 0.0
+                    return 0.0  # TTC is 0 from here on whatever the list holds later
+                ignored.add(obj)
     return 1.0
 
 
@@ -254,27 +254,29 @@ def lane_keeping(geo: SceneGeometry, centres: np.ndarray, areas: EgoAreas) -> fl
 # One proposal, two proposals, aggregation
 # ----------------------------------------------------------------------------------------
 def _proposal_metrics(
-    geo, arrays, states, version, previous_states=None, normaliser_only: bool = False
+    geo, arrays, states, version, previous_states=None, normaliser_only: bool = False, history: bool = True
 ) -> tuple[dict[str, float], float]:
     """Every sub-metric except EP, and the raw progress [m].
 
     ``normaliser_only``: just the multiplicative metrics (what PDM-Closed contributes to EP).
+    ``history``: False scores without the logged past, as NAVSIM scores the human for its
+    filter: HC is then 1 (NAVSIM computes no comfort without a past trajectory).
     """
     corners, centres = ego_geometry(states)
     areas = ego_areas(geo, corners, centres, states[:, [X, Y]])
-    nc, ignored = no_at_fault_collision(geo, states, corners, areas)
+    nc = no_at_fault_collision(geo, states, corners, areas)
     m = {"nc": nc, "dac": 0.0 if areas.non_drivable.any() else 1.0}
     if version == "v2":
         m["ddc"] = driving_direction(centres, areas, version)
         m["tlc"] = traffic_light(geo, corners)
     if normaliser_only:
         return m, raw_progress(geo, centres)
-    m["ttc"] = time_to_collision(geo, states, corners, areas, ignored, version)
+    m["ttc"] = time_to_collision(geo, states, corners, areas, version)
     if version == "v1":
         m["comfort"] = comfort_v1(states)
     else:
         m["lk"] = lane_keeping(geo, centres, areas)
-        m["hc"] = history_comfort(states, arrays["world"]["ego"])
+        m["hc"] = history_comfort(states, arrays["world"]["ego"]) if history else 1.0
         m["ec"] = 1.0 if previous_states is None else extended_comfort(states, previous_states)
     return m, raw_progress(geo, centres)
 
@@ -318,13 +320,13 @@ def _prepare(scene):
     return arrays, geo
 
 
-def _score_pair(arrays, geo, plan, pdm_plan, version, previous=None):
+def _score_pair(arrays, geo, plan, pdm_plan, version, previous=None, history: bool = True):
     ego = arrays["world"]["ego"]
     states = track(initial_state(ego, keys.CURRENT_INDEX), plan)
     prev_states = None
     if previous is not None:
         prev_states = track(initial_state(ego, keys.CURRENT_INDEX - keys.PLAN_STRIDE), previous)
-    m, raw = _proposal_metrics(geo, arrays, states, version, prev_states)
+    m, raw = _proposal_metrics(geo, arrays, states, version, prev_states, history=history)
     pdm_states = track(initial_state(ego, keys.CURRENT_INDEX), pdm_plan)
     m_pdm, raw_pdm = _proposal_metrics(geo, arrays, pdm_states, version, normaliser_only=True)
     product = _product(m, version)
@@ -374,12 +376,13 @@ def score_reference(
     return out
 
 
-def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_trajectory=None) -> dict:
+def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_trajectory=None, synthetic: bool = False) -> dict:
     """v2 EPDMS with NAVSIM's human filter.
 
-    The scene's expert trajectory is scored alone against PDM-Closed; every sub-metric among
-    NC, DAC, DDC, TLC, EP, TTC, LK, HC that is exactly 0 for the human is set to 1 for the
-    agent, then the product and weighted sum are recomputed.
+    The scene's expert trajectory is scored alone and without the logged past (its HC is 1);
+    every sub-metric among NC, DAC, DDC, TLC, EP, TTC, LK, HC that is exactly 0 for the human
+    is set to 1 for the agent, then the product and weighted sum are recomputed. A
+    ``synthetic`` (two-stage stage-2) scene is not filtered.
     """
     plan = _plan_array(trajectory, "trajectory")
     pdm_plan = _plan_array(pdm_closed, "pdm_closed")
@@ -387,8 +390,10 @@ def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_traje
     previous = None if previous_trajectory is None else _plan_array(previous_trajectory, "previous_trajectory")
     arrays, geo = _prepare(scene)
     m, _ = _score_pair(arrays, geo, plan, pdm_plan, "v2", previous)
-    human, _ = _score_pair(arrays, geo, human_plan, pdm_plan, "v2")
-    for name in HUMAN_FILTERED:
-        if human[name] == 0.0:
-            m[name] = 1.0
+    if not synthetic:
+        # Alone: EP normalised by the human's own progress (PDM-Closed is not in its run).
+        human, _ = _score_pair(arrays, geo, human_plan, human_plan, "v2", history=False)
+        for name in HUMAN_FILTERED:
+            if human[name] == 0.0:
+                m[name] = 1.0
     return _ordered(m, "v2", previous is not None)

@@ -102,7 +102,9 @@ def test_tracker_follows_straight_constant_speed_reference():
     assert np.abs(states[:, 3] - 12.0).max() < 0.01
 
 
-def test_tracker_follows_an_arc_it_starts_on():
+def test_tracker_follows_an_arc_from_straight_wheels():
+    # The log drives the arc, but NAVSIM starts the tracker with steering angle and yaw rate
+    # 0: the ego falls up to ~0.8 m outside the arc in the first 2 s, then closes in.
     radius, v = 50.0, 10.0
     t = np.arange(1, 9) * 0.5
     th = v * t / radius
@@ -112,9 +114,10 @@ def test_tracker_follows_an_arc_it_starts_on():
     states = simulate_reference(scene, arc)
     th41 = v * np.arange(41) * 0.1 / radius
     expect = np.stack([radius * np.sin(th41), radius * (1 - np.cos(th41))], axis=-1)
-    # The reference is made of 0.5 s chords (6 cm inside the arc): decimetres, not metres.
-    assert np.abs(states[:, :2] - expect).max() < 0.15
-    assert np.abs(states[:, 7] - steer).max() < 0.01
+    err = np.linalg.norm(states[:, :2] - expect, axis=-1)
+    assert states[0, 7] == 0.0 and states[0, 9] == 0.0
+    assert err.max() < 0.8 and err[-1] < 0.4
+    assert np.abs(states[20:, 7] - steer).max() < 0.03  # steering settles near the arc's
 
 
 def test_tracker_brings_a_stopped_ego_to_rest_with_the_stopping_controller():
@@ -164,7 +167,12 @@ def test_speed_fit_follows_constant_acceleration():
     s = 3.0 * t + 0.5 * 1.5 * t**2  # 3 m/s, accelerating at 1.5 m/s^2
     poses = np.stack([s, np.zeros_like(t), np.zeros_like(t)], axis=-1)
     speeds, curvatures = fit_speed_and_curvature(poses)
-    np.testing.assert_allclose(speeds, np.diff(s) / 0.1, atol=1e-3)  # step-average speeds
+    # Step-average speeds in the middle; at the ends NAVSIM's regulariser, which penalises the
+    # accelerations themselves (not their differences), trades accelerations for speed
+    # offsets: +0.09 m/s at t = 0, -0.08 m/s at t = 3.7 s.
+    err = speeds - np.diff(s) / 0.1
+    assert np.abs(err[6:30]).max() < 1e-3
+    assert 0.05 < err[0] < 0.15 and -0.15 < err[37] < -0.05
     np.testing.assert_allclose(curvatures, 0.0, atol=1e-9)
 
 
@@ -266,7 +274,7 @@ def test_lateral_contact_inside_one_lane_is_not_at_fault():
     scene = make_scene(lanes=TWO_LANES, objects=[moving_object(keys.EGO_REAR_AXLE_TO_CENTER, y, 0.0, 10.0)])
     out = score(scene, constant_speed_plan(10.0))
     assert out["nc"] == 1.0
-    assert out["ttc"] == 1.0  # ignored by TTC once NC found it not at fault
+    assert out["ttc"] == 1.0  # TTC finds it beside the ego (one lane): not at fault, on TTC's own list
 
 
 def test_lateral_contact_while_straddling_lanes_is_at_fault():
@@ -392,20 +400,22 @@ def test_ttc_slower_vehicle_ahead_vs_faster_vehicle_behind():
 
 
 def test_ttc_side_object_counts_only_in_a_risky_area():
-    # A vehicle crossing from the left at 3 m/s passes just behind the ego (no contact); the
-    # 0.9 s projection meets it beside the ego (not ahead, not behind): at fault only when
-    # the ego's rear axle is in an intersection (or it straddles lanes / leaves the road).
+    # An ego at 3 m/s; a vehicle crossing from the left at 3 m/s brushes its front left at
+    # t = 2.3 s (lateral, one lane: NC 1). TTC meets it first at step 1.4 s, offset 0.9 s,
+    # 39 deg off the heading (beside: not within the 30 deg cone, not behind): at fault only
+    # when the ego's rear axle is in an intersection (or it straddles lanes / leaves the road).
     wide = [straight_lane(0.0, width=30.0)]
-    crossing = moving_object(22.0, 10.0, -np.pi / 2, 3.0)
-    open_road = score(make_scene(lanes=wide, objects=[crossing]), constant_speed_plan(10.0))
-    junction = make_scene(lanes=wide, objects=[crossing], areas=[Area(box(-60, -15, 120, 15), keys.AreaKind.INTERSECTION)])
-    in_junction = score(junction, constant_speed_plan(10.0))
+    crossing = moving_object(8.0, 10.0, -np.pi / 2, 3.0)
+    open_road = score(make_scene(lanes=wide, objects=[crossing], ego_speed=3.0), constant_speed_plan(3.0))
+    junction = make_scene(lanes=wide, objects=[crossing], ego_speed=3.0, areas=[Area(box(-60, -15, 120, 15), keys.AreaKind.INTERSECTION)])
+    in_junction = score(junction, constant_speed_plan(3.0))
     assert open_road["nc"] == 1.0 and in_junction["nc"] == 1.0
     assert open_road["ttc"] == 1.0 and in_junction["ttc"] == 0.0
 
 
-def test_ttc_skips_objects_nc_found_not_at_fault():
-    # Side contact inside one lane: not at fault, then ignored by TTC; straddling: both fail.
+def test_ttc_skips_objects_it_found_not_at_fault():
+    # Side contact inside one lane: not at fault for NC and, on its own list, for TTC;
+    # straddling: both fail.
     y = keys.EGO_WIDTH / 2 + 1.0 - 0.05
     for y_ego, expect in ((0.0, 1.0), (1.75, 0.0)):
         neighbour = moving_object(keys.EGO_REAR_AXLE_TO_CENTER, y_ego + y, 0.0, 10.0)
@@ -464,16 +474,17 @@ def test_hc_sees_the_logged_past():
 
 
 def test_hc_shifts_accelerations_to_the_box_centre():
-    # A logged yaw rate of 1.4 rad/s before t = 0 (rear-axle acceleration 0): at the box centre
-    # a_x = 1.461 * 1.4^2 = 2.86 m/s^2 > 2.40 for several samples, so HC fails; v1 comfort
-    # (no past, rear axle) does not see it.
-    yaw_rate = np.zeros(keys.NUM_LOG)
-    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.4
-    scene = make_scene(ego_yaw_rate=yaw_rate)
-    assert score(scene, constant_speed_plan(10.0), version="v2")["hc"] == 0.0
-    assert score(scene, constant_speed_plan(10.0), version="v1")["comfort"] == 1.0
-    yaw_rate[: keys.CURRENT_INDEX - 5] = 1.0  # 1.46 m/s^2: within bounds
-    assert score(make_scene(ego_yaw_rate=yaw_rate), constant_speed_plan(10.0), version="v2")["hc"] == 1.0
+    # HC moves a_x to the box centre with the states' yaw-rate field (the logged past carries
+    # none: 0): where it reads 1.4 rad/s, a_x = 1.461 * 1.4^2 = 2.86 m/s^2 > 2.40, so HC
+    # fails; v1 comfort (rear axle) does not see it. 1.0 rad/s: 1.46 m/s^2, within bounds.
+    scene = make_scene()
+    ego = scene_arrays(scene)["world"]["ego"]
+    states = simulate_reference(scene, constant_speed_plan(10.0))
+    states[5:20, 9] = 1.4
+    assert ref.history_comfort(states, ego) == 0.0
+    assert ref.comfort_v1(states) == 1.0
+    states[5:20, 9] = 1.0
+    assert ref.history_comfort(states, ego) == 1.0
 
 
 def test_lane_offset_held_fails_lane_keeping():
