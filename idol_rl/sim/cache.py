@@ -18,6 +18,7 @@ cache folder makes two builds of one cache run one after the other.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -42,7 +43,7 @@ from idol_rl.data.dataset import (
     write_manifest,
 )
 from idol_rl.data.keys import PLAN_STEPS
-from idol_rl.sim.scorer import PDMScorer
+from idol_rl.sim.scorer import SCORER_RULES, PDMScorer
 
 CACHE_FORMAT_VERSION = 2  # 2: meta.json records the arrays' sizes and SHA-256
 META, LABELS, DONE = "meta.json", "labels.npy", "done.npy"
@@ -113,7 +114,9 @@ def build_metric_cache(
     meta: dict[str, Any] = {
         "format_version": CACHE_FORMAT_VERSION,
         "version": scorer.version,
+        "rules": SCORER_RULES,
         "human_filter": scorer.human_filter,
+        "tracker": dataclasses.asdict(scorer.tracker),
         "metrics": names,
         "num_scenes": n,
         "num_anchors": k,
@@ -123,6 +126,7 @@ def build_metric_cache(
         "dataset_world": manifest.get("world"),
         "dataset_split": manifest.get("split"),
     }
+    meta = json.loads(json.dumps(meta))  # as meta.json reads back (tuples become lists), so an interrupted build compares equal
     final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version)
     with folder_lock(final):
         _build(final, meta, scenes, anchor_tensor, scorer, names, batch_size=batch_size, overwrite=overwrite, progress=progress)
@@ -185,6 +189,13 @@ def _build(final: Path, meta: dict[str, Any], scenes, anchor_tensor: torch.Tenso
     os.replace(partial, final)
 
 
+def cache_rules(meta_or_path: dict | str | os.PathLike) -> int:
+    """The scorer rules a metric cache was scored under (its meta.json, or the cache folder);
+    caches written before the rules were recorded are rules 1."""
+    meta = meta_or_path if isinstance(meta_or_path, dict) else json.loads((Path(meta_or_path) / META).read_text())
+    return int(meta.get("rules", 1))
+
+
 def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> TensorDict:
     """A finished metric cache as a TensorDict [N] of memory-mapped ("candidates", metric)
     entries [N, K], ("candidates", "score") (the aggregate) and ("candidates", "label_valid").
@@ -196,6 +207,10 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> Tenso
         raise MetricCacheError(f"'{path}' is not a finished metric cache{hint}")
     meta = read_manifest(path / META, CACHE_FORMAT_VERSION, rebuild="rebuild it (`idol-rl cache ... overwrite=true`)",
                          error=MetricCacheError)
+    rules = cache_rules(meta)
+    if rules != SCORER_RULES:
+        raise MetricCacheError(f"'{path}' holds labels scored under scorer rules {rules}, this idol-rl scores under rules "
+                               f"{SCORER_RULES} (idol_rl.sim.scorer.SCORER_RULES): rebuild it (`idol-rl cache ... overwrite=true`)")
     check_files(path, meta, path / META, checksums=verify, error=MetricCacheError)
     # copy-on-write map: reads come from disk, a stray write never reaches the file
     labels = torch.from_numpy(np.load(path / LABELS, mmap_mode="c"))  # [N, K, M]

@@ -26,6 +26,12 @@ from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
 from idol_rl.sim.tracker import TrackerConfig, initial_state_from_log, simulate
 
 VERSIONS = ("v1", "v2")
+#: The revision of the rules the scorer follows. Bump it with every change that moves a score
+#: (a rule read anew from NAVSIM's code, a tracker or IDM default): metric caches record it and
+#: one written under other rules is refused (:func:`idol_rl.sim.cache.load_metric_cache`).
+#: 2 (2026-12-17): TTC's own ignore list, TTC cone 30 deg, stopped track 5e-2 m/s, tracker and
+#: HC start states with steering and yaw rate 0, NAVSIM's speed-fit matrix, the human filter.
+SCORER_RULES = 2
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),

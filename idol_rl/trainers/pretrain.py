@@ -38,7 +38,9 @@ from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss, total_loss
 from idol_rl.objectives.common import flat_distance
 from idol_rl.sim import PDMScorer
-from idol_rl.sim.cache import build_metric_cache, default_cache_dir, load_metric_cache
+from idol_rl.sim.cache import META as CACHE_META
+from idol_rl.sim.cache import build_metric_cache, cache_rules, default_cache_dir, load_metric_cache
+from idol_rl.sim.scorer import SCORER_RULES
 from idol_rl.trainers.common import (
     CHECKPOINT,
     Distributed,
@@ -94,8 +96,13 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     anchor_file, cache_dir = parts[2], parts[3]
     prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
-        if not cache_dir.is_dir():
-            build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False)
+        stale = cache_dir.is_dir() and (cache_dir / CACHE_META).is_file() and cache_rules(cache_dir) != SCORER_RULES
+        if stale:  # labels of older scorer rules (an idol-rl cache: build_metric_cache replaces only its own folders)
+            print(f"metric cache '{cache_dir}' was scored under scorer rules {cache_rules(cache_dir)}: rebuilding it under "
+                  f"rules {SCORER_RULES}", flush=True)
+        if stale or not cache_dir.is_dir():
+            build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False,
+                               overwrite=stale)
     sensors = configured_sensors(sensor_overrides(OmegaConf.to_container(cfg.model)))
     return {
         "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,

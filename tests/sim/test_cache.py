@@ -88,3 +88,25 @@ def test_cli_cache(dataset, capsys):
     assert "5 scenes x 6 anchors" in text and "| pdms |" in text
     assert load_metric_cache(default_cache_dir(ds, anchors, "v1"))["candidates", "comfort"].shape == (5, 6)
     assert main(["cache", f"dataset={ds}", f"anchors={anchors}", "no_such_key=1"]) == 2
+
+
+def test_cache_of_other_scorer_rules_is_refused_until_rebuilt(dataset, tmp_path):
+    """Labels scored under older rules (before SCORER_RULES was bumped, or before it was
+    recorded) are not read as today's: the load names both revisions; a rebuild replaces them."""
+    import json
+
+    from idol_rl.sim.cache import META, cache_rules
+    from idol_rl.sim.scorer import SCORER_RULES
+
+    ds, anchors = dataset
+    out = build_metric_cache(ds, anchors, version="v1", batch_size=5, out=tmp_path / "c")
+    want = load_metric_cache(out)["candidates", "score"].clone()
+    assert cache_rules(out) == SCORER_RULES
+    meta = json.loads((out / META).read_text())
+    meta.pop("rules")  # a cache written before the rules were recorded
+    (out / META).write_text(json.dumps(meta))
+    assert cache_rules(out) == 1
+    with pytest.raises(MetricCacheError, match=f"scorer rules 1, this idol-rl scores under rules {SCORER_RULES}"):
+        load_metric_cache(out)
+    build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out, overwrite=True)
+    assert torch.equal(load_metric_cache(out)["candidates", "score"], want)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -294,3 +295,21 @@ def test_runs_started_together_build_the_anchors_once(tmp_path, monkeypatch):
     for t in threads:
         t.join(20)
     assert not errors and len(built) == 1 and anchor_file.is_file()
+
+
+def test_a_metric_cache_of_older_scorer_rules_is_rebuilt(data_root, pretrained, capsys):
+    """pretrain on a data root whose metric cache an older idol-rl scored: rebuilt, said so."""
+    from omegaconf import OmegaConf
+
+    from idol_rl.sim.cache import META, cache_rules
+    from idol_rl.sim.scorer import SCORER_RULES
+    from idol_rl.trainers.pretrain import prepare_data
+
+    (cache,) = data_root.glob("*/metric_cache_*")
+    want = torch.from_numpy(np.load(cache / "labels.npy"))
+    meta = json.loads((cache / META).read_text())
+    (cache / META).write_text(json.dumps({**meta, "rules": SCORER_RULES - 1}))
+    data = prepare_data(OmegaConf.create(json.loads((pretrained / "config.json").read_text())))
+    assert "rebuilding it" in capsys.readouterr().out
+    assert cache_rules(cache) == SCORER_RULES
+    assert torch.equal(data["cache"]["candidates", "score"], want[..., -2])
