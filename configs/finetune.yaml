@@ -82,6 +82,9 @@ loss:
   sim:
     candidates: candidate        # online labels of anchor + offset
     match_atol: null             # labels lag the learner by <= update_every steps (see idol_rl/trainers/finetune.py)
+  group_selection:
+    temperature: 0.1             # pi = softmax(score / 0.1): near the arg-max the planner executes. At 1.0 (the loss default) pi puts a median
+                                 #   0.32 on its top candidate and fine-tuning lowered the chosen PDMS even on its own train scenes (README)
   group_offset:                  # the exploration Gaussian of the collector
     sigma: ${collector.exploration.sigma}
     degree: ${collector.exploration.degree}
