@@ -7,21 +7,26 @@
   target (current and future), the world model's latent changes and the IDM's spatial map
   per refinement iteration;
 * :func:`training_curves` (a run's csv logs) and :func:`submetric_bars` (report.json);
-* :func:`select_scenes`: scene indices by count, list, ``worst:N`` or ``regret:N``.
+* :func:`select_scenes`: scene indices by count, list, ``worst:N`` or ``regret:N``;
+* :func:`write_html_report`: report.html, the evaluation's tables, curves, sub-metric bars
+  and a scene gallery in one self-contained page.
 
 Each picture function returns a figure, or with ``path`` writes a PNG atomically and returns
-the path, so a report can embed the figures or the files.
+the path, so a report can embed the figures or the files; :func:`figure_rgb` renders a
+figure to an RGB array (for an HTML page, a logger or an animation).
 """
 
-from idol_rl.viz.common import COLOURS, DPI, save_figure
-from idol_rl.viz.curves import read_scalars, submetric_bars, training_curves
+from idol_rl.viz.common import COLOURS, DPI, figure_rgb, png_bytes, save_figure, write_public
+from idol_rl.viz.curves import read_losses, read_scalars, run_scalars, submetric_bars, training_curves
 from idol_rl.viz.events import step_events
 from idol_rl.viz.evidence import PLAN_NAMES, PlanEvidence, SceneEvidence, explain_scenes
 from idol_rl.viz.internals import inputs_panel
+from idol_rl.viz.report import HTMLReport, gallery_picks, markdown_html, write_html_report
 from idol_rl.viz.scene import scene_bev
 from idol_rl.viz.select import parse_scene_selector, select_scenes
 
 __all__ = [
-    "COLOURS", "DPI", "PLAN_NAMES", "PlanEvidence", "SceneEvidence", "explain_scenes", "inputs_panel", "parse_scene_selector",
-    "read_scalars", "save_figure", "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves",
+    "COLOURS", "DPI", "PLAN_NAMES", "HTMLReport", "PlanEvidence", "SceneEvidence", "explain_scenes", "figure_rgb", "gallery_picks",
+    "inputs_panel", "markdown_html", "parse_scene_selector", "png_bytes", "read_losses", "read_scalars", "run_scalars", "save_figure",
+    "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves", "write_html_report", "write_public",
 ]

@@ -13,6 +13,7 @@ global figure registry (nothing to close, nothing leaks between calls), rendered
 
 from __future__ import annotations
 
+import io
 import os
 from pathlib import Path
 
@@ -65,15 +66,50 @@ def bev_class_image(classes) -> np.ndarray:
     return palette[np.clip(classes, 0, len(palette) - 1)]
 
 
+def figure_rgb(fig: Figure, *, dpi: int = DPI) -> np.ndarray:
+    """The figure rendered by Agg at ``dpi``: an RGB image [H, W, 3] uint8 (what a gymnasium
+    ``rgb_array`` render, a GIF frame or a logger image holds). The figure is cleared afterwards."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    try:
+        fig.set_dpi(dpi)
+        canvas = FigureCanvasAgg(fig)
+        canvas.draw()
+        return np.array(canvas.buffer_rgba())[..., :3]  # a copy: the canvas buffer dies with the figure
+    finally:
+        fig.clear()
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """PNG file bytes of an RGB image [H, W, 3] uint8."""
+    from PIL import Image
+
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"png_bytes: expected an RGB image [H, W, 3] uint8, got {list(image.shape)} {image.dtype}")
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG")
+    return buf.getvalue()
+
+
 def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = DPI) -> Path:
     """Write ``fig`` as a PNG at ``path`` through a temporary file and a rename (a reader never
     sees half a picture) and return the path. The figure is cleared afterwards."""
-    path = Path(path)
+    buf = io.BytesIO()
     try:
-        atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=dpi))
+        fig.savefig(buf, format="png", dpi=dpi)
     finally:
         fig.clear()
-    path.chmod(0o666 & ~_umask())  # a picture is for others to read (the temporary file was private)
+    return write_public(path, buf.getvalue())
+
+
+def write_public(path: str | os.PathLike, data: bytes) -> Path:
+    """Write ``data`` at ``path`` atomically (a temporary file and a rename) with the umask's
+    permissions, not the temporary file's private 0600: pictures and reports are for others
+    to read. Returns the path."""
+    path = Path(path)
+    atomic_write(path, lambda f: f.write(data))
+    path.chmod(0o666 & ~_umask())
     return path
 
 

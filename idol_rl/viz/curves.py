@@ -45,15 +45,43 @@ def read_scalars(run_dir: str | os.PathLike) -> dict[str, tuple[np.ndarray, np.n
     return out
 
 
-def training_curves(run_dir: str | os.PathLike, path: str | os.PathLike | None = None, *, dpi: int = DPI,
+def read_losses(run_dir: str | os.PathLike, experiment: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The per-step loss terms of a run's ``losses.json`` (written by pretrain and finetune
+    whatever the logger) as :func:`read_scalars` names them: ``<experiment>/train/<term>`` ->
+    (steps 1..n, values). FileNotFoundError when the run has none."""
+    path = Path(run_dir) / "losses.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no losses.json in '{run_dir}' (pretrain and finetune write one at the end of training)")
+    history = json.loads(path.read_text())
+    terms = list(dict.fromkeys(k for row in history for k in row))
+    out = {}
+    for term in terms:
+        rows = [(i + 1, row[term]) for i, row in enumerate(history) if term in row]
+        out[f"{experiment}/train/{term}"] = (np.array([r[0] for r in rows], dtype=np.float64), np.array([r[1] for r in rows], dtype=np.float64))
+    return out
+
+
+def run_scalars(run_dir: str | os.PathLike, experiment: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """A run's training scalars: its csv logs (:func:`read_scalars`, with ``logger=csv``: the
+    lr and throughput too), else the loss terms of its losses.json (:func:`read_losses`)."""
+    try:
+        return read_scalars(run_dir)
+    except FileNotFoundError:
+        return read_losses(run_dir, experiment)
+
+
+def training_curves(run: str | os.PathLike | Mapping, path: str | os.PathLike | None = None, *, dpi: int = DPI,
                     groups: tuple[str, ...] = CURVE_GROUPS) -> Figure | Path:
     """One panel per training scalar of the run (every loss term, the learning rate, the
     throughput; each experiment of the run, pretrain / finetune, in its own panels): the raw
     values and their running mean over ``SMOOTH`` points, losses on a log axis when positive.
+    ``run``: a run folder (its csv logs) or scalars already read (:func:`run_scalars`).
     With ``path``, write a PNG (atomically) and return the path; otherwise the figure."""
-    scalars = {name: v for name, v in read_scalars(run_dir).items() if name.split("/")[1] in groups and len(v[0]) > 1}
+    source = run if isinstance(run, Mapping) else read_scalars(run)
+    scalars = {name: v for name, v in source.items() if name.split("/")[1] in groups and len(v[0]) > 1}
+    where = "the scalars given" if isinstance(run, Mapping) else f"the csv logs of '{run}'"
     if not scalars:
-        raise FileNotFoundError(f"the csv logs of '{run_dir}' hold no {'/'.join(groups)} scalar with two points or more")
+        raise FileNotFoundError(f"{where} hold no {'/'.join(groups)} scalar with two points or more")
     names = sorted(scalars, key=_curve_order)
     cols = min(4, len(names))
     rows = math.ceil(len(names) / cols)
@@ -71,7 +99,8 @@ def training_curves(run_dir: str | os.PathLike, path: str | os.PathLike | None =
         ax.set_xlabel("step", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.grid(alpha=0.3)
-    fig.suptitle(f"training curves of {Path(run_dir).name} (light: logged, dark: mean of the last {SMOOTH} logged)")
+    name = "" if isinstance(run, Mapping) else f" of {Path(run).name}"
+    fig.suptitle(f"training curves{name} (light: logged, dark: mean of the last {SMOOTH} logged)")
     return fig if path is None else save_figure(fig, path, dpi=dpi)
 
 

@@ -81,3 +81,20 @@ def test_scene_selectors():
     assert select_scenes("regret", 2, agg, oracle) == [3, 2]
     with pytest.raises(ValueError, match="oracle"):
         select_scenes("regret", 2, agg)
+
+
+def test_run_scalars_fall_back_to_losses_json(tmp_path):
+    """A run logged with wandb (no csv) still has its loss terms per step in losses.json."""
+    from idol_rl.viz import read_losses, run_scalars
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "losses.json").write_text(json.dumps([{"loss_total": 3.0, "loss_im": 1.0}, {"loss_total": 2.0}, {"loss_total": 1.5, "loss_im": 0.5}]))
+    scalars = run_scalars(run, "finetune")
+    assert {k: [a.tolist() for a in v] for k, v in scalars.items()} == {k: [a.tolist() for a in v] for k, v in read_losses(run, "finetune").items()}
+    steps, values = scalars["finetune/train/loss_im"]
+    assert steps.tolist() == [1, 3] and values.tolist() == [1.0, 0.5]
+    assert [ax.get_title() for ax in training_curves(scalars).axes] == ["finetune/train/loss_total", "finetune/train/loss_im"]
+    assert set(run_scalars(fake_run(tmp_path), "pretrain")) >= {"pretrain/train/loss_total"}  # csv logs first
+    with pytest.raises(FileNotFoundError, match="no losses.json"):
+        read_losses(tmp_path / "nothing", "pretrain")
