@@ -10,3 +10,7 @@ batch_size: 16           # test scenes per scoring call
 ego_mlp_steps: 400       # full-batch Adam steps of the ego-status MLP baseline
 threads: 0               # torch CPU threads; 0 keeps torch's default
 progress: false
+report:                  # report.html in out beside report.md (idol_rl/viz/report.py): tables, curves, sub-metric bars, scene gallery
+  html: true             # false: no report.html
+  gallery: 2             # scenes per gallery row (best, worst, largest regret); 0: none
+  dpi: 72                # resolution of the report's pictures

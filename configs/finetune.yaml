@@ -88,3 +88,9 @@ loss:
     baseline: candidate          # a sample is praised only when it beats the candidate it was drawn around
     positive_only: true          # bounded regression toward the better samples (the plain gradient diverged on replayed rows)
     eps: 0.05                    # added to the group std: groups whose samples differ by less carry little weight
+
+report:                          # report.html beside report.md (idol_rl/viz/report.py): its tables, the training curves, the
+                                 #   sub-metric bars and a scene gallery, every picture embedded (opens offline); logged as images too
+  html: true                     # false: no report.html (and no pictures drawn or logged)
+  gallery: 2                     # scenes per gallery row (best, worst, largest regret; after finetune: most improved); 0: none
+  dpi: 72                        # resolution of the report's pictures (a scene: 864 x 612 pixels at 72)

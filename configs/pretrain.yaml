@@ -56,3 +56,9 @@ eval:
   batch_size: 16                 # test scenes per scoring call
   baselines: true                # also score constant velocity, the ego-status MLP, PDM-Closed and the human log
   ego_mlp_steps: 400             # full-batch Adam steps of the ego-status MLP baseline
+
+report:                          # report.html beside report.md (idol_rl/viz/report.py): its tables, the training curves, the
+                                 #   sub-metric bars and a scene gallery, every picture embedded (opens offline); logged as images too
+  html: true                     # false: no report.html (and no pictures drawn or logged)
+  gallery: 2                     # scenes per gallery row (best, worst, largest regret; after finetune: most improved); 0: none
+  dpi: 72                        # resolution of the report's pictures (a scene: 864 x 612 pixels at 72)

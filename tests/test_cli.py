@@ -76,7 +76,11 @@ def test_each_command_has_help_listing_its_keys(capsys):
     ("pretrain", ["train.steps=-5"], "key 'train.steps' must be >= 1, got -5"),
     ("pretrain", ["train.steps=abc"], "key 'train.steps': Value 'abc'"),
     ("pretrain", ["data.test_scenes=0"], "key 'data.test_scenes' must be >= 1"),
-    ("pretrain", ["logger=tensorboard"], "key 'logger' must be one of ['wandb', 'csv', 'none']"),
+    ("pretrain", ["logger=mlflow"], "key 'logger' must be one of ['wandb', 'csv', 'none']"),
+    ("pretrain", ["report.gallery=-1"], "key 'report.gallery' must be >= 0, got -1"),
+    ("pretrain", ["report.html=maybe"], "key 'report.html'"),
+    ("finetune", ["checkpoint=nowhere", "report.dpi=5"], "key 'report.dpi' must be >= 10, got 5"),
+    ("eval", ["checkpoint=nowhere", "report.gallery=abc"], "key 'report.gallery': Value 'abc'"),
     ("pretrain", ["train.min_lr_ratio=2"], "key 'train.min_lr_ratio' must be <= 1.0"),
     ("pretrain", ["model.d_model=abc"], "d_model"),
     ("finetune", ["checkpoint=nowhere", "collector.batch_size=0"], "key 'collector.batch_size' must be >= 1"),
@@ -87,7 +91,7 @@ def test_bad_values_are_refused_before_any_work_naming_the_key(tmp_path, capsys,
     """Issue 13 defect 7: train.steps=-5 was accepted, train.steps=abc failed after the data
     preparation and left a run folder that blocked the retry."""
     paths = {"pretrain": [f"run_dir={tmp_path / 'run'}", f"data.root={tmp_path / 'data'}"],
-             "finetune": [f"run_dir={tmp_path / 'run'}"], "generate": [f"out={tmp_path / 'data'}"]}[command]
+             "finetune": [f"run_dir={tmp_path / 'run'}"], "generate": [f"out={tmp_path / 'data'}"], "eval": [f"out={tmp_path / 'eval'}"]}[command]
     assert main([command, *args, *paths]) == 1
     assert named in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []  # nothing written: the retry is not blocked

@@ -1,5 +1,6 @@
 """``idol-rl eval checkpoint=RUN``: score a trained planner (and the baselines) on its test split:
-report.md (PDMS table and diagnostics), report.json, diagnostics.json and per_scene.csv in ``out``."""
+report.md (PDMS table and diagnostics), report.json, diagnostics.json, per_scene.csv and
+(``report.html=true``) report.html in ``out``."""
 
 from __future__ import annotations
 
@@ -13,9 +14,11 @@ def eval_command(cfg: DictConfig) -> int:
     import torch
 
     from idol_rl.commands.schema import Eval, check_config
-    from idol_rl.trainers.common import load_checkpoint
+    from idol_rl.data import load_scenes
+    from idol_rl.sim import PDMScorer
+    from idol_rl.trainers.common import load_checkpoint, write_report_html
     from idol_rl.trainers.finetune import planner_from_checkpoint
-    from idol_rl.trainers.pretrain import evaluate, prepare_data
+    from idol_rl.trainers.pretrain import PLANNER_AGENT, evaluate, prepare_data
 
     check_config(cfg, Eval)
     if int(cfg.threads) > 0:
@@ -27,11 +30,16 @@ def eval_command(cfg: DictConfig) -> int:
     run_cfg.eval.ego_mlp_steps = int(cfg.ego_mlp_steps)
     candidates = cfg.reward_candidates or state["model_config"]["reward"]["eval_candidates"] or state["model_config"]["reward"]["candidates"]
     planner = planner_from_checkpoint(state, str(candidates))
-    evaluation = evaluate(run_cfg, planner, prepare_data(run_cfg, build=False), with_baselines=bool(cfg.baselines))
-    out = Path(cfg.out) if cfg.out else (Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent) / "eval"
+    data = prepare_data(run_cfg, build=False)
+    evaluation = evaluate(run_cfg, planner, data, with_baselines=bool(cfg.baselines))
+    run_dir = Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent
+    out = Path(cfg.out) if cfg.out else run_dir / "eval"
     out.mkdir(parents=True, exist_ok=True)
     title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({run_cfg.scorer_version} scorer, values x 100)"
     evaluation.write(out, title)
+    write_report_html(cfg.report, out, evaluation, title, run_dir=run_dir, experiment="finetune" if "finetune_config" in state else "pretrain",
+                      scenes=load_scenes(data["test"]), features=data["test_features"], scorer=PDMScorer(str(run_cfg.scorer_version)),
+                      planner=planner, agent=PLANNER_AGENT, batch_size=int(cfg.batch_size))
     print(evaluation.markdown(title))
     print(f"report folder: {out}")
     return 0

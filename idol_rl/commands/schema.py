@@ -20,6 +20,7 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+#: the ``logger=`` choices (:func:`idol_rl.trainers.common.make_logger` builds them)
 LOGGERS = ("wandb", "csv", "none")
 
 
@@ -87,6 +88,15 @@ class PretrainEval:
 
 
 @dataclass
+class Report:
+    """report.html beside report.md (:func:`idol_rl.viz.report.write_html_report`)."""
+
+    html: bool = MISSING
+    gallery: int = _int(ge=0)
+    dpi: int = _int(ge=10, le=600)
+
+
+@dataclass
 class Run:
     """The keys every training command shares."""
 
@@ -107,6 +117,7 @@ class Pretrain(Run):
     reward_stage: RewardStage = field(default_factory=RewardStage)
     init: Init = field(default_factory=Init)
     eval: PretrainEval = field(default_factory=PretrainEval)
+    report: Report = field(default_factory=Report)
 
 
 @dataclass
@@ -154,6 +165,7 @@ class Finetune(Run):
     collector: Collector = field(default_factory=Collector)
     train: FinetuneTrain = field(default_factory=FinetuneTrain)
     eval: FinetuneEval = field(default_factory=FinetuneEval)
+    report: Report = field(default_factory=Report)
 
 
 @dataclass
@@ -177,6 +189,7 @@ class Eval:
     ego_mlp_steps: int = _int(ge=0)
     threads: int = _int(ge=0)
     progress: bool = MISSING
+    report: Report = field(default_factory=Report)
 
 
 @dataclass

@@ -229,6 +229,40 @@ def close_logger(logger) -> None:
         experiment.finish()
 
 
+def log_images(logger, images: Mapping[str, np.ndarray], step: int) -> list[str]:
+    """Log RGB images [H, W, 3] uint8 (name -> image) with the loggers that show images: wandb
+    (``wandb.Image``); the csv logger keeps scalars only, so nothing is logged there
+    (report.html holds the same pictures). Returns the names logged."""
+    if logger is None or not images:
+        return []
+    from torchrl.record.loggers import WandbLogger
+
+    if isinstance(logger, WandbLogger):
+        import wandb
+
+        logger.log_metrics({name: wandb.Image(np.asarray(image)) for name, image in images.items()}, step=step)
+        return list(images)
+    return []
+
+
+def write_report_html(report: DictConfig, out_dir: Path, evaluation, title: str, *, logger=None, step: int = 0, **gallery):
+    """report.html beside report.md when ``report.html`` (configs ``report`` group;
+    :func:`idol_rl.viz.report.write_html_report` with ``report.gallery`` scenes per gallery row
+    at ``report.dpi``, ``gallery``: its other arguments), its pictures logged as images at
+    ``step`` (:func:`log_images`). Prints the added seconds; returns the
+    :class:`idol_rl.viz.report.HTMLReport`, or None when off."""
+    if not bool(report.html):
+        return None
+    from idol_rl.viz.report import write_html_report
+
+    written = write_html_report(out_dir, evaluation, title, gallery=int(report.gallery), dpi=int(report.dpi), **gallery)
+    logged = log_images(logger, written.images, step)
+    notes = "".join(f"; {n}" for n in written.notes)
+    print(f"wrote {written.path} in {written.seconds:.1f} s ({len(written.images)} pictures{', logged as images' if logged else ''}{notes})",
+          flush=True)
+    return written
+
+
 def log_scalars(logger, values: dict[str, float], step: int) -> None:
     if logger is None:
         return
@@ -271,7 +305,7 @@ def config_differences(stored: Mapping[str, Any], wanted: Mapping[str, Any] | Di
 #: keys a resume may change: how the run is watched and where it runs, not what it computes
 #: (the evaluation after training reads ``eval.*`` afresh)
 RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "data.workers", "train.log_every",
-               "train.checkpoint_every", "eval.")
+               "train.checkpoint_every", "eval.", "report.")
 
 
 def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int, *, record: bool = True) -> list[str]:

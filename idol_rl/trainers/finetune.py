@@ -88,8 +88,12 @@ from idol_rl.trainers.common import (
     save_checkpoint,
     seed_everything,
     set_rng_state,
+    write_report_html,
 )
 from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, cache_rows, label_priors, prepare_data
+
+#: the planner's names in the before / after tables
+PRETRAINED_AGENT, FINETUNED_AGENT = "idol (pretrained)", "idol (fine-tuned)"
 
 
 def planner_from_checkpoint(state: dict, reward_candidates: str) -> IDOLPlanner:
@@ -238,10 +242,10 @@ def finetune(cfg: DictConfig) -> int:
 
     mode = str(cfg.reward_candidates)
     planner = planner_from_checkpoint(source, mode)
-    agents = {"idol (pretrained)": planner_agent(planner)}
+    agents = {PRETRAINED_AGENT: planner_agent(planner)}
     pretrained_mode = source["model_config"]["reward"]["eval_candidates"] or source["model_config"]["reward"]["candidates"]
     if mode != pretrained_mode:  # the switch alone changes what is selected: show both
-        agents = {"idol (pretrained)": planner_agent(planner_from_checkpoint(source, pretrained_mode)),
+        agents = {PRETRAINED_AGENT: planner_agent(planner_from_checkpoint(source, pretrained_mode)),
                   f"idol (pretrained, reward heads on {mode}s)": planner_agent(planner)}
     before = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
     train_scenes = load_scenes(data["train"])
@@ -272,6 +276,7 @@ def finetune(cfg: DictConfig) -> int:
     collector = MultiCandidateCollector(create, num_workers=workers) if workers > 0 else create()
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     step = 0
+    history = []  # per-step loss terms (losses.json: the report's curves whatever the logger), kept across resumes
     if state is not None:
         fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         planner.load_state_dict(state["model"], strict=True)
@@ -283,6 +288,7 @@ def finetune(cfg: DictConfig) -> int:
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
         step = int(state["step"])
+        history = list(state.get("history", []))
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "finetune")
     collect_iter = iter(collector)
@@ -325,6 +331,7 @@ def finetune(cfg: DictConfig) -> int:
                 collector.update_policy_weights_(planner)
             terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
             terms["loss_total"] = float(total.detach())
+            history.append(terms)
             for k, v in terms.items():
                 running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
             bar.update()
@@ -340,10 +347,12 @@ def finetune(cfg: DictConfig) -> int:
                 save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                           "collector": collector.state_dict(), "rng": rng_state(), "step": step,
                                           "model_config": planner.config_dict(), "anchors": source["anchors"],
-                                          "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True)})
+                                          "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True),
+                                          "history": history})
     finally:
         bar.close()
         collector.shutdown()
+    dump_json(run_dir / "losses.json", history)
     moved = weight_change(initial, planner)
     dump_json(run_dir / "weight_change.json", moved)
     log_scalars(logger, {f"weights/{k}": v for k, v in moved.items()}, step)
@@ -357,7 +366,7 @@ def finetune(cfg: DictConfig) -> int:
         print(f"train split, first {int(cfg.eval.train_scenes)} scenes (chosen candidate, values x 100): "
               + "; ".join(f"{m} {100 * on_train['before'][m]:.1f} -> {100 * on_train['after'][m]:.1f}" for m in on_train["before"]),
               flush=True)
-    after = score_scenes(test, data["test_features"], {"idol (fine-tuned)": planner_agent(planner)}, scorer,
+    after = score_scenes(test, data["test_features"], {FINETUNED_AGENT: planner_agent(planner)}, scorer,
                          batch_size=int(cfg.eval.batch_size), candidates=True)
     labelled = load_scenes(data.get("labelled", data["train"]))  # the split the metric cache labels
     priors, _ = label_priors(cache_rows(labelled, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),
@@ -366,10 +375,17 @@ def finetune(cfg: DictConfig) -> int:
     log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)
     title = f"PDMS before / after reward fine-tuning ({int(test.shape[0])} test scenes, {version} scorer, values x 100)"
     evaluation.write(run_dir, title)
+    # the gallery draws the pretrained planner's choice (as the "before" agent scored it) beside the fine-tuned one
+    html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="finetune",
+                             scenes=test, features=data["test_features"], scorer=scorer, planner=planner, agent=FINETUNED_AGENT,
+                             before_planner=planner_from_checkpoint(source, pretrained_mode), before_agent=PRETRAINED_AGENT,
+                             batch_size=int(cfg.eval.batch_size))
+    timing["report_html_s"] = 0.0 if html is None else html.seconds
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {**timing, "total_s": total_s, "steps": steps})
     close_logger(logger)
     print(evaluation.markdown(title))
-    print(f"wall time {total_s:.0f} s (collecting + scoring {timing['collect_s']:.0f} s, model {timing['model_s']:.0f} s)")
+    print(f"wall time {total_s:.0f} s (collecting + scoring {timing['collect_s']:.0f} s, model {timing['model_s']:.0f} s, "
+          f"report.html {timing['report_html_s']:.0f} s)")
     print(f"run folder: {run_dir}")
     return 0

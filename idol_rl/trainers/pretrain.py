@@ -60,6 +60,7 @@ from idol_rl.trainers.common import (
     sensor_overrides,
     set_rng_state,
     split_dir,
+    write_report_html,
 )
 from idol_rl.trainers.reward_stage import train_reward_stage
 
@@ -67,6 +68,8 @@ from idol_rl.trainers.reward_stage import train_reward_stage
 SELECTION_TERMS = ("policy", "group_selection")
 FEATURE_KEYS = (("obs", "camera"), ("obs", "lidar"), ("target", "bev_semantic"), ("target", "bev_semantic_future"))
 SCENE_KEYS = (("obs", "ego_status"),)
+#: the planner's name in the evaluation tables
+PLANNER_AGENT = "idol (ours)"
 
 
 def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
@@ -288,7 +291,7 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
     with the planner's reward-learning diagnostics (every candidate scored, heads against the
     per-anchor prior of the metric cache) and the per-family and per-scene figures."""
     scorer = PDMScorer(str(cfg.scorer_version))
-    agents = {"idol (ours)": planner_agent(planner)}
+    agents = {PLANNER_AGENT: planner_agent(planner)}
     train_scenes = load_scenes(data["train"])
     if with_baselines:
         mlp = train_ego_mlp(train_scenes["obs", "ego_status"].clone(), train_scenes["expert", "trajectory"].clone(), steps=int(cfg.eval.ego_mlp_steps), seed=int(cfg.seed))
@@ -444,13 +447,18 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     n_test = int(cfg.data.test_scenes)
     title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {cfg.scorer_version} scorer, values x 100)"
     evaluation.write(run_dir, title)
+    html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="pretrain",
+                             scenes=load_scenes(data["test"]), features=data["test_features"], scorer=PDMScorer(str(cfg.scorer_version)),
+                             planner=planner, agent=PLANNER_AGENT, batch_size=int(cfg.eval.batch_size))
+    report_s = 0.0 if html is None else html.seconds
     total_s = time.perf_counter() - wall
-    dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "reward_stage_s": stage_s, "eval_s": eval_s, "total_s": total_s, "steps": steps,
+    dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "reward_stage_s": stage_s, "eval_s": eval_s,
+                                        "report_html_s": report_s, "total_s": total_s, "steps": steps,
                                         "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
                                         "replicas_equal": replicas_equal})
     close_logger(logger)
     print(evaluation.markdown(title))
     print(f"wall time {total_s:.0f} s (data {prep_s:.0f} s, training {train_s:.0f} s, reward stage {stage_s:.0f} s, "
-          f"evaluation {eval_s:.0f} s)")
+          f"evaluation {eval_s:.0f} s, report.html {report_s:.0f} s)")
     print(f"run folder: {run_dir}")
     return 0

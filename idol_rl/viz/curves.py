@@ -62,12 +62,18 @@ def read_losses(run_dir: str | os.PathLike, experiment: str) -> dict[str, tuple[
 
 
 def run_scalars(run_dir: str | os.PathLike, experiment: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """A run's training scalars: its csv logs (:func:`read_scalars`, with ``logger=csv``: the
-    lr and throughput too), else the loss terms of its losses.json (:func:`read_losses`)."""
-    try:
-        return read_scalars(run_dir)
-    except FileNotFoundError:
-        return read_losses(run_dir, experiment)
+    """A run's training scalars: the loss terms of every step (losses.json, :func:`read_losses`),
+    and the other scalars of its csv logs (:func:`read_scalars`, with ``logger=csv``: the lr,
+    the throughput, ... every ``train.log_every`` steps). FileNotFoundError when it has neither."""
+    out = {}
+    for read in (lambda: read_losses(run_dir, experiment), lambda: read_scalars(run_dir)):
+        try:
+            out.update({k: v for k, v in read().items() if k not in out})
+        except FileNotFoundError:
+            pass
+    if not out:
+        raise FileNotFoundError(f"'{run_dir}' has neither losses.json nor csv logs (logger=csv)")
+    return out
 
 
 def training_curves(run: str | os.PathLike | Mapping, path: str | os.PathLike | None = None, *, dpi: int = DPI,

@@ -12,7 +12,7 @@ from idol_rl.cli import compose, main
 
 TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1",
         "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2",
-        "reward_stage.steps=3"]
+        "reward_stage.steps=3", "report.html=false"]
 
 
 @pytest.fixture(scope="module")
@@ -63,10 +63,18 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
     # from the plain initialisation: init.anchor_prior / init.zero_offsets start L_im and L_off at the
     # best scene-independent values, which 16 steps on 24 scenes do not beat (tests/trainers/test_init.py)
     code = main(["pretrain", *tiny(data_root, run, "train.steps=16", "train.lr=2e-3", "train.checkpoint_every=8",
-                                   "init.anchor_prior=false", "init.zero_output=false", "init.zero_offsets=false")])
+                                   "init.anchor_prior=false", "init.zero_output=false", "init.zero_offsets=false",
+                                   "report.html=true", "report.gallery=1", "report.dpi=20")])
     assert code == 0
-    out = capsys.readouterr().out.strip().splitlines()
+    text = capsys.readouterr().out
+    out = text.strip().splitlines()
     assert out[-1] == f"run folder: {run}"
+    # report.html beside report.md: its tables, curves, bars and a gallery of 1 scene per row (tests/viz/test_report.py)
+    html = (run / "report.html").read_text()
+    assert html.count("<table>") == (run / "report.md").read_text().count("\n|---") and "<td>idol (ours)</td>" in html
+    assert html.count('src="data:image/png;base64,') == 2 + 3 and "largest regret" in html
+    assert f"wrote {run / 'report.html'} in " in text and "report.html " in out[-2]
+    assert json.loads((run / "timing.json").read_text())["report_html_s"] > 0
     report = json.loads((run / "report.json").read_text())
     assert set(report) == {"idol (ours)", "constant velocity", "ego-status MLP", "PDM-Closed (privileged)", "human log"}
     for row in report.values():
@@ -95,12 +103,13 @@ def pretrained(data_root, tmp_path_factory):
 
 
 FINETUNE = ["train.steps=4", "collector.batch_size=2", "collector.collect_every=1", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
-            "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null"]
+            "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null", "report.html=false"]
 
 
-def finetune_spying_pushes(monkeypatch, cls, target_planner, args) -> list[bool]:
+def finetune_spying_pushes(monkeypatch, cls, target_planner, args, *, report: bool = False) -> list[bool]:
     """Run finetune with ``cls._maybe_fallback_update`` spied: one entry per weight push, True
-    when the collector's planner (``target_planner(collector)``) then equals the learner's."""
+    when the collector's planner (``target_planner(collector)``) then equals the learner's.
+    ``report``: with report.html (2 scenes per gallery row at 20 dpi)."""
     pushes = []
     original = cls._maybe_fallback_update
 
@@ -110,7 +119,8 @@ def finetune_spying_pushes(monkeypatch, cls, target_planner, args) -> list[bool]
         pushes.append(all(torch.equal(a, b) for a, b in pairs))
 
     monkeypatch.setattr(cls, "_maybe_fallback_update", spy)
-    assert main(["finetune", *args, *FINETUNE]) == 0
+    html = ["report.html=true", "report.gallery=2", "report.dpi=20"] if report else []
+    assert main(["finetune", *args, *(a for a in FINETUNE if not (report and a.startswith("report."))), *html]) == 0
     return pushes
 
 
@@ -119,9 +129,12 @@ def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path
 
     ft = tmp_path / "ft"
     args = [f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0"]
-    assert finetune_spying_pushes(monkeypatch, CandidateCollector, lambda c: c.policy.planner, args) == [True, True]
+    assert finetune_spying_pushes(monkeypatch, CandidateCollector, lambda c: c.policy.planner, args, report=True) == [True, True]
     report = json.loads((ft / "report.json").read_text())
     assert set(report) == {"idol (pretrained)", "idol (fine-tuned)"}
+    html = (ft / "report.html").read_text()  # before vs after
+    assert "most improved by fine-tuning" in html and "(pretrained " in html
+    assert html.count('src="data:image/png;base64,') == 2 + 3 * 2 and len(json.loads((ft / "losses.json").read_text())) == 4
     pre_w = torch.load(pretrained / "checkpoint.pt", weights_only=True)["model"]
     ft_w = torch.load(ft / "checkpoint.pt", weights_only=True)["model"]
     assert any(not torch.equal(pre_w[k], ft_w[k]) for k in pre_w)
@@ -231,7 +244,10 @@ def test_data_root_is_stored_absolute_and_eval_never_builds_data(data_root, tmp_
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
-    assert main(["eval", f"checkpoint={run}", "baselines=false", "batch_size=2"]) == 0
+    assert main(["eval", f"checkpoint={run}", "baselines=false", "batch_size=2", "report.gallery=1", "report.dpi=20"]) == 0
+    assert "<td>idol (ours)</td>" in (run / "eval" / "report.html").read_text()
+    assert main(["eval", f"checkpoint={run}", "baselines=false", "batch_size=2", f"out={tmp_path / 'quiet'}", "report.html=false"]) == 0
+    assert not (tmp_path / "quiet" / "report.html").exists() and (tmp_path / "quiet" / "report.md").is_file()
     state["config"]["data"]["root"] = data_root.name  # a checkpoint of before: relative root
     torch.save(state, tmp_path / "old.pt")
     capsys.readouterr()

@@ -21,9 +21,10 @@ from idol_rl.commands.sweep import (
 
 TINY = ["data.train_scenes=8", "data.seed=5", "data.test_scenes=2", "model.num_anchors=8", "data.workers=1", "progress=false", "logger=none",
         "threads=1", "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1",
-        "train.steps=3", "train.log_every=3", "train.checkpoint_every=3", "reward_stage.steps=2"]
+        "train.steps=3", "train.log_every=3", "train.checkpoint_every=3", "reward_stage.steps=2",
+        "report.html=false"]
 FINETUNE = ["train.steps=2", "collector.workers=0", "collector.batch_size=2", "buffer.batch_size=2", "collector.update_every=2",
-            "logger=none", "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null"]
+            "logger=none", "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null", "report.html=false"]
 
 
 def shared_data_root(tmp_path_factory):

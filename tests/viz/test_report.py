@@ -132,7 +132,8 @@ def test_report_is_written_whole_or_not_at_all(report, tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
     monkeypatch.undo()
     quiet = write_html_report(tmp_path, evaluation, "t", run_dir=tmp_path / "no_run", experiment="pretrain", gallery=0)
-    assert any(n.startswith("training curves: no losses.json") for n in quiet.notes) and "gallery: off" in quiet.notes[-1]
+    assert any(n.startswith("training curves: ") and "neither losses.json nor csv" in n for n in quiet.notes)
+    assert "gallery: off" in quiet.notes[-1]
     assert set(quiet.images) == {"report/submetrics"} and [p.name for p in tmp_path.iterdir()] == [REPORT_HTML]
 
 

@@ -95,6 +95,11 @@ def test_run_scalars_fall_back_to_losses_json(tmp_path):
     steps, values = scalars["finetune/train/loss_im"]
     assert steps.tolist() == [1, 3] and values.tolist() == [1.0, 0.5]
     assert [ax.get_title() for ax in training_curves(scalars).axes] == ["finetune/train/loss_total", "finetune/train/loss_im"]
-    assert set(run_scalars(fake_run(tmp_path), "pretrain")) >= {"pretrain/train/loss_total"}  # csv logs first
+    both = fake_run(tmp_path)  # csv logs every 10 steps; losses.json every step, which wins for the loss terms
+    (both / "losses.json").write_text(json.dumps([{"loss_total": 1.0 / (i + 1)} for i in range(40)]))
+    scalars = run_scalars(both, "pretrain")
+    assert len(scalars["pretrain/train/loss_total"][0]) == 40 and len(scalars["pretrain/train/lr"][0]) == 30
     with pytest.raises(FileNotFoundError, match="no losses.json"):
         read_losses(tmp_path / "nothing", "pretrain")
+    with pytest.raises(FileNotFoundError, match="neither losses.json nor csv logs"):
+        run_scalars(tmp_path / "nothing", "pretrain")
