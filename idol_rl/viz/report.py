@@ -211,6 +211,10 @@ def write_html_report(out_dir: str | os.PathLike, evaluation, title: str, *, run
         parts.append("</section>")
     parts.append('<section id="gallery"><h2>Scenes</h2>')
     if gallery > 0 and planner is not None and scenes is not None:
+        if not agent or features is None or scorer is None:
+            raise ValueError("write_html_report: a gallery needs the planner's agent name, the test features and the scorer "
+                             f"(got agent={agent!r}, features {'given' if features is not None else 'None'}, "
+                             f"scorer {'given' if scorer is not None else 'None'})")
         aggregate = scorer.aggregate_key
         picks = gallery_picks(evaluation.rows, aggregate, agent, count=gallery, before=before_agent)
         wanted = list(dict.fromkeys(i for row in picks.values() for i in row))

@@ -131,6 +131,9 @@ def test_report_is_written_whole_or_not_at_all(report, tmp_path, monkeypatch):
         write_html_report(tmp_path, evaluation, "t", run_dir=tmp_path, experiment="pretrain", gallery=0)
     assert list(tmp_path.iterdir()) == []
     monkeypatch.undo()
+    with pytest.raises(ValueError, match="a gallery needs the planner's agent name"):
+        write_html_report(tmp_path, evaluation, "t", run_dir=tmp_path, experiment="pretrain", scenes=evaluation, planner=object(), gallery=1)
+    assert list(tmp_path.iterdir()) == []
     quiet = write_html_report(tmp_path, evaluation, "t", run_dir=tmp_path / "no_run", experiment="pretrain", gallery=0)
     assert any(n.startswith("training curves: ") and "neither losses.json nor csv" in n for n in quiet.notes)
     assert "gallery: off" in quiet.notes[-1]
