@@ -3,6 +3,10 @@
 - ``idol_rl/Drive-v0``: one-step NAVSIM-style non-reactive evaluation (:class:`DriveEnv`).
 - ``idol_rl/DriveClosedLoop-v0``: reactive closed loop with replanning every 0.5 s
   (:class:`DriveClosedLoopEnv`).
+
+Both take ``render_mode="rgb_array"``: ``render()`` returns the bird's-eye frame [H, W, 3]
+uint8 (:func:`idol_rl.viz.drive_frame`), so gymnasium's RecordVideo and TorchRL's
+``GymEnv(..., from_pixels=True)`` / VideoRecorder can record episodes.
 """
 
 import gymnasium as gym

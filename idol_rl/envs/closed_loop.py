@@ -24,7 +24,15 @@ import torch
 
 from idol_rl.data import keys as K
 from idol_rl.data.keys import Family, Split
-from idol_rl.envs.drive import check_plan, observation_space, observe, plan_space
+from idol_rl.envs.drive import (
+    RENDER_METADATA,
+    check_plan,
+    check_render_mode,
+    observation_space,
+    observe,
+    plan_space,
+    render_frame,
+)
 
 
 class DriveClosedLoopEnv(gym.Env):
@@ -38,16 +46,20 @@ class DriveClosedLoopEnv(gym.Env):
         max_steps: plans per episode (0.5 s each).
         sensors: an ``idol_rl.sensors.SensorConfig``.
         version: scorer version of the step reward ("v2": EPDMS with EC; "v1": PDMS).
+        render_mode: None or "rgb_array": :meth:`render` returns the bird's-eye frame [H, W, 3]
+            uint8 of the world now (the traffic where it really is) with what remains of the
+            last plan; one frame per 0.5 s (``metadata["render_fps"]`` 2).
     """
 
-    metadata = {"render_modes": []}
+    metadata = RENDER_METADATA
 
     def __init__(self, split: str = "test", families=None, world_seed: int = 0, num_scenes: int = 100_000,
-                 max_steps: int = 16, sensors=None, version: str = "v2"):
+                 max_steps: int = 16, sensors=None, version: str = "v2", render_mode: str | None = None):
         from idol_rl.sensors import SensorConfig
         from idol_rl.sim import PDMScorer
         from idol_rl.worlds.highway import SceneConfig
 
+        self.render_mode = check_render_mode(render_mode)
         if max_steps <= 0:
             raise ValueError(f"max_steps must be positive, got {max_steps}")
         self.split = Split[split.upper()] if isinstance(split, str) else Split(split)
@@ -60,6 +72,8 @@ class DriveClosedLoopEnv(gym.Env):
         self.observation_space = observation_space(self.sensors)
         self.action_space = plan_space()
         self.live = None
+        self._obs_scene = None
+        self._last_reward: float | None = None
 
     # -- logs ---------------------------------------------------------------------------
     def _record(self) -> None:
@@ -111,6 +125,7 @@ class DriveClosedLoopEnv(gym.Env):
         arrays, ctx = self._scene(None)
         self._frame = ctx.frame
         self._previous_plan_world = None
+        self._last_reward = None
         self._steps = 0
         self._collisions = 0
         route = arrays["world.route.centerline"][arrays["world.route.valid"]].astype(np.float64)
@@ -135,6 +150,27 @@ class DriveClosedLoopEnv(gym.Env):
         xy = states[:, :2] @ frame.rot + frame.origin
         heading = states[:, 2] + frame.heading
         return np.concatenate([xy, heading[:, None], states[:, 3:4]], 1)
+
+    @staticmethod
+    def _in_frame(poses_world: np.ndarray, frame) -> torch.Tensor:
+        """World poses (x, y, heading) [T, 3] in a scene's current rear-axle frame: [T, 3] float32."""
+        xy = frame.points(poses_world[:, :2])
+        return torch.as_tensor(np.concatenate([xy, (poses_world[:, 2] - frame.heading)[:, None]], 1), dtype=torch.float32)
+
+    def render(self):
+        """With ``render_mode="rgb_array"``, the bird's-eye frame [H, W, 3] uint8 of the world now:
+        the map, every object where it really is (no tracks: the future is not known yet), and
+        the last plan from where the ego now is (its first 0.5 s executed); None without a
+        render mode."""
+        if self.render_mode is None:
+            return None
+        if self._obs_scene is None:
+            return render_frame(None, {}, "", tracks=False)  # the error of a render before reset
+        plans = {} if self._previous_plan_world is None else {"last plan": self._in_frame(self._previous_plan_world, self._frame)}
+        title = f"t = {self._steps * K.PLAN_DT:.1f} s, plan {self._steps}"
+        if self._last_reward is not None:
+            title += f", {self.scorer.aggregate_key.upper()} {self._last_reward:.2f}"
+        return render_frame(self._obs_scene, plans, title, tracks=False)
 
     def step(self, action):
         if self.live is None:
@@ -162,9 +198,7 @@ class DriveClosedLoopEnv(gym.Env):
         scene = to_tensordict(arrays)
         previous = None
         if self._previous_plan_world is not None and self.version == "v2":
-            prev = self._previous_plan_world  # [8, 3] world poses at t = 0.0 .. 3.5 s now
-            xy = frame.points(prev[:, :2])
-            previous = torch.as_tensor(np.concatenate([xy, (prev[:, 2] - frame.heading)[:, None]], 1), dtype=torch.float32)[None]
+            previous = self._in_frame(self._previous_plan_world, frame)[None]  # at t = 0.0 .. 3.5 s now
         out = self.scorer(scene.unsqueeze(0), plan[None, None], previous_trajectory=previous)[0, 0]
         info = {name: float(out[name]) for name in self.scorer.metric_keys}
         info[self.scorer.aggregate_key] = reward = float(out[self.scorer.aggregate_key])
@@ -178,6 +212,7 @@ class DriveClosedLoopEnv(gym.Env):
         plan_world = np.concatenate([plan.double().numpy()[:, :2] @ frame.rot + frame.origin,
                                      (plan.double().numpy()[:, 2] + frame.heading)[:, None]], 1)
         self._previous_plan_world = plan_world
+        self._last_reward = reward
         self._steps += 1
         self._collisions += int(flags["collision"])
         terminated = bool(flags["collision"] or flags["offroad"])

@@ -54,6 +54,27 @@ def observe(scene: TensorDictBase, sensors, features: TensorDictBase | None = No
             "ego_status": np.array(scene["obs", "ego_status"], dtype=np.float32)}
 
 
+#: what both environments render: ``rgb_array`` (the bird's-eye frame of :func:`idol_rl.viz.drive_frame`),
+#: at the replanning rate of the closed loop (one plan per 0.5 s)
+RENDER_METADATA = {"render_modes": ["rgb_array"], "render_fps": 2}
+
+
+def check_render_mode(render_mode: str | None) -> str | None:
+    """``render_mode`` if the environments know it (None or "rgb_array"), else a ValueError."""
+    if render_mode is not None and render_mode not in RENDER_METADATA["render_modes"]:
+        raise ValueError(f"render_mode={render_mode!r}: expected None or one of {RENDER_METADATA['render_modes']}")
+    return render_mode
+
+
+def render_frame(scene: TensorDictBase | None, plans: dict[str, torch.Tensor], title: str, *, tracks: bool) -> np.ndarray:
+    """The ``rgb_array`` render of a scene: [H, W, 3] uint8 (:func:`idol_rl.viz.drive_frame_rgb`)."""
+    if scene is None:
+        raise RuntimeError("render() called before reset(): there is no scene to draw")
+    from idol_rl.viz.frame import drive_frame_rgb
+
+    return drive_frame_rgb(scene, plans, title=title, tracks=tracks)
+
+
 def plan_space() -> spaces.Box:
     return spaces.Box(np.tile(PLAN_LOW, (K.PLAN_STEPS, 1)), np.tile(PLAN_HIGH, (K.PLAN_STEPS, 1)), dtype=np.float32)
 
@@ -82,15 +103,18 @@ class DriveEnv(gym.Env):
         sensors: an ``idol_rl.sensors.SensorConfig`` (default: the paper's sizes).
         world_seed: base seed of on-the-fly scenes.
         num_scenes: on-the-fly scenes are drawn from indices 0 .. num_scenes - 1.
+        render_mode: None or "rgb_array": :meth:`render` returns the scene's bird's-eye frame
+            [H, W, 3] uint8 with its logged object tracks and, after :meth:`step`, the plan.
     """
 
-    metadata = {"render_modes": []}
+    metadata = RENDER_METADATA
 
     def __init__(self, dataset: str | os.PathLike | None = None, split: str = "test", version: str = "v1",
-                 sensors=None, world_seed: int = 0, num_scenes: int = 100_000):
+                 sensors=None, world_seed: int = 0, num_scenes: int = 100_000, render_mode: str | None = None):
         from idol_rl.sensors import SensorConfig
         from idol_rl.sim import PDMScorer
 
+        self.render_mode = check_render_mode(render_mode)
         self.sensors = (sensors or SensorConfig()).validate()
         self.version = version
         self.scorer = PDMScorer(version, human_filter=version == "v2")
@@ -112,6 +136,7 @@ class DriveEnv(gym.Env):
         self.action_space = plan_space()
         self._scene: TensorDictBase | None = None
         self._obs: dict[str, np.ndarray] | None = None
+        self._shown: tuple[TensorDictBase, dict[str, torch.Tensor], str] | None = None  # what render() draws
 
     def _load_features(self, dataset):
         from idol_rl.sensors import load_features
@@ -144,6 +169,7 @@ class DriveEnv(gym.Env):
         self._obs = self._observe(index, self._scene)
         info = {"scene_index": index, "family": int(self._scene["meta", "family"]),
                 "scene_seed": int(self._scene["meta", "seed"])}
+        self._shown = (self._scene, {}, f"scene {index}")
         return {k: v.copy() for k, v in self._obs.items()}, info
 
     def step(self, action):
@@ -158,5 +184,14 @@ class DriveEnv(gym.Env):
         info["scene_index"] = self._index
         reward = info[key]
         obs = {k: v.copy() for k, v in self._obs.items()}
+        self._shown = (self._scene, {"plan": plan}, f"scene {self._index}, {key.upper()} {reward:.2f}")
         self._scene = None  # one plan per scene
         return obs, reward, True, False, info
+
+    def render(self):
+        """With ``render_mode="rgb_array"``, the bird's-eye frame [H, W, 3] uint8 of the episode's
+        scene (after :meth:`step`, with the plan and its score); None without a render mode."""
+        if self.render_mode is None:
+            return None
+        scene, plans, title = self._shown if self._shown is not None else (None, {}, "")
+        return render_frame(scene, plans, title, tracks=True)

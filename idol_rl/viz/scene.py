@@ -122,7 +122,8 @@ def _draw_map(ax, scene, lo: np.ndarray, hi: np.ndarray) -> None:
                                  alpha=0.4 if on_route else 0.5, edgecolor=colour, lw=0.6, zorder=1.6))
 
 
-def _draw_objects(ax, scene) -> None:
+def _draw_objects(ax, scene, *, tracks: bool = True) -> None:
+    """The objects at t = 0 as boxes and, with ``tracks``, their logged future tracks."""
     obj = scene["world", "objects"]
     valid = obj["valid"]  # [M, T]
     for m in torch.nonzero(valid[:, CURRENT_INDEX]).flatten().tolist():
@@ -131,7 +132,7 @@ def _draw_objects(ax, scene) -> None:
         corners = box_corners(pose[CURRENT_INDEX, :2], pose[CURRENT_INDEX, 2], size[0], size[1])  # [4, 2]
         ax.add_patch(Polygon(np.stack(to_plot(corners), -1), closed=True, facecolor=colour, edgecolor="black", lw=0.5, alpha=0.85, zorder=3))
         future = pose[CURRENT_INDEX:][valid[m, CURRENT_INDEX:]]
-        if len(future) > 1:
+        if tracks and len(future) > 1:
             ax.plot(*to_plot(future), color=colour, lw=1.0, alpha=0.55, zorder=2.5)
             ax.plot(*to_plot(future[-1]), "o", color=colour, ms=2.5, alpha=0.7, zorder=2.5)
 

@@ -94,3 +94,22 @@ def test_collector_with_two_workers():
         gc.collect()
     rewards = td["next", "reward"].flatten()
     assert rewards.numel() == 4 and (rewards >= 0).all() and (rewards <= 1).all()
+
+
+def test_rgb_array_render_shows_the_world_now():
+    """The closed loop's render after the reset and after a plan: frames of one size that
+    gymnasium's render check accepts, the second showing the world 0.5 s later."""
+    from gymnasium.utils.passive_env_checker import env_render_passive_checker
+
+    env = DriveClosedLoopEnv(sensors=SMALL, max_steps=2, families=["highway_dense"], render_mode="rgb_array")
+    assert env.metadata["render_fps"] == 2  # one plan per 0.5 s
+    with pytest.raises(RuntimeError, match="before reset"):
+        env.render()
+    obs, _ = env.reset(seed=0, options={"scene_index": 2})
+    first = env_render_passive_checker(env)
+    env.step(_cv_plan(obs))
+    second = env.render()
+    assert first.shape == second.shape == (480, 400, 3) and first.dtype == second.dtype == np.uint8
+    assert not np.array_equal(first, second)
+    with pytest.raises(ValueError, match="render_mode"):
+        DriveClosedLoopEnv(sensors=SMALL, render_mode="human")

@@ -114,3 +114,34 @@ def test_collector_with_two_workers_gathers_scored_steps(small_dataset):
     rewards = td["next", "reward"].flatten()
     assert rewards.numel() == 4 and (rewards >= 0).all() and (rewards <= 1).all()
     assert td["next", "done"].all()
+
+
+def test_rgb_array_render_passes_gymnasium_render_check(small_dataset):
+    """render_mode="rgb_array": the scene's bird's-eye frame [H, W, 3] uint8 (the plan drawn after
+    the step); gymnasium's checker (render check included) passes, and TorchRL's GymEnv reads it
+    as ``pixels`` (what its VideoRecorder records)."""
+    from gymnasium.utils.env_checker import check_env
+    from matplotlib.colors import to_rgb
+
+    from idol_rl.viz.frame import PLAN_COLOURS
+
+    env = gym.make(DRIVE_ID, dataset=str(small_dataset[0]), sensors=SMALL, render_mode="rgb_array", disable_env_checker=True)
+    assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] > 0
+    check_env(env.unwrapped)  # not skip_render_check: env_render_passive_checker runs render()
+    env.reset(options={"scene_index": 4})
+    before = env.render()
+    assert before.shape == (480, 400, 3) and before.dtype == np.uint8
+    env.step(env.unwrapped.scene(4)["expert", "trajectory"].numpy())
+    after = env.render()
+    plan = np.array(to_rgb(PLAN_COLOURS[0])) * 255
+    count = [int((np.abs(f.astype(int) - plan) < 10).all(-1).sum()) for f in (before, after)]
+    assert count[1] > count[0] + 100, count  # the plan (in the ego box's colour) is drawn after the step
+    env.close()
+    assert DriveEnv(dataset=small_dataset[0], sensors=SMALL).render() is None  # no render mode: nothing drawn
+    with pytest.raises(RuntimeError, match="before reset"):
+        DriveEnv(dataset=small_dataset[0], sensors=SMALL, render_mode="rgb_array").render()
+    with pytest.raises(ValueError, match=r"render_mode='human': expected None or one of \['rgb_array'\]"):
+        DriveEnv(dataset=small_dataset[0], sensors=SMALL, render_mode="human")
+    pixels = make_drive_env(dataset=str(small_dataset[0]), sensors=SMALL, from_pixels=True, pixels_only=False)
+    assert pixels.reset()["pixels"].shape == (480, 400, 3)
+    pixels.close()
