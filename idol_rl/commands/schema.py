@@ -234,7 +234,7 @@ class Validate:
 
 
 #: the pictures of ``idol-rl viz``
-PICTURES = ("bev", "inputs", "curves", "submetrics")
+PICTURES = ("bev", "inputs", "episode", "curves", "submetrics")
 
 
 @dataclass
@@ -250,6 +250,7 @@ class Viz:
     reward_candidates: str | None = field(default=MISSING, metadata={"choices": ("anchor", "candidate")})
     batch_size: int = _int(ge=1)
     dpi: int = _int(ge=10, le=1200)
+    episode_steps: int = _int(ge=1)
     threads: int = _int(ge=0)
 
 

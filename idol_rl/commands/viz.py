@@ -1,8 +1,10 @@
 """``idol-rl viz checkpoint=RUN out=DIR scenes=...``: pictures of a trained run, as PNG files
 (:mod:`idol_rl.viz`): per selected test scene ``scene_<i>_bev.png`` (the bird's-eye scene,
-candidates, chosen / oracle / human / PDM-Closed plans and their sub-metrics) and
+candidates, chosen / oracle / human / PDM-Closed plans and their sub-metrics),
 ``scene_<i>_inputs.png`` (camera, LiDAR, BEV semantics predicted vs target, world model and
-IDM maps), and per run ``curves.png`` (the csv logs) and ``submetrics.png`` (report.json)."""
+IDM maps) and ``episode_<i>.gif`` (the planner driving the closed loop from that scene's seed,
+replanning every 0.5 s while the traffic reacts), and per run ``curves.png`` (the csv logs)
+and ``submetrics.png`` (report.json)."""
 
 from __future__ import annotations
 
@@ -11,7 +13,7 @@ from pathlib import Path
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 #: file names of the pictures (stable: reports and READMEs link them)
-SCENE_FILES = {"bev": "scene_{index}_bev.png", "inputs": "scene_{index}_inputs.png"}
+SCENE_FILES = {"bev": "scene_{index}_bev.png", "inputs": "scene_{index}_inputs.png", "episode": "episode_{index}.gif"}
 RUN_FILES = {"curves": "curves.png", "submetrics": "submetrics.png"}
 
 
@@ -107,10 +109,37 @@ def _scene_pictures(cfg: DictConfig, run: Path, out: Path, kinds: list[str]) -> 
         print(f"scenes={cfg.scenes}: " + ", ".join(f"{i} ({agg} {float(scores[agg][i]):.2f}, oracle {float(oracle[i]):.2f})" for i in indices))
     draw = {"bev": scene_bev, "inputs": inputs_panel}
     written = []
-    for start in range(0, len(indices), batch_size):
+    pictures = [k for k in kinds if k in draw]
+    for start in range(0, len(indices) if pictures else 0, batch_size):
         idx = torch.tensor(indices[start : start + batch_size])
         batch = scenes[idx].to_tensordict()
         batch.update(features[idx].to_tensordict())
         for evidence in explain_scenes(batch, scorer, planner, indices=idx.tolist()):
-            written += [draw[k](evidence, out / SCENE_FILES[k].format(index=evidence.index), dpi=int(cfg.dpi)) for k in kinds]
+            written += [draw[k](evidence, out / SCENE_FILES[k].format(index=evidence.index), dpi=int(cfg.dpi)) for k in pictures]
+    if "episode" in kinds:
+        written += _episodes(cfg, run_cfg, planner, indices, out)
+    return written
+
+
+def _episodes(cfg: DictConfig, run_cfg: DictConfig, planner, indices: list[int], out: Path) -> list[Path]:
+    """``episode_<i>.gif`` per scene: the planner driving ``DriveClosedLoopEnv`` for
+    ``episode_steps`` plans from the seed of test scene i (the run's world seed and families;
+    a dataset scene that needed a second draw starts elsewhere), at the run's scorer version."""
+    from idol_rl.envs import DriveClosedLoopEnv
+    from idol_rl.sensors.features import configured_sensors
+    from idol_rl.trainers.common import sensor_overrides
+    from idol_rl.viz.episode import episode_animation, planner_policy
+    from idol_rl.worlds.config import families
+
+    env = DriveClosedLoopEnv(split="test", families=families(run_cfg.world.families), world_seed=int(run_cfg.data.seed),
+                             max_steps=int(cfg.episode_steps), sensors=configured_sensors(sensor_overrides(run_cfg.model)),
+                             version=str(run_cfg.scorer_version), render_mode="rgb_array")
+    policy = planner_policy(planner)
+    written = []
+    for index in indices:
+        path, episode = episode_animation(env, policy, out / SCENE_FILES["episode"].format(index=index), scene_index=index)
+        ending = "ended by a contact or leaving the road" if episode.terminated else "ran its plans"
+        print(f"episode from scene {index}: {len(episode.rewards)} plans, mean {env.scorer.aggregate_key} "
+              f"{sum(episode.rewards) / len(episode.rewards):.2f}, route completion {episode.info['route_completion']:.2f} ({ending})")
+        written.append(path)
     return written

@@ -10,6 +10,8 @@
 * :func:`select_scenes`: scene indices by count, list, ``worst:N`` or ``regret:N``;
 * :func:`drive_frame`: a light bird's-eye frame (map, objects, ego, plans) in a fixed window
   around the ego: the environments' ``rgb_array`` render;
+* :func:`episode_animation`: a closed-loop episode (:class:`idol_rl.envs.DriveClosedLoopEnv`)
+  as a GIF, one frame per plan while the traffic reacts;
 * :func:`write_html_report`: report.html, the evaluation's tables, curves, sub-metric bars
   and a scene gallery in one self-contained page.
 
@@ -20,6 +22,7 @@ figure to an RGB array (for an HTML page, a logger or an animation).
 
 from idol_rl.viz.common import COLOURS, DPI, figure_rgb, png_bytes, save_figure, write_public
 from idol_rl.viz.curves import read_losses, read_scalars, run_scalars, submetric_bars, training_curves
+from idol_rl.viz.episode import Episode, episode_animation, planner_policy, record_episode, write_animation
 from idol_rl.viz.events import step_events
 from idol_rl.viz.evidence import PLAN_NAMES, PlanEvidence, SceneEvidence, explain_scenes
 from idol_rl.viz.frame import drive_frame, drive_frame_rgb
@@ -29,7 +32,8 @@ from idol_rl.viz.scene import scene_bev
 from idol_rl.viz.select import parse_scene_selector, select_scenes
 
 __all__ = [
-    "COLOURS", "DPI", "PLAN_NAMES", "HTMLReport", "PlanEvidence", "SceneEvidence", "drive_frame", "drive_frame_rgb", "explain_scenes", "figure_rgb", "gallery_picks",
+    "COLOURS", "DPI", "PLAN_NAMES", "Episode", "HTMLReport", "PlanEvidence", "SceneEvidence", "drive_frame", "drive_frame_rgb",
+    "episode_animation", "explain_scenes", "planner_policy", "record_episode", "write_animation", "figure_rgb", "gallery_picks",
     "inputs_panel", "markdown_html", "parse_scene_selector", "png_bytes", "read_losses", "read_scalars", "run_scalars", "save_figure",
     "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves", "write_html_report", "write_public",
 ]

@@ -58,12 +58,23 @@ def test_viz_selectors_and_defaults(tiny_run, capsys):
     assert len(written) == 1 and written[0].startswith("scene_") and written[0].endswith("_bev.png")
 
 
+def test_viz_episode_animates_the_planner_in_the_closed_loop(tiny_run, tmp_path, capsys):
+    import imageio.v3 as iio
+
+    out = tmp_path / "episodes"
+    assert main(["viz", f"checkpoint={tiny_run}", f"out={out}", "scenes=[1]", "pictures=[episode]", "episode_steps=1", "threads=1"]) == 0
+    assert [p.name for p in out.iterdir()] == ["episode_1.gif"]
+    assert iio.imread(out / "episode_1.gif", index=None).shape[:2] == (2, 480)  # the start and one plan
+    assert "episode from scene 1: 1 plans, mean pdms " in capsys.readouterr().out
+
+
 @pytest.mark.parametrize(("args", "says"), [
     (["checkpoint=/no/such/run"], "checkpoint=/no/such/run: no run folder or checkpoint file there"),
     (["scenes=[1,3]"], "scenes=[1, 3]: scene index 3 is out of range: the split has 3 scenes (0..2)"),
     (["scenes=9"], "scenes=9: the first N scenes need 1 <= N <= 3"),
     (["scenes=best:2"], "scenes='best:2': unknown selector"),
-    (["pictures=[bev,movie]"], "key 'pictures' must be a non-empty list of ['bev', 'inputs', 'curves', 'submetrics']"),
+    (["pictures=[bev,movie]"], "key 'pictures' must be a non-empty list of ['bev', 'inputs', 'episode', 'curves', 'submetrics']"),
+    (["episode_steps=0"], "key 'episode_steps' must be >= 1, got 0"),
     (["report=/no/report.json"], "report=/no/report.json: no such file or folder"),
     (["dpi=0"], "key 'dpi' must be >= 10"),
     (["batch_size=x"], "key 'batch_size': Value 'x'"),
