@@ -21,7 +21,7 @@ resume_changes: false            # resume although training keys differ from the
 seed: 0
 threads: 1                       # torch CPU threads of the learner (and of each collector worker); 0 keeps torch's default
 progress: true
-logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | none
+logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 # What the reward heads score: anchor (as pretrained: the closed-loop rollout of anchor k; the
 # label of k is the online score of candidate k = anchor k + offset k, the trajectory selecting k
 # executes) | candidate (re-encode anchor + offset and roll out again: features the pretrained

@@ -19,7 +19,7 @@ resume_changes: false            # resume although training keys differ from the
 seed: 0                          # model init and sampling seed
 threads: 1                       # torch CPU threads (1 measured fastest on a shared 2-core machine); 0 keeps torch's default
 progress: true                   # tqdm bars with running losses
-logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | none
+logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 scorer_version: v1               # PDMS (v1) or EPDMS (v2); must equal model.reward.metric_set
 
 data:

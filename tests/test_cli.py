@@ -76,7 +76,7 @@ def test_each_command_has_help_listing_its_keys(capsys):
     ("pretrain", ["train.steps=-5"], "key 'train.steps' must be >= 1, got -5"),
     ("pretrain", ["train.steps=abc"], "key 'train.steps': Value 'abc'"),
     ("pretrain", ["data.test_scenes=0"], "key 'data.test_scenes' must be >= 1"),
-    ("pretrain", ["logger=mlflow"], "key 'logger' must be one of ['wandb', 'csv', 'none']"),
+    ("pretrain", ["logger=mlflow"], "key 'logger' must be one of ['wandb', 'csv', 'tensorboard', 'none']"),
     ("pretrain", ["report.gallery=-1"], "key 'report.gallery' must be >= 0, got -1"),
     ("pretrain", ["report.html=maybe"], "key 'report.html'"),
     ("finetune", ["checkpoint=nowhere", "report.dpi=5"], "key 'report.dpi' must be >= 10, got 5"),

@@ -21,7 +21,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 #: the ``logger=`` choices (:func:`idol_rl.trainers.common.make_logger` builds them)
-LOGGERS = ("wandb", "csv", "none")
+LOGGERS = ("wandb", "csv", "tensorboard", "none")
 
 
 def _int(ge: int | None = None, **more: Any) -> Any:

@@ -206,37 +206,47 @@ def make_optimizer(model: torch.nn.Module | list[dict], cfg: DictConfig, steps: 
 
 def make_logger(kind: str, run_dir: Path, name: str):
     """A :mod:`torchrl.record.loggers` logger: ``wandb`` (offline unless WANDB_MODE says
-    otherwise: no network needed), ``csv`` (run_dir/csv) or ``none``."""
+    otherwise: no network needed), ``csv`` (run_dir/csv), ``tensorboard``
+    (run_dir/tensorboard/<name>: ``tensorboard --logdir run_dir/tensorboard``) or ``none``."""
     if kind == "none":
         return None
-    from torchrl.record.loggers import CSVLogger, WandbLogger
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger, WandbLogger
 
     if kind == "csv":
         return CSVLogger(exp_name=name, log_dir=str(run_dir / "csv"))
+    if kind == "tensorboard":
+        return TensorboardLogger(exp_name=name, log_dir=str(run_dir / "tensorboard"))
     if kind == "wandb":
         os.environ.setdefault("WANDB_MODE", "offline")
         return WandbLogger(exp_name=name, save_dir=str(run_dir), project="idol-rl", offline=os.environ["WANDB_MODE"] != "online",
                            mode=os.environ["WANDB_MODE"])
-    raise ValueError(f"logger must be wandb, csv or none, got {kind!r}")
+    raise ValueError(f"logger must be wandb, csv, tensorboard or none, got {kind!r}")
 
 
 def close_logger(logger) -> None:
-    """Flush and close a logger (wandb prints its sync hint here, before the run's last line)."""
+    """Flush and close a logger (wandb prints its sync hint here, before the run's last line;
+    TensorBoard's writer flushes its event file)."""
     if logger is None:
         return
     experiment = getattr(logger, "experiment", None)
     if hasattr(experiment, "finish"):
         experiment.finish()
+    elif hasattr(experiment, "add_image") and hasattr(experiment, "close"):
+        experiment.close()
 
 
 def log_images(logger, images: Mapping[str, np.ndarray], step: int) -> list[str]:
-    """Log RGB images [H, W, 3] uint8 (name -> image) with the loggers that show images: wandb
-    (``wandb.Image``); the csv logger keeps scalars only, so nothing is logged there
-    (report.html holds the same pictures). Returns the names logged."""
+    """Log RGB images [H, W, 3] uint8 (name -> image) with the loggers that show images:
+    TensorBoard (``add_image``) and wandb (``wandb.Image``); the csv logger keeps scalars only,
+    so nothing is logged there (report.html holds the same pictures). Returns the names logged."""
     if logger is None or not images:
         return []
-    from torchrl.record.loggers import WandbLogger
+    from torchrl.record.loggers import TensorboardLogger, WandbLogger
 
+    if isinstance(logger, TensorboardLogger):
+        for name, image in images.items():
+            logger.experiment.add_image(name, np.asarray(image), global_step=step, dataformats="HWC")
+        return list(images)
     if isinstance(logger, WandbLogger):
         import wandb
 

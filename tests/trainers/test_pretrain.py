@@ -98,8 +98,24 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
 @pytest.fixture(scope="module")
 def pretrained(data_root, tmp_path_factory):
     pre = tmp_path_factory.mktemp("pretrained") / "pre"
-    assert main(["pretrain", *tiny(data_root, pre, "train.steps=2", "eval.baselines=false")]) == 0
+    assert main(["pretrain", *tiny(data_root, pre, "train.steps=2", "eval.baselines=false", "logger=tensorboard",
+                                   "report.html=true", "report.gallery=1", "report.dpi=20")]) == 0
     return pre
+
+
+def test_pretrain_logs_scalars_and_the_report_pictures_to_tensorboard(pretrained):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = list((pretrained / "tensorboard" / "pretrain").glob("events.out.tfevents.*"))
+    assert len(events) == 1
+    acc = EventAccumulator(str(events[0].parent), size_guidance={"images": 0})
+    acc.Reload()
+    assert {"train/loss_total", "train/lr", "eval/idol (ours)/pdms"} <= set(acc.Tags()["scalars"])
+    assert [e.step for e in acc.Scalars("train/loss_total")] == [2]
+    images = set(acc.Tags()["images"])
+    assert {"report/curves", "report/submetrics"} <= images and any(t.startswith("report/scene_") for t in images)
+    bars = acc.Images("report/submetrics")[0]
+    assert bars.step == 2 and (bars.width, bars.height) == (round(8 * 20), round(4.5 * 20))
 
 
 FINETUNE = ["train.steps=4", "collector.batch_size=2", "collector.collect_every=1", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
