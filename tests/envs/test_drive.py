@@ -78,7 +78,7 @@ def test_step_before_reset_and_bad_index(small_dataset):
 def test_gymnasium_env_checker(small_dataset):
     from gymnasium.utils.env_checker import check_env
 
-    check_env(DriveEnv(dataset=small_dataset[0], sensors=SMALL), skip_render_check=True)
+    check_env(DriveEnv(dataset=small_dataset[0], sensors=SMALL, render_mode="rgb_array"))  # with its render check
 
 
 def test_on_the_fly_scenes_without_a_dataset():
@@ -116,19 +116,19 @@ def test_collector_with_two_workers_gathers_scored_steps(small_dataset):
     assert td["next", "done"].all()
 
 
-def test_rgb_array_render_passes_gymnasium_render_check(small_dataset):
+def test_rgb_array_render_draws_the_scene_and_the_plan(small_dataset):
     """render_mode="rgb_array": the scene's bird's-eye frame [H, W, 3] uint8 (the plan drawn after
-    the step); gymnasium's checker (render check included) passes, and TorchRL's GymEnv reads it
-    as ``pixels`` (what its VideoRecorder records)."""
-    from gymnasium.utils.env_checker import check_env
+    the step) that gymnasium's render check accepts (test_gymnasium_env_checker runs the whole
+    checker with it), and TorchRL's GymEnv reads it as ``pixels`` (what its VideoRecorder records)."""
+    from gymnasium.utils.passive_env_checker import env_render_passive_checker
     from matplotlib.colors import to_rgb
 
     from idol_rl.viz.frame import PLAN_COLOURS
 
     env = gym.make(DRIVE_ID, dataset=str(small_dataset[0]), sensors=SMALL, render_mode="rgb_array", disable_env_checker=True)
     assert env.metadata["render_modes"] == ["rgb_array"] and env.metadata["render_fps"] > 0
-    check_env(env.unwrapped)  # not skip_render_check: env_render_passive_checker runs render()
     env.reset(options={"scene_index": 4})
+    env_render_passive_checker(env.unwrapped)
     before = env.render()
     assert before.shape == (480, 400, 3) and before.dtype == np.uint8
     env.step(env.unwrapped.scene(4)["expert", "trajectory"].numpy())
