@@ -32,8 +32,9 @@ from idol_rl.viz.scene import scene_bev
 from idol_rl.viz.select import parse_scene_selector, select_scenes
 
 __all__ = [
-    "COLOURS", "DPI", "PLAN_NAMES", "Episode", "HTMLReport", "PlanEvidence", "SceneEvidence", "drive_frame", "drive_frame_rgb",
-    "episode_animation", "explain_scenes", "planner_policy", "record_episode", "write_animation", "figure_rgb", "gallery_picks",
-    "inputs_panel", "markdown_html", "parse_scene_selector", "png_bytes", "read_losses", "read_scalars", "run_scalars", "save_figure",
-    "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves", "write_html_report", "write_public",
+    "COLOURS", "DPI", "PLAN_NAMES", "Episode", "HTMLReport", "PlanEvidence", "SceneEvidence", "drive_frame",
+    "drive_frame_rgb", "episode_animation", "explain_scenes", "figure_rgb", "gallery_picks", "inputs_panel",
+    "markdown_html", "parse_scene_selector", "planner_policy", "png_bytes", "read_losses", "read_scalars", "record_episode",
+    "run_scalars", "save_figure", "scene_bev", "select_scenes", "step_events", "submetric_bars", "training_curves",
+    "write_animation", "write_html_report", "write_public",
 ]

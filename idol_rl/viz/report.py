@@ -32,6 +32,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from idol_rl.evaluation.agents import planner_agent
 from idol_rl.viz.common import figure_rgb, png_bytes, write_public
 from idol_rl.viz.curves import run_scalars, submetric_bars, training_curves
 from idol_rl.viz.evidence import explain_scenes
@@ -163,11 +164,7 @@ def scene_pictures(scenes: TensorDictBase, features: TensorDictBase, indices: li
         idx = torch.tensor(indices[start : start + batch_size])
         batch = scenes[idx].to_tensordict()
         batch.update(features[idx].to_tensordict())
-        extra = None
-        if before_planner is not None:
-            from idol_rl.evaluation import planner_agent
-
-            extra = {BEFORE_PLAN: planner_agent(before_planner)(batch)}
+        extra = None if before_planner is None else {BEFORE_PLAN: planner_agent(before_planner)(batch)}
         for evidence in explain_scenes(batch, scorer, planner, indices=idx.tolist(), extra_plans=extra):
             out[evidence.index] = figure_rgb(scene_bev(evidence), dpi=dpi)
     return out
