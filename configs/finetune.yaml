@@ -21,7 +21,7 @@ resume_changes: false            # resume although training keys differ from the
 seed: 0
 threads: 1                       # torch CPU threads of the learner (and of each collector worker); 0 keeps torch's default
 progress: true
-logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | none
+logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 # What the reward heads score: anchor (as pretrained: the closed-loop rollout of anchor k; the
 # label of k is the online score of candidate k = anchor k + offset k, the trajectory selecting k
 # executes) | candidate (re-encode anchor + offset and roll out again: features the pretrained
@@ -91,3 +91,9 @@ loss:
     baseline: candidate          # a sample is praised only when it beats the candidate it was drawn around
     positive_only: true          # bounded regression toward the better samples (the plain gradient diverged on replayed rows)
     eps: 0.05                    # added to the group std: groups whose samples differ by less carry little weight
+
+report:                          # report.html beside report.md (idol_rl/viz/report.py): its tables, the training curves, the
+                                 #   sub-metric bars and a scene gallery, every picture embedded (opens offline); logged as images too
+  html: true                     # false: no report.html (and no pictures drawn or logged)
+  gallery: 2                     # scenes per gallery row (best, worst, largest regret; after finetune: most improved); 0: none
+  dpi: 72                        # resolution of the report's pictures (a scene: 864 x 612 pixels at 72)

@@ -19,7 +19,7 @@ resume_changes: false            # resume although training keys differ from the
 seed: 0                          # model init and sampling seed
 threads: 1                       # torch CPU threads (1 measured fastest on a shared 2-core machine); 0 keeps torch's default
 progress: true                   # tqdm bars with running losses
-logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | none
+logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 scorer_version: v1               # PDMS (v1) or EPDMS (v2); must equal model.reward.metric_set
 
 data:
@@ -56,3 +56,9 @@ eval:
   batch_size: 16                 # test scenes per scoring call
   baselines: true                # also score constant velocity, the ego-status MLP, PDM-Closed and the human log
   ego_mlp_steps: 400             # full-batch Adam steps of the ego-status MLP baseline
+
+report:                          # report.html beside report.md (idol_rl/viz/report.py): its tables, the training curves, the
+                                 #   sub-metric bars and a scene gallery, every picture embedded (opens offline); logged as images too
+  html: true                     # false: no report.html (and no pictures drawn or logged)
+  gallery: 2                     # scenes per gallery row (best, worst, largest regret; after finetune: most improved); 0: none
+  dpi: 72                        # resolution of the report's pictures (a scene: 864 x 612 pixels at 72)

@@ -206,27 +206,71 @@ def make_optimizer(model: torch.nn.Module | list[dict], cfg: DictConfig, steps: 
 
 def make_logger(kind: str, run_dir: Path, name: str):
     """A :mod:`torchrl.record.loggers` logger: ``wandb`` (offline unless WANDB_MODE says
-    otherwise: no network needed), ``csv`` (run_dir/csv) or ``none``."""
+    otherwise: no network needed), ``csv`` (run_dir/csv), ``tensorboard``
+    (run_dir/tensorboard/<name>: ``tensorboard --logdir run_dir/tensorboard``) or ``none``."""
     if kind == "none":
         return None
-    from torchrl.record.loggers import CSVLogger, WandbLogger
+    from torchrl.record.loggers import CSVLogger, TensorboardLogger, WandbLogger
 
     if kind == "csv":
         return CSVLogger(exp_name=name, log_dir=str(run_dir / "csv"))
+    if kind == "tensorboard":
+        return TensorboardLogger(exp_name=name, log_dir=str(run_dir / "tensorboard"))
     if kind == "wandb":
         os.environ.setdefault("WANDB_MODE", "offline")
         return WandbLogger(exp_name=name, save_dir=str(run_dir), project="idol-rl", offline=os.environ["WANDB_MODE"] != "online",
                            mode=os.environ["WANDB_MODE"])
-    raise ValueError(f"logger must be wandb, csv or none, got {kind!r}")
+    raise ValueError(f"logger must be wandb, csv, tensorboard or none, got {kind!r}")
 
 
 def close_logger(logger) -> None:
-    """Flush and close a logger (wandb prints its sync hint here, before the run's last line)."""
+    """Flush and close a logger (wandb prints its sync hint here, before the run's last line;
+    TensorBoard's writer flushes its event file)."""
     if logger is None:
         return
     experiment = getattr(logger, "experiment", None)
     if hasattr(experiment, "finish"):
         experiment.finish()
+    elif hasattr(experiment, "add_image") and hasattr(experiment, "close"):
+        experiment.close()
+
+
+def log_images(logger, images: Mapping[str, np.ndarray], step: int) -> list[str]:
+    """Log RGB images [H, W, 3] uint8 (name -> image) with the loggers that show images:
+    TensorBoard (``add_image``) and wandb (``wandb.Image``); the csv logger keeps scalars only,
+    so nothing is logged there (report.html holds the same pictures). Returns the names logged."""
+    if logger is None or not images:
+        return []
+    from torchrl.record.loggers import TensorboardLogger, WandbLogger
+
+    if isinstance(logger, TensorboardLogger):
+        for name, image in images.items():
+            logger.experiment.add_image(name, np.asarray(image), global_step=step, dataformats="HWC")
+        return list(images)
+    if isinstance(logger, WandbLogger):
+        import wandb
+
+        logger.log_metrics({name: wandb.Image(np.asarray(image)) for name, image in images.items()}, step=step)
+        return list(images)
+    return []
+
+
+def write_report_html(report: DictConfig, out_dir: Path, evaluation, title: str, *, logger=None, step: int = 0, **gallery):
+    """report.html beside report.md when ``report.html`` (configs ``report`` group;
+    :func:`idol_rl.viz.report.write_html_report` with ``report.gallery`` scenes per gallery row
+    at ``report.dpi``, ``gallery``: its other arguments), its pictures logged as images at
+    ``step`` (:func:`log_images`). Prints the added seconds; returns the
+    :class:`idol_rl.viz.report.HTMLReport`, or None when off."""
+    if not bool(report.html):
+        return None
+    from idol_rl.viz.report import write_html_report
+
+    written = write_html_report(out_dir, evaluation, title, gallery=int(report.gallery), dpi=int(report.dpi), **gallery)
+    logged = log_images(logger, written.images, step)
+    notes = "".join(f"; {n}" for n in written.notes)
+    print(f"wrote {written.path} in {written.seconds:.1f} s ({len(written.images)} pictures{', logged as images' if logged else ''}{notes})",
+          flush=True)
+    return written
 
 
 def log_scalars(logger, values: dict[str, float], step: int) -> None:
@@ -271,7 +315,7 @@ def config_differences(stored: Mapping[str, Any], wanted: Mapping[str, Any] | Di
 #: keys a resume may change: how the run is watched and where it runs, not what it computes
 #: (the evaluation after training reads ``eval.*`` afresh)
 RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "data.workers", "train.log_every",
-               "train.checkpoint_every", "eval.")
+               "train.checkpoint_every", "eval.", "report.")
 
 
 def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int, *, record: bool = True) -> list[str]:
