@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import fnmatch
+import functools
 import hashlib
 import json
 import os
@@ -196,13 +197,24 @@ def staged_folder(out: str | os.PathLike, *, overwrite: bool, what: str, manifes
             raise
 
 
+@functools.cache
+def _umask() -> int:
+    """The process umask (read once: os.umask can only be read by setting it)."""
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, write: Callable[[IO[bytes]], None]) -> Path:
     """Call ``write(file)`` on a temporary file in ``path``'s folder, then rename it to ``path``:
-    a reader sees the old file or the complete new one, never half of it."""
+    a reader sees the old file or the complete new one, never half of it. The file gets the
+    permissions ``open()`` would give it (0666 less the umask), not the temporary file's
+    private 0600: reports, manifests and checkpoints are for others on the machine to read."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o666 & ~_umask())
         with os.fdopen(fd, "wb") as f:
             write(f)
             f.flush()

@@ -104,16 +104,7 @@ def save_figure(fig: Figure, path: str | os.PathLike, *, dpi: int = DPI) -> Path
 
 
 def write_public(path: str | os.PathLike, data: bytes) -> Path:
-    """Write ``data`` at ``path`` atomically (a temporary file and a rename) with the umask's
-    permissions, not the temporary file's private 0600: pictures and reports are for others
-    to read. Returns the path."""
-    path = Path(path)
-    atomic_write(path, lambda f: f.write(data))
-    path.chmod(0o666 & ~_umask())
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
+    """Write ``data`` at ``path`` atomically (a temporary file and a rename; the file gets
+    the umask's permissions, as every :func:`~idol_rl.data.dataset.atomic_write` does).
+    Returns the path."""
+    return atomic_write(Path(path), lambda f: f.write(data))

@@ -54,3 +54,19 @@ def test_clear_errors_for_broken_folders(small_dataset, tmp_path):
     (tmp_path / "empty" / "manifest.json").write_text(json.dumps({"format_version": FORMAT_VERSION, "num_scenes": 3}))
     with pytest.raises(DatasetError, match="scenes' is missing"):
         load_scenes(tmp_path / "empty")
+
+
+def test_atomic_write_gives_the_permissions_open_would(tmp_path):
+    """Reports, manifests and checkpoints written through a temporary file get 0666 less the
+    umask, as open() gives, not mkstemp's private 0600 (run folders are read by others)."""
+    import os
+    import stat
+
+    from idol_rl.data.dataset import atomic_write_text
+
+    mask = os.umask(0o022)
+    os.umask(mask)
+    path = tmp_path / "report.md"
+    atomic_write_text(path, "# report\n")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~mask
+    assert path.read_text() == "# report\n" and not list(tmp_path.glob(".report.md.*"))
