@@ -117,6 +117,7 @@ class FastRoad(Road):
             self.network.__class__ = FastRoadNetwork
         self._step: dict | None = None  # only inside act(): the entities, their positions, lane projections and placements
         self._search_lanes: dict = {}  # lane index -> [(lane, offset)]; the network never changes
+        self._lane_fields: dict = {}  # id(lane) -> its geometry as numpy fields (:data:`_KINDS`)
 
     # -- neighbour search ----------------------------------------------------------------
     def act(self) -> None:
@@ -134,7 +135,9 @@ class FastRoad(Road):
         if hit is None:
             kind = _KINDS.get(type(lane))
             if kind is not None:  # AbstractLane.on_lane with margin 1 (width_at is the constant width)
-                a = {name: v[0] for name, v in _fields([lane], kind[1]).items()}
+                a = self._lane_fields.get(id(lane))
+                if a is None:  # a lane's geometry never changes: read its fields once
+                    a = self._lane_fields[id(lane)] = {name: v[0] for name, v in _fields([lane], kind[1]).items()}
                 s, lat = _coordinates(kind[0], a, self._step["pos"])
                 on = (np.abs(lat) <= a["width"] / 2 + 1) & (-lane.VEHICLE_LENGTH <= s) & (s < a["length"] + lane.VEHICLE_LENGTH)
             else:
