@@ -99,10 +99,11 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     anchor_file, cache_dir = parts[2], parts[3]
     prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
-        stale = cache_dir.is_dir() and (cache_dir / CACHE_META).is_file() and cache_rules(cache_dir) != SCORER_RULES
+        rules = cache_rules(cache_dir) if (cache_dir / CACHE_META).is_file() else SCORER_RULES
+        stale = rules != SCORER_RULES
         if stale:  # labels of older scorer rules (an idol-rl cache: build_metric_cache replaces only its own folders)
-            print(f"metric cache '{cache_dir}' was scored under scorer rules {cache_rules(cache_dir)}: rebuilding it under "
-                  f"rules {SCORER_RULES}", flush=True)
+            print(f"metric cache '{cache_dir}' was scored under scorer rules {rules}: rebuilding it under rules {SCORER_RULES}",
+                  flush=True)
         if stale or not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False,
                                overwrite=stale)
