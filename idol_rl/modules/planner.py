@@ -278,16 +278,26 @@ class IDOLPlanner(TensorDictModuleBase):
         """Whether the per-iteration picture keys are written (:meth:`record_iterations`)."""
         return bool(self._iteration_keys)
 
-    def _record_iteration(self, work: TensorDictBase, iterations: dict[tuple, list[torch.Tensor]]) -> None:
-        """Append this refinement iteration's picture maps (detached) to ``iterations``."""
+    def _picture_maps(self, rollout: torch.Tensor, spatial: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The picture maps of a rollout [B, K, U + 1, N, d] and an IDM output S [B, K, N, d]
+        (or None), detached: (the latent change |B(u) - B(u-1)| [B, K, U, G, G], |S| [B, K, G, G]
+        or None)."""
         g = self.grid
         with torch.no_grad():
-            rollout = work.get(LATENT_ROLLOUT_BEV)  # [B, K, U + 1, N, d]
             change = (rollout[:, :, 1:] - rollout[:, :, :-1]).norm(dim=-1)  # [B, K, U, N]
-            iterations[LATENT_BEV_CHANGE_ITERATIONS_KEY].append(change.reshape(*change.shape[:3], g, g))
-            if IDM_SPATIAL_MAP_ITERATIONS_KEY in iterations:
-                spatial = work.get(LATENT_IDM_SPATIAL).norm(dim=-1)  # [B, K, N]
-                iterations[IDM_SPATIAL_MAP_ITERATIONS_KEY].append(spatial.reshape(*spatial.shape[:2], g, g))
+            change = change.reshape(*change.shape[:3], g, g)
+            if spatial is None:
+                return change, None
+            spatial = spatial.norm(dim=-1)  # [B, K, N]
+            return change, spatial.reshape(*spatial.shape[:2], g, g)
+
+    def _record_iteration(self, work: TensorDictBase, iterations: dict[tuple, list[torch.Tensor]]) -> None:
+        """Append this refinement iteration's picture maps (detached) to ``iterations``."""
+        idm = IDM_SPATIAL_MAP_ITERATIONS_KEY in iterations
+        change, spatial = self._picture_maps(work.get(LATENT_ROLLOUT_BEV), work.get(LATENT_IDM_SPATIAL) if idm else None)
+        iterations[LATENT_BEV_CHANGE_ITERATIONS_KEY].append(change)
+        if idm:
+            iterations[IDM_SPATIAL_MAP_ITERATIONS_KEY].append(spatial)
 
     @property
     def active_reward_candidates(self) -> str:
@@ -362,12 +372,11 @@ class IDOLPlanner(TensorDictModuleBase):
 
         # pictures (detached)
         g = self.grid
+        change, spatial = self._picture_maps(rollout_bev, work.get(LATENT_IDM_SPATIAL) if self.idm is not None else None)
+        work.set(LATENT_BEV_CHANGE_KEY, change)
         with torch.no_grad():
-            change = (rollout_bev[:, :, 1:] - rollout_bev[:, :, :-1]).norm(dim=-1)  # [B, K, U, N]
-            work.set(LATENT_BEV_CHANGE_KEY, change.reshape(*change.shape[:3], g, g))
             if self.idm is not None:
-                spatial = work.get(LATENT_IDM_SPATIAL).norm(dim=-1)  # [B, K, N]
-                work.set(IDM_SPATIAL_MAP_KEY, spatial.reshape(*spatial.shape[:2], g, g))
+                work.set(IDM_SPATIAL_MAP_KEY, spatial)
                 if REFINEMENT_ATTENTION_KEY in self.out_keys:
                     att = work.get(LATENT_ATTENTION)  # [B, K, N]
                     work.set(REFINEMENT_ATTENTION_KEY, att.reshape(*att.shape[:2], g, g))
