@@ -19,6 +19,7 @@ lidar:
   max_range_m: 80.0
   kerb_height_m: 0.3              # kerb wall along the drivable-area outline
   range_m: 32.0                   # histogram x, y in [-32, 32] m
+  center_x_m: 0.0                 # x of the histogram's centre: x in [center - range, center + range]
   pixels_per_m: 4.0               # 256 x 256
   min_height_m: 0.2               # points above this count
   max_count: 5                    # clip, then divide

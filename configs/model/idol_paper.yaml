@@ -15,6 +15,7 @@ d_model: 256
 dropout: 0.1
 geometry:
   lidar_range_m: 32.0
+  lidar_center_x_m: 0.0         # x of the LiDAR square's centre: 0 = NAVSIM's [-32, 32]
   bev_x_range_m: [0.0, 32.0]
   bev_y_range_m: [-32.0, 32.0]
   bev_size: [128, 256]

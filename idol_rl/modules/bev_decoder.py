@@ -18,7 +18,8 @@ class BEVSemanticDecoder(StepModule):
     """Latent BEV tokens -> logits of the 8 BEV classes on the target map.
 
     The G x G token grid (covering the LiDAR square, rows = x, columns = y) is upsampled
-    by x2 stages of conv + GELU, classified by a 1x1 convolution, and the map is resampled
+    (``lidar_center_x_m`` - ``lidar_range_m`` .. + ``lidar_range_m`` along x, +-``lidar_range_m``
+    along y) is upsampled by x2 stages of conv + GELU, classified by a 1x1 convolution, and the map is resampled
     (bilinear) at the pixel centres of the target map: rows along x over
     ``bev_x_range_m``, columns along y over ``bev_y_range_m`` (NAVSIM: 128 x 256 at
     0.25 m/px, 32 m ahead, +-32 m sideways). The same decoder reads the current state and
@@ -29,7 +30,8 @@ class BEVSemanticDecoder(StepModule):
     """
 
     def __init__(self, d_model: int, channels: list[int], grid: int, lidar_range_m: float, bev_x_range_m: list[float],
-                 bev_y_range_m: list[float], bev_size: list[int], *, in_keys=(LATENT_BEV,), out_keys=(BEV_LOGITS_KEY,)) -> None:
+                 bev_y_range_m: list[float], bev_size: list[int], *, lidar_center_x_m: float = 0.0, in_keys=(LATENT_BEV,),
+                 out_keys=(BEV_LOGITS_KEY,)) -> None:
         super().__init__(in_keys, out_keys)
         self.grid = grid
         layers: list[nn.Module] = []
@@ -43,7 +45,7 @@ class BEVSemanticDecoder(StepModule):
         x = bev_x_range_m[0] + (torch.arange(h) + 0.5) * (bev_x_range_m[1] - bev_x_range_m[0]) / h  # [H] pixel-centre x
         y = bev_y_range_m[0] + (torch.arange(w) + 0.5) * (bev_y_range_m[1] - bev_y_range_m[0]) / w  # [W] pixel-centre y
         # grid_sample wants (horizontal = column = y, vertical = row = x) in [-1, 1] of the LiDAR square.
-        gx, gy = torch.meshgrid(x / lidar_range_m, y / lidar_range_m, indexing="ij")
+        gx, gy = torch.meshgrid((x - lidar_center_x_m) / lidar_range_m, y / lidar_range_m, indexing="ij")
         self.register_buffer("sample_grid", torch.stack([gy, gx], dim=-1).unsqueeze(0), persistent=False)  # [1, H, W, 2]
 
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:

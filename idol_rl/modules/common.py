@@ -67,22 +67,25 @@ class ModulatedLayerNorm(nn.Module):
         return self.norm(x) * (1.0 + self.scale(cond)) + self.shift(cond)
 
 
-def grid_coordinates(xy: torch.Tensor, grid: int, range_m: float) -> torch.Tensor:
+def grid_coordinates(xy: torch.Tensor, grid: int, range_m: float, center_x_m: float = 0.0) -> torch.Tensor:
     """Continuous (row, col) cell coordinates of points in the LiDAR token grid.
 
-    Rows follow x and columns follow y, both ascending from ``-range_m`` (NAVSIM's LiDAR
-    histogram layout). Cell ``i`` has its centre at coordinate ``i``.
+    Rows follow x, ascending from ``center_x_m - range_m``, and columns follow y, ascending
+    from ``-range_m`` (NAVSIM's LiDAR histogram layout, whose square is centred on the rear
+    axle: ``center_x_m`` 0). Cell ``i`` has its centre at coordinate ``i``.
 
     Args:
         xy: [..., 2] points (x, y) in metres, current rear-axle frame.
+        center_x_m: x of the grid's centre (m); a positive value shifts the square forward.
     Returns:
         [..., 2] (row, col) in cell units.
     """
     cell = 2.0 * range_m / grid
-    return (xy + range_m) / cell - 0.5
+    origin = xy.new_tensor([center_x_m - range_m, -range_m])
+    return (xy - origin) / cell - 0.5
 
 
-def bilinear_splat_weights(xy: torch.Tensor, grid: int, range_m: float) -> torch.Tensor:
+def bilinear_splat_weights(xy: torch.Tensor, grid: int, range_m: float, center_x_m: float = 0.0) -> torch.Tensor:
     """Weights that spread a point over its 4 nearest token cells (bilinear).
 
     Cells outside the grid are dropped (a pose beyond the LiDAR range injects less).
@@ -92,7 +95,7 @@ def bilinear_splat_weights(xy: torch.Tensor, grid: int, range_m: float) -> torch
     Returns:
         [..., grid * grid] weights, row-major over (row = x, col = y), summing to <= 1.
     """
-    rc = grid_coordinates(xy, grid, range_m)  # [..., 2]
+    rc = grid_coordinates(xy, grid, range_m, center_x_m)  # [..., 2]
     base = torch.floor(rc)
     frac = rc - base  # [..., 2]
     weights = xy.new_zeros(*xy.shape[:-1], grid * grid)
@@ -107,7 +110,8 @@ def bilinear_splat_weights(xy: torch.Tensor, grid: int, range_m: float) -> torch
     return weights
 
 
-def bilinear_sample(tokens: torch.Tensor, xy: torch.Tensor, grid: int, range_m: float) -> tuple[torch.Tensor, torch.Tensor]:
+def bilinear_sample(tokens: torch.Tensor, xy: torch.Tensor, grid: int, range_m: float,
+                    center_x_m: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """Read a token grid at points (bilinear): the adjoint of :func:`bilinear_splat_weights`.
 
     A point reads the 4 cells nearest to it with the same weights a splat there would
@@ -120,7 +124,7 @@ def bilinear_sample(tokens: torch.Tensor, xy: torch.Tensor, grid: int, range_m: 
         ([B, ..., d] features, [B, ...] bool: the point lies within the grid's extent).
     """
     b, n, d = tokens.shape
-    rc = grid_coordinates(xy, grid, range_m)  # [B, ..., 2]
+    rc = grid_coordinates(xy, grid, range_m, center_x_m)  # [B, ..., 2]
     # grid_sample's x indexes the width (columns = y), its y the height (rows = x); with
     # align_corners -1 / +1 are the centres of the first / last cells, as in grid_coordinates
     norm = rc.flip(-1) * (2.0 / max(grid - 1, 1)) - 1.0

@@ -35,12 +35,15 @@ class GeometryConfig:
     """Where the LiDAR grid and the BEV semantic map lie (current rear-axle frame, metres).
 
     The LiDAR image follows NAVSIM's TransFuser feature builder: rows are x (forward)
-    ascending from ``-lidar_range_m``, columns are y (left) ascending from
-    ``-lidar_range_m`` (numpy ``histogramdd`` with bins (x, y)). The BEV semantic target
+    ascending from ``lidar_center_x_m - lidar_range_m``, columns are y (left) ascending from
+    ``-lidar_range_m`` (numpy ``histogramdd`` with bins (x, y)); NAVSIM's square is centred on
+    the rear axle (``lidar_center_x_m`` 0). The BEV semantic target
     has rows along x from ``bev_x_range_m[0]`` and columns along y from ``bev_y_range_m[0]``.
     """
 
     lidar_range_m: float = MISSING  #: half side of the square LiDAR grid (paper 32 m)
+    #: x of the LiDAR square's centre (paper 0: x in [-32, 32]); > 0 trades range behind for range ahead
+    lidar_center_x_m: float = 0.0
     bev_x_range_m: list[float] = MISSING  #: [x_min, x_max] of the BEV semantic map (paper [0, 32])
     bev_y_range_m: list[float] = MISSING  #: [y_min, y_max] of the BEV semantic map (paper [-32, 32])
     bev_size: list[int] = MISSING  #: [H_bev, W_bev] pixels of the decoded map (paper [128, 256])
@@ -255,6 +258,8 @@ def check_model_config(cfg: ModelConfig) -> None:
     _require(len(g.bev_y_range_m) == 2 and g.bev_y_range_m[0] < g.bev_y_range_m[1], f"geometry.bev_y_range_m must be [min, max], got {g.bev_y_range_m}")
     _require(len(g.bev_size) == 2 and all(x > 0 for x in g.bev_size), f"geometry.bev_size must be [H, W], got {g.bev_size}")
     _require(g.lidar_range_m > 0, f"geometry.lidar_range_m must be positive, got {g.lidar_range_m}")
+    _require(abs(g.lidar_center_x_m) < g.lidar_range_m,
+             f"geometry.lidar_center_x_m={g.lidar_center_x_m} must lie within +-lidar_range_m={g.lidar_range_m} (the ego must be on the grid)")
     d = cfg.d_model
     for path, heads in (("anchor_encoder.heads", cfg.anchor_encoder.heads), ("world_model.heads", cfg.world_model.heads),
                         ("refinement.heads", cfg.refinement.heads), ("planning.heads", cfg.planning.heads)):

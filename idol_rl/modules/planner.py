@@ -173,7 +173,8 @@ class IDOLPlanner(TensorDictModuleBase):
         self.anchor_encoder = AnchorEncoder(d, a.hidden, a.attention_layers, a.heads, a.ffn, a.position_scale_m, p)
         self.ego_query = EgoQueryBuilder(d, c.ego_query.hidden)
         w = c.world_model
-        self.world_model = LatentWorldModel(d, w.steps, w.layers, w.heads, w.ffn, self.grid, g.lidar_range_m, p)
+        self.world_model = LatentWorldModel(d, w.steps, w.layers, w.heads, w.ffn, self.grid, g.lidar_range_m, p,
+                                            lidar_center_x_m=g.lidar_center_x_m)
         i, r = c.idm, c.refinement
         self.idm = InverseDynamicsModel(d, i.frames, i.transition, i.hidden, i.residual_blocks, r.global_branch) if i.enabled else None
         self.refinement = nn.ModuleList(
@@ -185,10 +186,11 @@ class IDOLPlanner(TensorDictModuleBase):
         rw = c.reward
         self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
                                   num_anchors=self.anchors.shape[0], path_features=rw.path_features, range_m=g.lidar_range_m,
-                                  bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m, path_tracking=rw.path_tracking)
+                                  bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m, path_tracking=rw.path_tracking,
+                                  center_x_m=g.lidar_center_x_m)
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
-                                              g.bev_y_range_m, g.bev_size)
+                                              g.bev_y_range_m, g.bev_size, lidar_center_x_m=g.lidar_center_x_m)
         # built last: the other steps' initial weights do not depend on whether it exists
         self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0], bev_x_range_m=g.bev_x_range_m,
                                         bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m, path_tracking=rw.path_tracking)

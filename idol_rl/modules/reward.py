@@ -68,10 +68,11 @@ class TrajectoryFeatureNet(nn.Module):
     (a sub-metric such as DAC fails when any pose fails).
     """
 
-    def __init__(self, d_model: int, hidden: int, grid: int, range_m: float) -> None:
+    def __init__(self, d_model: int, hidden: int, grid: int, range_m: float, center_x_m: float = 0.0) -> None:
         super().__init__()
         self.grid = grid
         self.range_m = float(range_m)
+        self.center_x_m = float(center_x_m)
         self.pose_mlp = mlp(d_model + 4, hidden, d_model)
         self.out = nn.Linear(2 * d_model, d_model)
 
@@ -80,7 +81,7 @@ class TrajectoryFeatureNet(nn.Module):
         (metres / radians, current rear-axle frame) -> [B, K, d]."""
         b = tokens.shape[0]
         traj = trajectory.expand(b, *trajectory.shape[1:])  # [B, K, T, 3]
-        sampled, inside = bilinear_sample(tokens, traj[..., :2], self.grid, self.range_m)  # [B, K, T, d], [B, K, T]
+        sampled, inside = bilinear_sample(tokens, traj[..., :2], self.grid, self.range_m, self.center_x_m)  # [B, K, T, d], [B, K, T]
         pose = torch.cat([traj[..., :2] / self.range_m, traj[..., 2:3], inside.unsqueeze(-1).to(tokens.dtype)], dim=-1)
         h = self.pose_mlp(torch.cat([sampled, pose], dim=-1))  # [B, K, T, d]
         return self.out(torch.cat([h.amax(dim=2), h.mean(dim=2)], dim=-1))  # [B, K, d]
@@ -255,7 +256,8 @@ class RewardModel(StepModule):
 
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
                  num_anchors: int | None = None, path_features: str = "none", range_m: float | None = None,
-                 bev_x_range_m=None, bev_y_range_m=None, path_tracking: bool = False, in_keys=None, out_keys=None) -> None:
+                 bev_x_range_m=None, bev_y_range_m=None, path_tracking: bool = False, center_x_m: float = 0.0,
+                 in_keys=None, out_keys=None) -> None:
         if path_features not in PATH_FEATURES:
             raise ValueError(f"RewardModel: path_features must be one of {PATH_FEATURES}, got '{path_features}'")
         if path_features != "none" and range_m is None:
@@ -274,7 +276,7 @@ class RewardModel(StepModule):
         self.bev_net = BEVFeatureNet(d_model, conv_channels, conv_layers, grid)
         self.path_net: nn.Module | None = None
         if path_features == "latent":
-            self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m)
+            self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m, center_x_m)
         elif path_features == "semantic":
             self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m,
                                             track=self.path_tracking)

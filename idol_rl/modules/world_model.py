@@ -47,12 +47,13 @@ class LatentWorldModel(StepModule):
     """
 
     def __init__(self, d_model: int, steps: int, layers: int, heads: int, ffn: int, grid: int, lidar_range_m: float,
-                 dropout: float, *, in_keys=(LATENT_BEV, LATENT_QUERY_IN, ANCHOR_KEY),
+                 dropout: float, *, lidar_center_x_m: float = 0.0, in_keys=(LATENT_BEV, LATENT_QUERY_IN, ANCHOR_KEY),
                  out_keys=(LATENT_ROLLOUT_BEV, LATENT_ROLLOUT_QUERY)) -> None:
         super().__init__(in_keys, out_keys)
         self.steps = steps
         self.grid = grid
         self.lidar_range_m = float(lidar_range_m)
+        self.lidar_center_x_m = float(lidar_center_x_m)
         self.pose_indices = future_pose_indices(steps)
         self.transformer = transformer_encoder(d_model, heads, ffn, layers, dropout)
         self.pos = nn.Parameter(torch.zeros(1, 1 + grid * grid, d_model))  # token 0 = ego query
@@ -69,7 +70,8 @@ class LatentWorldModel(StepModule):
     def rollout(self, bev: torch.Tensor, query: torch.Tensor, trajectory: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         b, k, d = query.shape
         n = bev.shape[1]
-        weights = bilinear_splat_weights(self.injection_points(trajectory), self.grid, self.lidar_range_m)  # [B|1, K, U, N]
+        weights = bilinear_splat_weights(self.injection_points(trajectory), self.grid, self.lidar_range_m,
+                                         self.lidar_center_x_m)  # [B|1, K, U, N]
         weights = weights.expand(b, k, self.steps, n).reshape(b * k, self.steps, n)
         state = bev.unsqueeze(1).expand(b, k, n, d).reshape(b * k, n, d)  # [BK, N, d]
         e = query.reshape(b * k, d)

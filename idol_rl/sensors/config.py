@@ -49,7 +49,8 @@ class LidarConfig:
     elevation_angles_deg: tuple[float, ...] | None = None  #: explicit beam elevations (replace the even spread)
     max_range_m: float = 80.0  #: returns farther than this (3-D distance) are dropped
     kerb_height_m: float = 0.3  #: height of the kerb wall along the drivable-area boundary
-    range_m: float = 32.0  #: histogram covers x, y in [-range_m, range_m]
+    range_m: float = 32.0  #: histogram covers x in center_x_m +- range_m, y in [-range_m, range_m]
+    center_x_m: float = 0.0  #: x of the histogram's centre (NAVSIM 0); > 0 sees farther ahead and less behind
     pixels_per_m: float = 4.0  #: histogram resolution (paper 4 -> 256 x 256)
     min_height_m: float = 0.2  #: only points above this height are counted (ground removal)
     max_count: int = 5  #: counts are clipped at this value, then divided by it
@@ -66,6 +67,8 @@ class LidarConfig:
         _require(self.max_range_m > 0, f"lidar.max_range_m must be positive, got {self.max_range_m}")
         _require(self.kerb_height_m >= 0, f"lidar.kerb_height_m must be >= 0, got {self.kerb_height_m}")
         _require(self.range_m > 0 and self.pixels_per_m > 0, f"lidar.range_m and lidar.pixels_per_m must be positive, got {self.range_m}, {self.pixels_per_m}")
+        _require(abs(self.center_x_m) < self.range_m,
+                 f"lidar.center_x_m={self.center_x_m} must lie within +-range_m={self.range_m} (the ego must be on the grid)")
         side = 2 * self.range_m * self.pixels_per_m
         _require(abs(side - round(side)) < 1e-6, f"lidar: 2 * range_m * pixels_per_m = {side} must be a whole number of pixels")
         _require(self.max_count >= 1, f"lidar.max_count must be >= 1, got {self.max_count}")

@@ -179,8 +179,13 @@ def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *
     expected = load_manifest(dataset)["num_scenes"]
     if manifest["num_scenes"] != expected:
         raise DatasetError(f"'{file}' holds {manifest['num_scenes']} scenes, the dataset '{dataset}' has {expected}")
-    if cfg is not None and manifest["sensors"] != sensor_config_dict(cfg):
-        raise DatasetError(f"'{file}' was rendered with other sensor settings than requested; rebuild it with overwrite=true")
+    if cfg is not None:
+        recorded, wanted = _recorded_sensors(manifest["sensors"]), sensor_config_dict(cfg)
+        if recorded != wanted:
+            diff = sorted(f"{block}.{k}" for block in wanted for k in wanted[block]
+                          if recorded.get(block, {}).get(k, object()) != wanted[block][k])
+            raise DatasetError(f"'{file}' was rendered with other sensor settings than requested ({', '.join(diff) or 'blocks differ'});"
+                               " rebuild it with overwrite=true")
     check_files(folder, manifest, file, checksums=verify)
     td = TensorDict.load_memmap(folder / TENSORS, mode="r")
     if tuple(td.batch_size) != (expected,):
@@ -195,6 +200,15 @@ def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *
 def sensor_config_dict(cfg: SensorConfig) -> dict[str, Any]:
     """The configuration as plain JSON values (tuples as lists)."""
     return json.loads(json.dumps(asdict(cfg)))
+
+
+def _recorded_sensors(recorded: dict[str, Any]) -> dict[str, Any]:
+    """A manifest's sensor settings with the fields added since it was written at their
+    defaults (a cache rendered before a field existed was rendered as that default:
+    ``lidar.center_x_m`` 0, NAVSIM's centred square)."""
+    defaults = sensor_config_dict(SensorConfig())
+    return {block: {**defaults.get(block, {}), **values} if isinstance(values, dict) else values
+            for block, values in recorded.items()}
 
 
 def _block(cls, given: dict, name: str):

@@ -103,21 +103,23 @@ def simulate_lidar(scene: TensorDictBase, cfg: LidarConfig | None = None, index:
 
 def lidar_histogram(points: torch.Tensor, cfg: LidarConfig | None = None) -> torch.Tensor:
     """TransFuser's LiDAR BEV feature: counts of the points above ``cfg.min_height_m`` per
-    pixel of x, y in [-range_m, range_m) at ``pixels_per_m``, clipped at ``max_count`` and
+    pixel of x in [center_x_m - range_m, center_x_m + range_m), y in [-range_m, range_m) at
+    ``pixels_per_m``, clipped at ``max_count`` and
     divided by it.
 
     Args:
         points: [N, 3] (x, y, z) in the rear-axle frame, z above the ground; NaN rows are ignored.
 
     Returns:
-        [1, H, W] float32 in [0, 1]; rows along x, columns along y, both ascending from
-        -range_m (see idol_rl.sensors.config).
+        [1, H, W] float32 in [0, 1]; rows along x ascending from center_x_m - range_m,
+        columns along y ascending from -range_m (see idol_rl.sensors.config).
     """
     cfg = cfg or LidarConfig()
     if points.ndim != 2 or points.shape[-1] != 3:
         raise SensorInputError(f"lidar_histogram: points must have shape [N, 3], got {list(points.shape)}")
     h, w = cfg.size
-    grid = Grid(-cfg.range_m, cfg.range_m, -cfg.range_m, cfg.range_m, 1.0 / cfg.pixels_per_m)
+    c = cfg.center_x_m
+    grid = Grid(c - cfg.range_m, c + cfg.range_m, -cfg.range_m, cfg.range_m, 1.0 / cfg.pixels_per_m)
     p = points[torch.isfinite(points).all(-1) & (points[:, 2] > cfg.min_height_m)]
     row, col = grid.pixel_of(p)
     inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)

@@ -94,6 +94,7 @@ def sensor_overrides(model: DictConfig | dict) -> list[str]:
     return [
         f"camera.size=[{int(b['camera_size'][0])},{int(b['camera_size'][1])}]",
         f"lidar.range_m={r}",
+        f"lidar.center_x_m={float(g.get('lidar_center_x_m', 0.0))}",
         f"lidar.pixels_per_m={int(b['lidar_size'][0]) / (2 * r)}",
         f"bev.x_range_m=[{float(bx[0])},{float(bx[1])}]",
         f"bev.y_range_m=[{float(by[0])},{float(by[1])}]",

@@ -25,7 +25,7 @@ from idol_rl.viz.events import step_events
 #: the plans every scene picture knows, in drawing order (extra plans come after them)
 PLAN_NAMES = ("chosen", "oracle", "human", "pdm_closed")
 #: the ranges (m) a scene's rasters cover when no planner says otherwise (the paper's sensors)
-DEFAULT_GEOMETRY = {"lidar_range_m": 32.0, "bev_x_range_m": (0.0, 32.0), "bev_y_range_m": (-32.0, 32.0)}
+DEFAULT_GEOMETRY = {"lidar_range_m": 32.0, "lidar_center_x_m": 0.0, "bev_x_range_m": (0.0, 32.0), "bev_y_range_m": (-32.0, 32.0)}
 
 
 @dataclass
@@ -54,7 +54,7 @@ class SceneEvidence:
     any extra plans). ``output``: the planner's ``plan`` outputs for this scene (None without
     a planner); ``candidates``: metric -> [K] true score of every candidate; ``chosen`` /
     ``oracle``: candidate indices. ``geometry``: the raster ranges of the planner
-    (``lidar_range_m``, ``bev_x_range_m``, ``bev_y_range_m``); ``future_times_s``: the
+    (``lidar_range_m``, ``lidar_center_x_m``, ``bev_x_range_m``, ``bev_y_range_m``); ``future_times_s``: the
     times of the world model's imagined states.
     """
 
@@ -102,7 +102,7 @@ def explain_scenes(batch: TensorDictBase, scorer: PDMScorer, planner=None, *, in
         traj = output["plan", "trajectory"].float()
         plans = {"chosen": traj[rows, chosen], "oracle": traj[rows, oracle], **plans}
         g = planner.config.geometry
-        geometry = {"lidar_range_m": g.lidar_range_m, "bev_x_range_m": tuple(g.bev_x_range_m), "bev_y_range_m": tuple(g.bev_y_range_m)}
+        geometry = {"lidar_range_m": g.lidar_range_m, "lidar_center_x_m": g.lidar_center_x_m, "bev_x_range_m": tuple(g.bev_x_range_m), "bev_y_range_m": tuple(g.bev_y_range_m)}
         times = list(planner.future_times_s)
     for name, traj in (extra_plans or {}).items():
         if name in plans:

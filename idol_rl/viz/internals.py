@@ -72,8 +72,8 @@ def _placed(panels: list, cols: int) -> list:
 def _rows(evidence: SceneEvidence) -> list[tuple[str, list]]:
     scene, out, geo = evidence.scene, evidence.output, evidence.geometry
     keys = set(scene.keys(True, True)) | (set(out.keys(True, True)) if out is not None else set())
-    rng = float(geo["lidar_range_m"])
-    square = (-rng, rng)
+    rng, cx = float(geo["lidar_range_m"]), float(geo.get("lidar_center_x_m", 0.0))
+    square = ((cx - rng, cx + rng), (-rng, rng))  # the LiDAR / token grid's (x range, y range)
     xr, yr = tuple(geo["bev_x_range_m"]), tuple(geo["bev_y_range_m"])
     times = [f"{t:g} s" for t in evidence.future_times_s] or None
     rows = []
@@ -81,7 +81,7 @@ def _rows(evidence: SceneEvidence) -> list[tuple[str, list]]:
     if ("obs", "camera") in keys:
         sensors.append(("wide", lambda ax: _image(ax, scene["obs", "camera"], "front camera")))
     if ("obs", "lidar") in keys:
-        sensors.append(("one", lambda ax: _map(ax, scene["obs", "lidar"][0], square, square, "LiDAR histogram", cmap="gray_r", vmin=0, vmax=1)))
+        sensors.append(("one", lambda ax: _map(ax, scene["obs", "lidar"][0], *square, "LiDAR histogram", cmap="gray_r", vmin=0, vmax=1)))
     if sensors:
         rows.append(("sensors", sensors))
     if ("target", "bev_semantic") in keys:
@@ -139,12 +139,15 @@ def _classes(classes: torch.Tensor, x_range, y_range, title: str):
     return lambda ax: _map(ax, bev_class_image(classes), x_range, y_range, title)
 
 
-def _token_map(values: torch.Tensor, square, title: str, path: torch.Tensor):
+def _token_map(values: torch.Tensor, square: tuple[tuple[float, float], tuple[float, float]], title: str, path: torch.Tensor):
+    """``square``: the token grid's (x range, y range)."""
+    x_range, y_range = square
+
     def draw(ax):
-        _map(ax, values.float(), square, square, title, cmap="magma")
+        _map(ax, values.float(), x_range, y_range, title, cmap="magma")
         ax.figure.colorbar(ax.images[-1], ax=ax, fraction=0.05, pad=0.02).ax.tick_params(labelsize=6)
         xy = np.concatenate([np.zeros((1, 2)), path[:, :2].float().numpy()])
         ax.plot(*to_plot(xy), color=COLOURS["chosen"], lw=1.5)
-        ax.set_xlim(-square[1], -square[0])
-        ax.set_ylim(*square)
+        ax.set_xlim(-y_range[1], -y_range[0])
+        ax.set_ylim(*x_range)
     return draw

@@ -107,7 +107,7 @@ def _mutations(tmp_path) -> dict[str, object]:
     torch.save(net.state_dict(), weights)
     return {
         "num_anchors": 8, "d_model": 48, "dropout": 0.3,
-        "geometry.lidar_range_m": 40.0, "geometry.bev_x_range_m": [-16.0, 16.0], "geometry.bev_y_range_m": [-16.0, 16.0],
+        "geometry.lidar_range_m": 40.0, "geometry.lidar_center_x_m": 8.0, "geometry.bev_x_range_m": [-16.0, 16.0], "geometry.bev_y_range_m": [-16.0, 16.0],
         "geometry.bev_size": [16, 32],
         "backbone.architecture": "resnet34", "backbone.channels": [16, 32, 64, 64],
         "backbone.output_stride": 16, "backbone.camera_size": [64, 256], "backbone.lidar_size": [128, 128],

@@ -23,6 +23,7 @@ from idol_rl.modules import (
     future_pose_indices,
     load_resnet_weights,
 )
+from idol_rl.modules.common import bilinear_sample, grid_coordinates
 from tests.modules.helpers import arc_anchors, build
 
 
@@ -46,6 +47,22 @@ def test_splat_outside_the_grid_injects_less():
     far = bilinear_splat_weights(torch.tensor([[100.0, 0.0], [-32.0, 0.0]]), grid=8, range_m=32.0)
     assert far[0].sum() == 0
     assert far[1].sum() == pytest.approx(0.5)  # half of the point lies beyond the back edge
+
+
+def test_a_forward_shifted_grid_moves_every_cell_by_the_shift():
+    # lidar_center_x_m = 24: x in [-8, 56]; the ego (x = 0) sits in the second row band
+    w = bilinear_splat_weights(torch.zeros(2), grid=8, range_m=32.0, center_x_m=24.0).reshape(8, 8)
+    assert w[0:2, 3:5].sum() == pytest.approx(1.0) and w[0, 3] == pytest.approx(0.25)  # rows 0, 1: x = -4, +4
+    pts = torch.tensor([[12.0, -12.0], [50.0, 3.0], [-20.0, 0.0]])
+    shifted = grid_coordinates(pts, 8, 32.0, 24.0)
+    torch.testing.assert_close(shifted, grid_coordinates(pts - torch.tensor([24.0, 0.0]), 8, 32.0))
+    assert bilinear_splat_weights(pts[1], 8, 32.0, 24.0).sum() == pytest.approx(1.0)  # 50 m ahead: inside
+    assert bilinear_splat_weights(pts[1], 8, 32.0).sum() == 0  # beyond the centred square
+    assert bilinear_splat_weights(pts[2], 8, 32.0, 24.0).sum() == 0  # 20 m behind: no longer seen
+    tokens = torch.randn(1, 64, 3)
+    read, inside = bilinear_sample(tokens, pts[None], 8, 32.0, 24.0)
+    torch.testing.assert_close(read[0], bilinear_splat_weights(pts, 8, 32.0, 24.0) @ tokens[0])
+    assert inside[0].tolist() == [True, True, False]
 
 
 def test_world_model_reinjects_at_the_trajectory_pose_of_each_future_time():

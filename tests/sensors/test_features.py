@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import pytest
 import torch
@@ -109,7 +110,7 @@ def test_load_errors_name_the_file(dataset):
     with pytest.raises(DatasetError, match="features/manifest.json' is missing"):
         load_features(dataset)
     build_feature_cache(dataset, SMALL)
-    with pytest.raises(DatasetError, match="other sensor settings"):
+    with pytest.raises(DatasetError, match=r"other sensor settings than requested \(.*camera.size.*lidar.pixels_per_m"):
         load_features(dataset, SensorConfig())
     file = dataset / "features" / "manifest.json"
     m = json.loads(file.read_text())
@@ -133,3 +134,16 @@ def test_every_config_key_is_read():
     cfg = compose("features", ["dataset=x"])
     assert F.sensor_config(cfg) == SensorConfig()  # the YAML spells the defaults, every field
     assert F.sensor_config(compose("features", ["dataset=x", *OVERRIDES])) == SMALL
+
+
+def test_a_manifest_from_before_a_sensor_field_existed_reads_as_its_default(dataset):
+    """Caches rendered before lidar.center_x_m existed were rendered with the centred square."""
+    build_feature_cache(dataset, SMALL)
+    file = dataset / "features" / "manifest.json"
+    m = json.loads(file.read_text())
+    del m["sensors"]["lidar"]["center_x_m"]
+    file.write_text(json.dumps(m))
+    assert load_features(dataset, SMALL).shape[0] == m["num_scenes"]
+    shifted = replace(SMALL, lidar=replace(SMALL.lidar, center_x_m=8.0))
+    with pytest.raises(DatasetError, match=r"\(lidar.center_x_m\)"):
+        load_features(dataset, shifted)

@@ -50,6 +50,19 @@ def test_histogram_pixel_convention_clip_and_height_filter():
     assert h.sum() == pytest.approx(1.0 + 0.2 + 0.4 + 0.2)
 
 
+def test_histogram_centre_shift_trades_range_behind_for_range_ahead():
+    cfg = LidarConfig(pixels_per_m=1.0, center_x_m=24.0)  # x in [-8, 56], y in [-32, 32]: 64 x 64
+    pts = torch.tensor([[50.5, 0.5, 1.0], [-7.5, 0.5, 1.0], [-8.5, 0.5, 1.0], [0.5, 0.5, 1.0]])
+    h = lidar_histogram(pts, cfg)[0]
+    assert h.shape == (64, 64)
+    assert h[58, 32] == pytest.approx(0.2)  # 50.5 m ahead: row 50.5 + 8
+    assert h[0, 32] == pytest.approx(0.2)  # the back edge at -8 m
+    assert h[8, 32] == pytest.approx(0.2)  # the sensor's own pixel, row 8
+    assert h.sum() == pytest.approx(0.6)  # -8.5 m lies behind the grid
+    with pytest.raises(SensorConfigError, match="center_x_m=40.0 must lie within"):
+        LidarConfig(range_m=32.0, center_x_m=40.0).validate()
+
+
 def test_known_box_10m_ahead_lands_in_the_right_pixels(known_scene):
     scan = simulate_lidar(known_scene, FAST)
     obj = scan.points[scan.kind == HIT_OBJECT]  # [n, 3]
