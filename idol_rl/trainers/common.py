@@ -145,24 +145,41 @@ def prepare_features(dataset: Path, sensors, workers: int, progress: bool):
     return load_features(dataset, sensors)
 
 
+def pdm_closed_path(dataset: Path, version: str) -> Path:
+    """Where :func:`prepare_pdm_closed` keeps a dataset's PDM-Closed: the file name carries
+    the scorer version and its rules (``SCORER_RULES``), so a reference computed under older
+    rules is never read as the current one."""
+    from idol_rl.sim.scorer import SCORER_RULES
+
+    return Path(dataset) / f"pdm_closed_{version}_rules{SCORER_RULES}.pt"
+
+
 def prepare_pdm_closed(dataset: Path, version: str, batch_size: int = 16) -> torch.Tensor:
     """PDM-Closed [N, 8, 3] of every scene of a dataset (the scorer's EP reference), computed
-    once and kept next to the dataset (``pdm_closed_<version>.pt``, written atomically), so
-    online scoring never recomputes it per collection."""
+    once and kept next to the dataset (:func:`pdm_closed_path`, written atomically, with a
+    manifest of its size and SHA-256 that every later read checks), so online scoring never
+    recomputes it per collection."""
     from idol_rl.data import load_scenes
+    from idol_rl.data.dataset import check_files, write_manifest
     from idol_rl.sim import PDMScorer
 
-    path = Path(dataset) / f"pdm_closed_{version}.pt"
+    path = pdm_closed_path(dataset, version)
+    manifest_name = path.with_suffix(".json").name
     scenes = load_scenes(dataset)
     n = int(scenes.shape[0])
-    if path.is_file():
+    if path.is_file() and (path.parent / manifest_name).is_file():
+        manifest = json.loads((path.parent / manifest_name).read_text())
+        check_files(path.parent, manifest, path.parent / manifest_name, checksums=True)
         pdm = torch.load(path, map_location="cpu", weights_only=True)
         if tuple(pdm.shape) != (n, 8, 3):
             raise ValueError(f"'{path}': expected shape [{n}, 8, 3], got {list(pdm.shape)}; delete it to recompute")
         return pdm
+    # no manifest: this run's own file was cut short between its two writes, or none exists
     scorer = PDMScorer(version)
     pdm = torch.cat([scorer.pdm_closed(scenes[i : i + batch_size].to_tensordict()) for i in range(0, n, batch_size)])  # [N, 8, 3]
     atomic_write(path, lambda f: torch.save(pdm, f))
+    write_manifest(path.parent, {"what": "PDM-Closed trajectories [N, 8, 3]", "version": version, "num_scenes": n,
+                                 "rules": int(path.stem.rsplit("rules", 1)[1])}, [path.name], name=manifest_name)
     return pdm
 
 

@@ -10,6 +10,9 @@ import pytest
 import torch
 
 from idol_rl.cli import compose, main
+from idol_rl.data import DatasetError
+from idol_rl.sim.scorer import SCORER_RULES
+from idol_rl.trainers.common import pdm_closed_path, prepare_pdm_closed
 
 TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1",
         "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2",
@@ -156,7 +159,9 @@ def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path
     ft_w = torch.load(ft / "checkpoint.pt", weights_only=True)["model"]
     assert any(not torch.equal(pre_w[k], ft_w[k]) for k in pre_w)
     # PDM-Closed of the train split was computed once and kept next to the dataset
-    assert torch.load(data_root / "highway_train_n24_s3" / "pdm_closed_v1.pt", weights_only=True).shape == (24, 8, 3)
+    pdm_file = pdm_closed_path(data_root / "highway_train_n24_s3", "v1")
+    assert pdm_file.name == f"pdm_closed_v1_rules{SCORER_RULES}.pt" and pdm_file.with_suffix(".json").is_file()
+    assert torch.load(pdm_file, weights_only=True).shape == (24, 8, 3)
 
 
 def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_path, monkeypatch):
@@ -178,7 +183,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     ft = tmp_path / "ft"
     assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", *FINETUNE, "data.train_scenes=26"]) == 0
     big = data_root / "highway_train_n26_s3"
-    assert torch.load(big / "pdm_closed_v1.pt", weights_only=True).shape == (26, 8, 3)
+    assert torch.load(pdm_closed_path(big, "v1"), weights_only=True).shape == (26, 8, 3)
     small, large = load_scenes(data_root / "highway_train_n24_s3"), load_scenes(big)
     for key in (("expert", "trajectory"), ("obs", "ego_status")):
         assert torch.equal(large[key][:24], small[key]), key
@@ -345,3 +350,23 @@ def test_a_metric_cache_of_older_scorer_rules_is_rebuilt(data_root, pretrained, 
     assert "rebuilding it" in capsys.readouterr().out
     assert cache_rules(cache) == SCORER_RULES
     assert torch.equal(data["cache"]["candidates", "score"], want[..., -2])
+
+
+def test_pdm_closed_cache_is_checked_and_named_by_the_scorer_rules(small_dataset, tmp_path):
+    """The kept PDM-Closed is read back only when its size and SHA-256 match its manifest;
+    its name carries SCORER_RULES, so a file of older rules is never read."""
+    ds = tmp_path / "train"
+    shutil.copytree(small_dataset[0], ds)
+    first = prepare_pdm_closed(ds, "v1")
+    path = pdm_closed_path(ds, "v1")
+    meta = json.loads(path.with_suffix(".json").read_text())
+    assert meta["rules"] == SCORER_RULES and meta["num_scenes"] == 24 and path.name in meta["files"]
+    assert torch.equal(prepare_pdm_closed(ds, "v1"), first)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 1
+    path.write_bytes(bytes(data))  # same size, other content
+    with pytest.raises(DatasetError, match=r"pdm_closed_v1_rules\d+\.pt': SHA-256"):
+        prepare_pdm_closed(ds, "v1")
+    path.write_bytes(bytes(data[:-8]))
+    with pytest.raises(DatasetError, match="truncated or changed"):
+        prepare_pdm_closed(ds, "v1")
