@@ -1,8 +1,8 @@
 """idol_rl.sim: batched tracker (LQR + kinematic bicycle), PDM metrics, PDM-Closed, aggregation.
 
 Public names: :class:`PDMScorer` (NAVSIM v1 PDMS / v2 EPDMS), :class:`PDMClosedPlanner` and
-:func:`pdm_closed_proposals` (PDM-Closed), :func:`simulate` (the tracker), the aggregation
-functions and the Savitzky-Golay operators.
+:func:`pdm_closed_proposals` (PDM-Closed), :func:`simulate` and :func:`track` (the tracker, of
+a plan or of a 0.1 s reference), the aggregation functions and the Savitzky-Golay operators.
 """
 
 from idol_rl.sim.aggregate import aggregate, ego_progress, human_filter, two_stage_score, two_stage_weights
@@ -10,7 +10,7 @@ from idol_rl.sim.map_index import MapIndex
 from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
 from idol_rl.sim.savgol import savgol_matrix
 from idol_rl.sim.scorer import METRIC_KEYS, PDMClosedPlanner, PDMScorer
-from idol_rl.sim.tracker import StateIndex, TrackerConfig, simulate
+from idol_rl.sim.tracker import StateIndex, TrackerConfig, simulate, track
 
 __all__ = [
     "METRIC_KEYS",
@@ -26,6 +26,7 @@ __all__ = [
     "pdm_closed_proposals",
     "savgol_matrix",
     "simulate",
+    "track",
     "two_stage_score",
     "two_stage_weights",
 ]

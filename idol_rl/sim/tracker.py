@@ -249,17 +249,34 @@ def simulate(initial_state: torch.Tensor, plan: torch.Tensor, cfg: TrackerConfig
     Returns:
         [N, 41, 11] states at 0.1 s, the first one ``initial_state``.
     """
+    return track(initial_state, interpolate_plan(initial_state[:, :3], plan), cfg)
+
+
+def track(initial_state: torch.Tensor, reference: torch.Tensor, cfg: TrackerConfig | None = None) -> torch.Tensor:
+    """Track a reference already at 0.1 s from ``initial_state`` (NAVSIM's
+    ``PDMSimulator.simulate_proposals`` on proposal states).
+
+    Args:
+        initial_state: [N, 11] state (``StateIndex`` fields) at the reference's start time.
+        reference: [N, 41, 3] rear-axle poses at t = 0, 0.1, .., 4.0 s, same frame as the
+            state. Its pose at t = 0 enters the speed / curvature fit and the first step's
+            errors as given: it need not be the initial state's pose (PDM-Closed's is the
+            ego's projection on its path).
+        cfg: tracker parameters.
+
+    Returns:
+        [N, 41, 11] states at 0.1 s, the first one ``initial_state``.
+    """
     cfg = cfg or TrackerConfig()
     dt = cfg.dt
-    reference = interpolate_plan(initial_state[:, :3], plan)  # [N, 41, 3]
     n_ref = reference.shape[1]
     velocity_profile, curvature_profile = fit_velocity_and_curvature(reference, cfg)  # [N, 40]
     last = velocity_profile.shape[1] - 1
     h = cfg.horizon
-    steps = torch.arange(h, device=plan.device, dtype=plan.dtype)
+    steps = torch.arange(h, device=reference.device, dtype=reference.dtype)
     # Curvature over each step's horizon (held at the reference index), gathered once: [N, T, H].
     curv_idx = [[min(t + i, min(t + h, last)) for i in range(h)] for t in range(n_ref - 1)]
-    curv_all = curvature_profile[:, torch.tensor(curv_idx, device=plan.device)]
+    curv_all = curvature_profile[:, torch.tensor(curv_idx, device=reference.device)]
     states = [initial_state]
     s = initial_state
     for t in range(n_ref - 1):
