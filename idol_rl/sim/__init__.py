@@ -1,13 +1,14 @@
 """idol_rl.sim: batched tracker (LQR + kinematic bicycle), PDM metrics, PDM-Closed, aggregation.
 
 Public names: :class:`PDMScorer` (NAVSIM v1 PDMS / v2 EPDMS), :class:`PDMClosedPlanner` and
-:func:`pdm_closed_proposals` (PDM-Closed), :func:`simulate` and :func:`track` (the tracker, of
-a plan or of a 0.1 s reference), the aggregation functions and the Savitzky-Golay operators.
+:func:`pdm_closed_proposals` (PDM-Closed; :func:`plan_poses` takes a plan's 8 poses out of its
+0.1 s states), :func:`simulate` and :func:`track` (the tracker, of a plan or of a 0.1 s
+reference), the aggregation functions and the Savitzky-Golay operators.
 """
 
 from idol_rl.sim.aggregate import aggregate, ego_progress, human_filter, two_stage_score, two_stage_weights
 from idol_rl.sim.map_index import MapIndex
-from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
+from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals, plan_poses
 from idol_rl.sim.savgol import savgol_matrix
 from idol_rl.sim.scorer import METRIC_KEYS, PDMClosedPlanner, PDMScorer
 from idol_rl.sim.tracker import StateIndex, TrackerConfig, simulate, track
@@ -24,6 +25,7 @@ __all__ = [
     "ego_progress",
     "human_filter",
     "pdm_closed_proposals",
+    "plan_poses",
     "savgol_matrix",
     "simulate",
     "track",

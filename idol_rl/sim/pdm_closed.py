@@ -6,8 +6,12 @@ vehicle motion planning") forms proposals by following the route centreline and 
 simulates and scores all of them with the PDM scorer and keeps the best. Ours does the same
 on the scene tensors: 3 paths x 5 IDM targets = 15 proposals per scene, IDM parameters as
 NAVSIM's configuration (min gap 1.0 m, headway 1.5 s, a_max 1.5, b 3.0 m/s^2, exponent 10,
-fallback target 15 m/s). Leading obstacles are the logged objects (privileged: their true
-future) whose boxes overlap the ego's swept width along the path, and red on-route lights.
+fallback target 15 m/s). A proposal is the 0.1 s state sequence NAVSIM's
+``PDMGenerator.generate_proposals`` unrolls (41 poses at t = 0 .. 4.0 s), and the chosen one
+is what NAVSIM caches and tracks as the EP normaliser (pdm_score.py: ``metric_cache.trajectory``
+sampled at 0.1 s), not 8 poses of it. Leading obstacles are the logged objects (privileged:
+their true future) whose boxes overlap the ego's swept width along the path, and red on-route
+lights.
 """
 
 from __future__ import annotations
@@ -71,8 +75,12 @@ def _sample(arc: torch.Tensor, values: torch.Tensor, s: torch.Tensor) -> torch.T
 
 
 def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, dtype=torch.float64) -> torch.Tensor:
-    """The PDM-Closed proposals of each scene: [B, 15, 8, 3] rear-axle poses at 0.5 .. 4.0 s
-    (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0)."""
+    """The PDM-Closed proposals of each scene: [B, 15, 41, 3] rear-axle poses at t = 0, 0.1,
+    .., 4.0 s (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0).
+
+    Pose 0 is the ego's projection on the proposal's path, not the ego's pose (NAVSIM's
+    ``_initialize_states``); pose t is the path at the IDM progress of step t, clipped to the
+    path (``PDMPath.interpolate``)."""
     cfg = cfg or IDMConfig()
     route = scenes["world", "route", "centerline"].to(dtype)
     rvalid = scenes["world", "route", "valid"]
@@ -164,12 +172,18 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         s = s + cfg.dt * v
         v = (v + cfg.dt * acc).clamp_min(0.0)
         progress.append(s)
-    prog = torch.stack(progress, -1)[..., PLAN_STRIDE::PLAN_STRIDE][..., :PLAN_STEPS]  # [B, O, F, 8]
+    prog = torch.stack(progress, -1).clamp_min(1e-5)  # [B, O, F, 41]
     prog = torch.minimum(prog, end[:, None, None, None])
+    n_t = prog.shape[-1]
     flat = prog.reshape(b, -1)
-    base = _sample(arc, pts, flat).reshape(b, n_o, n_f, PLAN_STEPS, 2)
-    tan = _sample(arc, tangent, flat).reshape(b, n_o, n_f, PLAN_STEPS, 2)
+    base = _sample(arc, pts, flat).reshape(b, n_o, n_f, n_t, 2)
+    tan = _sample(arc, tangent, flat).reshape(b, n_o, n_f, n_t, 2)
     nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
     xy = base + offsets[None, :, None, None, None] * nrm
     heading = torch.atan2(tan[..., 1], tan[..., 0])
-    return torch.cat([xy, heading[..., None]], -1).reshape(b, n_o * n_f, PLAN_STEPS, 3)
+    return torch.cat([xy, heading[..., None]], -1).reshape(b, n_o * n_f, n_t, 3)
+
+
+def plan_poses(states: torch.Tensor) -> torch.Tensor:
+    """[..., 41, 3] poses at t = 0 .. 4.0 s (0.1 s) -> [..., 8, 3] the plan's poses at 0.5 .. 4.0 s."""
+    return states[..., PLAN_STRIDE::PLAN_STRIDE, :][..., :PLAN_STEPS, :]

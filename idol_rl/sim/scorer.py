@@ -9,7 +9,9 @@ Usage::
 Each candidate is scored as NAVSIM scores one agent trajectory together with PDM-Closed
 (SCORER.md section 2b): it is simulated and measured on its own, and its EP is normalised by
 the larger of its own and PDM-Closed's progress x multiplier. Nothing of one candidate
-influences another, so B x K batching equals K separate two-proposal runs.
+influences another, so B x K batching equals K separate two-proposal runs. PDM-Closed enters
+as NAVSIM caches it: its 41 states at 0.1 s, tracked as they are (pdm_score.py), while a
+candidate's 8 poses are interpolated to 0.1 s first.
 """
 
 from __future__ import annotations
@@ -22,8 +24,8 @@ from idol_rl.data.validate import validate
 from idol_rl.sim.aggregate import AGGREGATE_KEY, aggregate, ego_progress, human_filter, multiplier
 from idol_rl.sim.map_index import MapIndex
 from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure, query_region
-from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals
-from idol_rl.sim.tracker import TrackerConfig, initial_state_from_log, simulate
+from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals, plan_poses
+from idol_rl.sim.tracker import NUM_STATES, TrackerConfig, initial_state_from_log, interpolate_plan, track
 
 VERSIONS = ("v1", "v2")
 #: The revision of the rules the scorer follows. Bump it with every change that moves a score
@@ -31,7 +33,8 @@ VERSIONS = ("v1", "v2")
 #: one written under other rules is refused (:func:`idol_rl.sim.cache.load_metric_cache`).
 #: 2 (2026-12-17): TTC's own ignore list, TTC cone 30 deg, stopped track 5e-2 m/s, tracker and
 #: HC start states with steering and yaw rate 0, NAVSIM's speed-fit matrix, the human filter.
-SCORER_RULES = 2
+#: 3: PDM-Closed's 41 states at 0.1 s are the EP normaliser's reference (not 8 poses of them).
+SCORER_RULES = 3
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
@@ -39,13 +42,16 @@ METRIC_KEYS = {
 _NEEDED = tuple(s for s in SCENE_KEYS if s.key[0] in ("world", "expert"))
 
 
-def _check_trajectories(name: str, x, batch: int, ndim_plan: int = 4) -> torch.Tensor:
+def _check_trajectories(name: str, x, batch: int, ndim_plan: int = 4, *, states: bool = False) -> torch.Tensor:
+    """``x`` as a [B, K, 8, 3] (``ndim_plan`` 4) or [B, 8, 3] plan; with ``states``, a
+    [B, 41, 3] 0.1 s state sequence is accepted too."""
     if not isinstance(x, torch.Tensor):
         raise TypeError(f"'{name}' must be a torch.Tensor, got {type(x).__name__}")
     if not x.is_floating_point():
         raise TypeError(f"'{name}' must be floating point, got {x.dtype}")
-    want = "[B, K, 8, 3]" if ndim_plan == 4 else "[B, 8, 3]"
-    if x.ndim != ndim_plan or x.shape[0] != batch or tuple(x.shape[-2:]) != (PLAN_STEPS, 3):
+    want = "[B, K, 8, 3]" if ndim_plan == 4 else ("[B, 41, 3] (0.1 s states) or [B, 8, 3]" if states else "[B, 8, 3]")
+    steps = (PLAN_STEPS, NUM_STATES) if states else (PLAN_STEPS,)
+    if x.ndim != ndim_plan or x.shape[0] != batch or x.shape[-1] != 3 or x.shape[-2] not in steps:
         raise ValueError(f"'{name}': expected shape {want} with B={batch}, got {list(x.shape)}")
     bad = ~torch.isfinite(x)
     if bad.any():
@@ -72,8 +78,10 @@ class PDMScorer:
     ``trajectories`` [B, K, 8, 3] (rear-axle x, y, heading at t = 0.5 .. 4.0 s, current
     rear-axle frame). Returns a TensorDict [B, K] with the version's sub-metrics, the
     aggregate (``pdms`` or ``epdms``), ``progress`` (raw EP progress, m),
-    ``pdm_closed_trajectory`` [B, K, 8, 3] (the EP reference used, the same for every K)
-    and, with ``return_states``, ``states`` [B, K, 41, 11] (see ``tracker.StateIndex``).
+    ``pdm_closed_trajectory`` [B, K, 8, 3] (PDM-Closed's poses at 0.5 .. 4.0 s, the same for
+    every K), ``pdm_closed_reference`` [B, K, 41, 3] (the 0.1 s poses its EP normaliser
+    tracked) and, with ``return_states``, ``states`` [B, K, 41, 11] (see
+    ``tracker.StateIndex``).
     """
 
     def __init__(
@@ -110,15 +118,29 @@ class PDMScorer:
         validate(scenes, _NEEDED, required=_NEEDED)
         return scenes
 
-    def simulate(self, scenes: TensorDictBase, trajectories: torch.Tensor, *, log_index: int = CURRENT_INDEX) -> torch.Tensor:
-        """Simulated states [B, K, 41, 11] of plans [B, K, 8, 3] tracked from the logged ego
-        state at ``log_index`` (the plan's start time)."""
+    def _initial_state(self, scenes: TensorDictBase, log_index: int) -> torch.Tensor:
         ego = scenes["world", "ego"]
-        b, k = trajectories.shape[:2]
         d = self.dtype
-        init = initial_state_from_log(ego["pose"].to(d), ego["velocity"].to(d), ego["acceleration"].to(d), log_index)  # [B, 11]
-        init = init[:, None].expand(b, k, -1).reshape(b * k, -1)
-        states = simulate(init, trajectories.to(d).reshape(b * k, PLAN_STEPS, 3), self.tracker)
+        return initial_state_from_log(ego["pose"].to(d), ego["velocity"].to(d), ego["acceleration"].to(d), log_index)  # [B, 11]
+
+    def reference(self, scenes: TensorDictBase, trajectories: torch.Tensor, *, log_index: int = CURRENT_INDEX) -> torch.Tensor:
+        """The 0.1 s poses [B, K, 41, 3] the tracker follows for plans [B, K, 8, 3] (the logged
+        rear-axle pose at ``log_index`` prepended, interpolated linearly); a [B, K, 41, 3]
+        state sequence (PDM-Closed's) is its own reference."""
+        b, k, p = trajectories.shape[:3]
+        if p == NUM_STATES:
+            return trajectories.to(self.dtype)
+        pose = self._initial_state(scenes, log_index)[:, None, :3].expand(b, k, 3).reshape(b * k, 3)
+        return interpolate_plan(pose, trajectories.to(self.dtype).reshape(b * k, p, 3)).reshape(b, k, NUM_STATES, 3)
+
+    def simulate(self, scenes: TensorDictBase, trajectories: torch.Tensor, *, log_index: int = CURRENT_INDEX) -> torch.Tensor:
+        """Simulated states [B, K, 41, 11] of plans [B, K, 8, 3] (or 0.1 s references
+        [B, K, 41, 3], see :meth:`reference`) tracked from the logged ego state at
+        ``log_index`` (the plan's start time)."""
+        references = self.reference(scenes, trajectories, log_index=log_index)
+        b, k = references.shape[:2]
+        init = self._initial_state(scenes, log_index)[:, None].expand(b, k, -1).reshape(b * k, -1)
+        states = track(init, references.reshape(b * k, NUM_STATES, 3), self.tracker)
         return states.reshape(b, k, *states.shape[1:])
 
     def _raw(self, scenes, proposals, previous=None):
@@ -138,17 +160,26 @@ class PDMScorer:
             out["ec"] = torch.ones_like(out["nc"])
         return out
 
-    def pdm_closed(self, scenes: TensorDictBase) -> torch.Tensor:
-        """PDM-Closed's trajectory [B, 8, 3]: the best of its 15 proposals under this scorer
-        (EP normalised across the proposals, as PDM-Closed does)."""
+    def pdm_closed_states(self, scenes: TensorDictBase) -> torch.Tensor:
+        """PDM-Closed's trajectory as NAVSIM's metric cache holds it, [B, 41, 3] rear-axle
+        poses at t = 0, 0.1, .., 4.0 s: the best of its 15 proposals under this scorer (each
+        tracked as it is, EP normalised across the proposals, as PDM-Closed does). This is
+        what ``pdm_closed=`` takes for NAVSIM's EP normaliser; pose 0 is the ego's projection
+        on the chosen path."""
         scenes = self._prepare(scenes)
-        proposals = pdm_closed_proposals(scenes, self.idm, self.dtype)  # [B, 15, 8, 3]
+        proposals = pdm_closed_proposals(scenes, self.idm, self.dtype)  # [B, 15, 41, 3]
         raw, _ = self._raw(scenes, proposals)
         group = (raw["progress"] * multiplier(raw, self.version)).amax(1, keepdim=True)
         metrics = self._finish(raw, group, torch.ones_like(group))
         score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]
         best = score.argmax(1)  # first best, proposals in NAVSIM's order
         return proposals[torch.arange(proposals.shape[0]), best].float()
+
+    def pdm_closed(self, scenes: TensorDictBase) -> torch.Tensor:
+        """PDM-Closed's plan [B, 8, 3]: the poses at 0.5 .. 4.0 s of
+        :meth:`pdm_closed_states` (what a planner outputs). Passed as ``pdm_closed=`` it is
+        re-interpolated like a candidate, which is not NAVSIM's normaliser: pass the states."""
+        return plan_poses(self.pdm_closed_states(scenes))
 
     # ------------------------------------------------------------------------------
     def __call__(
@@ -166,7 +197,10 @@ class PDMScorer:
         Args:
             scenes: TensorDict [B].
             trajectories: [B, K, 8, 3] candidates (K may be 0: empty result).
-            pdm_closed: optional precomputed PDM-Closed trajectory [B, 8, 3] (else computed).
+            pdm_closed: optional precomputed PDM-Closed: its states [B, 41, 3] at
+                t = 0 .. 4.0 s (:meth:`pdm_closed_states`, tracked as they are: NAVSIM's EP
+                normaliser) or a plan [B, 8, 3] (interpolated like a candidate, as rules 2
+                did). Default: the states, computed.
             previous_trajectory: v2 EC; the plan made at t = -0.5 s, [B, K, 8, 3] or
                 [B, 8, 3]: its poses for t = 0.0 .. 3.5 s in the current rear-axle frame,
                 simulated from the logged ego state at t = -0.5 s. Without it EC = 1 and its
@@ -195,25 +229,30 @@ class PDMScorer:
             if synthetic.dtype != torch.bool or tuple(synthetic.shape) != (b,):
                 raise ValueError(f"'synthetic': expected a bool tensor of shape [{b}], got {synthetic.dtype} {list(synthetic.shape)}")
         if pdm_closed is None:
-            pdm_closed = self.pdm_closed(scenes)
+            pdm_closed = self.pdm_closed_states(scenes)
         else:
-            pdm_closed = _check_trajectories("pdm_closed", pdm_closed, b, 3)
+            pdm_closed = _check_trajectories("pdm_closed", pdm_closed, b, 3, states=True)
         pdm_closed = pdm_closed.to(device)
         keys = list(self.metric_keys) + [self.aggregate_key, "progress"]
         if k == 0:
             empty = {key: torch.zeros(b, 0, device=device) for key in keys}
             empty["pdm_closed_trajectory"] = torch.zeros(b, 0, PLAN_STEPS, 3, device=device)
+            empty["pdm_closed_reference"] = torch.zeros(b, 0, NUM_STATES, 3, device=device)
             if return_states:
-                empty["states"] = torch.zeros(b, 0, 41, 11, device=device)
+                empty["states"] = torch.zeros(b, 0, NUM_STATES, 11, device=device)
             return TensorDict(empty, batch_size=[b, 0])
 
-        extra = [pdm_closed[:, None].to(trajectories.dtype)]
+        # All proposals as 0.1 s references: the candidates' (and the human's) 8 poses
+        # interpolated, PDM-Closed's states as they are (or its plan interpolated).
+        refs = [self.reference(scenes, trajectories), self.reference(scenes, pdm_closed[:, None])]
         if self.human_filter:
-            extra.append(scenes["expert", "trajectory"][:, None].to(trajectories.dtype))
-        proposals = torch.cat([trajectories, *extra], 1)  # [B, K + 1 (+1), 8, 3]
+            refs.append(self.reference(scenes, scenes["expert", "trajectory"][:, None]))
+        proposals = torch.cat(refs, 1)  # [B, K + 1 (+1), 41, 3]
         previous = None
         if previous_trajectory is not None:
-            previous = torch.cat([previous_trajectory, *[e for e in extra]], 1)
+            # EC of PDM-Closed and the human is never read: their rows only keep the shapes.
+            prev = self.reference(scenes, previous_trajectory, log_index=CURRENT_INDEX - PLAN_STRIDE)
+            previous = torch.cat([prev, proposals[:, k:]], 1)
         raw, states = self._raw(scenes, proposals, previous)
         prod = multiplier(raw, self.version)
         ref_p, ref_m = raw["progress"][:, k : k + 1], prod[:, k : k + 1]
@@ -231,7 +270,9 @@ class PDMScorer:
         out = {key: metrics[key].float() for key in self.metric_keys}
         out[self.aggregate_key] = score.float()
         out["progress"] = metrics["progress"].float()
-        out["pdm_closed_trajectory"] = pdm_closed.float()[:, None].expand(b, k, PLAN_STEPS, 3)
+        pdm_plan = plan_poses(pdm_closed) if pdm_closed.shape[1] == NUM_STATES else pdm_closed
+        out["pdm_closed_trajectory"] = pdm_plan.float()[:, None].expand(b, k, PLAN_STEPS, 3)
+        out["pdm_closed_reference"] = proposals[:, k].float()[:, None].expand(b, k, NUM_STATES, 3)
         if return_states:
             out["states"] = states[:, :k].float()
         return TensorDict(out, batch_size=[b, k])

@@ -86,8 +86,8 @@ def compare(version: str, scenes, plans: torch.Tensor, *, previous: torch.Tensor
     filter on both sides (else off: every sub-metric as the proposal scores it)."""
     scorer = PDMScorer(version, human_filter=human_filter)
     reference = score_reference_human_filtered if human_filter else score_reference
-    pdm = scorer.pdm_closed(scenes)
-    plans = torch.cat([plans, pdm[:, None]], 1)  # PDM-Closed scored as a candidate too
+    pdm = scorer.pdm_closed_states(scenes)  # [B, 41, 3]: the EP normaliser NAVSIM tracks
+    plans = torch.cat([plans, pdm[:, None, 5::5]], 1)  # PDM-Closed's plan scored as a candidate too
     b, k = plans.shape[:2]
     kw = {} if previous is None else {"previous_trajectory": previous}
     ours = scorer(scenes, plans, pdm_closed=pdm, return_states=True, **kw)

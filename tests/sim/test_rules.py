@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from idol_rl.data.keys import CURRENT_INDEX, NUM_LOG, AreaKind, ObjectClass
+from idol_rl.data.keys import CURRENT_INDEX, EGO_REAR_AXLE_TO_CENTER, NUM_LOG, AreaKind, ObjectClass
 from idol_rl.sim import PDMScorer
 from tests.sim.builders import LANE_WIDTH, SceneBuilder, constant_plan, junction, polyline, stack_scenes, straight_road
 from tests.sim.reference import score_reference, score_reference_human_filtered
@@ -167,14 +167,22 @@ def test_ep_against_pdm_closed(version):
     bd = straight_road(10.0, lanes=1)
     scorer = PDMScorer(version, human_filter=False)
     scenes = stack_scenes([bd])
-    pdm = scorer.pdm_closed(scenes)  # [1, 8, 3]
-    plans = torch.stack([pdm[0], constant_plan(5.0), constant_plan(20.0)])[None]
+    pdm = scorer.pdm_closed_states(scenes)  # [1, 41, 3]: NAVSIM's cached trajectory
+    plans = torch.stack([pdm[0, 5::5], constant_plan(5.0), constant_plan(20.0)])[None]
     out = scorer(scenes, plans, pdm_closed=pdm)
     prog = out["progress"][0]
-    assert out["ep"][0, 0].item() == pytest.approx(1.0)
-    assert out["ep"][0, 1].item() == pytest.approx(prog[1].item() / prog[0].item(), rel=1e-5)
+    pdm_prog = scorer.simulate(scenes, pdm[:, None])  # its states tracked as they are
+    assert out["ep"][0, 0].item() == pytest.approx(min(1.0, prog[0].item() / _centre_progress(pdm_prog[0, 0])), rel=1e-5)
+    assert out["ep"][0, 0].item() > 0.99  # its 8 poses, re-interpolated, drive nearly as far
+    assert out["ep"][0, 1].item() == pytest.approx(prog[1].item() / _centre_progress(pdm_prog[0, 0]), rel=1e-5)
     assert out["ep"][0, 2].item() == 1.0  # faster than PDM-Closed: normalised by itself
-    assert torch.equal(out["pdm_closed_trajectory"][0, 0], pdm[0])
+    assert torch.equal(out["pdm_closed_trajectory"][0, 0], pdm[0, 5::5])
+
+
+def _centre_progress(states: torch.Tensor) -> float:
+    """Box-centre progress along +x (the straight route) of simulated states [41, 11]."""
+    x = states[:, 0] + EGO_REAR_AXLE_TO_CENTER * torch.cos(states[:, 2])
+    return float(x[-1] - x[0])
 
 
 def test_ep_is_one_when_nobody_progresses():
@@ -214,7 +222,7 @@ def score_both(version, builder, plan):
     filter: {metric: (ours, ref)}."""
     scenes = stack_scenes([builder])
     scorer = PDMScorer(version, human_filter=False)
-    pdm = scorer.pdm_closed(scenes)
+    pdm = scorer.pdm_closed_states(scenes)
     ours = scorer(scenes, plan[None, None], pdm_closed=pdm)
     ref = score_reference(scenes[0], plan, pdm[0], version)
     return {k: (ours[k].item(), ref[k]) for k in scorer.metric_keys}
@@ -296,7 +304,7 @@ def test_human_filter_scores_the_human_without_its_past():
     bd.set_ego_log(bd.ego_pose, bd.ego_vel, acc)
     scenes, plan = stack_scenes([bd]), constant_plan(10.0)
     scorer = PDMScorer("v2")
-    pdm = scorer.pdm_closed(scenes)
+    pdm = scorer.pdm_closed_states(scenes)
     out = scorer(scenes, plan[None, None], pdm_closed=pdm)
     ref = score_reference_human_filtered(scenes[0], plan, pdm[0])
     assert out["hc"].item() == ref["hc"] == 0.0  # the human scored with its past: lifted to 1

@@ -54,7 +54,7 @@ def test_metrics_in_unit_interval_and_aggregate_recomputes(version, seed):
 def test_batching_does_not_change_results(version, seed):
     scenes, plans = _batch(seed, b=2, k=3)
     scorer = PDMScorer(version)
-    pdm = scorer.pdm_closed(scenes)
+    pdm = scorer.pdm_closed_states(scenes)
     prev = plans.flip(1)
     kw = {"previous_trajectory": prev} if version == "v2" else {}
     full = scorer(scenes, plans, pdm_closed=pdm, **kw)
@@ -70,7 +70,7 @@ def test_expert_scores_higher_than_random_on_average():
     rng = np.random.default_rng(7)
     scenes = stack_scenes([random_scene(rng, i) for i in range(8)])
     scorer = PDMScorer("v2")
-    pdm = scorer.pdm_closed(scenes)
+    pdm = scorer.pdm_closed_states(scenes)
     expert = scorer(scenes, scenes["expert", "trajectory"][:, None], pdm_closed=pdm)["epdms"]
     random = scorer(scenes, torch.stack([random_plans(rng, 16, 8.0) for _ in range(8)]), pdm_closed=pdm)["epdms"]
     assert expert.mean() > random.mean() + 0.1
@@ -83,11 +83,17 @@ def test_outputs_states_and_pdm_closed():
     out = scorer(scenes, plans, return_states=True)
     assert out["states"].shape == (2, 2, 41, 11)
     assert out["pdm_closed_trajectory"].shape == (2, 2, 8, 3)
+    assert out["pdm_closed_reference"].shape == (2, 2, 41, 3)
     planner = PDMClosedPlanner(scorer=scorer)
     torch.testing.assert_close(planner(scenes), out["pdm_closed_trajectory"][:, 0])
-    again = scorer(scenes, plans, pdm_closed=planner(scenes))
+    states = scorer.pdm_closed_states(scenes)
+    torch.testing.assert_close(states, out["pdm_closed_reference"][:, 0])
+    again = scorer(scenes, plans, pdm_closed=states)
     for key in scorer.metric_keys + ("pdms",):
         assert torch.equal(again[key], out[key])  # deterministic, and the given PDM-Closed is used
+    # its 8 poses are still accepted (interpolated like a candidate: rules 2's normaliser)
+    plan = scorer(scenes, plans, pdm_closed=planner(scenes))
+    torch.testing.assert_close(plan["pdm_closed_trajectory"], out["pdm_closed_trajectory"])
     # the first simulated state is the logged one at t = 0
     torch.testing.assert_close(out["states"][:, :, 0, 3], scenes["world", "ego", "velocity"][:, None, 15, 0].expand(2, 2))
 
@@ -169,6 +175,8 @@ def test_bad_previous_and_pdm_closed_are_rejected(small):
         PDMScorer("v1")(small, plans, previous_trajectory=plans)
     with pytest.raises(ValueError, match="'pdm_closed'"):
         PDMScorer("v1")(small, plans, pdm_closed=torch.zeros(1, 8, 2))
+    with pytest.raises(ValueError, match=r"'pdm_closed': expected shape \[B, 41, 3\] \(0.1 s states\) or \[B, 8, 3\]"):
+        PDMScorer("v1")(small, plans, pdm_closed=torch.zeros(1, 40, 3))
 
 
 def test_zero_candidates_give_an_empty_result(small):
@@ -201,7 +209,7 @@ def test_bad_scenes_and_options_are_rejected(small):
 def test_gpu_equals_cpu():
     scenes, plans = _batch(3, b=3, k=8)
     scorer = PDMScorer("v2")
-    pdm = scorer.pdm_closed(scenes)
+    pdm = scorer.pdm_closed_states(scenes)
     cpu = scorer(scenes, plans, pdm_closed=pdm)
     gpu = scorer(scenes.cuda(), plans.cuda(), pdm_closed=pdm.cuda())
     for key in scorer.metric_keys + ("epdms",):

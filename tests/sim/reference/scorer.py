@@ -26,6 +26,8 @@ of these is a question for the spec, not a bug of either side):
   convention); a_y is unchanged. EC uses the rear-axle accelerations of the states.
 * EC features are filtered over each plan's own 41 states, then compared on the overlap.
 * PDM-Closed contributes only its multiplicative product and raw progress (EP normaliser).
+  Given as its 41 poses at 0.1 s (NAVSIM's cached trajectory) it is tracked as it is, pose 0
+  included; given as 8 poses it is interpolated like a plan.
 """
 
 from __future__ import annotations
@@ -66,12 +68,14 @@ HUMAN_FILTERED = ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc")
 # ----------------------------------------------------------------------------------------
 # Input handling
 # ----------------------------------------------------------------------------------------
-def _plan_array(trajectory, name: str) -> np.ndarray:
+def _plan_array(trajectory, name: str, states: bool = False) -> np.ndarray:
+    """[8, 3] plan (or, with ``states``, also [41, 3] poses at 0.1 s) as float64 numpy."""
     if isinstance(trajectory, torch.Tensor):
         trajectory = trajectory.detach().cpu().double().numpy()
     arr = np.asarray(trajectory, dtype=np.float64)
-    if arr.shape != (keys.PLAN_STEPS, 3):
-        raise ValueError(f"{name}: expected shape [{keys.PLAN_STEPS}, 3] (x, y, heading), got {list(arr.shape)}")
+    shapes = [(keys.PLAN_STEPS, 3)] + ([(NUM_STATES, 3)] if states else [])
+    if arr.shape not in shapes:
+        raise ValueError(f"{name}: expected shape {' or '.join(str(list(s)) for s in shapes)} (x, y, heading), got {list(arr.shape)}")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name}: {int((~np.isfinite(arr)).sum())} non-finite values")
     return arr
@@ -350,8 +354,9 @@ def score_reference(
     Args:
         scene: one scene TensorDict (batch size []), keys of ``idol_rl.data.keys``.
         trajectory: [8, 3] rear-axle poses at t = 0.5 .. 4.0 s, current rear-axle frame.
-        pdm_closed: [8, 3] the PDM-Closed proposal's poses; its raw progress x its
-            multiplicative product enters the EP normaliser.
+        pdm_closed: [41, 3] the PDM-Closed trajectory's poses at t = 0 .. 4.0 s (NAVSIM's:
+            tracked as they are) or [8, 3] poses of it (interpolated like a plan); its raw
+            progress x its multiplicative product enters the EP normaliser.
         version: "v1" (PDMS) or "v2" (EPDMS).
         previous_trajectory: v2 only, [8, 3] poses of the plan made at t = -0.5 s for its
             times t = 0.0 .. 3.5 s, in the current rear-axle frame; simulated from the logged
@@ -364,7 +369,7 @@ def score_reference(
     """
     _check_version(version)
     plan = _plan_array(trajectory, "trajectory")
-    pdm_plan = _plan_array(pdm_closed, "pdm_closed")
+    pdm_plan = _plan_array(pdm_closed, "pdm_closed", states=True)
     previous = None if previous_trajectory is None else _plan_array(previous_trajectory, "previous_trajectory")
     if version == "v1" and previous is not None:
         raise ValueError("previous_trajectory is only used by v2 (extended comfort)")
@@ -385,7 +390,7 @@ def score_reference_human_filtered(scene, trajectory, pdm_closed, previous_traje
     ``synthetic`` (two-stage stage-2) scene is not filtered.
     """
     plan = _plan_array(trajectory, "trajectory")
-    pdm_plan = _plan_array(pdm_closed, "pdm_closed")
+    pdm_plan = _plan_array(pdm_closed, "pdm_closed", states=True)
     human_plan = _plan_array(scene.get(("expert", "trajectory")), "expert.trajectory")
     previous = None if previous_trajectory is None else _plan_array(previous_trajectory, "previous_trajectory")
     arrays, geo = _prepare(scene)

@@ -177,8 +177,13 @@ def initial_state(ego: dict, index: int) -> np.ndarray:
 
 
 def track(start: np.ndarray, plan: np.ndarray) -> np.ndarray:
-    """Simulate ``plan`` [8, 3] from the start state [11]; returns the states [41, 11]."""
-    reference = interpolate_reference(start[:3], plan)  # [41, 3]
+    """Simulate ``plan`` from the start state [11]; returns the states [41, 11].
+
+    ``plan``: [8, 3] poses 0.5 s apart after the start (interpolated to 0.1 s from the start
+    pose), or [41, 3] poses at t = 0 .. 4.0 s tracked as they are, the first one included
+    even where it is not the start pose (NAVSIM's cached PDM-Closed trajectory, pdm_score.py).
+    """
+    reference = plan if len(plan) == NUM_STATES else interpolate_reference(start[:3], plan)  # [41, 3]
     speeds, curvatures = fit_speed_and_curvature(reference)  # [40], [40]
     last = len(speeds) - 1  # 39
     states = np.zeros((NUM_STATES, NUM_STATE_FIELDS))
