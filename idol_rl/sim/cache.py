@@ -117,6 +117,7 @@ def build_metric_cache(
         "rules": SCORER_RULES,
         "human_filter": scorer.human_filter,
         "tracker": dataclasses.asdict(scorer.tracker),
+        "idm": dataclasses.asdict(scorer.idm),
         "metrics": names,
         "num_scenes": n,
         "num_anchors": k,

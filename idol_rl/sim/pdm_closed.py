@@ -5,13 +5,18 @@ vehicle motion planning") forms proposals by following the route centreline and 
 +/- 1 m lateral offsets with IDM policies at 0.2, 0.4, 0.6, 0.8 and 1.0 of the speed limit,
 simulates and scores all of them with the PDM scorer and keeps the best. Ours does the same
 on the scene tensors: 3 paths x 5 IDM targets = 15 proposals per scene, IDM parameters as
-NAVSIM's configuration (min gap 1.0 m, headway 1.5 s, a_max 1.5, b 3.0 m/s^2, exponent 10,
-fallback target 15 m/s). A proposal is the 0.1 s state sequence NAVSIM's
-``PDMGenerator.generate_proposals`` unrolls (41 poses at t = 0 .. 4.0 s), and the chosen one
-is what NAVSIM caches and tracks as the EP normaliser (pdm_score.py: ``metric_cache.trajectory``
-sampled at 0.1 s), not 8 poses of it. Leading obstacles are the logged objects (privileged:
-their true future) whose boxes overlap the ego's swept width along the path, and red on-route
-lights.
+NAVSIM's metric cache configures them (metric_cache_processor.py: min gap 1.0 m, headway
+1.5 s, a_max 1.5, b 3.0 m/s^2, exponent 10, fallback target 15 m/s). A proposal is the
+0.1 s state sequence NAVSIM's ``PDMGenerator.generate_proposals`` unrolls (41 poses at
+t = 0 .. 4.0 s), and the chosen one is what NAVSIM caches and tracks as the EP normaliser
+(pdm_score.py: ``metric_cache.trajectory`` sampled at 0.1 s), not 8 poses of it.
+
+The leading agent follows NAVSIM's ``PDMGenerator._update_leading_agents`` as its code runs
+(``IDMConfig.navsim_lead_quirks``): refreshed at every second step only, so step 1 reads the
+never-filled zero lead (a moving ego brakes at ``decel_max`` for 0.1 s); with nothing ahead
+the end of the path is a stopped lead. Leading obstacles are the logged objects (privileged:
+their true future) whose boxes overlap the driving corridor (the path over the ego's width,
+5 s at the highest target speed), and red on-route lights.
 """
 
 from __future__ import annotations
@@ -21,13 +26,14 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_WIDTH, PLAN_STEPS, PLAN_STRIDE
+from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, PLAN_STRIDE
 from idol_rl.sim.metrics import route_arclength, route_polyline
 
 
 @dataclass(frozen=True)
 class IDMConfig:
-    """IDM parameters of NAVSIM's PDM-Closed configuration."""
+    """PDM-Closed's proposals as NAVSIM's metric cache builds them (metric_cache_processor.py,
+    batch_idm_policy.py, pdm_generator.py)."""
 
     speed_limit_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
     lateral_offsets: tuple[float, ...] = (0.0, -1.0, 1.0)  # centreline first, as NAVSIM
@@ -39,6 +45,19 @@ class IDMConfig:
     exponent: float = 10.0
     dt: float = 0.1
     steps: int = 40
+    #: s: the driving corridor in which leads are looked for reaches this long at the highest
+    #: target speed (NAVSIM's ``_get_driving_corridor``: the trajectory sampling, 50 x 0.1 s).
+    corridor_horizon: float = 5.0
+    #: True (default): the lead as NAVSIM's ``PDMGenerator`` computes it, quirks included:
+    #: (1) refreshed at even steps only (``leading_agent_update_rate`` 2), held in between, so
+    #: step 1 reads the row never filled (a stopped lead at progress 0: a moving ego brakes at
+    #: ``decel_max`` for 0.1 s); (2) nothing ahead: the end of the path is a stopped lead whose
+    #: rear is half the ego's length behind it; (3) a field a proposal does not set carries
+    #: over from the previous proposal on its path at that step (the lead velocity when nothing
+    #: or a red light is nearest, the rear length when something is ahead); (4) the IDM speed
+    #: is not clamped at 0. False: a corrected IDM (scores then differ from NAVSIM's): the lead
+    #: is refreshed every step, nothing ahead is a free road, no carry-over, speed >= 0.
+    navsim_lead_quirks: bool = True
 
 
 def _polyline_frames(route: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -74,6 +93,15 @@ def _sample(arc: torch.Tensor, values: torch.Tensor, s: torch.Tensor) -> torch.T
     return v0 + w * (v1 - v0)
 
 
+def _carry_over(values: torch.Tensor) -> torch.Tensor:
+    """NAVSIM's reused lead row: along the last dim (the proposals of one path, in order),
+    a NaN (a field this proposal does not set) takes the last value set before it, or 0."""
+    idx = torch.arange(values.shape[-1], device=values.device).expand_as(values)
+    idx = torch.where(torch.isnan(values), torch.full_like(idx, -1), idx).cummax(-1).values
+    out = values.gather(-1, idx.clamp_min(0))
+    return torch.where(idx < 0, torch.zeros_like(out), out)
+
+
 def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, dtype=torch.float64) -> torch.Tensor:
     """The PDM-Closed proposals of each scene: [B, 15, 41, 3] rear-axle poses at t = 0, 0.1,
     .., 4.0 s (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0).
@@ -82,17 +110,20 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     ``_initialize_states``); pose t is the path at the IDM progress of step t, clipped to the
     path (``PDMPath.interpolate``)."""
     cfg = cfg or IDMConfig()
+    quirks = cfg.navsim_lead_quirks
     route = scenes["world", "route", "centerline"].to(dtype)
     rvalid = scenes["world", "route", "valid"]
     b = route.shape[0]
     device = route.device
     pts, arc, tangent, normal = _polyline_frames(route, rvalid)
-    end = arc.gather(1, (rvalid.long().sum(1).clamp_min(1) - 1)[:, None])[:, 0]  # [B]
+    end = arc.gather(1, (rvalid.long().sum(1).clamp_min(1) - 1)[:, None])[:, 0]  # [B] path length
     proj_route, proj_valid = route_polyline(scenes, dtype)  # for projections onto the route
 
     ego = scenes["world", "ego"]
     pose0 = ego["pose"].to(dtype)[:, CURRENT_INDEX]  # [B, 3]
-    v_start = ego["velocity"].to(dtype)[:, CURRENT_INDEX, 0].clamp_min(0.0)
+    v_start = ego["velocity"].to(dtype)[:, CURRENT_INDEX, 0]  # rear-axle body vx, as NAVSIM's
+    if not quirks:
+        v_start = v_start.clamp_min(0.0)
     s0 = route_arclength(pose0[:, None, :2], proj_route, proj_valid)[:, 0]  # [B]
     # Speed limit at the ego's place along the route.
     limits = scenes["world", "route", "speed_limit"].to(dtype)
@@ -104,6 +135,10 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     fractions = torch.tensor(cfg.speed_limit_fractions, dtype=dtype, device=device)  # [F]
     n_o, n_f = offsets.numel(), fractions.numel()
     target_v = (fractions[None] * limit[:, None])[:, None, :].expand(b, n_o, n_f)  # [B, O, F]
+    # The driving corridor: the path from the ego over max target speed x horizon, buffered by
+    # half the ego's width with square caps (NAVSIM's _get_driving_corridor), in path coordinates.
+    corridor_lo = s0 - EGO_WIDTH / 2  # [B]
+    corridor_hi = torch.minimum(s0 + fractions.max() * limit * cfg.corridor_horizon, end) + EGO_WIDTH / 2
 
     # Obstacles along the path: objects (their logged future) and red on-route lights.
     obj = scenes["world", "objects"]
@@ -129,48 +164,69 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         hl, hw = o_size[..., 0, None] / 2, o_size[..., 1, None] / 2
         along_ext = hl * torch.cos(rel_h).abs() + hw * torch.sin(rel_h).abs()
         lat_ext = hl * torch.sin(rel_h).abs() + hw * torch.cos(rel_h).abs()
-        v_along = (o_vel * tan).sum(-1)
+        # A lead's speed along the path; a static object's is 0 (NAVSIM's _get_leading_agent_velocity).
+        v_along = (o_vel * tan).sum(-1) * obj["is_agent"][:, :, None].to(dtype)
+        in_reach = (s_obj + along_ext >= corridor_lo[:, None, None]) & (s_obj - along_ext <= corridor_hi[:, None, None])  # [B, M, T]
     lights = scenes["world", "lights"]
     c = lights["polygon"].shape[1]
     if c:
         lverts = lights["polygon"].to(dtype)
         lvalid = lights["vertex_valid"]
         s_l = route_arclength(lverts.reshape(b, -1, 2), proj_route, proj_valid).reshape(b, c, -1)
-        s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length
-        active = lights["valid"] & lights["on_route"]
+        s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length [B, C]
+        active = lights["valid"] & lights["on_route"] & (s_l <= corridor_hi[:, None])
         red = lights["red"][:, :, torch.arange(steps + 1, device=device) // 5] & active[..., None]  # [B, C, T]
+
+    def leading_agents(ti: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """NAVSIM's lead row at step ``ti`` for egos at progress ``s`` [B, O, F] (step ti - 1):
+        (progress, velocity, rear length), each [B, O, F]."""
+        front = s + EGO_FRONT_LENGTH
+        dist = torch.full_like(s, float("inf"))  # ego box -> nearest obstacle ahead, along the path
+        v_lead = torch.zeros_like(s)
+        light = torch.zeros_like(s, dtype=torch.bool)
+        if m:
+            corridor = o_valid[:, :, ti, None] & in_reach[:, :, ti, None] & (
+                (lat[:, :, ti, None] - offsets[None, None]).abs() < lat_ext[:, :, ti, None] + EGO_WIDTH / 2
+            )  # [B, M, O]
+            ahead = corridor[..., None] & (s_obj[:, :, ti, None, None] > s[:, None])  # centroid ahead [B, M, O, F]
+            gap = ((s_obj[:, :, ti] - along_ext[:, :, ti])[:, :, None, None] - front[:, None]).clamp_min(0.0)
+            gap = torch.where(ahead, gap, torch.full_like(gap, float("inf")))
+            dist, arg = gap.min(1)
+            v_lead = torch.gather(v_along[:, :, ti, None, None].expand_as(gap), 1, arg[:, None])[:, 0]
+        if c:
+            stop = torch.where(red[:, :, ti], s_l, torch.full_like(s_l, float("inf")))[:, :, None, None]  # [B, C, 1, 1]
+            stop = torch.where(stop > front[:, None], stop - front[:, None], torch.full_like(stop.expand(-1, -1, n_o, n_f), float("inf")))
+            stop_d = stop.amin(1)
+            light = stop_d < dist
+            dist = torch.where(light, stop_d, dist)
+        found = torch.isfinite(dist)
+        if not quirks:
+            progress = torch.where(found, s + dist, torch.full_like(s, 1e9))  # nothing ahead: free road
+            return progress, torch.where(found & ~light, v_lead, torch.zeros_like(v_lead)), torch.zeros_like(s)
+        progress = torch.where(found, s + dist, end[:, None, None].expand_as(s))  # nothing ahead: the path's end
+        nan = torch.full_like(s, float("nan"))
+        velocity = _carry_over(torch.where(found & ~light, v_lead, nan))
+        rear = _carry_over(torch.where(found, nan, torch.full_like(s, EGO_LENGTH / 2)))
+        return progress, velocity, rear
 
     s = s0[:, None, None].expand(b, n_o, n_f).clone()
     v = v_start[:, None, None].expand(b, n_o, n_f).clone()
     progress = [s]
-    big = torch.full_like(s, 1e6)
-    for t in range(steps):
-        lead_s = big
-        lead_v = torch.zeros_like(s)
-        front = s + EGO_FRONT_LENGTH
-        if m:
-            blocking = o_valid[:, :, t, None] & (
-                (lat[:, :, t, None] - offsets[None, None]).abs() < lat_ext[:, :, t, None] + EGO_WIDTH / 2
-            )  # [B, M, O]
-            rear_s = (s_obj[:, :, t] - along_ext[:, :, t])[:, :, None, None]  # [B, M, 1, 1]
-            ahead = blocking[..., None] & (s_obj[:, :, t, None, None] > s[:, None])  # [B, M, O, F]
-            cand = torch.where(ahead, rear_s.expand_as(ahead), torch.full_like(ahead, 1e6, dtype=dtype))
-            lead_s, arg = cand.min(1)
-            lead_v = torch.gather(v_along[:, :, t, None, None].expand_as(cand), 1, arg[:, None])[:, 0]
-            lead_v = torch.where(lead_s < 1e6, lead_v, torch.zeros_like(lead_v))
-        if c:
-            stop = torch.where(red[:, :, t], s_l, torch.full_like(s_l, float("inf")))[:, :, None, None]  # [B, C, 1, 1]
-            stop = torch.where(stop > front[:, None], stop, torch.full_like(stop.expand(-1, -1, n_o, n_f), float("inf")))
-            stop_s = stop.amin(1)
-            use = stop_s < lead_s
-            lead_s = torch.where(use, stop_s, lead_s)
-            lead_v = torch.where(use, torch.zeros_like(lead_v), lead_v)
-        gap = (lead_s - front).clamp_min(cfg.min_gap_to_lead_agent)
-        s_star = cfg.min_gap_to_lead_agent + v * cfg.headway_time + v * (v - lead_v) / (2 * (cfg.accel_max * cfg.decel_max) ** 0.5)
+    # NAVSIM's _leading_agent_array at step 0: zeros, never filled (read at step 1 when held).
+    lead_s, lead_v, lead_rear = torch.zeros_like(s), torch.zeros_like(s), torch.zeros_like(s)
+    update_rate = 2 if quirks else 1
+    root_ab = 2 * (cfg.accel_max * cfg.decel_max) ** 0.5
+    for ti in range(1, steps + 1):  # NAVSIM's time_idx: from the state at ti - 1 to ti
+        if ti % update_rate == 0:
+            lead_s, lead_v, lead_rear = leading_agents(ti, s)
+        gap = (lead_s - s - lead_rear).clamp_min(cfg.min_gap_to_lead_agent)
+        s_star = cfg.min_gap_to_lead_agent + v * cfg.headway_time + v * (v - lead_v) / root_ab
         acc = cfg.accel_max * (1 - (v / target_v.clamp_min(1e-6)) ** cfg.exponent - (s_star / gap) ** 2)
         acc = acc.clamp(-cfg.decel_max, cfg.accel_max)
         s = s + cfg.dt * v
-        v = (v + cfg.dt * acc).clamp_min(0.0)
+        v = v + cfg.dt * acc
+        if not quirks:
+            v = v.clamp_min(0.0)
         progress.append(s)
     prog = torch.stack(progress, -1).clamp_min(1e-5)  # [B, O, F, 41]
     prog = torch.minimum(prog, end[:, None, None, None])

@@ -33,7 +33,9 @@ VERSIONS = ("v1", "v2")
 #: one written under other rules is refused (:func:`idol_rl.sim.cache.load_metric_cache`).
 #: 2 (2026-12-17): TTC's own ignore list, TTC cone 30 deg, stopped track 5e-2 m/s, tracker and
 #: HC start states with steering and yaw rate 0, NAVSIM's speed-fit matrix, the human filter.
-#: 3: PDM-Closed's 41 states at 0.1 s are the EP normaliser's reference (not 8 poses of them).
+#: 3: PDM-Closed's 41 states at 0.1 s are the EP normaliser's reference (not 8 poses of them),
+#: and its IDM follows NAVSIM's PDMGenerator (lead refreshed every second step, the path's end
+#: a stopped lead, its driving corridor; ``IDMConfig.navsim_lead_quirks``).
 SCORER_RULES = 3
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),

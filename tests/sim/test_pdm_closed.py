@@ -1,19 +1,209 @@
-"""PDM-Closed's 0.1 s trajectory as the EP normaliser (issue 12 item 7)."""
+"""PDM-Closed's proposals against NAVSIM's PDMGenerator as its code runs (issue 12 item 8)
+and its 0.1 s trajectory as the EP normaliser (item 7).
+
+The IDM quirks are pinned two ways: by known answers on hand-built straight roads (each test
+fails if its quirk is removed: ``IDMConfig(navsim_lead_quirks=False)`` is the corrected IDM)
+and by exact agreement with ``tests/sim/reference/pdm_closed.py``, a per-path shapely
+transcription of NAVSIM's generator. On a straight road the batched code's path-coordinate
+geometry is exact, so the two must agree to rounding.
+"""
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 import torch
 
-from idol_rl.data.keys import EGO_REAR_AXLE_TO_CENTER
+from idol_rl.data.keys import CURRENT_INDEX, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, NUM_LOG, ObjectClass
 from idol_rl.sim import IDMConfig, PDMScorer, pdm_closed_proposals
-from tests.sim.builders import constant_plan, stack_scenes, straight_road
+from tests.sim.builders import LOG_T, constant_plan, stack_scenes, straight_road
 from tests.sim.reference import score_reference
+from tests.sim.reference.pdm_closed import pdm_closed_proposals_reference
+
+CORRECTED = IDMConfig(navsim_lead_quirks=False)
+DT, DECEL_MAX = 0.1, 3.0
 
 
 def proposals(builder, cfg: IDMConfig | None = None) -> torch.Tensor:
     """[15, 41, 3] proposals of one hand-built scene."""
     return pdm_closed_proposals(stack_scenes([builder]), cfg)[0]
+
+
+def _appearing_car(bd, x0: float, speed: float, *, y: float = 0.0, first_step: int = 0) -> None:
+    """A car along +x, box centre at x0 when it first appears (horizon step ``first_step``)."""
+    valid = np.arange(NUM_LOG) >= CURRENT_INDEX + first_step
+    t = LOG_T - first_step * DT
+    pose = np.stack([x0 + speed * t, np.full_like(t, y), np.zeros_like(t)], -1)
+    vel = np.stack([np.full_like(t, speed), np.zeros_like(t)], -1)
+    bd.add_object_log(pose, vel, valid=valid)
+
+
+# --------------------------------------------------------------------------------------
+# The scene measured with NAVSIM's own code (issue 12 item 8)
+# --------------------------------------------------------------------------------------
+def test_straight_road_at_10_m_s_reaches_the_navsim_figure():
+    """Straight road, ego at 10 m/s, speed limit 15 m/s, nothing on it: NAVSIM's PDM-Closed
+    reaches x = 48.49 m at 4 s, the IDM without its quirks 50.14 m (the issue's figures, both
+    measured with NAVSIM's code). The issue does not record the path's length; its end 300 m
+    ahead of the ego reproduces the figure (200 m: 48.09, 400 m: 48.61).
+
+    Tolerance 0.01 m: the figures are given to 2 decimals, and ours (48.4849, 50.1349) sit
+    0.005 below both of them, as a 3-decimal print (48.485, 50.135) rounded again gives. It is
+    25x smaller than the effect of either quirk alone (48.77 without the step-1 brake's
+    cause, 48.92 without the path end's lead)."""
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    scenes = stack_scenes([bd])
+    navsim = PDMScorer("v1").pdm_closed_states(scenes)[0]  # [41, 3]
+    corrected = PDMScorer("v1", idm=CORRECTED).pdm_closed_states(scenes)[0]
+    assert navsim[-1, 0].item() == pytest.approx(48.49, abs=0.01)
+    assert corrected[-1, 0].item() == pytest.approx(50.14, abs=0.01)
+    assert navsim[:, 1].abs().max().item() == 0.0  # the centreline is chosen: the first best
+    # every path's fastest proposal drives the same distance on this road
+    x_end = proposals(bd)[4::5, -1, 0]
+    torch.testing.assert_close(x_end, torch.full_like(x_end, x_end[0].item()))
+    # and NAVSIM's generator, transcribed, agrees to rounding
+    ref = pdm_closed_proposals_reference(scenes[0])
+    assert ref[4, -1, 0] == pytest.approx(48.4849, abs=1e-4)
+
+
+# --------------------------------------------------------------------------------------
+# Quirk (a): the lead row is refreshed at even steps; step 1 reads the row never filled
+# --------------------------------------------------------------------------------------
+def test_a_moving_ego_brakes_for_the_first_step():
+    """Step 1 reads the zero lead row (a stopped lead at progress 0, gap clamped to the
+    minimum gap): a moving ego brakes at decel_max for 0.1 s, whatever its target."""
+    v0 = 10.0
+    navsim, corrected = proposals(straight_road(v0, lanes=1, x1=300.0)), proposals(straight_road(v0, lanes=1, x1=300.0), CORRECTED)
+    step = torch.diff(navsim[..., 0], dim=-1)  # [15, 40] distance driven in each 0.1 s
+    torch.testing.assert_close(step[:, 0], torch.full((15,), v0 * DT, dtype=step.dtype))  # x1 = x0 + dt v0
+    torch.testing.assert_close(step[:, 1], torch.full((15,), (v0 - DECEL_MAX * DT) * DT, dtype=step.dtype))  # v1 = v0 - 0.3
+    fastest = torch.diff(corrected[..., 0], dim=-1)[4]
+    assert fastest[1] > v0 * DT  # corrected: the 15 m/s target accelerates from the start
+    # a standing ego does not move in the first step either way (IDM acceleration 0 there)
+    still = proposals(straight_road(0.0, lanes=1, x1=300.0))
+    assert torch.diff(still[:, :3, 0], dim=-1).abs().max().item() == 0.0
+
+
+def test_a_lead_appearing_at_an_odd_step_is_seen_one_step_later():
+    """A stopped car appears ahead at step 21: step 21 holds the lead of step 20 (none), so
+    the ego's speed first reacts at step 22 and its poses up to step 22 equal those of the
+    empty road; refreshed every step (corrected), the pose at step 22 already differs."""
+    empty = straight_road(10.0, lanes=1, x1=300.0)
+    car = straight_road(10.0, lanes=1, x1=300.0)
+    _appearing_car(car, 42.0, 0.0, first_step=21)
+    fastest = slice(4, None, 5)  # the slow targets brake at decel_max with or without the car
+    a, b = proposals(empty)[fastest], proposals(car)[fastest]
+    torch.testing.assert_close(b[:, :23], a[:, :23], rtol=0, atol=0)
+    assert (b[:, 23, 0] < a[:, 23, 0] - 1e-3).all()
+    ca, cb = proposals(empty, CORRECTED)[fastest], proposals(car, CORRECTED)[fastest]
+    torch.testing.assert_close(cb[:, :22], ca[:, :22], rtol=0, atol=0)
+    assert (cb[:, 22, 0] < ca[:, 22, 0] - 1e-3).all()
+
+
+# --------------------------------------------------------------------------------------
+# Quirk (b): with nothing ahead, the end of the path is a stopped lead
+# --------------------------------------------------------------------------------------
+def test_the_end_of_the_path_is_a_stopped_lead():
+    """The route ends 40 m ahead: NAVSIM's IDM stops the rear axle short of the end (gap =
+    path length - progress - half the ego's length, >= the minimum gap), the corrected IDM
+    drives on to the end of the path (where its poses stop)."""
+    bd = straight_road(10.0, lanes=1, x0=-40.0, x1=40.0)
+    navsim, corrected = proposals(bd), proposals(bd, CORRECTED)
+    assert navsim[:, -1, 0].max().item() <= 40.0 - EGO_LENGTH / 2 - 1.0 + 1e-6
+    assert corrected[4, -1, 0].item() == pytest.approx(40.0)
+
+
+def test_a_far_path_end_still_slows_the_free_road():
+    """300 m of free road ahead: the path's end is a lead far away, and costs the fastest
+    proposal 0.28 m in 4 s against an endless road (the quirk's share in the NAVSIM figure)."""
+    near, far = straight_road(10.0, lanes=1, x1=300.0), straight_road(10.0, lanes=1, x1=3000.0)
+    d = proposals(far)[4, -1, 0] - proposals(near)[4, -1, 0]
+    assert d.item() == pytest.approx(0.28, abs=0.01)
+
+
+# --------------------------------------------------------------------------------------
+# The other readings of NAVSIM's generator
+# --------------------------------------------------------------------------------------
+def _carry_over_scene():
+    """A car moving at 5 m/s appears at step 20 along the right edge of the ego lane (inside
+    the centreline's corridor) between the slow and the fast proposals: ahead of the first,
+    behind the rear axle of the others, which then see nothing ahead but keep the car's
+    velocity in the lead row (NAVSIM reuses one row per path); the path ends 80 m ahead."""
+    bd = straight_road(10.0, lanes=2, x1=80.0)
+    _appearing_car(bd, 16.0, 5.0, y=-2.0, first_step=20)
+    return bd
+
+
+def _oncoming_scene():
+    """A crawling ego with a car coming at it in its lane: the lead's projected velocity is
+    negative, the IDM brakes past zero (NAVSIM does not clamp the speed)."""
+    bd = straight_road(1.0, lanes=2)
+    bd.add_object(30.0, 0.0, math.pi, 8.0)
+    return bd
+
+
+def test_the_lead_row_carries_over_between_proposals(monkeypatch):
+    """NAVSIM's generator (transcribed) and ours agree on the scene; with a fresh lead row per
+    proposal the fast proposals would drive more than 0.5 m off NAVSIM's."""
+    import idol_rl.sim.pdm_closed as module
+
+    bd = _carry_over_scene()
+    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0])
+    np.testing.assert_allclose(proposals(bd).numpy(), ref, rtol=0, atol=1e-6)
+    monkeypatch.setattr(module, "_carry_over", lambda values: torch.nan_to_num(values, nan=0.0))
+    assert np.abs(proposals(bd).numpy() - ref).max() > 0.5
+
+
+def test_the_idm_speed_is_not_clamped():
+    bd = _oncoming_scene()
+    navsim, corrected = proposals(bd), proposals(bd, CORRECTED)
+    assert torch.diff(navsim[..., 0], dim=-1).min().item() < -1e-3  # it backs up
+    assert torch.diff(corrected[..., 0], dim=-1).min().item() >= 0.0
+
+
+def test_objects_beyond_the_driving_corridor_are_not_leads():
+    """The corridor reaches 5 s at the highest target (15 m/s: 75 m) past the ego: a stopped
+    car 85 m ahead is not a lead, one 70 m ahead is."""
+    empty = proposals(straight_road(10.0, lanes=1))
+    far, near = straight_road(10.0, lanes=1), straight_road(10.0, lanes=1)
+    far.add_object(85.0, 0.0, 0.0, 0.0)
+    near.add_object(70.0, 0.0, 0.0, 0.0)
+    torch.testing.assert_close(proposals(far), empty, rtol=0, atol=0)
+    assert (proposals(near)[:, -1, 0] < empty[:, -1, 0] - 1e-3).any()
+
+
+def _agreement_scenes() -> dict:
+    out = {"free road": straight_road(10.0, lanes=2, x1=300.0), "short road": straight_road(10.0, lanes=2, x1=40.0)}
+    bd = straight_road(10.0, lanes=2)
+    bd.add_object(30.0, 0.0, 0.0, 6.0)
+    out["slower car"] = bd
+    bd = straight_road(10.0, lanes=2)
+    bd.add_object(40.0, 0.0, 0.0, 0.0)
+    out["stopped car"] = bd
+    bd = straight_road(10.0, lanes=2)  # a car cutting in from the left lane between 0.5 and 2 s
+    x = 6.5 + 9.0 * (LOG_T + 1.5)
+    y = np.clip(3.5 - 3.5 * (LOG_T - 0.5) / 1.5, 0.0, 3.5)
+    bd.add_object_log(np.stack([x, y, np.zeros_like(x)], -1), np.stack([np.full_like(x, 9.0), np.zeros_like(x)], -1))
+    out["cut in"] = bd
+    bd = straight_road(10.0, lanes=2)
+    bd.add_object(4.0, 2.6, 0.0, 8.0)  # alongside, inside the +1 m path's corridor
+    out["alongside"] = bd
+    bd = straight_road(10.0, lanes=2)
+    bd.add_object(35.0, 0.3, 0.0, 0.0, size=(0.5, 0.5, 0.8), cls=ObjectClass.TRAFFIC_CONE, is_agent=False)
+    out["cone"] = bd
+    out["crawl"] = straight_road(0.2, lanes=2)
+    out["carry-over"] = _carry_over_scene()
+    out["oncoming"] = _oncoming_scene()
+    return out
+
+
+@pytest.mark.parametrize("name", list(_agreement_scenes()))
+def test_proposals_agree_with_navsims_generator_transcribed(name):
+    bd = _agreement_scenes()[name]
+    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0])
+    np.testing.assert_allclose(proposals(bd).numpy(), ref, rtol=0, atol=1e-6)
 
 
 # --------------------------------------------------------------------------------------
