@@ -64,7 +64,7 @@ def main(argv=None) -> dict:
     objects = int(scenes["world", "objects", "valid"][:, :, 15].sum(1).max())
 
     t0 = time.perf_counter()
-    pdm = scorer.pdm_closed(scenes_d)
+    pdm = scorer.pdm_closed_states(scenes_d)  # [B, 41, 3]: NAVSIM's EP normaliser
     pdm_s = time.perf_counter() - t0
     scorer(scenes_d, plans_d[:, :8], pdm_closed=pdm)  # warm-up (operator caches)
     times = []

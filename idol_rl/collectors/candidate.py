@@ -35,6 +35,7 @@ from torchrl.collectors import BaseCollector
 from idol_rl.data.keys import PLAN_STEPS
 from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.sim import PDMScorer
+from idol_rl.sim.tracker import NUM_STATES
 
 INDEX_KEY = "scene_index"  #: int64 [B]: row of the scene in its dataset (and its feature cache)
 # Not "index": TensorDictReplayBuffer overwrites "index" with the storage position on every write,
@@ -151,8 +152,9 @@ class CandidateCollector(BaseCollector):
         seed: seed of the visiting order.
         indices: optional subset of dataset rows to visit (e.g. one DDP rank's shard).
         keep_predictions: keep the policy's ``plan`` predictions in the output (fine-tuning).
-        pdm_closed: optional [N, 8, 3] PDM-Closed trajectory of every scene (the EP reference,
-            ``PDMScorer.pdm_closed``), computed once per scene and reused by every collection;
+        pdm_closed: optional [N, 41, 3] PDM-Closed trajectory of every scene (the EP reference,
+            ``PDMScorer.pdm_closed_states``; an [N, 8, 3] plan is re-interpolated instead),
+            computed once per scene and reused by every collection;
             None: the scorer computes it for each batch.
 
     Each yielded TensorDict [B] holds ``scene_index`` (int64 row of the scene: its feature-cache
@@ -188,8 +190,9 @@ class CandidateCollector(BaseCollector):
             raise ValueError(f"features: expected batch size {list(scenes.batch_size)}, got {list(features.batch_size)}")
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if pdm_closed is not None and tuple(pdm_closed.shape) != (scenes.shape[0], PLAN_STEPS, 3):
-            raise ValueError(f"pdm_closed: expected shape [{scenes.shape[0]}, {PLAN_STEPS}, 3], got {list(pdm_closed.shape)}")
+        if pdm_closed is not None and tuple(pdm_closed.shape) not in ((scenes.shape[0], NUM_STATES, 3), (scenes.shape[0], PLAN_STEPS, 3)):
+            raise ValueError(f"pdm_closed: expected shape [{scenes.shape[0]}, {NUM_STATES}, 3] (or an [N, {PLAN_STEPS}, 3] plan), "
+                             f"got {list(pdm_closed.shape)}")
         self.pdm_closed = pdm_closed
         self.scenes, self.features, self.policy, self.scorer = scenes, features, policy, scorer
         self.indices = torch.arange(scenes.shape[0]) if indices is None else torch.as_tensor(indices, dtype=torch.long)
@@ -247,7 +250,7 @@ class CandidateCollector(BaseCollector):
         b, k = cand.shape[:2]
         samples = batch.get(SAMPLES_KEY, None)  # [B, M, G, 8, 3] or None
         scored = cand if samples is None else torch.cat([cand, samples.flatten(1, 2)], 1)  # [B, K (+ M G), 8, 3]
-        pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 8, 3]
+        pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 41, 3]
         result = self.scorer(batch, scored, pdm_closed=pdm)  # [B, K (+ M G)]
         names = {m: m for m in self.scorer.metric_keys} | {"score": self.scorer.aggregate_key}
         labels = {name: result[key][:, :k] for name, key in names.items()}

@@ -19,7 +19,7 @@ from torch import nn
 
 from idol_rl.data.dataset import atomic_write_text
 from idol_rl.data.keys import PLAN_DT, PLAN_STEPS
-from idol_rl.sim import PDMScorer
+from idol_rl.sim import PDMScorer, plan_poses
 
 Agent = Callable[[TensorDictBase], torch.Tensor]
 PLAN_TIMES = PLAN_DT * torch.arange(1, PLAN_STEPS + 1, dtype=torch.float32)  # [8] s
@@ -108,9 +108,9 @@ def score_scenes(scenes: TensorDictBase, features: TensorDictBase | None, agents
     """Per-scene sub-metrics and aggregate of each agent's plan: agent -> TensorDict [N].
 
     Each TensorDict [N] holds one float entry [N] per ``scorer.metric_keys`` and
-    ``scorer.aggregate_key`` (values in [0, 1]). The scorer's PDM-Closed reference (for EP)
-    is computed once per batch and shared by every agent; an agent called ``pdm_closed``
-    (:func:`PDM_CLOSED`) gets that very trajectory.
+    ``scorer.aggregate_key`` (values in [0, 1]). The scorer's PDM-Closed reference (for EP:
+    its 0.1 s states) is computed once per batch and shared by every agent; an agent called
+    ``pdm_closed`` (:func:`PDM_CLOSED`) gets that very trajectory's 8 poses as its plan.
 
     With ``candidates``, a :class:`PlannerAgent` has all its K candidates ("plan",
     "trajectory") scored against the same reference, and its TensorDict [N] also holds
@@ -124,12 +124,12 @@ def score_scenes(scenes: TensorDictBase, features: TensorDictBase | None, agents
     keys = (*scorer.metric_keys, scorer.aggregate_key)
     parts: dict[str, list[TensorDict]] = {name: [] for name in agents}
     for batch in scene_batches(scenes, features, batch_size):
-        pdm = scorer.pdm_closed(batch)  # [B, 8, 3]
+        pdm = scorer.pdm_closed_states(batch)  # [B, 41, 3]: NAVSIM's EP normaliser
         for name, agent in agents.items():
             if candidates and isinstance(agent, PlannerAgent):
                 parts[name].append(_score_candidates(agent.plan(batch), batch, scorer, pdm, keys))
                 continue
-            traj = pdm if agent is PDM_CLOSED else agent(batch)
+            traj = plan_poses(pdm) if agent is PDM_CLOSED else agent(batch)
             result = scorer(batch, traj[:, None], pdm_closed=pdm)  # [B, 1]
             parts[name].append(TensorDict({m: result[m][:, 0].float() for m in keys}, batch_size=[traj.shape[0]]))
     return {name: torch.cat(rows) for name, rows in parts.items()}

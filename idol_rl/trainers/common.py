@@ -145,22 +145,24 @@ def prepare_features(dataset: Path, sensors, workers: int, progress: bool):
 
 
 def prepare_pdm_closed(dataset: Path, version: str, batch_size: int = 16) -> torch.Tensor:
-    """PDM-Closed [N, 8, 3] of every scene of a dataset (the scorer's EP reference), computed
-    once and kept next to the dataset (``pdm_closed_<version>.pt``, written atomically), so
-    online scoring never recomputes it per collection."""
+    """PDM-Closed [N, 41, 3] of every scene of a dataset (the scorer's EP reference, its 0.1 s
+    states), computed once and kept next to the dataset (``pdm_closed_<version>_rules<R>.pt``,
+    R the scorer rules, written atomically), so online scoring never recomputes it per
+    collection; a file of other rules is not read."""
     from idol_rl.data import load_scenes
     from idol_rl.sim import PDMScorer
+    from idol_rl.sim.scorer import SCORER_RULES
 
-    path = Path(dataset) / f"pdm_closed_{version}.pt"
+    path = Path(dataset) / f"pdm_closed_{version}_rules{SCORER_RULES}.pt"
     scenes = load_scenes(dataset)
     n = int(scenes.shape[0])
     if path.is_file():
         pdm = torch.load(path, map_location="cpu", weights_only=True)
-        if tuple(pdm.shape) != (n, 8, 3):
-            raise ValueError(f"'{path}': expected shape [{n}, 8, 3], got {list(pdm.shape)}; delete it to recompute")
+        if tuple(pdm.shape) != (n, 41, 3):
+            raise ValueError(f"'{path}': expected shape [{n}, 41, 3], got {list(pdm.shape)}; delete it to recompute")
         return pdm
     scorer = PDMScorer(version)
-    pdm = torch.cat([scorer.pdm_closed(scenes[i : i + batch_size].to_tensordict()) for i in range(0, n, batch_size)])  # [N, 8, 3]
+    pdm = torch.cat([scorer.pdm_closed_states(scenes[i : i + batch_size].to_tensordict()) for i in range(0, n, batch_size)])  # [N, 41, 3]
     atomic_write(path, lambda f: torch.save(pdm, f))
     return pdm
 

@@ -19,7 +19,7 @@ from tensordict import TensorDictBase
 
 from idol_rl.collectors.candidate import nearest_candidate
 from idol_rl.evaluation.agents import chosen_candidate
-from idol_rl.sim import PDMScorer
+from idol_rl.sim import PDMScorer, plan_poses
 from idol_rl.viz.events import step_events
 
 #: the plans every scene picture knows, in drawing order (extra plans come after them)
@@ -89,8 +89,8 @@ def explain_scenes(batch: TensorDictBase, scorer: PDMScorer, planner=None, *, in
     indices = list(range(b)) if indices is None else list(indices)
     if len(indices) != b:
         raise ValueError(f"explain_scenes: {len(indices)} indices for {b} scenes")
-    pdm = scorer.pdm_closed(batch)  # [B, 8, 3]
-    plans = {"human": batch["expert", "trajectory"].float(), "pdm_closed": pdm}
+    pdm = scorer.pdm_closed_states(batch)  # [B, 41, 3]: the EP normaliser
+    plans = {"human": batch["expert", "trajectory"].float(), "pdm_closed": plan_poses(pdm)}
     output = candidates = chosen = oracle = None
     geometry, times = dict(DEFAULT_GEOMETRY), []
     if planner is not None:

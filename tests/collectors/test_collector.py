@@ -50,8 +50,8 @@ def test_anchor_collector_keys_shapes_and_scores(scenes, anchors):
 
 def test_precomputed_pdm_closed_gives_the_same_labels(scenes, anchors):
     scorer = PDMScorer("v1")
-    pdm = scorer.pdm_closed(scenes[:4].to_tensordict())  # [4, 8, 3]
-    full = torch.cat([pdm, torch.zeros(scenes.shape[0] - 4, 8, 3)])
+    pdm = scorer.pdm_closed_states(scenes[:4].to_tensordict())  # [4, 41, 3]
+    full = torch.cat([pdm, torch.zeros(scenes.shape[0] - 4, 41, 3)])
     make = lambda p: CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), scorer, batch_size=4, total_scenes=4,  # noqa: E731
                                         shuffle=False, pdm_closed=p)
     a, b = next(iter(make(full))), next(iter(make(None)))

@@ -50,7 +50,7 @@ def test_evaluate_agents_equals_the_scorer(small_dataset, tmp_path):
     batch = scenes.to_tensordict()
     ref = scorer(batch, batch["expert", "trajectory"][:, None])
     assert report["human"]["pdms"] == pytest.approx(float(ref["pdms"].mean()), abs=1e-6)
-    pdm = scorer.pdm_closed(batch)
+    pdm = scorer.pdm_closed(batch)  # its plan, scored against its 0.1 s states (the default normaliser)
     assert report["pdm"]["pdms"] == pytest.approx(float(scorer(batch, pdm[:, None])["pdms"].mean()), abs=1e-6)
     md, js = write_report(tmp_path, report, "t")
     assert json.loads(js.read_text()) == report

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from idol_rl.cli import compose, main
+from idol_rl.sim.scorer import SCORER_RULES
 
 TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1",
         "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2",
@@ -156,7 +157,7 @@ def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path
     ft_w = torch.load(ft / "checkpoint.pt", weights_only=True)["model"]
     assert any(not torch.equal(pre_w[k], ft_w[k]) for k in pre_w)
     # PDM-Closed of the train split was computed once and kept next to the dataset
-    assert torch.load(data_root / "highway_train_n24_s3" / "pdm_closed_v1.pt", weights_only=True).shape == (24, 8, 3)
+    assert torch.load(data_root / "highway_train_n24_s3" / f"pdm_closed_v1_rules{SCORER_RULES}.pt", weights_only=True).shape == (24, 41, 3)
 
 
 def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_path, monkeypatch):
@@ -178,7 +179,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     ft = tmp_path / "ft"
     assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", *FINETUNE, "data.train_scenes=26"]) == 0
     big = data_root / "highway_train_n26_s3"
-    assert torch.load(big / "pdm_closed_v1.pt", weights_only=True).shape == (26, 8, 3)
+    assert torch.load(big / f"pdm_closed_v1_rules{SCORER_RULES}.pt", weights_only=True).shape == (26, 41, 3)
     small, large = load_scenes(data_root / "highway_train_n24_s3"), load_scenes(big)
     for key in (("expert", "trajectory"), ("obs", "ego_status")):
         assert torch.equal(large[key][:24], small[key]), key
@@ -334,7 +335,6 @@ def test_a_metric_cache_of_older_scorer_rules_is_rebuilt(data_root, pretrained, 
     from omegaconf import OmegaConf
 
     from idol_rl.sim.cache import META, cache_rules
-    from idol_rl.sim.scorer import SCORER_RULES
     from idol_rl.trainers.pretrain import prepare_data
 
     (cache,) = data_root.glob("*/metric_cache_*")
