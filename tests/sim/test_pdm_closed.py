@@ -50,9 +50,9 @@ def test_straight_road_at_10_m_s_reaches_the_navsim_figure():
     ahead of the ego reproduces the figure (200 m: 48.09, 400 m: 48.61).
 
     Tolerance 0.01 m: the figures are given to 2 decimals, and ours (48.4849, 50.1349) sit
-    0.005 below both of them, as a 3-decimal print (48.485, 50.135) rounded again gives. It is
-    25x smaller than the effect of either quirk alone (48.77 without the step-1 brake's
-    cause, 48.92 without the path end's lead)."""
+    0.005 below both of them, as a 3-decimal print (48.485, 50.135) rounded again gives. The
+    effect of either quirk alone is at least 28x larger (48.92 with the lead refreshed every
+    step, 48.77 without the path end's lead)."""
     bd = straight_road(10.0, lanes=1, x1=300.0)
     scenes = stack_scenes([bd])
     navsim = PDMScorer("v1").pdm_closed_states(scenes)[0]  # [41, 3]
