@@ -161,7 +161,7 @@ def test_finetune_runs_and_updates_the_collector(data_root, pretrained, tmp_path
     # PDM-Closed of the train split was computed once and kept next to the dataset
     pdm_file = pdm_closed_path(data_root / "highway_train_n24_s3", "v1")
     assert pdm_file.name == f"pdm_closed_v1_rules{SCORER_RULES}.pt" and pdm_file.with_suffix(".json").is_file()
-    assert torch.load(pdm_file, weights_only=True).shape == (24, 8, 3)
+    assert torch.load(pdm_file, weights_only=True).shape == (24, 41, 3)
 
 
 def test_finetune_with_collector_workers_pushes_weights_to_them(pretrained, tmp_path, monkeypatch):
@@ -183,7 +183,7 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     ft = tmp_path / "ft"
     assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={ft}", "collector.workers=0", *FINETUNE, "data.train_scenes=26"]) == 0
     big = data_root / "highway_train_n26_s3"
-    assert torch.load(pdm_closed_path(big, "v1"), weights_only=True).shape == (26, 8, 3)
+    assert torch.load(pdm_closed_path(big, "v1"), weights_only=True).shape == (26, 41, 3)
     small, large = load_scenes(data_root / "highway_train_n24_s3"), load_scenes(big)
     for key in (("expert", "trajectory"), ("obs", "ego_status")):
         assert torch.equal(large[key][:24], small[key]), key
@@ -339,7 +339,6 @@ def test_a_metric_cache_of_older_scorer_rules_is_rebuilt(data_root, pretrained, 
     from omegaconf import OmegaConf
 
     from idol_rl.sim.cache import META, cache_rules
-    from idol_rl.sim.scorer import SCORER_RULES
     from idol_rl.trainers.pretrain import prepare_data
 
     (cache,) = data_root.glob("*/metric_cache_*")
