@@ -5,6 +5,15 @@ from __future__ import annotations
 import os
 
 os.environ.setdefault("WANDB_MODE", "disabled")
+# Each pytest-xdist worker gets its share of the cores (all of them without xdist, at most 2):
+# two workers that each ran 2 OpenMP threads on a 2-core machine would oversubscribe it. In a
+# worker the environment variable also reaches the numpy/BLAS pools and the processes the tests
+# start (torchrun, spawned collectors); set before torch is imported, an explicit value wins.
+# Only workers set it: the xdist controller loads this file too, and its value would be inherited.
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+THREADS = max(1, min(2, (os.cpu_count() or 1) // _WORKERS))
+if "PYTEST_XDIST_WORKER" in os.environ:
+    os.environ.setdefault("OMP_NUM_THREADS", str(THREADS))
 
 import pytest  # noqa: E402
 
@@ -13,7 +22,7 @@ import idol_rl  # noqa: E402, F401  (before torch: it sets OMP_WAIT_POLICY, see 
 # isort: split
 import torch  # noqa: E402
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+torch.set_num_threads(THREADS)
 
 
 @pytest.fixture(scope="session")
