@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from idol_rl.cli import main
 from idol_rl.trainers.finetune import freeze_batchnorm, parameter_groups
 from tests.modules.helpers import build, make_obs
-from tests.trainers.test_pretrain import FINETUNE, data_root, pretrained  # noqa: F401 - fixtures
+from tests.trainers.test_pretrain import FINETUNE
 
 BN_STATS = ("running_mean", "running_var")
 
@@ -54,7 +54,7 @@ def test_parameter_groups_freeze_at_lr_zero():
         parameter_groups(build(), OmegaConf.create({"lr": 0.0, "offset_lr": 0.0, "selection_lr": 0.0}))
 
 
-def test_finetune_with_every_reward_term(pretrained, tmp_path):  # noqa: F811 - fixture
+def test_finetune_with_every_reward_term(pretrained, tmp_path):
     ft = tmp_path / "ft"
     terms = ["loss.weights.group_offset=1.0", "loss.weights.group_selection=1.0", "loss.weights.ref=0.5",
              "loss.group_offset.clip_epsilon=0.2", "collector.exploration.samples=2", "collector.exploration.top_m=4",

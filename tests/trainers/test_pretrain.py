@@ -16,14 +16,6 @@ TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false",
         "reward_stage.steps=3", "report.html=false"]
 
 
-@pytest.fixture(scope="module")
-def data_root(small_dataset, tmp_path_factory):
-    """A data root holding the shared 24-scene train split under the name pretrain reuses."""
-    root = tmp_path_factory.mktemp("pretrain_data")
-    shutil.copytree(small_dataset[0], root / "highway_train_n24_s3")
-    return root
-
-
 def tiny(data_root, run_dir, *extra):
     return [f"data.root={data_root}", "data.train_scenes=24", f"run_dir={run_dir}", *TINY, *extra]
 
@@ -94,14 +86,6 @@ def test_short_pretrain_lowers_every_loss_term_and_reports(data_root, tmp_path, 
     assert {"loss_off", "loss_off_im", "loss_im", "loss_sim", "loss_map", "lr", "scenes_per_s", "pdms"} <= logged, logged
     ckpt = torch.load(run / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 16
-
-
-@pytest.fixture(scope="module")
-def pretrained(data_root, tmp_path_factory):
-    pre = tmp_path_factory.mktemp("pretrained") / "pre"
-    assert main(["pretrain", *tiny(data_root, pre, "train.steps=2", "eval.baselines=false", "logger=tensorboard",
-                                   "report.html=true", "report.gallery=1", "report.dpi=20")]) == 0
-    return pre
 
 
 def test_pretrain_logs_scalars_and_the_report_pictures_to_tensorboard(pretrained):
