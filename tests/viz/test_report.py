@@ -140,6 +140,11 @@ def test_report_is_written_whole_or_not_at_all(report, tmp_path, monkeypatch):
     assert set(quiet.images) == {"report/submetrics"} and [p.name for p in tmp_path.iterdir()] == [REPORT_HTML]
 
 
+#: a hang guard, not a speed check: a page takes Chromium 6-9 s alone, but over 90 s once at load ~9
+#: on 2 cores with the other pytest-xdist worker busy (two calls stay inside pytest-timeout's 600 s)
+CHROMIUM_TIMEOUT_S = 240
+
+
 def chromium() -> str | None:
     return next((path for name in ("chromium", "chromium-browser", "google-chrome", "chrome") if (path := shutil.which(name))), None)
 
@@ -157,14 +162,14 @@ def test_report_opens_in_headless_chromium(report, tmp_path):
     probe.write_text(written.path.read_text().replace(
         "</body>", "<script>window.addEventListener('load', () => { document.body.dataset.loaded ="
                    " [...document.images].filter(i => i.complete && i.naturalWidth > 0).length; });</script></body>"))
-    dom = subprocess.run([*flags, "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=90).stdout
+    dom = subprocess.run([*flags, "--dump-dom", probe.as_uri()], capture_output=True, text=True, timeout=CHROMIUM_TIMEOUT_S).stdout
     page = Page(dom)
     assert len(page.tables) >= 2 and page.tables[0][1][0] == AGENT
     loaded = re.search(r'data-loaded="(\d+)"', dom)
     assert loaded and int(loaded.group(1)) == len(page.images) == 5
     shot = tmp_path / "shot.png"
     subprocess.run([*flags, f"--screenshot={shot}", "--window-size=1280,2400", written.path.as_uri()], capture_output=True,
-                   timeout=90, check=True)
+                   timeout=CHROMIUM_TIMEOUT_S, check=True)
     pixels = np.asarray(Image.open(shot).convert("RGB")).astype(int)
     bars = (np.abs(pixels - np.array([0x1F, 0x77, 0xB4])) < 12).all(-1).sum()  # matplotlib's C0, the first agent's bars
     assert bars > 200, f"the screenshot shows no sub-metric bars ({bars} pixels of their colour)"
