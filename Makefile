@@ -20,9 +20,12 @@ setup: $(STAMP)
 run: $(STAMP)
 	WANDB_MODE=$${WANDB_MODE:-offline} $(BIN)/idol-rl pretrain
 
-## The test suite (slow checks excluded; see test-slow).
+## The test suite (slow checks excluded; see test-slow), on TEST_WORKERS pytest-xdist workers
+## (tests/conftest.py gives each worker its share of the cores: 1 torch/OpenMP thread of 2).
+TEST_WORKERS ?= 2
+TEST_DIST ?= worksteal
 test: $(STAMP)
-	WANDB_MODE=disabled $(BIN)/python -m pytest -q -m "not slow"
+	WANDB_MODE=disabled $(BIN)/python -m pytest -q -m "not slow" -n $(TEST_WORKERS) --dist $(TEST_DIST)
 
 test-slow: $(STAMP)
 	WANDB_MODE=disabled $(BIN)/python -m pytest -q -m slow
