@@ -61,6 +61,11 @@ train:
 eval:
   batch_size: 16
   train_scenes: 0                # also score the chosen candidate on this many train scenes before / after (train_split.json); 0: off
+  val_scenes: 0                  # score the planner on the first N scenes of the world's val split (generated with its features if missing)
+                                 #   at step 0 and every val_every steps (val.json, val/* in the logger); 0: off
+  val_every: 25                  # training steps between val checks (and at the last step)
+  keep: last                     # last | best_val: end with the weights of the val check of highest PDMS / EPDMS (step 0 included; the
+                                 #   earliest of equal ones); the last weights stay in the checkpoint for a resume
 
 loss:
   weights:                       # the supervised terms are off (a frozen trunk gives them nothing to train); set them > 0 with train.lr > 0

@@ -155,6 +155,9 @@ class FinetuneData:
 class FinetuneEval:
     batch_size: int = _int(ge=1)
     train_scenes: int = _int(ge=0)
+    val_scenes: int = _int(ge=0)
+    val_every: int = _int(ge=1)
+    keep: str = _choice("last", "best_val")
 
 
 @dataclass

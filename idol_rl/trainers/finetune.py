@@ -23,6 +23,14 @@ statistics stay frozen (``train.freeze_batchnorm``). PDMS and every sub-metric o
 test split are reported before and after, the weights' change in ``weight_change.json``
 and, with ``eval.train_scenes``, the chosen candidate's scores on the train split.
 
+Validation (``eval.val_scenes`` = N > 0): the planner is scored on the first N scenes of the
+world's val split (disjoint from train and test; generated with its features if missing) at
+step 0 and every ``eval.val_every`` steps, ``val.json``. With ``eval.keep: best_val`` the run
+ends with the weights of the check whose val score (PDMS / EPDMS) is highest (the earliest of
+equal ones; step 0, the pretrained planner, takes part), so the step count is chosen on val,
+never on test. The checks leave every RNG as they found it: with ``keep: last`` a run with
+checks trains exactly as one without.
+
 Which features the reward heads score (``reward_candidates``) defaults to the pretrained
 planner's own choice (``anchor``: the closed-loop rollout of anchor k, whose selected
 trajectory is candidate k = anchor k + offset k). The online label of candidate k is then
@@ -208,6 +216,62 @@ def finetune_split(cfg: DictConfig, pre_cfg: DictConfig, data: dict) -> dict:
             "labelled": data["train"]}
 
 
+def val_split(cfg: DictConfig, pre_cfg: DictConfig, sensors) -> dict:
+    """The validation scenes (``eval.val_scenes`` = N): the first N of the pretraining world's
+    val split (``data.seed`` of the pretraining run), generated with their feature cache if
+    missing; {} when N is 0."""
+    n = int(cfg.eval.val_scenes)
+    if n == 0:
+        return {}
+    d = pre_cfg.data
+    split = prepare_split(pre_cfg.world, Split.VAL, n, int(d.seed), Path(d.root), int(d.workers), bool(pre_cfg.progress))
+    return {"val": split, "val_features": prepare_features(split, sensors, int(d.workers), bool(pre_cfg.progress))}
+
+
+class Validation:
+    """The val checks of a fine-tuning run: the scores per checked step and the weights of the
+    best one (``keep: best_val``). Its state travels in the checkpoint, so a resumed run keeps
+    the checks made before the interruption."""
+
+    def __init__(self, scenes, features, scorer: PDMScorer, *, every: int, keep: str, batch_size: int):
+        self.scenes, self.features, self.scorer = scenes, features, scorer
+        self.every, self.keep, self.batch_size = int(every), str(keep), int(batch_size)
+        self.history: list[dict] = []  # {"step": s, metric: value, ...} per check
+        self.best_model: dict[str, torch.Tensor] | None = None
+
+    @property
+    def key(self) -> str:
+        return self.scorer.aggregate_key
+
+    def best(self) -> dict | None:
+        """The check with the highest val score; the earliest of equal ones."""
+        return max(self.history, key=lambda h: (h[self.key], -h["step"])) if self.history else None
+
+    def due(self, step: int, steps: int) -> bool:
+        return self.scenes is not None and (step % self.every == 0 or step == steps) and \
+            not any(h["step"] == step for h in self.history)
+
+    def check(self, planner: IDOLPlanner, step: int) -> dict:
+        """Score the planner on the val scenes at this step, leaving every RNG and the
+        planner's train / eval mode as they were."""
+        rng, training = rng_state(), planner.training
+        scores = evaluate_agents(self.scenes, self.features, {"idol": planner_agent(planner)}, self.scorer,
+                                 batch_size=self.batch_size)["idol"]
+        set_rng_state(rng)
+        planner.train(training)
+        row = {"step": int(step), **scores}
+        self.history.append(row)
+        if self.keep == "best_val" and self.best() is row:
+            self.best_model = {k: v.detach().clone() for k, v in planner.state_dict().items()}
+        return row
+
+    def state_dict(self) -> dict:
+        return {"history": list(self.history), "best_model": self.best_model}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.history, self.best_model = list(state["history"]), state["best_model"]
+
+
 def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer, count: int, batch_size: int) -> dict[str, float]:
     """Mean sub-metrics and aggregate of the planner's chosen candidate on the first ``count``
     train scenes (``eval.train_scenes``): did the selection improve where it was trained?"""
@@ -218,6 +282,8 @@ def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer
 def finetune(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl finetune`` (configs/finetune.yaml)."""
     wall = time.perf_counter()
+    if str(cfg.eval.keep) == "best_val" and int(cfg.eval.val_scenes) == 0:
+        raise ValueError("eval.keep=best_val needs validation scenes: set eval.val_scenes >= 1")
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     source = load_checkpoint(cfg.checkpoint)
@@ -236,6 +302,7 @@ def finetune(cfg: DictConfig) -> int:
     pre_cfg.progress = bool(cfg.progress)
     data = prepare_data(pre_cfg, build=False)  # the pretraining run's datasets and caches (same test split): never rebuilt
     data.update(finetune_split(cfg, pre_cfg, data))
+    data.update(val_split(cfg, pre_cfg, data["sensors"]))
     version = str(pre_cfg.scorer_version)
     scorer = PDMScorer(version)
     test = load_scenes(data["test"])
@@ -275,11 +342,14 @@ def finetune(cfg: DictConfig) -> int:
         raise ValueError(f"collector.workers must be >= 0, got {workers}")
     collector = MultiCandidateCollector(create, num_workers=workers) if workers > 0 else create()
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
+    val = Validation(load_scenes(data["val"]) if "val" in data else None, data.get("val_features"), scorer,
+                     every=int(cfg.eval.val_every), keep=str(cfg.eval.keep), batch_size=int(cfg.eval.batch_size))
     step = 0
     history = []  # per-step loss terms (losses.json: the report's curves whatever the logger), kept across resumes
     if state is not None:
         fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
-        planner.load_state_dict(state["model"], strict=True)
+        # a finished best_val run keeps its last weights apart from the kept ones ("model")
+        planner.load_state_dict(state.get("last_model", state["model"]), strict=True)
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         if bool(cfg.resume_changes):  # accepted changes apply from here on (the same values: no change)
@@ -289,6 +359,8 @@ def finetune(cfg: DictConfig) -> int:
         set_rng_state(state["rng"])
         step = int(state["step"])
         history = list(state.get("history", []))
+        if "validation" in state:
+            val.load_state_dict(state["validation"])
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "finetune")
     collect_iter = iter(collector)
@@ -298,7 +370,22 @@ def finetune(cfg: DictConfig) -> int:
     bar = tqdm(total=steps, initial=step, disable=not bool(cfg.progress), desc="finetune")
     running: dict[str, float] = {}
     prioritized = str(cfg.buffer.sampler) == "prioritized"
+
+    def validate() -> None:
+        if val.due(step, steps):
+            row = val.check(planner, step)
+            log_scalars(logger, {f"val/{k}": v for k, v in row.items() if k != "step"}, step)
+            print(f"val step {step}: {val.key} {100 * row[val.key]:.1f}", flush=True)
+
+    def checkpoint_state() -> dict:
+        return {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "collector": collector.state_dict(), "rng": rng_state(), "step": step,
+                "model_config": planner.config_dict(), "anchors": source["anchors"],
+                "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True),
+                "history": history, "validation": val.state_dict()}
+
     try:
+        validate()
         while step < steps:
             if step % int(cfg.collector.collect_every) == 0 or len(rb) < int(cfg.buffer.batch_size):
                 t = time.perf_counter()
@@ -342,17 +429,26 @@ def finetune(cfg: DictConfig) -> int:
                                and v.numel() == 1 and v.is_floating_point()}
                 log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, **diagnostics, "train/lr": sched.get_last_lr()[0],
                                      "train/scenes_per_s": meter.read(), "train/buffer_rows": len(rb)}, step)
+            validate()
             if step % int(cfg.train.checkpoint_every) == 0 or step == steps:
                 rb.dumps(run_dir / "buffer_state")
-                save_checkpoint(run_dir, {"model": planner.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                                          "collector": collector.state_dict(), "rng": rng_state(), "step": step,
-                                          "model_config": planner.config_dict(), "anchors": source["anchors"],
-                                          "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True),
-                                          "history": history})
+                save_checkpoint(run_dir, checkpoint_state())
     finally:
         bar.close()
         collector.shutdown()
     dump_json(run_dir / "losses.json", history)
+    kept = val.best() if val.keep == "best_val" else None
+    if val.history:
+        dump_json(run_dir / "val.json", {"split": str(data["val"]), "scenes": int(val.scenes.shape[0]), "metric": val.key,
+                                         "keep": val.keep, "kept_step": int(kept["step"]) if kept else int(step),
+                                         "checks": val.history})
+    if kept is not None and int(kept["step"]) != step:
+        # the weights of the best val check become the run's model; the last ones stay for a resume
+        last = {k: v.detach().clone() for k, v in planner.state_dict().items()}
+        planner.load_state_dict(val.best_model, strict=True)
+        save_checkpoint(run_dir, {**checkpoint_state(), "last_model": last})
+        print(f"kept the weights of step {kept['step']} (val {val.key} {100 * kept[val.key]:.1f}; step {step}: "
+              f"{100 * val.history[-1][val.key]:.1f})", flush=True)
     moved = weight_change(initial, planner)
     dump_json(run_dir / "weight_change.json", moved)
     log_scalars(logger, {f"weights/{k}": v for k, v in moved.items()}, step)

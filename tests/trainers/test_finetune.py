@@ -74,3 +74,44 @@ def test_finetune_with_every_reward_term(pretrained, tmp_path):
     # exploration off with the offset term on is refused with the key to change
     assert main(["finetune", f"checkpoint={pretrained}", f"run_dir={tmp_path / 'bad'}", *FINETUNE,
                  "loss.weights.group_offset=1.0", "collector.exploration.samples=0"]) == 1
+
+
+def test_finetune_validation_checks_leave_training_unchanged_and_best_val_keeps_the_best_check(pretrained, tmp_path, capsys):
+    """eval.val_scenes: val checks at step 0 and every eval.val_every steps leave the training
+    bit-identical (keep=last); keep=best_val ends with the weights of the earliest best check,
+    and those weights re-score to the recorded val value."""
+    from idol_rl.data import load_scenes
+    from idol_rl.data.keys import Split
+    from idol_rl.evaluation import evaluate_agents, planner_agent
+    from idol_rl.sensors import load_features
+    from idol_rl.sim import PDMScorer
+    from idol_rl.trainers.common import split_dir
+    from idol_rl.trainers.finetune import planner_from_checkpoint
+
+    base = ["finetune", f"checkpoint={pretrained}", "collector.workers=0", *FINETUNE, "train.selection_lr=0.5"]
+    val = ["eval.val_scenes=2", "eval.val_every=2"]
+    assert main([*base, f"run_dir={tmp_path / 'plain'}"]) == 0
+    assert main([*base, f"run_dir={tmp_path / 'last'}", *val, "eval.keep=last"]) == 0
+    assert main([*base, f"run_dir={tmp_path / 'best'}", *val, "eval.keep=best_val"]) == 0
+    load = lambda run: torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)  # noqa: E731
+    plain, last, best = load("plain"), load("last"), load("best")
+    assert plain["model"].keys() == last["model"].keys()
+    assert all(torch.equal(plain["model"][k], last["model"][k]) for k in plain["model"])  # the checks changed nothing
+    assert "last_model" not in last
+    record = json.loads((tmp_path / "best" / "val.json").read_text())
+    checks = record["checks"]
+    assert [c["step"] for c in checks] == [0, 2, 4] and record["scenes"] == 2 and record["metric"] == "pdms"
+    assert checks == json.loads((tmp_path / "last" / "val.json").read_text())["checks"]  # same training, same checks
+    top = max(c["pdms"] for c in checks)
+    assert record["kept_step"] == next(c["step"] for c in checks if c["pdms"] == top)  # the earliest best
+    if record["kept_step"] != 4:  # the last weights stay beside the kept ones, for a resume
+        assert all(torch.equal(best["last_model"][k], plain["model"][k]) for k in plain["model"])
+    pre_cfg = OmegaConf.create(plain["config"])
+    scenes_dir = split_dir(pre_cfg.data.root, pre_cfg.world.name, Split.VAL, 2, int(pre_cfg.data.seed))
+    scores = evaluate_agents(load_scenes(scenes_dir), load_features(scenes_dir),
+                             {"idol": planner_agent(planner_from_checkpoint(best, "anchor"))}, PDMScorer(str(pre_cfg.scorer_version)), batch_size=2)
+    assert scores["idol"]["pdms"] == pytest.approx(top, abs=1e-12)
+    # best_val without val scenes is refused before any work, naming the keys
+    capsys.readouterr()
+    assert main([*base, f"run_dir={tmp_path / 'bad'}", "eval.keep=best_val"]) == 1
+    assert "eval.val_scenes" in capsys.readouterr().err and not (tmp_path / "bad").exists()
