@@ -3,7 +3,8 @@
 Public names: :class:`PDMScorer` (NAVSIM v1 PDMS / v2 EPDMS), :class:`PDMClosedPlanner` and
 :func:`pdm_closed_proposals` (PDM-Closed; :func:`plan_poses` takes a plan's 8 poses out of its
 0.1 s states), :func:`simulate` and :func:`track` (the tracker, of a plan or of a 0.1 s
-reference), the aggregation functions and the Savitzky-Golay operators.
+reference), :func:`reactive_traffic` (NAVSIM v2's reactive IDM traffic for simulated ego
+proposals), the aggregation functions and the Savitzky-Golay operators.
 """
 
 from idol_rl.sim.aggregate import aggregate, ego_progress, human_filter, two_stage_score, two_stage_weights
@@ -12,6 +13,7 @@ from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals, plan_poses
 from idol_rl.sim.savgol import savgol_matrix
 from idol_rl.sim.scorer import METRIC_KEYS, PDMClosedPlanner, PDMScorer
 from idol_rl.sim.tracker import StateIndex, TrackerConfig, simulate, track
+from idol_rl.sim.traffic import ReactiveTrafficConfig, reactive_traffic
 
 __all__ = [
     "METRIC_KEYS",
@@ -19,6 +21,7 @@ __all__ = [
     "MapIndex",
     "PDMClosedPlanner",
     "PDMScorer",
+    "ReactiveTrafficConfig",
     "StateIndex",
     "TrackerConfig",
     "aggregate",
@@ -26,6 +29,7 @@ __all__ = [
     "human_filter",
     "pdm_closed_proposals",
     "plan_poses",
+    "reactive_traffic",
     "savgol_matrix",
     "simulate",
     "track",

@@ -1,0 +1,314 @@
+"""Reactive IDM traffic (idol_rl.sim.traffic): hand-built straight-road scenes, each pinning
+one of NAVSIM v2's behaviours, and a 1-D reference of NAVSIM's per-agent rule on one lane
+(straight rails: the path-coordinate geometry is exact there)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from idol_rl.data.keys import CURRENT_INDEX, EGO_LENGTH, EGO_WIDTH, ObjectClass
+from idol_rl.sim.tracker import NUM_STATES, StateIndex
+from idol_rl.sim.traffic import ReactiveTrafficConfig, lane_rails, reactive_traffic
+from tests.sim.builders import LANE_WIDTH, polyline, stack_scenes, straight_road
+
+CFG = ReactiveTrafficConfig()
+X0, X1 = -40.0, 210.0  # the road of every scene: beyond the 200 m crop, so it continues
+
+
+def ego_states(speed: float, y=None, x0: float = 0.0) -> torch.Tensor:
+    """[41, 11] ego states at constant speed along +x; y(t) an optional lateral path."""
+    t = torch.arange(NUM_STATES, dtype=torch.float64) * 0.1
+    s = torch.zeros(NUM_STATES, 11, dtype=torch.float64)
+    s[:, StateIndex.X] = x0 + speed * t
+    if y is not None:
+        s[:, StateIndex.Y] = y(t)
+        dy = torch.gradient(s[:, StateIndex.Y], spacing=0.1)[0]
+        s[:, StateIndex.HEADING] = torch.atan2(dy, torch.full_like(dy, max(speed, 1e-3)))
+    s[:, StateIndex.VELOCITY_X] = speed
+    return s
+
+
+def lane_change(t: torch.Tensor) -> torch.Tensor:
+    """Into the left lane (y = 3.5 m) over the first 2 s."""
+    r = (t / 2.0).clamp(0, 1)
+    return LANE_WIDTH * r * r * (3 - 2 * r)
+
+
+def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTrafficConfig = CFG, v0: float = 15.0, steps: int = 40):
+    """NAVSIM's rule for IDM agents on one straight lane (1-D, Jacobi order).
+
+    agents: list of (progress of the box centre, speed, length); ego: optional [41, 2] of
+    (progress of the rear axle, speed), the box NAVSIM sees centred on the rear axle.
+    Returns [steps + 1, n] progress and speed."""
+    s = [a[0] for a in agents]
+    v = [a[1] for a in agents]
+    lengths = [a[2] for a in agents]
+    hist_s, hist_v = [list(s)], [list(v)]
+    for k in range(1, steps + 1):
+        lo = [s[i] - lengths[i] / 2 for i in range(len(s))]
+        if k == 1:
+            hi = [s[i] + lengths[i] / 2 for i in range(len(s))]
+        else:
+            hi = [max(s[i] + lengths[i] / 2, min(s[i] + lengths[i] / 2 + v[i] * cfg.headway_time, lane_end)) for i in range(len(s))]
+        obstacles = [(lo[j], hi[j], v[j], j) for j in range(len(s))]
+        if ego is not None:
+            xe, ve = ego[k - 1]
+            obstacles.append((xe - EGO_LENGTH / 2, xe + EGO_LENGTH / 2, ve, -1))
+        new_s, new_v = [], []
+        for i in range(len(s)):
+            best = None
+            for o_lo, o_hi, o_v, j in obstacles:
+                if j == i or o_hi < min(s[i], lane_end) or o_lo > lane_end:
+                    continue  # not on the path to go
+                gap = max(o_lo - hi[i], lo[i] - o_hi, 0.0)
+                if best is None or gap < best[0]:
+                    best = (gap, o_v)
+            if best is None:
+                rel, lead_v, l_rear = lane_end - s[i], 0.0, lengths[i] / 2
+            else:
+                rel, lead_v, l_rear = best[0], best[1], 0.0
+            s_alpha = max(rel - l_rear, cfg.min_gap_to_lead_agent)
+            s_star = cfg.min_gap_to_lead_agent + v[i] * cfg.headway_time + v[i] * (v[i] - lead_v) / (2 * math.sqrt(cfg.accel_max * cfg.decel_max))
+            acc = cfg.accel_max * (1 - (v[i] / v0) ** 4 - (s_star / s_alpha) ** 2)
+            acc = min(max(acc, -cfg.decel_max), cfg.accel_max)
+            new_s.append(s[i] + 0.1 * v[i])
+            new_v.append(max(v[i] + 0.1 * acc, 0.0))
+        s, v = new_s, new_v
+        hist_s.append(list(s))
+        hist_v.append(list(v))
+    return torch.tensor(hist_s, dtype=torch.float64), torch.tensor(hist_v, dtype=torch.float64)
+
+
+def road(**kw):
+    return straight_road(10.0, lanes=2, x0=X0, x1=X1, **kw)
+
+
+END = (X1 - X0) + CFG.crop_extension  # the lanes run past the crop: continued by 1 km
+
+
+def test_free_road_vehicle_approaches_target_speed_at_most_accel_max():
+    bd = road()
+    bd.add_object(30.0, LANE_WIDTH, 0.0, 5.0)  # left lane, speed limit 15 m/s
+    out = reactive_traffic(stack_scenes([bd]), ego_states(10.0)[None, None])
+    v = out["velocity"][0, 0, 0].double().norm(dim=-1)  # [41]
+    assert bool(out["idm"][0, 0, 0, 1:].all()) and not bool(out["idm"][0, 0, 0, 0])
+    dv = torch.diff(v)
+    assert bool((dv > 0).all()) and bool((dv <= CFG.accel_max * CFG.dt + 1e-5).all())
+    ref_s, ref_v = reference_single_file([(30.0 - X0, 5.0, 4.5)], END)
+    torch.testing.assert_close(v, ref_v[:, 0], atol=1e-4, rtol=0)
+    torch.testing.assert_close(out["pose"][0, 0, 0, :, 0].double() - X0, ref_s[:, 0], atol=2e-3, rtol=0)
+    assert float(out["pose"][0, 0, 0, 1:, 1].sub(LANE_WIDTH).abs().max()) < 1e-4  # on its lane's centreline
+    assert 5.0 < float(v[-1]) < 15.0
+
+
+def test_follower_keeps_the_idm_gap_behind_a_slower_vehicle():
+    bd = road()
+    bd.add_object(20.0, LANE_WIDTH, 0.0, 4.0)  # slower leader
+    bd.add_object(-10.0, LANE_WIDTH, 0.0, 10.0)  # follower, 25.5 m bumper to bumper
+    out = reactive_traffic(stack_scenes([bd]), ego_states(10.0)[None, None])
+    ref_s, ref_v = reference_single_file([(20.0 - X0, 4.0, 4.5), (-10.0 - X0, 10.0, 4.5)], END)
+    x = out["pose"][0, 0, :, :, 0].double() - X0  # [2, 41]
+    torch.testing.assert_close(x.T, ref_s, atol=5e-3, rtol=0)
+    torch.testing.assert_close(out["velocity"][0, 0, :, :, 0].double().T, ref_v, atol=1e-3, rtol=0)
+    gap = (x[0] - x[1]) - 4.5  # bumper to bumper
+    assert float(gap.min()) > CFG.min_gap_to_lead_agent
+    v_f = out["velocity"][0, 0, 1, :, 0]
+    assert float(v_f.min()) < 10.0 - 3.0  # it braked for the leader
+    # NAVSIM's gap excludes v T ahead of the follower: it settles near s0 + 2 v T, not s0 + v T.
+    assert abs(float(gap[-1]) - (CFG.min_gap_to_lead_agent + 2 * CFG.headway_time * float(v_f[-1]))) < 1.5
+    # The first step measures the gap from the box, later ones from the projected footprint
+    # (box + v T): the follower brakes harder from step 2 on than the bumper gap alone asks.
+    a = torch.diff(v_f.double()) / 0.1
+    assert float(a[1]) < float(a[0])
+
+
+def test_vehicle_brakes_for_the_ego_entering_its_lane_and_proposals_are_independent():
+    bd = road()
+    bd.add_object(-16.0, LANE_WIDTH, 0.0, 10.0)  # left lane, behind the ego
+    scenes = stack_scenes([bd])
+    stay = ego_states(10.0)
+    cut_in = ego_states(10.0, lane_change)
+    both = reactive_traffic(scenes, torch.stack([stay, cut_in])[None])
+    v_stay = both["velocity"][0, 0, 0, :, 0]
+    v_cut = both["velocity"][0, 1, 0, :, 0]
+    assert float(v_cut[-1]) < float(v_stay[-1]) - 1.0
+    assert float(torch.diff(v_cut).min()) < -0.1  # decelerating at some step
+    # The proposal that stays in its lane leaves the vehicle on its free-road course.
+    _, ref_v = reference_single_file([(-16.0 - X0, 10.0, 4.5)], END)
+    torch.testing.assert_close(v_stay.double(), ref_v[:, 0], atol=1e-4, rtol=0)
+    # Each proposal alone gives the same tracks as in the batch.
+    for i, st in enumerate((stay, cut_in)):
+        alone = reactive_traffic(scenes, st[None, None])
+        for key in ("pose", "velocity", "valid", "idm"):
+            assert torch.equal(alone[key][0, 0], both[key][0, i]), key
+
+
+def test_ego_box_is_centred_on_the_rear_axle_as_navsim_builds_it():
+    # A vehicle stopped 6 m ahead of the ego's rear axle in the ego's lane: NAVSIM's ego box
+    # (rear axle +- 2.588 m) and the true box (-1.127 .. +4.049 m) give different gaps.
+    bd = road()
+    bd.add_object(-12.0, 0.0, 0.0, 8.0)  # behind the ego in its lane
+    scenes = stack_scenes([bd])
+    ego = ego_states(8.0)[None, None]
+    navsim = reactive_traffic(scenes, ego)
+    true_box = reactive_traffic(scenes, ego, ReactiveTrafficConfig(navsim_ego_box=False))
+    ego_track = torch.stack([ego[0, 0, :, 0] - X0, ego[0, 0, :, 3]], -1).tolist()
+    _, ref_v = reference_single_file([(-12.0 - X0, 8.0, 4.5)], END, ego=ego_track)
+    torch.testing.assert_close(navsim["velocity"][0, 0, 0, :, 0].double(), ref_v[:, 0], atol=1e-3, rtol=0)
+    # The true box sits 1.46 m further ahead: the follower brakes less.
+    assert float(true_box["velocity"][0, 0, 0, -1, 0]) > float(navsim["velocity"][0, 0, 0, -1, 0]) + 0.05
+
+
+def test_vehicles_beyond_the_radius_leave_the_rollout():
+    bd = road()
+    bd.add_object(150.0, LANE_WIDTH, 0.0, 10.0)  # > 100 m from the ego: removed at step 1
+    bd.add_object(95.0, LANE_WIDTH, 0.0, 12.0)  # leaves the radius during the rollout
+    scenes = stack_scenes([bd])
+    ego = ego_states(0.0)[None, None]
+    out = reactive_traffic(scenes, ego)
+    valid = out["valid"][0, 0]
+    assert bool(valid[:, 0].all())  # t = 0 is the log for every object
+    assert not bool(valid[0, 1:].any())  # NAVSIM drops it (vehicles are not log-replayed)
+    x1 = out["pose"][0, 0, 1, :, 0]
+    inside = valid[1, 1:]
+    assert bool(inside[0]) and not bool(inside[-1])
+    last_in = int(inside.long().argmin())  # first step it is gone
+    assert float(x1[last_in]) <= CFG.radius + 12.0 * 0.1 and float(x1[last_in]) > CFG.radius - 1.5  # left at ~100 m
+    assert not bool(inside[last_in:].any())  # for good
+    # Opt-in: vehicles that are not, or no longer, IDM agents follow their log.
+    replay = reactive_traffic(scenes, ego, ReactiveTrafficConfig(log_replay_non_idm=True))
+    log = scenes["world", "objects", "pose"][0, 0, CURRENT_INDEX : CURRENT_INDEX + NUM_STATES]
+    assert torch.equal(replay["pose"][0, 0, 0], log) and bool(replay["valid"][0, 0, 0].all())
+    assert not bool(replay["idm"][0, 0, 0].any())
+
+
+def test_pedestrians_bicycles_and_static_objects_are_copied_from_the_log():
+    bd = road()
+    bd.add_object(15.0, -3.0, math.pi / 2, 1.2, cls=ObjectClass.PEDESTRIAN, size=(0.6, 0.6, 1.7))
+    bd.add_object(40.0, 0.0, 0.0, 4.0, cls=ObjectClass.BICYCLE, size=(1.8, 0.6, 1.5))
+    bd.add_object(25.0, 0.0, 0.0, 0.0, cls=ObjectClass.TRAFFIC_CONE, size=(0.4, 0.4, 0.7))
+    bd.add_object(30.0, LANE_WIDTH, 0.0, 0.0, cls=ObjectClass.BARRIER, size=(2.0, 0.5, 1.0))
+    bd.add_object(-10.0, LANE_WIDTH, 0.0, 10.0)  # a vehicle among them
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, torch.stack([ego_states(10.0), ego_states(10.0, lane_change)])[None])
+    obj = scenes["world", "objects"]
+    sl = slice(CURRENT_INDEX, CURRENT_INDEX + NUM_STATES)
+    for p in range(2):
+        assert torch.equal(out["pose"][0, p, :4], obj["pose"][0, :4, sl])
+        assert torch.equal(out["velocity"][0, p, :4], obj["velocity"][0, :4, sl])
+        assert torch.equal(out["valid"][0, p, :4], obj["valid"][0, :4, sl])
+    assert not bool(out["idm"][0, :, :4].any()) and bool(out["idm"][0, :, 4, 1:].all())
+    # The vehicle drives through the barrier: NAVSIM's agents see only the ego and each other.
+    assert float(out["pose"][0, 0, 4, -1, 0]) > 30.0
+    seen = reactive_traffic(scenes, ego_states(10.0)[None, None], ReactiveTrafficConfig(open_loop_classes=(int(ObjectClass.BARRIER),)))
+    assert float(seen["pose"][0, 0, 4, -1, 0]) < 30.0 - 1.0 - 2.25  # stops behind it (opt-in)
+
+
+def test_parked_off_lane_and_unsnappable_vehicles():
+    bd = road()
+    bd.add_object(20.0, -6.0, 0.0, 0.0)  # parked off the lanes: frozen at t = 0
+    bd.add_object(60.0, -6.0, 0.0, 5.0)  # moving off the lanes: no rail, not parked: gone
+    bd.add_object(1.5, 0.3, 0.0, 10.0)  # in the ego's lane, overlapping the ego box at t = 0: gone
+    bd.add_object(45.0, 0.0, 0.0, 0.0)  # stopped in a lane: an IDM agent that drives off
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, ego_states(0.0)[None, None])
+    obj = scenes["world", "objects"]
+    valid, idm = out["valid"][0, 0], out["idm"][0, 0]
+    assert bool(valid[0].all()) and not bool(idm[0].any())
+    assert torch.equal(out["pose"][0, 0, 0], obj["pose"][0, 0, CURRENT_INDEX].expand(NUM_STATES, 3))
+    assert not bool(valid[1, 1:].any()) and not bool(valid[2, 1:].any())
+    assert bool(idm[3, 1:].all()) and float(out["velocity"][0, 0, 3, -1, 0]) > 1.0
+    off = reactive_traffic(scenes, ego_states(0.0)[None, None], ReactiveTrafficConfig(add_open_loop_parked_vehicles=False))
+    assert not bool(off["valid"][0, 0, 0, 1:].any())
+
+
+def test_a_lane_that_ends_inside_the_map_is_a_stopped_lead():
+    bd = straight_road(10.0, lanes=1, x0=X0, x1=X1)
+    bd.add_lane(polyline((X0, LANE_WIDTH), (60.0, LANE_WIDTH)), LANE_WIDTH)  # ends at x = 60 m
+    bd.add_object(20.0, LANE_WIDTH, 0.0, 10.0)
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, ego_states(10.0)[None, None])
+    _, ref_v = reference_single_file([(20.0 - X0, 10.0, 4.5)], 60.0 - X0)
+    torch.testing.assert_close(out["velocity"][0, 0, 0, :, 0].double(), ref_v[:, 0], atol=1e-4, rtol=0)
+    assert float(out["velocity"][0, 0, 0, -1, 0]) < 7.0
+    assert float(out["pose"][0, 0, 0, :, 0].max()) <= 60.0 + 1e-4  # clamped to its path
+
+
+def test_rails_chain_the_segments_of_a_lane():
+    bd = road()
+    pts = polyline((X0, 7.0), (X1, 7.0))
+    bd.add_lane(pts[:41], LANE_WIDTH, lane_id=5)
+    bd.add_lane(pts[39:81], LANE_WIDTH, lane_id=5)  # shares two points with the piece before
+    bd.add_lane(pts[79:], LANE_WIDTH, lane_id=5)
+    rails = lane_rails(stack_scenes([bd]), CFG)
+    assert int(rails.exists.sum()) == 3
+    lengths = rails.map_length[0][rails.exists[0]]
+    torch.testing.assert_close(lengths, torch.full_like(lengths, X1 - X0), atol=1e-3, rtol=0)
+    assert int(rails.valid[0, 2].sum()) == len(pts) + 1  # + the crop extension
+
+
+def test_deterministic_shapes_and_dtypes():
+    bd = road()
+    bd.add_object(30.0, LANE_WIDTH, 0.0, 5.0)
+    bd.add_object(-15.0, LANE_WIDTH, 0.0, 10.0)
+    bd.add_object(15.0, -3.0, 1.0, 1.0, cls=ObjectClass.PEDESTRIAN, size=(0.6, 0.6, 1.7))
+    bd2 = road(seed=1)
+    bd2.add_object(10.0, 0.0, 0.0, 9.0)
+    scenes = stack_scenes([bd, bd2])
+    states = torch.stack([ego_states(10.0), ego_states(8.0, lane_change), ego_states(0.0)])[None].expand(2, 3, -1, -1)
+    a = reactive_traffic(scenes, states)
+    b = reactive_traffic(scenes, states.clone())
+    assert a.batch_size == torch.Size([2, 3])
+    m = scenes["world", "objects", "pose"].shape[1]
+    assert a["pose"].shape == (2, 3, m, NUM_STATES, 3) and a["pose"].dtype == torch.float32
+    assert a["velocity"].shape == (2, 3, m, NUM_STATES, 2) and a["velocity"].dtype == torch.float32
+    assert a["valid"].shape == (2, 3, m, NUM_STATES) and a["valid"].dtype == torch.bool
+    assert a["idm"].shape == (2, 3, m, NUM_STATES) and a["class"].shape == (2, 3, m) and a["size"].shape == (2, 3, m, 3)
+    for key in a.keys():
+        assert torch.equal(a[key], b[key]), key
+    assert bool(torch.isfinite(a["pose"]).all())
+    # Padded objects stay invalid; a float64 rollout agrees with float32.
+    assert not bool(a["valid"][1, :, 1:].any())
+    c = reactive_traffic(scenes, states, dtype=torch.float64)
+    torch.testing.assert_close(c["pose"].float(), a["pose"], atol=5e-3, rtol=0)
+
+
+def test_bad_inputs_name_the_key_and_shape():
+    bd = road()
+    bd.add_object(30.0, LANE_WIDTH, 0.0, 5.0)
+    scenes = stack_scenes([bd])
+    good = ego_states(10.0)[None, None]
+    with pytest.raises(ValueError, match=r"states has shape \[1, 1, 40, 11\], expected \[1, P, 41, 11\]"):
+        reactive_traffic(scenes, good[:, :, :40])
+    with pytest.raises(ValueError, match="states has shape"):
+        reactive_traffic(scenes, good[0])
+    bad = scenes.clone()
+    bad["world", "objects", "pose"] = bad["world", "objects", "pose"][..., :2]
+    with pytest.raises(ValueError, match=r"world\.objects\.pose has shape \[1, 1, 66, 2\], expected \[1, \?, 66, 3\]"):
+        reactive_traffic(bad, good)
+    missing = scenes.clone()
+    del missing["world", "map", "lane_kind"]
+    with pytest.raises(KeyError, match=r"world\.map\.lane_kind"):
+        reactive_traffic(missing, good)
+    wrong = scenes.clone()
+    wrong["world", "objects", "class"] = wrong["world", "objects", "class"].int()
+    with pytest.raises(ValueError, match=r"world\.objects\.class has dtype torch\.int32"):
+        reactive_traffic(wrong, good)
+    with pytest.raises(ValueError, match="finite"):
+        reactive_traffic(scenes, torch.full_like(good, float("nan")))
+
+
+def test_ego_width_matters_for_the_corridor():
+    # An ego beside the vehicle's lane, overlapping the corridor by a few cm only through
+    # its width, counts as a lead (touching counts, as shapely's intersects).
+    bd = road()
+    bd.add_object(-16.0, LANE_WIDTH, 0.0, 10.0)
+    scenes = stack_scenes([bd])
+    hw = 2.0 / 2 + EGO_WIDTH / 2  # vehicle half width + ego half width
+    near = ego_states(10.0, lambda t: torch.full_like(t, LANE_WIDTH - hw + 0.05))
+    far = ego_states(10.0, lambda t: torch.full_like(t, LANE_WIDTH - hw - 0.05))
+    out = reactive_traffic(scenes, torch.stack([near, far])[None])
+    assert float(out["velocity"][0, 0, 0, -1, 0]) < float(out["velocity"][0, 1, 0, -1, 0]) - 0.5
