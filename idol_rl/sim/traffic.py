@@ -243,7 +243,9 @@ class Rails:
     """The scenes' lanes as polylines [B, L, R, 2] (valid prefix [B, L, R]), one per chain of
     consecutive segments of one ``lane_id``; ``length`` [B, L] includes any extension,
     ``map_length`` [B, L] is the exported part; ``kind``, ``width``, ``speed_limit`` [B, L]
-    come from the chain's first segment; ``exists`` [B, L]."""
+    come from the chain's first segment; ``exists`` [B, L]. ``simple_points`` [B, L, R', 2]
+    (valid prefix ``simple_valid``) are the same lines for projections: straight runs merged
+    to 1 mm, curves to 1 cm chords."""
 
     points: torch.Tensor
     valid: torch.Tensor
@@ -253,6 +255,8 @@ class Rails:
     width: torch.Tensor
     speed_limit: torch.Tensor
     exists: torch.Tensor
+    simple_points: torch.Tensor
+    simple_valid: torch.Tensor
 
 
 def lane_rails(scenes: TensorDictBase, cfg: ReactiveTrafficConfig, dtype=torch.float32) -> Rails:
@@ -326,7 +330,9 @@ def lane_rails(scenes: TensorDictBase, cfg: ReactiveTrafficConfig, dtype=torch.f
     pts[bi, li, count[bi, li]] = end[bi, li] + extension[bi, li, None] * u[bi, li]
     valid[bi, li, count[bi, li]] = True
     length = map_length + torch.where(grow, extension, torch.zeros_like(extension))
-    return Rails(pts, valid, length, map_length, kind, width, limit, exists)
+    simple_pts, simple_valid = simplify_polylines(pts, valid, 64, 1e-3)
+    simple_pts, simple_valid = simplify_polylines(simple_pts, simple_valid, 4, 1e-2)
+    return Rails(pts, valid, length, map_length, kind, width, limit, exists, simple_pts, simple_valid)
 
 
 # ----------------------------------------------------------------------------------------
@@ -387,6 +393,40 @@ def _extents(u: torch.Tensor, t: torch.Tensor, half_len, half_wid):
     c = (u * t).sum(-1).abs()
     s = _cross(t, u).abs()
     return half_len * c + half_wid * s, half_len * s + half_wid * c
+
+
+@dataclass
+class _AgentRails:
+    """The rails of a set of agents [B, A]: polylines and their frames."""
+
+    end: torch.Tensor  # [B, A] rail length (with any extension)
+    last_edge: torch.Tensor  # [B, A] length of the rail's last edge
+    frame_points: torch.Tensor  # [B x A, R, 2] (tail padded)
+    arc: torch.Tensor  # [B x A, R]
+    tangent: torch.Tensor  # [B x A, R, 2]
+
+
+def _agent_rails(rails: Rails, rail: torch.Tensor) -> _AgentRails:
+    b, a = rail.shape
+    r = rails.points.shape[2]
+    pts = torch.gather(rails.points, 1, rail[..., None, None].expand(b, a, r, 2))
+    valid = torch.gather(rails.valid, 1, rail[..., None].expand(b, a, r))
+    end = torch.gather(rails.length, 1, rail)
+    cnt = valid.long().sum(-1)
+    e_last = torch.gather(pts, 2, (cnt - 1).clamp_min(0)[..., None, None].expand(b, a, 1, 2))[:, :, 0]
+    e_prev = torch.gather(pts, 2, (cnt - 2).clamp_min(0)[..., None, None].expand(b, a, 1, 2))[:, :, 0]
+    fpts, farc, ftan, _ = _polyline_frames(pts.reshape(b * a, r, 2), valid.reshape(b * a, r))
+    return _AgentRails(end, torch.linalg.vector_norm(e_last - e_prev, dim=-1), fpts, farc, ftan)
+
+
+def _rail_pose(fr: _AgentRails, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rail point and unit tangent of each agent at progress s [B, X, A] -> [B, X, A, 2] x 2."""
+    b, x, a = s.shape
+    q = s.permute(0, 2, 1).reshape(b * a, x)
+    xy = _sample(fr.arc, fr.frame_points, q).reshape(b, a, x, 2).permute(0, 2, 1, 3)
+    tg = _sample(fr.arc, fr.tangent, q).reshape(b, a, x, 2).permute(0, 2, 1, 3)
+    tg = tg / torch.linalg.vector_norm(tg, dim=-1, keepdim=True).clamp_min(1e-9)
+    return xy, tg
 
 
 def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: ReactiveTrafficConfig | None = None, dtype=torch.float32) -> TensorDict:
@@ -452,7 +492,8 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     length, width = size[..., 0], size[..., 1]
     # Every vehicle centre on every rail [B, L, M].
     s_all, d_all, t_all = project_on_polylines(
-        xy0[:, None].expand(b, n_l, m, 2).reshape(b * n_l, m, 2), rails.points.reshape(b * n_l, -1, 2), rails.valid.reshape(b * n_l, -1)
+        xy0[:, None].expand(b, n_l, m, 2).reshape(b * n_l, m, 2), rails.simple_points.reshape(b * n_l, -1, 2),
+        rails.simple_valid.reshape(b * n_l, -1),
     )
     s_all, d_all, t_all = (x.reshape(b, n_l, m, *x.shape[2:]) for x in (s_all, d_all, t_all))
     inside = (
@@ -479,21 +520,7 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     lat_dev = pick(d_all).abs()
     snap_ok = has_route & (lat_dev <= cfg.idm_snap_threshold)
     # Snapped boxes: the rail at the projection.
-    a_pts = torch.gather(rails.points, 1, rail[..., None, None].expand(b, m, *rails.points.shape[2:]))  # [B, M, R, 2]
-    a_valid = torch.gather(rails.valid, 1, rail[..., None].expand(b, m, rails.valid.shape[2]))
-    a_end = torch.gather(rails.length, 1, rail)  # [B, M]
-    fpts, farc, ftan, _ = _polyline_frames(a_pts.reshape(b * m, -1, 2), a_valid.reshape(b * m, -1))
-
-    def rail_pose(s: torch.Tensor):
-        """Rail point and unit tangent of each agent at progress s [B, X, M] -> [B, X, M, 2] x 2."""
-        x = s.shape[1]
-        q = s.permute(0, 2, 1).reshape(b * m, x)
-        xy = _sample(farc, fpts, q).reshape(b, m, x, 2).permute(0, 2, 1, 3)
-        tg = _sample(farc, ftan, q).reshape(b, m, x, 2).permute(0, 2, 1, 3)
-        tg = tg / torch.linalg.vector_norm(tg, dim=-1, keepdim=True).clamp_min(1e-9)
-        return xy, tg
-
-    snap_xy, snap_u = (x[:, 0] for x in rail_pose(s0[:, None]))  # [B, M, 2]
+    snap_xy, snap_u = (x[:, 0] for x in _rail_pose(_agent_rails(rails, rail), s0[:, None]))  # [B, M, 2]
     # Collision check against the logged ego box at t = 0 and the boxes accepted before (in
     # track order, NAVSIM's sequential insertions).
     ego0 = scenes["world", "ego", "pose"].to(dtype)[:, CURRENT_INDEX]
@@ -512,30 +539,53 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     parked = vehicle & ~idm0 & (((speed0 < cfg.parked_speed) & ~(in_lane | in_inter)) | (has_route & (lat_dev > cfg.idm_snap_threshold)))
     if not cfg.add_open_loop_parked_vehicles:
         parked = torch.zeros_like(parked)
-    # Last rail edge's length: the corridor of an agent at its path's end (trim_path quirk).
-    cnt = a_valid.long().sum(-1)
-    e_last = torch.gather(a_pts, 2, (cnt - 1).clamp_min(0)[..., None, None].expand(b, m, 1, 2))[:, :, 0]
-    e_prev = torch.gather(a_pts, 2, (cnt - 2).clamp_min(0)[..., None, None].expand(b, m, 1, 2))[:, :, 0]
-    last_edge = torch.linalg.vector_norm(e_last - e_prev, dim=-1)
 
-    # Rails simplified for the projections (straight runs merged to 1 mm, curves to 1 cm).
-    simple_pts, simple_valid = simplify_polylines(a_pts, a_valid, 64, 1e-3)  # straight runs [B, M, R', 2]
-    simple_pts, simple_valid = simplify_polylines(simple_pts, simple_valid, 4, 1e-2)  # curves: 1 cm chords
-    rp = simple_pts.reshape(b * m, -1, 2)
-    rv = simple_valid.reshape(b * m, -1)
+    # From here on only the IDM agents are rolled out: A slots per scene, in track order
+    # (padding slots are inactive from the start).
+    n_a = max(int(idm0.long().sum(1).max()), 1)
+    slot = torch.argsort((~idm0).to(torch.int8), dim=1, stable=True)[:, :n_a]  # [B, A] object index
+
+    def take(x: torch.Tensor) -> torch.Tensor:
+        return torch.gather(x, 1, slot.reshape(b, n_a, *([1] * (x.dim() - 2))).expand(b, n_a, *x.shape[2:]))
+
+    agent_ok = take(idm0)
+    s0, speed_a, v_target = take(s0), take(speed0), take(v_target)
+    length_a, width_a = take(length), take(width)
+    rail_a = take(rail)
+    fr = _agent_rails(rails, rail_a)
+    a_end = fr.end
+    last_edge = fr.last_edge
+    # Projections go to the distinct rails of a scene's agents (U of them; agents share lanes).
+    used = torch.zeros((b, n_l), dtype=torch.bool, device=device).scatter(1, rail_a, agent_ok)
+    n_u = max(int(used.long().sum(1).max()), 1)
+    u_rail = torch.argsort((~used).to(torch.int8), dim=1, stable=True)[:, :n_u]  # [B, U] rail index
+    inv = torch.zeros((b, n_l), dtype=torch.long, device=device).scatter(1, u_rail, torch.arange(n_u, device=device).expand(b, n_u))
+    ua = torch.gather(inv, 1, rail_a)  # [B, A]: the agent's rail among the U
+    r_s = rails.simple_points.shape[2]
+    rp = torch.gather(rails.simple_points, 1, u_rail[..., None, None].expand(b, n_u, r_s, 2)).reshape(b * n_u, r_s, 2)
+    rv = torch.gather(rails.simple_valid, 1, u_rail[..., None].expand(b, n_u, r_s)).reshape(b * n_u, r_s)
+
+    def per_agent(x: torch.Tensor, dim: int) -> torch.Tensor:
+        """Rows of the U rails (dimension ``dim`` of x [B, ...]) to the A agents."""
+        return torch.gather(x, dim, ua.reshape(b, *([1] * (dim - 1)), n_a, *([1] * (x.dim() - dim - 1))).expand(*x.shape[:dim], n_a, *x.shape[dim + 1:]))
+
+    def rail_pose(s: torch.Tensor):
+        return _rail_pose(fr, s)
 
     # Per-pair table: agent b's rail sampled every table_spacing metres over the progress it
-    # can reach, projected on agent a's rail: [B, A, Bo, N, (s, d, tx, ty)].
+    # can reach, projected on each of the U rails: [B, U, Bo, N, (s, d, tx, ty)].
     tmax = cfg.steps * cfg.dt
-    v_max = torch.maximum(speed0, v_target) + cfg.accel_max * cfg.dt
+    v_max = torch.maximum(speed_a, v_target) + cfg.accel_max * cfg.dt
     t_lo = s0
-    t_hi = torch.minimum(s0 + v_max * (tmax + cfg.headway_time / 2) + length + 1.0, a_end).clamp_min(s0)
-    n_tab = int(torch.ceil(((t_hi - t_lo) / cfg.table_spacing).masked_fill(~idm0, 0).max()).item()) + 2
-    grid = t_lo[..., None] + cfg.table_spacing * torch.arange(n_tab, device=device, dtype=dtype)  # [B, M, N]
-    tab_xy, _ = rail_pose(grid.permute(0, 2, 1))  # [B, N, M, 2]
-    tab_xy = tab_xy.permute(0, 2, 1, 3).reshape(b, 1, m * n_tab, 2).expand(b, m, m * n_tab, 2)
-    ts, td_, tt = project_on_polylines(tab_xy.reshape(b * m, m * n_tab, 2), rp, rv)
-    table = torch.cat([ts[..., None], td_[..., None], tt], -1).reshape(b, m * m * n_tab, 4)
+    t_hi = torch.minimum(s0 + v_max * (tmax + cfg.headway_time / 2) + length_a + 1.0, a_end).clamp_min(s0)
+    n_tab = int(torch.ceil(((t_hi - t_lo) / cfg.table_spacing).masked_fill(~agent_ok, 0).max()).item()) + 2
+    grid = t_lo[..., None] + cfg.table_spacing * torch.arange(n_tab, device=device, dtype=dtype)  # [B, A, N]
+    tab_xy, _ = rail_pose(grid.permute(0, 2, 1))  # [B, N, A, 2]
+    tab_xy = tab_xy.permute(0, 2, 1, 3).reshape(b, 1, n_a * n_tab, 2).expand(b, n_u, n_a * n_tab, 2)
+    ts, td_, tt = project_on_polylines(tab_xy.reshape(b * n_u, n_a * n_tab, 2), rp, rv)
+    table = torch.cat([ts[..., None], td_[..., None], tt], -1).reshape(b, n_u * n_a * n_tab, 4)
+    ar = torch.arange(n_a, device=device)
+    base = (ua[:, :, None] * n_a + ar[None, None]) * n_tab  # [B, A, Bo]: row of (a's rail, bo)
 
     def lookup(q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Projection of agent bo's rail point at progress q [B, P, Bo] on every agent a's
@@ -543,11 +593,10 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         f = ((q - t_lo[:, None]) / cfg.table_spacing).clamp(0, n_tab - 1)
         i0 = f.floor().long().clamp(max=n_tab - 2)
         w = (f - i0)[:, :, None, :, None]
-        base = (torch.arange(m, device=device)[:, None] * m + torch.arange(m, device=device)[None]) * n_tab  # [A, Bo]
-        idx = base[None, None] + i0[:, :, None, :]  # [B, P, A, Bo]
+        idx = base[:, None] + i0[:, :, None, :]  # [B, P, A, Bo]
         flat = idx.reshape(b, -1, 1).expand(-1, -1, 4)
-        v0_ = torch.gather(table, 1, flat).reshape(b, p, m, m, 4)
-        v1_ = torch.gather(table, 1, flat + 1).reshape(b, p, m, m, 4)
+        v0_ = torch.gather(table, 1, flat).reshape(b, p, n_a, n_a, 4)
+        v1_ = torch.gather(table, 1, flat + 1).reshape(b, p, n_a, n_a, 4)
         v = v0_ + w * (v1_ - v0_)
         tg = v[..., 2:]
         tg = tg / torch.linalg.vector_norm(tg, dim=-1, keepdim=True).clamp_min(1e-9)
@@ -562,10 +611,10 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     speed_e = torch.hypot(states[:, :, :-1, StateIndex.VELOCITY_X], states[:, :, :-1, StateIndex.VELOCITY_Y])
     k_len = cfg.steps
     es, ed, et = project_on_polylines(
-        centre_e.reshape(b, 1, p * k_len, 2).expand(b, m, p * k_len, 2).reshape(b * m, p * k_len, 2), rp, rv
+        centre_e.reshape(b, 1, p * k_len, 2).expand(b, n_u, p * k_len, 2).reshape(b * n_u, p * k_len, 2), rp, rv
     )
-    es, ed = (x.reshape(b, m, p, k_len).permute(0, 2, 3, 1) for x in (es, ed))  # [B, P, K, A]
-    et = et.reshape(b, m, p, k_len, 2).permute(0, 2, 3, 1, 4)
+    es, ed = (per_agent(x.reshape(b, n_u, p, k_len).permute(0, 2, 3, 1), 3) for x in (es, ed))  # [B, P, K, A]
+    et = per_agent(et.reshape(b, n_u, p, k_len, 2).permute(0, 2, 3, 1, 4), 3)
     open_loop = torch.zeros_like(vehicle)
     for c in cfg.open_loop_classes:
         open_loop |= cls == int(c)
@@ -578,25 +627,28 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         ol_valid = g(log_valid)[:, :, 1:] & ol_has[..., None]
         ol_size = g(size)
         ol_u = torch.stack([torch.cos(ol_pose[..., 2]), torch.sin(ol_pose[..., 2])], -1)
-        os_, od_, ot_ = project_on_polylines(ol_pose[..., :2].reshape(b, 1, -1, 2).expand(b, m, -1, 2).reshape(b * m, -1, 2), rp, rv)
-        os_, od_ = (x.reshape(b, m, n_ol, k_len).permute(0, 3, 1, 2) for x in (os_, od_))  # [B, K, A, Q]
-        ot_ = ot_.reshape(b, m, n_ol, k_len, 2).permute(0, 3, 1, 2, 4)
+        os_, od_, ot_ = project_on_polylines(ol_pose[..., :2].reshape(b, 1, -1, 2).expand(b, n_u, -1, 2).reshape(b * n_u, -1, 2), rp, rv)
+        os_, od_ = (per_agent(x.reshape(b, n_u, n_ol, k_len).permute(0, 3, 1, 2), 2) for x in (os_, od_))  # [B, K, A, Q]
+        ot_ = per_agent(ot_.reshape(b, n_u, n_ol, k_len, 2).permute(0, 3, 1, 2, 4), 2)
 
     # ---------------- the rollout ------------------------------------------------------
-    s = s0[:, None].expand(b, p, m).clone()  # unclamped progress [B, P, M]
-    v = speed0[:, None].expand(b, p, m).clone()
-    active = idm0[:, None].expand(b, p, m).clone()
-    end = a_end[:, None]  # [B, 1, M]
-    hl, hw = (length / 2)[:, None], (width / 2)[:, None]  # [B, 1, M]
+    s = s0[:, None].expand(b, p, n_a).clone()  # unclamped progress [B, P, A]
+    v = speed_a[:, None].expand(b, p, n_a).clone()
+    active = agent_ok[:, None].expand(b, p, n_a).clone()
+    end = a_end[:, None]  # [B, 1, A]
+    hl, hw = (length_a / 2)[:, None], (width_a / 2)[:, None]  # [B, 1, A]
     v0 = v_target[:, None]
     s_min = cfg.min_gap_to_lead_agent
     root_ab = 2.0 * math.sqrt(cfg.accel_max * cfg.decel_max)
-    not_self = ~torch.eye(m, dtype=torch.bool, device=device)
+    not_self = ~torch.eye(n_a, dtype=torch.bool, device=device)
     inf = torch.tensor(float("inf"), dtype=dtype, device=device)
-    log_u0 = u0
     sb = torch.minimum(s.clamp_min(0.0), end)
     xy, u = rail_pose(sb)
-    vehicle_k = vehicle[:, None].expand(b, p, m)
+    a_xy = torch.zeros((b, p, n_a, h_len, 2), dtype=dtype, device=device)
+    a_u = torch.zeros_like(a_xy)
+    a_v = torch.zeros((b, p, n_a, h_len), dtype=dtype, device=device)
+    a_active = torch.zeros((b, p, n_a, h_len), dtype=torch.bool, device=device)
+    parked_free = torch.ones((b, p, m, h_len), dtype=torch.bool, device=device)
     for k in range(1, cfg.steps + 1):
         # 1-2. the ego of step k - 1; agents out of range leave for good.
         ce = centre_e[:, :, k - 1]  # [B, P, 2]
@@ -654,26 +706,34 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         v = torch.where(active, (v + cfg.dt * acc).clamp_min(0.0), v)
         sb = torch.minimum(s.clamp_min(0.0), end)
         xy, u = rail_pose(sb)
-        # Outputs of step k.
-        out_pose[:, :, :, k, :2] = torch.where(active[..., None], xy, out_pose[:, :, :, k, :2])
-        out_pose[:, :, :, k, 2] = torch.where(active, torch.atan2(u[..., 1], u[..., 0]), out_pose[:, :, :, k, 2])
-        out_vel[:, :, :, k] = torch.where(active[..., None], v[..., None] * u, out_vel[:, :, :, k])
-        out_idm[:, :, :, k] = active
-        keep = active.clone()
+        # Outputs of step k (agents' rows, scattered to their objects after the loop).
+        a_xy[:, :, :, k], a_u[:, :, :, k], a_v[:, :, :, k], a_active[:, :, :, k] = xy, u, v, active
         if bool(parked.any()):
             # Parked / off-lane vehicles, frozen at t = 0, unless an active agent's box meets theirs.
             touch = boxes_intersect_u(
-                xy0[:, None, :, None], log_u0[:, None, :, None], length[:, None, :, None], width[:, None, :, None],
-                xy[:, :, None], u[:, :, None], length[:, None, None], width[:, None, None],
-            )  # [B, P, M (parked), M (agents)]
-            free = parked[:, None] & ~active & ~(touch & active[:, :, None]).any(-1)
-            out_pose[:, :, :, k] = torch.where(free[..., None], log_pose[:, None, :, 0], out_pose[:, :, :, k])
-            out_vel[:, :, :, k] = torch.where(free[..., None], log_vel[:, None, :, 0], out_vel[:, :, :, k])
-            keep |= free
-        if cfg.log_replay_non_idm:
-            replay = ~keep & log_valid[:, None, :, k]
-            out_pose[:, :, :, k] = torch.where(replay[..., None], log_pose[:, None, :, k], out_pose[:, :, :, k])
-            out_vel[:, :, :, k] = torch.where(replay[..., None], log_vel[:, None, :, k], out_vel[:, :, :, k])
-            keep = keep | replay
-        out_valid[:, :, :, k] = torch.where(vehicle_k, keep, out_valid[:, :, :, k])
+                xy0[:, None, :, None], u0[:, None, :, None], length[:, None, :, None], width[:, None, :, None],
+                xy[:, :, None], u[:, :, None], length_a[:, None, None], width_a[:, None, None],
+            )  # [B, P, M, A]
+            parked_free[:, :, :, k] = ~(touch & active[:, :, None]).any(-1)
+
+    # Scatter the agents' rows to their objects (padding slots are never active).
+    idx = slot[:, None, :, None].expand(b, p, n_a, h_len)
+    active_m = torch.zeros((b, p, m, h_len), dtype=torch.bool, device=device).scatter(2, idx, a_active)
+    heading = torch.atan2(a_u[..., 1], a_u[..., 0])
+    v_xy = a_v[..., None] * a_u
+    for target, rows in ((out_pose[..., 0], a_xy[..., 0]), (out_pose[..., 1], a_xy[..., 1]), (out_pose[..., 2], heading),
+                         (out_vel[..., 0], v_xy[..., 0]), (out_vel[..., 1], v_xy[..., 1])):
+        full = torch.zeros((b, p, m, h_len), dtype=dtype, device=device).scatter(2, idx, torch.where(a_active, rows, 0.0))
+        target.copy_(torch.where(active_m, full, target))
+    out_idm.copy_(active_m)
+    keep = active_m.clone()
+    free = parked[:, None, :, None] & ~active_m & parked_free
+    free[..., 0] = False
+    out_pose.copy_(torch.where(free[..., None], log_pose[:, None, :, :1], out_pose))
+    out_vel.copy_(torch.where(free[..., None], log_vel[:, None, :, :1], out_vel))
+    keep |= free
+    if cfg.log_replay_non_idm:
+        keep |= log_valid[:, None]  # the rest follow their log (out_pose holds it already)
+    steps_1 = torch.arange(h_len, device=device) > 0
+    out_valid.copy_(torch.where(vehicle[:, None, :, None] & steps_1, keep, out_valid))
     return result()
