@@ -181,6 +181,11 @@ class ReactiveTrafficConfig:
     #: HighwaySceneConfig (map_behind, map_ahead, map_side).
     map_crop: tuple[float, float, float] | None = (60.0, 200.0, 100.0)
     crop_extension: float = 1000.0
+    #: False: all agents of a step are updated at once against the others' previous states
+    #: (Jacobi, order-independent). True: NAVSIM's order (navsim_idm_agent_manager.py:64):
+    #: one after the other in track order, each seeing the agents before it already moved;
+    #: A times the work per step.
+    sequential: bool = False
     dt: float = 0.1
     steps: int = NUM_STATES - 1
     #: Spacing (m) of the per-pair projection tables along each agent's rail.
@@ -649,16 +654,18 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     a_v = torch.zeros((b, p, n_a, h_len), dtype=dtype, device=device)
     a_active = torch.zeros((b, p, n_a, h_len), dtype=torch.bool, device=device)
     parked_free = torch.ones((b, p, m, h_len), dtype=torch.bool, device=device)
-    for k in range(1, cfg.steps + 1):
-        # 1-2. the ego of step k - 1; agents out of range leave for good.
-        ce = centre_e[:, :, k - 1]  # [B, P, 2]
-        active &= torch.linalg.vector_norm(xy - ce[:, :, None], dim=-1) <= cfg.radius
-        # Each agent's own geometry on its rail: its box, from the second step on its
-        # projected footprint (box + v T ahead, clamped to the path).
+    def acceleration(k: int, s, v, sb, xy, u, active, moved):
+        """IDM acceleration [B, P, A] of every agent against the world as it stands (step
+        k's ego, the agents' current states; ``moved``: agents propagated at least once,
+        whose occupancy is their projected footprint)."""
+        # Each agent's own geometry on its rail: its box, once propagated its projected
+        # footprint (box + v T ahead, clamped to the path).
         lo = sb - hl
-        hi = sb + hl if (k == 1 or not cfg.navsim_lead_quirks) else torch.maximum(sb + hl, torch.minimum(s + hl + v * cfg.headway_time, end))
+        hi = sb + hl
+        if cfg.navsim_lead_quirks:
+            hi = torch.where(moved, torch.maximum(hi, torch.minimum(s + hl + v * cfg.headway_time, end)), hi)
         corr_lo = torch.minimum(sb, end - last_edge[:, None])
-        # 3. obstacles: other agents (previous step: Jacobi), the ego, open-loop objects.
+        # 3. obstacles: the other agents, the ego of step k - 1, open-loop objects.
         os_b, od_b, ot_b = lookup((lo + hi) / 2)  # [B, P, A, Bo]
         along, lat = _extents(u[:, :, None], ot_b, ((hi - lo) / 2)[:, :, None], hw[:, :, None])
         meets = (
@@ -697,15 +704,38 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         rel = torch.where(found, gap, end - s)  # free road: the path's end, unclamped progress
         l_rear = torch.where(found, torch.zeros_like(gap), hl.expand_as(gap))
         v_lead = torch.where(found, v_lead, torch.zeros_like(v_lead))
-        # 4. nuPlan's IDMPolicy, forward Euler.
+        # 4. nuPlan's IDMPolicy (forward Euler: the acceleration at the step's start).
         s_alpha = (rel - l_rear).clamp_min(s_min)
         s_star = s_min + v * cfg.headway_time + v * (v - v_lead) / root_ab
         acc = cfg.accel_max * (1 - (v / v0) ** cfg.acceleration_exponent - (s_star / s_alpha) ** 2)
-        acc = acc.clamp(-cfg.decel_max, cfg.accel_max)
-        s = torch.where(active, s + cfg.dt * v, s)
-        v = torch.where(active, (v + cfg.dt * acc).clamp_min(0.0), v)
-        sb = torch.minimum(s.clamp_min(0.0), end)
-        xy, u = rail_pose(sb)
+        return acc.clamp(-cfg.decel_max, cfg.accel_max)
+
+    moved = torch.zeros_like(active)
+    for k in range(1, cfg.steps + 1):
+        # 1-2. the ego of step k - 1; agents out of range leave for good.
+        ce = centre_e[:, :, k - 1]  # [B, P, 2]
+        active &= torch.linalg.vector_norm(xy - ce[:, :, None], dim=-1) <= cfg.radius
+        if cfg.sequential:
+            # NAVSIM's order: one agent after the other, each seeing those before it moved.
+            for j in range(n_a):
+                acc = acceleration(k, s, v, sb, xy, u, active, moved)[..., j]
+                go = active[..., j]
+                s_j = torch.where(go, s[..., j] + cfg.dt * v[..., j], s[..., j])
+                v_j = torch.where(go, (v[..., j] + cfg.dt * acc).clamp_min(0.0), v[..., j])
+                s, v = s.clone(), v.clone()
+                s[..., j], v[..., j] = s_j, v_j
+                moved = moved.clone()
+                moved[..., j] |= go
+                sb = torch.minimum(s.clamp_min(0.0), end)
+                xy, u = rail_pose(sb)
+        else:
+            # Jacobi: every agent against the others' states of the previous step.
+            acc = acceleration(k, s, v, sb, xy, u, active, moved)
+            s = torch.where(active, s + cfg.dt * v, s)
+            v = torch.where(active, (v + cfg.dt * acc).clamp_min(0.0), v)
+            moved = moved | active
+            sb = torch.minimum(s.clamp_min(0.0), end)
+            xy, u = rail_pose(sb)
         # Outputs of step k (agents' rows, scattered to their objects after the loop).
         a_xy[:, :, :, k], a_u[:, :, :, k], a_v[:, :, :, k], a_active[:, :, :, k] = xy, u, v, active
         if bool(parked.any()):

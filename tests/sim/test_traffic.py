@@ -37,8 +37,9 @@ def lane_change(t: torch.Tensor) -> torch.Tensor:
     return LANE_WIDTH * r * r * (3 - 2 * r)
 
 
-def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTrafficConfig = CFG, v0: float = 15.0, steps: int = 40):
-    """NAVSIM's rule for IDM agents on one straight lane (1-D, Jacobi order).
+def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTrafficConfig = CFG, v0: float = 15.0, steps: int = 40, sequential: bool = False):
+    """NAVSIM's rule for IDM agents on one straight lane (1-D), in NAVSIM's order
+    (``sequential``: agents in list order, each seeing those before it moved) or all at once.
 
     agents: list of (progress of the box centre, speed, length); ego: optional [41, 2] of
     (progress of the rear axle, speed), the box NAVSIM sees centred on the rear axle.
@@ -46,37 +47,44 @@ def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTraffi
     s = [a[0] for a in agents]
     v = [a[1] for a in agents]
     lengths = [a[2] for a in agents]
+    moved = [False] * len(s)
     hist_s, hist_v = [list(s)], [list(v)]
+
+    def interval(j, s, v):
+        hi = s[j] + lengths[j] / 2
+        if moved[j]:  # the projected footprint: box + v T ahead, clamped to the path
+            hi = max(hi, min(s[j] + lengths[j] / 2 + v[j] * cfg.headway_time, lane_end))
+        return s[j] - lengths[j] / 2, hi
+
     for k in range(1, steps + 1):
-        lo = [s[i] - lengths[i] / 2 for i in range(len(s))]
-        if k == 1:
-            hi = [s[i] + lengths[i] / 2 for i in range(len(s))]
-        else:
-            hi = [max(s[i] + lengths[i] / 2, min(s[i] + lengths[i] / 2 + v[i] * cfg.headway_time, lane_end)) for i in range(len(s))]
-        obstacles = [(lo[j], hi[j], v[j], j) for j in range(len(s))]
-        if ego is not None:
-            xe, ve = ego[k - 1]
-            obstacles.append((xe - EGO_LENGTH / 2, xe + EGO_LENGTH / 2, ve, -1))
-        new_s, new_v = [], []
+        cur_s, cur_v = list(s), list(v)  # what the agents see (Jacobi: the previous step)
         for i in range(len(s)):
+            obstacles = [(*interval(j, cur_s, cur_v), cur_v[j], j) for j in range(len(s))]
+            if ego is not None:
+                xe, ve = ego[k - 1]
+                obstacles.append((xe - EGO_LENGTH / 2, xe + EGO_LENGTH / 2, ve, -1))
+            lo_i, hi_i = interval(i, cur_s, cur_v)
             best = None
             for o_lo, o_hi, o_v, j in obstacles:
-                if j == i or o_hi < min(s[i], lane_end) or o_lo > lane_end:
+                if j == i or o_hi < min(cur_s[i], lane_end) or o_lo > lane_end:
                     continue  # not on the path to go
-                gap = max(o_lo - hi[i], lo[i] - o_hi, 0.0)
+                gap = max(o_lo - hi_i, lo_i - o_hi, 0.0)
                 if best is None or gap < best[0]:
                     best = (gap, o_v)
             if best is None:
-                rel, lead_v, l_rear = lane_end - s[i], 0.0, lengths[i] / 2
+                rel, lead_v, l_rear = lane_end - cur_s[i], 0.0, lengths[i] / 2
             else:
                 rel, lead_v, l_rear = best[0], best[1], 0.0
+            vi = cur_v[i]
             s_alpha = max(rel - l_rear, cfg.min_gap_to_lead_agent)
-            s_star = cfg.min_gap_to_lead_agent + v[i] * cfg.headway_time + v[i] * (v[i] - lead_v) / (2 * math.sqrt(cfg.accel_max * cfg.decel_max))
-            acc = cfg.accel_max * (1 - (v[i] / v0) ** 4 - (s_star / s_alpha) ** 2)
+            s_star = cfg.min_gap_to_lead_agent + vi * cfg.headway_time + vi * (vi - lead_v) / (2 * math.sqrt(cfg.accel_max * cfg.decel_max))
+            acc = cfg.accel_max * (1 - (vi / v0) ** 4 - (s_star / s_alpha) ** 2)
             acc = min(max(acc, -cfg.decel_max), cfg.accel_max)
-            new_s.append(s[i] + 0.1 * v[i])
-            new_v.append(max(v[i] + 0.1 * acc, 0.0))
-        s, v = new_s, new_v
+            s[i], v[i] = cur_s[i] + 0.1 * vi, max(vi + 0.1 * acc, 0.0)
+            if sequential:
+                cur_s[i], cur_v[i] = s[i], v[i]
+                moved[i] = True
+        moved = [True] * len(s)
         hist_s.append(list(s))
         hist_v.append(list(v))
     return torch.tensor(hist_s, dtype=torch.float64), torch.tensor(hist_v, dtype=torch.float64)
@@ -123,6 +131,26 @@ def test_follower_keeps_the_idm_gap_behind_a_slower_vehicle():
     # (box + v T): the follower brakes harder from step 2 on than the bumper gap alone asks.
     a = torch.diff(v_f.double()) / 0.1
     assert float(a[1]) < float(a[0])
+
+
+def test_sequential_update_is_navsims_order():
+    # NAVSIM updates agents one after the other in track order; the default updates them
+    # at once (Jacobi). Both against the 1-D reference of the same order; in single file the
+    # two differ by the one-step delay only.
+    bd = road()
+    bd.add_object(20.0, LANE_WIDTH, 0.0, 4.0)  # the leader first in the track list: the
+    bd.add_object(-10.0, LANE_WIDTH, 0.0, 10.0)  # follower sees it moved (sequential)
+    scenes = stack_scenes([bd])
+    ego = ego_states(10.0)[None, None]
+    agents = [(20.0 - X0, 4.0, 4.5), (-10.0 - X0, 10.0, 4.5)]
+    seq = reactive_traffic(scenes, ego, ReactiveTrafficConfig(sequential=True))
+    jac = reactive_traffic(scenes, ego)
+    ref_seq = reference_single_file(agents, END, sequential=True)[0]
+    ref_jac = reference_single_file(agents, END)[0]
+    torch.testing.assert_close(seq["pose"][0, 0, :, :, 0].double().T - X0, ref_seq, atol=5e-3, rtol=0)
+    torch.testing.assert_close(jac["pose"][0, 0, :, :, 0].double().T - X0, ref_jac, atol=5e-3, rtol=0)
+    assert float((ref_seq - ref_jac).abs().max()) > 1e-3  # the orders do differ here
+    assert float((seq["pose"][0, 0, :, -1, 0] - jac["pose"][0, 0, :, -1, 0]).abs().max()) < 0.5
 
 
 def test_vehicle_brakes_for_the_ego_entering_its_lane_and_proposals_are_independent():
