@@ -84,13 +84,21 @@ Where this implementation departs, and why
   inside the crop keeps NAVSIM's end-of-path lead. ``extend_path_ends=True`` (not NAVSIM)
   continues every rail straight by ``minimum_path_length + v0 T``, what ``plan_route``
   would keep ahead on a straight road.
-* Jacobi, not Gauss-Seidel, within a step: every agent reads the other agents' states
-  (pose, speed, footprint) of the previous step; NAVSIM's sequential loop lets an agent read
-  the already updated states of agents earlier in the track list. That order is the order of
-  the detection list, which means nothing physically; a simultaneous update is
-  order-independent and batches over agents. The two differ by one step's (0.1 s) delay in
-  the reaction to agents earlier in the list. Likewise at the first step every agent sees
-  the others' snapped boxes (NAVSIM: earlier agents' projected footprints).
+* Vehicles beyond the crop but inside the 100 m radius (60 .. 100 m behind the ego) have a
+  lane in NAVSIM's map and none in ours: they follow their logged path from t = 0 as a rail
+  (standing-still samples dropped, continued straight by ``crop_extension``), with the
+  speed limit of the nearest lane heading their way (``off_map_log_rails``; the issue's
+  fallback for rails the map cannot give).
+* Jacobi by default, not NAVSIM's Gauss-Seidel order within a step: every agent reads the
+  other agents' states (pose, speed, footprint) of the previous step, where NAVSIM's
+  sequential loop lets an agent read the already updated states of the agents before it in
+  the track list (and, at the first step, their projected footprints instead of their
+  snapped boxes). That order is the order of the detection list, which means nothing
+  physically; a simultaneous update is order-independent and batches over agents.
+  ``sequential=True`` runs NAVSIM's order (a loop over the A agent slots inside each step,
+  still batched over scenes and proposals). On 8 highway scenes x 16 tracked random plans
+  the two differ by at most 0.38 m (mean 1.5 cm) in agent positions over 4 s; sequential
+  costs ~3x the time.
 * Geometry in path coordinates, as PDM-Closed here (pdm_closed.py): an obstacle (the ego
   box, another agent's projected footprint, taken as a rectangle along that agent's heading
   around its path point) is projected on the agent's rail; its extent there is the
@@ -107,7 +115,10 @@ Where this implementation departs, and why
   two path points, idol_rl takes the corridor from the last rail segment's start too, but
   as a straight interval).
 
-Everything runs over [B, P, M] tensors with a Python loop over the 40 steps only.
+Everything runs over [B, P, A] tensors (A: the scene's IDM agents) with a Python loop over
+the 40 steps (and, with ``sequential=True``, over the A agents within a step). Setup that does
+not depend on the proposals (rails, snapping, the agents' mutual projections) runs once per
+call.
 """
 
 from __future__ import annotations
@@ -181,6 +192,11 @@ class ReactiveTrafficConfig:
     #: HighwaySceneConfig (map_behind, map_ahead, map_side).
     map_crop: tuple[float, float, float] | None = (60.0, 200.0, 100.0)
     crop_extension: float = 1000.0
+    #: True: a vehicle whose centre lies beyond ``map_crop`` (where NAVSIM's map still has
+    #: its lane, but ours has none) gets its logged path from t = 0 as its rail, continued
+    #: straight by ``crop_extension``, and the speed limit of the nearest lane heading its
+    #: way (the issue's fallback). False: it has no lane, as in an unmapped place.
+    off_map_log_rails: bool = True
     #: False: all agents of a step are updated at once against the others' previous states
     #: (Jacobi, order-independent). True: NAVSIM's order (navsim_idm_agent_manager.py:64):
     #: one after the other in track order, each seeing the agents before it already moved;
@@ -400,6 +416,44 @@ def _extents(u: torch.Tensor, t: torch.Tensor, half_len, half_wid):
     return half_len * c + half_wid * s, half_len * s + half_wid * c
 
 
+def _with_log_rails(rails: Rails, log_xy: torch.Tensor, log_ok: torch.Tensor, log_heading: torch.Tensor, use: torch.Tensor,
+                    speed_limit: torch.Tensor, extension: float) -> Rails:
+    """Rails plus one rail per object [B, M]: its logged positions log_xy [B, M, T, 2] (valid
+    where log_ok, a prefix is used) with standing-still samples dropped, continued straight
+    along its last heading by ``extension``; ``use`` [B, M] marks the rails that exist."""
+    b, m, n, _ = log_xy.shape
+    ok = torch.cumprod(log_ok.long(), -1).bool()
+    step = torch.linalg.vector_norm(torch.diff(log_xy, dim=2), dim=-1) > 1e-3
+    keep = ok & torch.cat([torch.ones_like(ok[..., :1]), step], -1)
+    order = torch.argsort((~keep).to(torch.int8), dim=-1, stable=True)
+    pts = torch.gather(log_xy, 2, order[..., None].expand(b, m, n, 2))
+    cnt = keep.long().sum(-1).clamp_min(1)
+    pts = torch.cat([pts, torch.zeros_like(pts[:, :, :1])], 2)
+    last = torch.gather(pts, 2, (cnt - 1)[..., None, None].expand(b, m, 1, 2))[:, :, 0]
+    h = torch.gather(log_heading, 2, (ok.long().sum(-1) - 1).clamp_min(0)[..., None])[..., 0]
+    u = torch.stack([torch.cos(h), torch.sin(h)], -1)
+    pts.scatter_(2, cnt[..., None, None].expand(b, m, 1, 2), (last + extension * u)[:, :, None])
+    valid = torch.arange(n + 1, device=pts.device) <= cnt[..., None]
+    seg = torch.linalg.vector_norm(torch.diff(pts, dim=2), dim=-1) * (valid[..., 1:] & valid[..., :-1])
+    length = seg.sum(-1)
+    simple_pts, simple_valid = simplify_polylines(pts, valid, 64, 1e-3)
+    simple_pts, simple_valid = simplify_polylines(simple_pts, simple_valid, 4, 1e-2)
+
+    def cat(x, y, dim=1):
+        if x.dim() > 2:  # pad the point dimension
+            r = max(x.shape[2], y.shape[2])
+            x = torch.nn.functional.pad(x, (0, 0) * (x.dim() - 3) + (0, r - x.shape[2]))
+            y = torch.nn.functional.pad(y, (0, 0) * (y.dim() - 3) + (0, r - y.shape[2]))
+        return torch.cat([x, y], dim)
+
+    kind = torch.full((b, m), int(LaneKind.LANE), dtype=rails.kind.dtype, device=pts.device)
+    return Rails(
+        cat(rails.points, pts), cat(rails.valid, valid), cat(rails.length, length), cat(rails.map_length, length - extension),
+        cat(rails.kind, kind), cat(rails.width, torch.zeros_like(length)), cat(rails.speed_limit, speed_limit),
+        cat(rails.exists, use), cat(rails.simple_points, simple_pts), cat(rails.simple_valid, simple_valid),
+    )
+
+
 @dataclass
 class _AgentRails:
     """The rails of a set of agents [B, A]: polylines and their frames."""
@@ -523,6 +577,28 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     pick = lambda x: torch.gather(x, 1, rail[:, None])[:, 0]  # noqa: E731
     s0 = pick(s_all).clamp_min(0.0)
     lat_dev = pick(d_all).abs()
+    if cfg.off_map_log_rails and cfg.map_crop is not None:
+        behind, ahead, side = cfg.map_crop
+        off_map = vehicle & ((xy0[..., 0] < -behind) | (xy0[..., 0] > ahead) | (xy0[..., 1].abs() > side))
+        if bool(off_map.any()):
+            # The speed limit of the nearest lane heading the vehicle's way (beyond its ends too).
+            over = torch.maximum(-s_all, s_all - rails.map_length[..., None]).clamp_min(0.0)
+            dist = torch.hypot(d_all, over)
+            same_way = ((t_all * u0[:, None]).sum(-1) > 0) & is_lane & rails.exists[..., None]
+            dist = torch.where(same_way, dist, torch.full_like(dist, float("inf")))
+            near_d, near = dist.min(1)  # [B, M]
+            near_limit = torch.where(torch.isfinite(near_d), torch.gather(rails.speed_limit, 1, near), torch.zeros_like(near_d))
+            future = slice(CURRENT_INDEX, NUM_LOG)
+            rails = _with_log_rails(
+                rails, obj["pose"].to(dtype)[:, :, future, :2], obj["valid"][:, :, future], obj["pose"].to(dtype)[:, :, future, 2],
+                off_map, near_limit, cfg.crop_extension,
+            )
+            rail = torch.where(off_map, n_l + torch.arange(m, device=device), rail)
+            n_l = rails.points.shape[1]
+            has_route = has_route | off_map
+            in_lane = in_lane | off_map  # in NAVSIM's map they lie in a lane
+            s0 = torch.where(off_map, torch.zeros_like(s0), s0)
+            lat_dev = torch.where(off_map, torch.zeros_like(lat_dev), lat_dev)
     snap_ok = has_route & (lat_dev <= cfg.idm_snap_threshold)
     # Snapped boxes: the rail at the projection.
     snap_xy, snap_u = (x[:, 0] for x in _rail_pose(_agent_rails(rails, rail), s0[:, None]))  # [B, M, 2]
@@ -546,14 +622,20 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         parked = torch.zeros_like(parked)
 
     # From here on only the IDM agents are rolled out: A slots per scene, in track order
-    # (padding slots are inactive from the start).
-    n_a = max(int(idm0.long().sum(1).max()), 1)
-    slot = torch.argsort((~idm0).to(torch.int8), dim=1, stable=True)[:, :n_a]  # [B, A] object index
+    # (padding slots are inactive from the start). Agents beyond the radius of every
+    # proposal's first ego state leave at step 1 before they move: they get no slot.
+    ego_start = states[:, :, 0, :2]
+    if not cfg.navsim_ego_box:
+        ego_start = ego_start + EGO_REAR_AXLE_TO_CENTER * torch.stack([torch.cos(states[:, :, 0, 2]), torch.sin(states[:, :, 0, 2])], -1)
+    near0 = (torch.linalg.vector_norm(snap_xy[:, None] - ego_start[:, :, None], dim=-1) <= cfg.radius).any(1)  # [B, M]
+    rolled = idm0 & near0
+    n_a = max(int(rolled.long().sum(1).max()), 1)
+    slot = torch.argsort((~rolled).to(torch.int8), dim=1, stable=True)[:, :n_a]  # [B, A] object index
 
     def take(x: torch.Tensor) -> torch.Tensor:
         return torch.gather(x, 1, slot.reshape(b, n_a, *([1] * (x.dim() - 2))).expand(b, n_a, *x.shape[2:]))
 
-    agent_ok = take(idm0)
+    agent_ok = take(rolled)
     s0, speed_a, v_target = take(s0), take(speed0), take(v_target)
     length_a, width_a = take(length), take(width)
     rail_a = take(rail)

@@ -253,6 +253,21 @@ def test_parked_off_lane_and_unsnappable_vehicles():
     assert not bool(off["valid"][0, 0, 0, 1:].any())
 
 
+def test_vehicles_beyond_the_map_crop_follow_their_logged_path():
+    # 70 m behind the ego the exported map has no lanes (crop: 60 m behind), NAVSIM's has:
+    # the vehicle drives IDM along its log, at the speed limit of the lane ahead of it.
+    bd = road()
+    bd.add_object(-70.0, LANE_WIDTH, 0.0, 10.0)
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, ego_states(10.0)[None, None])
+    assert bool(out["idm"][0, 0, 0, 1:].all())
+    _, ref_v = reference_single_file([(0.0, 10.0, 4.5)], 5.0 * 10.0 + CFG.crop_extension)
+    torch.testing.assert_close(out["velocity"][0, 0, 0, :, 0].double(), ref_v[:, 0], atol=1e-4, rtol=0)
+    assert float(out["pose"][0, 0, 0, 1:, 1].sub(LANE_WIDTH).abs().max()) < 1e-4
+    off = reactive_traffic(scenes, ego_states(10.0)[None, None], ReactiveTrafficConfig(off_map_log_rails=False))
+    assert not bool(off["valid"][0, 0, 0, 1:].any())
+
+
 def test_a_lane_that_ends_inside_the_map_is_a_stopped_lead():
     bd = straight_road(10.0, lanes=1, x0=X0, x1=X1)
     bd.add_lane(polyline((X0, LANE_WIDTH), (60.0, LANE_WIDTH)), LANE_WIDTH)  # ends at x = 60 m
