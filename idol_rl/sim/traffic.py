@@ -643,7 +643,8 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     a_end = fr.end
     last_edge = fr.last_edge
     # Projections go to the distinct rails of a scene's agents (U of them; agents share lanes).
-    used = torch.zeros((b, n_l), dtype=torch.bool, device=device).scatter(1, rail_a, agent_ok)
+    # (amax: padding slots may name a used rail too, and must not unmark it)
+    used = torch.zeros((b, n_l), dtype=torch.long, device=device).scatter_reduce(1, rail_a, agent_ok.long(), reduce="amax").bool()
     n_u = max(int(used.long().sum(1).max()), 1)
     u_rail = torch.argsort((~used).to(torch.int8), dim=1, stable=True)[:, :n_u]  # [B, U] rail index
     inv = torch.zeros((b, n_l), dtype=torch.long, device=device).scatter(1, u_rail, torch.arange(n_u, device=device).expand(b, n_u))

@@ -319,6 +319,26 @@ def test_deterministic_shapes_and_dtypes():
     torch.testing.assert_close(c["pose"].float(), a["pose"], atol=5e-3, rtol=0)
 
 
+def test_a_scene_does_not_depend_on_the_other_scenes_of_the_batch():
+    # Scene b: agents on the lanes y = 7 and y = 3.5 and a vehicle left out (its snapped box
+    # meets the first one's); scene a: three agents on two lanes, so that b's rollout has
+    # a padding slot naming a used rail.
+    a = straight_road(10.0, lanes=3, x0=X0, x1=X1)
+    a.add_object(20.0, 0.0, 0.0, 9.0)
+    a.add_object(-15.0, 0.0, 0.0, 11.0)
+    a.add_object(30.0, LANE_WIDTH, 0.0, 8.0)
+    b = straight_road(10.0, lanes=3, x0=X0, x1=X1, seed=1)
+    b.add_object(25.0, 2 * LANE_WIDTH, 0.0, 6.0)
+    b.add_object(10.0, LANE_WIDTH, 0.0, 12.0)
+    b.add_object(27.0, 2 * LANE_WIDTH, 0.0, 6.0)
+    states = torch.stack([ego_states(10.0), ego_states(10.0, lane_change)])
+    both = reactive_traffic(stack_scenes([a, b]), states[None].expand(2, -1, -1, -1))
+    alone = reactive_traffic(stack_scenes([b]), states[None])
+    assert bool(alone["idm"][0, :, :2, 1:].all()) and not bool(alone["valid"][0, :, 2, 1:].any())
+    for key in ("pose", "velocity", "valid", "idm"):
+        torch.testing.assert_close(both[key][1], alone[key][0], atol=1e-5, rtol=0, msg=key)
+
+
 def test_bad_inputs_name_the_key_and_shape():
     bd = road()
     bd.add_object(30.0, LANE_WIDTH, 0.0, 5.0)
