@@ -100,8 +100,8 @@ Where this implementation departs, and why
   the two differ by at most 0.38 m (mean 1.5 cm) in agent positions over 4 s; sequential
   costs ~3x the time.
 * Geometry in path coordinates, as PDM-Closed here (pdm_closed.py): an obstacle (the ego
-  box, another agent's projected footprint, taken as a rectangle along that agent's heading
-  around its path point) is projected on the agent's rail; its extent there is the
+  box, another agent's projected footprint, taken as a rectangle around the middle of the
+  footprint's stretch of rail, along the rail there) is projected on the agent's rail; its extent there is the
   bounding box of the rotated rectangle in (arc length, lateral offset). "Meets the
   corridor" is interval overlap in both, and the polygon distance is the gap of the two
   arc-length intervals (the agent's own geometry spans [s - L/2, s + L/2 (+ v T)] on its
@@ -749,8 +749,12 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
             hi = torch.where(moved, torch.maximum(hi, torch.minimum(s + hl + v * cfg.headway_time, end)), hi)
         corr_lo = torch.minimum(sb, end - last_edge[:, None])
         # 3. obstacles: the other agents, the ego of step k - 1, open-loop objects.
-        os_b, od_b, ot_b = lookup((lo + hi) / 2)  # [B, P, A, Bo]
-        along, lat = _extents(u[:, :, None], ot_b, ((hi - lo) / 2)[:, :, None], hw[:, :, None])
+        mid = (lo + hi) / 2
+        os_b, od_b, ot_b = lookup(mid)  # [B, P, A, Bo]
+        # The footprint follows its rail: its heading is the rail's at the footprint's middle
+        # (on a shared rail then exactly the agent's own tangent there).
+        _, u_mid = rail_pose(mid)
+        along, lat = _extents(u_mid[:, :, None], ot_b, ((hi - lo) / 2)[:, :, None], hw[:, :, None])
         meets = (
             active[:, :, None] & not_self & (od_b.abs() <= lat + hw[..., None])
             & (os_b + along >= corr_lo[..., None]) & (os_b - along <= end[..., None])

@@ -12,7 +12,7 @@ import torch
 from idol_rl.data.keys import CURRENT_INDEX, EGO_LENGTH, EGO_WIDTH, ObjectClass
 from idol_rl.sim.tracker import NUM_STATES, StateIndex
 from idol_rl.sim.traffic import ReactiveTrafficConfig, lane_rails, reactive_traffic
-from tests.sim.builders import LANE_WIDTH, polyline, stack_scenes, straight_road
+from tests.sim.builders import LANE_WIDTH, SceneBuilder, arc, junction, polyline, stack_scenes, straight_road
 
 CFG = ReactiveTrafficConfig()
 X0, X1 = -40.0, 210.0  # the road of every scene: beyond the 200 m crop, so it continues
@@ -37,12 +37,15 @@ def lane_change(t: torch.Tensor) -> torch.Tensor:
     return LANE_WIDTH * r * r * (3 - 2 * r)
 
 
-def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTrafficConfig = CFG, v0: float = 15.0, steps: int = 40, sequential: bool = False):
+def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTrafficConfig = CFG, v0: float = 15.0, steps: int = 40, sequential: bool = False,
+                          curvature: float = 0.0):
     """NAVSIM's rule for IDM agents on one straight lane (1-D), in NAVSIM's order
     (``sequential``: agents in list order, each seeing those before it moved) or all at once.
 
     agents: list of (progress of the box centre, speed, length); ego: optional [41, 2] of
     (progress of the rear axle, speed), the box NAVSIM sees centred on the rear axle.
+    On a lane of constant ``curvature`` the lead's speed is projected by the cosine of the
+    agents' heading difference (navsim_idm_agent_manager.py:103-114); gaps stay arc lengths.
     Returns [steps + 1, n] progress and speed."""
     s = [a[0] for a in agents]
     v = [a[1] for a in agents]
@@ -59,7 +62,7 @@ def reference_single_file(agents, lane_end: float, ego=None, cfg: ReactiveTraffi
     for k in range(1, steps + 1):
         cur_s, cur_v = list(s), list(v)  # what the agents see (Jacobi: the previous step)
         for i in range(len(s)):
-            obstacles = [(*interval(j, cur_s, cur_v), cur_v[j], j) for j in range(len(s))]
+            obstacles = [(*interval(j, cur_s, cur_v), cur_v[j] * math.cos(curvature * (cur_s[j] - cur_s[i])), j) for j in range(len(s))]
             if ego is not None:
                 xe, ve = ego[k - 1]
                 obstacles.append((xe - EGO_LENGTH / 2, xe + EGO_LENGTH / 2, ve, -1))
@@ -278,6 +281,45 @@ def test_a_lane_that_ends_inside_the_map_is_a_stopped_lead():
     torch.testing.assert_close(out["velocity"][0, 0, 0, :, 0].double(), ref_v[:, 0], atol=1e-4, rtol=0)
     assert float(out["velocity"][0, 0, 0, -1, 0]) < 7.0
     assert float(out["pose"][0, 0, 0, :, 0].max()) <= 60.0 + 1e-4  # clamped to its path
+
+
+def test_junction_agents_stop_at_their_lane_end_and_ignore_red_lights():
+    # NAVSIM never extends an agent's path (no traffic-light status reaches plan_route): the
+    # vehicle approaching the junction stops before its lane's end at x = 20.5 m; the one on
+    # the connector (inside the intersection) drives to the connector's end under a red light.
+    bd = junction(8.0, red=True)
+    bd.add_object(-10.0, 0.0, 0.0, 8.0)
+    bd.add_object(26.0, 0.0, 0.0, 3.0)
+    scenes = stack_scenes([bd])
+    ego = ego_states(0.0, x0=-35.0)[None, None]
+    out = reactive_traffic(scenes, ego)
+    assert bool(out["idm"][0, 0, :, 1:].all())
+    x = out["pose"][0, 0, :, :, 0]
+    assert float(x[0, -1]) + 2.25 < 20.5 and float(out["velocity"][0, 0, 0, -1, 0]) < 3.0
+    assert float(x[1, -1]) > 30.0 and float(x[1].max()) <= 34.0 + 1e-4
+
+
+def test_follower_on_a_curve_stays_on_its_arc_and_behind_its_leader():
+    bd = SceneBuilder(10.0)
+    centre, radius = (0.0, 70.0), 60.0  # the arc starts at (0, 10), clear of the ego
+    bd.add_lane(arc(centre, radius, -math.pi / 2, math.pi / 2), LANE_WIDTH, speed_limit=15.0)  # ends beyond the crop
+    bd.set_route(arc(centre, radius, -math.pi / 2, math.pi / 2))
+    a0, a1 = -math.pi / 2 + 30.0 / radius, -math.pi / 2 + 5.0 / radius
+    for ang, v in ((a0, 4.0), (a1, 10.0)):
+        bd.add_object(radius * math.cos(ang), centre[1] + radius * math.sin(ang), ang + math.pi / 2, v)
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, ego_states(0.0)[None, None])
+    assert bool(out["idm"][0, 0, :, 1:].all())
+    xy = out["pose"][0, 0, :, :, :2].double()
+    r = (xy - torch.tensor(centre, dtype=torch.float64)).norm(dim=-1)
+    assert float((r - radius).abs().max()) < 0.02  # on the arc (chord sagitta of 0.5 m points)
+    ang = torch.atan2(xy[..., 1] - centre[1], xy[..., 0])
+    gap = (ang[0] - ang[1]) * radius - 4.5
+    assert float(gap.min()) > CFG.min_gap_to_lead_agent
+    assert float(out["velocity"][0, 0, 1].norm(dim=-1).min()) < 8.0  # braked for the leader
+    # The 1-D rule on the arc: arc-length gaps, lead speeds projected by cos(heading difference).
+    _, ref_v = reference_single_file([(30.0, 4.0, 4.5), (5.0, 10.0, 4.5)], math.pi * radius + CFG.crop_extension, curvature=1 / radius)
+    torch.testing.assert_close(out["velocity"][0, 0].norm(dim=-1).double().T, ref_v, atol=0.03, rtol=0)
 
 
 def test_rails_chain_the_segments_of_a_lane():
