@@ -311,7 +311,7 @@ def lane_rails(scenes: TensorDictBase, cfg: ReactiveTrafficConfig, dtype=torch.f
     pos = order - torch.gather(first, 1, rail_pt)
     count = torch.zeros((b, n_rails), dtype=torch.long, device=device)
     count.scatter_add_(1, rail_pt, flat_keep.long())
-    r = int(count.max()) + 1 if count.numel() else 2  # one more point for the extension
+    r = max(int(count.max()) + 1 if count.numel() else 0, 2)  # one more point for the extension
     pts = torch.zeros((b, n_rails, r, 2), dtype=dtype, device=device)
     valid = torch.zeros((b, n_rails, r), dtype=torch.bool, device=device)
     ib = torch.arange(b, device=device)[:, None].expand_as(rail_pt)

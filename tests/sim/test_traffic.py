@@ -271,6 +271,15 @@ def test_vehicles_beyond_the_map_crop_follow_their_logged_path():
     assert not bool(off["valid"][0, 0, 0, 1:].any())
 
 
+def test_a_map_without_lanes_has_no_idm_agents():
+    bd = SceneBuilder(10.0)
+    bd.add_object(20.0, 5.0, 0.0, 0.0)  # parked: frozen
+    bd.add_object(40.0, 0.0, 0.0, 8.0)  # moving, no lane: gone
+    out = reactive_traffic(stack_scenes([bd]), ego_states(10.0)[None, None])
+    assert not bool(out["idm"].any())
+    assert bool(out["valid"][0, 0, 0].all()) and not bool(out["valid"][0, 0, 1, 1:].any())
+
+
 def test_a_lane_that_ends_inside_the_map_is_a_stopped_lead():
     bd = straight_road(10.0, lanes=1, x0=X0, x1=X1)
     bd.add_lane(polyline((X0, LANE_WIDTH), (60.0, LANE_WIDTH)), LANE_WIDTH)  # ends at x = 60 m
