@@ -54,7 +54,11 @@ What NAVSIM / nuPlan do (NAVSIM main, nuPlan devkit v1.2; file:line)
      progress united with its path from progress - L/2 to progress + L/2 + v T (clamped to
      the path) buffered by half its width (idm_agent.py:106-115). From the second step on an
      agent's own geometry, from which gaps are measured, is therefore that footprint: the
-     gap excludes v T ahead of it.
+     gap excludes v T ahead of it (a follower settles near s0 + 2 v T, not s0 + v T). And a
+     follower whose footprint reaches past its leader's centre (true gap < v T - L / 2)
+     meets the leader's path to go: the leader's nearest entry is then that follower, at
+     distance 0, and the leader brakes at ``decel_max`` (four cars 12 m apart at 12 m/s:
+     the first slows to 7.4 m/s within 3 s, where it would speed up with the quirk off).
   The agent's pose is its path at the clamped progress, its velocity v along the path
   heading (idm_agent.py:244-271).
 * Parked and off-lane vehicles (navsim_idm_agents.py:121-164, ``add_open_loop_parked_

@@ -426,3 +426,48 @@ def test_ego_width_matters_for_the_corridor():
     far = ego_states(10.0, lambda t: torch.full_like(t, LANE_WIDTH - hw - 0.05))
     out = reactive_traffic(scenes, torch.stack([near, far])[None])
     assert float(out["velocity"][0, 0, 0, -1, 0]) < float(out["velocity"][0, 1, 0, -1, 0]) - 0.5
+
+
+def _against_reference(bd, ego: torch.Tensor, atol: float):
+    from tests.sim.reference.traffic import reactive_reference
+
+    scenes = stack_scenes([bd])
+    ours = reactive_traffic(scenes, ego[None, None], ReactiveTrafficConfig(sequential=True), dtype=torch.float64)
+    ref = torch.as_tensor(reactive_reference(scenes[0], ego.numpy()))
+    idm = ours["idm"][0, 0]
+    assert torch.equal(idm[:, 1:], ~torch.isnan(ref[:, 1:, 0])), "the same agents, steps"
+    err = (ours["pose"][0, 0, :, :, :2] - ref[..., :2]).norm(dim=-1)[idm]
+    assert float(err.max()) < atol, float(err.max())
+    return float(err.max())
+
+
+@pytest.mark.parametrize("case", ["single_file", "cut_in", "dense"])
+def test_straight_road_matches_navsims_polygons(case):
+    bd = road()
+    if case == "single_file":
+        bd.add_object(20.0, LANE_WIDTH, 0.0, 4.0)
+        bd.add_object(-10.0, LANE_WIDTH, 0.0, 10.0)
+        ego = ego_states(10.0)
+    elif case == "cut_in":  # the ego crosses into the agents' lane at an angle
+        bd.add_object(-16.0, LANE_WIDTH, 0.0, 10.0)
+        bd.add_object(30.0, LANE_WIDTH, 0.0, 8.0)
+        ego = ego_states(10.0, lambda t: LANE_WIDTH * (t / 1.2).clamp(0, 1))
+    else:  # close single file: followers' footprints reach past their leaders' centres
+        for x, v in ((40.0, 12.0), (28.0, 12.0), (16.0, 12.0), (4.0, 12.0)):
+            bd.add_object(x, LANE_WIDTH, 0.0, v)
+        ego = ego_states(12.0)
+    _against_reference(bd, ego, atol=2e-3)
+
+
+def test_curve_matches_navsims_polygons_to_a_few_centimetres():
+    bd = SceneBuilder(10.0)
+    centre, radius = (0.0, 70.0), 60.0
+    bd.add_lane(arc(centre, radius, -math.pi / 2, math.pi / 2), LANE_WIDTH, speed_limit=15.0)
+    bd.add_lane(arc(centre, radius - LANE_WIDTH, -math.pi / 2, math.pi / 2), LANE_WIDTH, speed_limit=15.0)
+    bd.set_route(arc(centre, radius, -math.pi / 2, math.pi / 2))
+    for ang, v in ((30.0, 4.0), (5.0, 10.0), (20.0, 9.0)):
+        r = radius if ang != 20.0 else radius - LANE_WIDTH
+        a = -math.pi / 2 + ang / r
+        bd.add_object(r * math.cos(a), centre[1] + r * math.sin(a), a + math.pi / 2, v)
+    err = _against_reference(bd, ego_states(0.0), atol=0.05)
+    assert err < 0.05
