@@ -97,8 +97,9 @@ Where this implementation departs, and why
   other agents' states (pose, speed, footprint) of the previous step, where NAVSIM's
   sequential loop lets an agent read the already updated states of the agents before it in
   the track list (and, at the first step, their projected footprints instead of their
-  snapped boxes). That order is the order of the detection list, which means nothing
-  physically; a simultaneous update is order-independent and batches over agents.
+  snapped boxes). That order is the order of nuPlan's detection list, which means nothing
+  physically and which our scenes cannot reproduce anyway (their objects are listed nearest
+  first); a simultaneous update is order-independent and batches over agents.
   ``sequential=True`` runs NAVSIM's order (a loop over the A agent slots inside each step,
   still batched over scenes and proposals). On 8 highway scenes x 16 tracked random plans
   the two differ by at most 0.38 m (mean 1.5 cm) in agent positions over 4 s; sequential
@@ -504,8 +505,8 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     Returns:
         TensorDict [B, P] holding, with H = 41 steps (index h is t = 0.1 h s, i.e. log index
         ``CURRENT_INDEX + h``): ``pose`` [M, H, 3] (box centre, heading), ``velocity``
-        [M, H, 2], ``valid`` [M, H], ``size`` [M, 3], ``class`` [M], ``is_agent`` [M] (as the
-        scene's) and ``idm`` [M, H] (the object is an active IDM agent at that step). Step
+        [M, H, 2], ``valid`` [M, H], ``size`` [M, 3], ``class`` [M], ``is_agent`` [M] (the
+        scene's, as expanded views) and ``idm`` [M, H] (the object is an active IDM agent at that step). Step
         0 is the log for every object; later steps of vehicles are the IDM rollout (or a
         frozen parked vehicle, or absent); every other class is the log.
     """

@@ -331,6 +331,41 @@ def test_follower_on_a_curve_stays_on_its_arc_and_behind_its_leader():
     torch.testing.assert_close(out["velocity"][0, 0].norm(dim=-1).double().T, ref_v, atol=0.03, rtol=0)
 
 
+def test_corrected_variants():
+    # navsim_lead_quirks=False: gaps from the agent's box and only obstacles ahead lead, so a
+    # closely followed leader no longer brakes for its follower.
+    bd = road()
+    for x in (40.0, 28.0, 16.0):
+        bd.add_object(x, LANE_WIDTH, 0.0, 12.0)
+    scenes = stack_scenes([bd])
+    ego = ego_states(12.0)[None, None]
+    navsim = reactive_traffic(scenes, ego)
+    fixed = reactive_traffic(scenes, ego, ReactiveTrafficConfig(navsim_lead_quirks=False))
+    assert float(navsim["velocity"][0, 0, 0, 30, 0]) < 9.0 < 12.0 < float(fixed["velocity"][0, 0, 0, 30, 0])
+    # extend_path_ends=True: a lane that ends inside the map no longer stops its agents.
+    bd = straight_road(10.0, lanes=1, x0=X0, x1=X1)
+    bd.add_lane(polyline((X0, LANE_WIDTH), (60.0, LANE_WIDTH)), LANE_WIDTH)
+    bd.add_object(20.0, LANE_WIDTH, 0.0, 10.0)
+    scenes = stack_scenes([bd])
+    out = reactive_traffic(scenes, ego_states(10.0)[None, None], ReactiveTrafficConfig(extend_path_ends=True))
+    assert float(out["velocity"][0, 0, 0, -1, 0]) > 9.0
+
+
+def test_inputs_are_not_modified():
+    bd = road()
+    bd.add_object(30.0, LANE_WIDTH, 0.0, 5.0)
+    bd.add_object(-16.0, LANE_WIDTH, 0.0, 10.0)
+    bd.add_object(20.0, -6.0, 0.0, 0.0)
+    scenes = stack_scenes([bd])
+    states = torch.stack([ego_states(10.0), ego_states(10.0, lane_change)])[None]
+    before_s, before_x = scenes.clone(), states.clone()
+    out = reactive_traffic(scenes, states)
+    out["pose"].add_(1.0)  # the result owns its tensors
+    assert torch.equal(states, before_x)
+    for key in before_s.keys(include_nested=True, leaves_only=True):
+        assert torch.equal(scenes[key], before_s[key]), key
+
+
 def test_rails_chain_the_segments_of_a_lane():
     bd = road()
     pts = polyline((X0, 7.0), (X1, 7.0))
