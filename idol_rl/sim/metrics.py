@@ -9,18 +9,20 @@ in NAVSIM), so metrics of a candidate never depend on the other candidates of th
 
 from __future__ import annotations
 
+import functools
 import math
 
+import numpy as np
 import torch
 from tensordict import TensorDictBase
 
 from idol_rl.data.keys import (
     AGENT_CLASSES,
     CURRENT_INDEX,
+    DT,
     EGO_LENGTH,
     EGO_WIDTH,
     NUM_LOG,
-    NUM_PAST,
 )
 from idol_rl.sim.comfort import comfort_v1, extended_comfort, history_comfort
 from idol_rl.sim.geometry import (
@@ -31,7 +33,8 @@ from idol_rl.sim.geometry import (
     segment_intersects_box,
 )
 from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, MapIndex, simplify_polylines
-from idol_rl.sim.tracker import StateIndex, box_centre
+from idol_rl.sim.savgol import phase_unwrap
+from idol_rl.sim.tracker import StateIndex, box_centre, wrap_angle
 
 EGO_STOPPED_SPEED = 5e-2  # NC: ego at or below this speed is never at fault (NAVSIM get_collision_type)
 TRACK_STOPPED_SPEED = 5e-2  # NC: an agent at or below this speed is static (nuPlan v1.2 is_track_stopped)
@@ -44,7 +47,15 @@ DDC_COMPLIANCE = 2.0
 DDC_VIOLATION = 6.0
 LK_COUNTER = 20
 PROGRESS_THRESHOLD = 5.0
-NUM_HISTORY_COMFORT = 14  # logged past samples prepended for HC (t = -1.5 .. -0.2 s)
+# HC's past as NAVSIM builds it (times in us, as NAVSIM computes them). The human's past is
+# InterpolatedTrajectory(scenario.get_ego_past_trajectory(0, 1.5)) (metric_cache_processor.py):
+# sample_past_indices at 0.5 s intervals gives iterations -3 .. 0, i.e. the 2 Hz log frames at
+# t = -1.5, -1.0, -0.5 and 0 s, the current frame included (navsim_scenario.py /
+# navsim_scenario_utils.py). _calculate_history_comfort (pdm_scorer.py) samples it at
+# np.arange(start, end, 0.1 s)[:-1]: 14 samples, t = -1.5 .. -0.2 s (-0.1 s is dropped).
+HC_PAST_FRAMES_US = (-1_500_000, -1_000_000, -500_000, 0)
+HC_PAST_TIMES_US = tuple(int(t) for t in np.arange(HC_PAST_FRAMES_US[0], HC_PAST_FRAMES_US[-1], 100_000)[:-1])
+NUM_HISTORY_COMFORT = len(HC_PAST_TIMES_US)  # 14 past samples prepended for HC
 
 
 def ego_boxes(states: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -347,7 +358,7 @@ def measure(
         failed |= counter >= LK_COUNTER
     out["lk"] = (~failed).to(dtype)
 
-    past = past_states(scenes, dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11]
+    past = past_states(scenes, dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11] (NAVSIM's interpolated 2 Hz past)
     out["hc"] = history_comfort(torch.cat([past, full], dim=2)).to(dtype)
     if previous_states is not None:
         shift = 5  # 0.5 s between the plans
@@ -356,19 +367,40 @@ def measure(
 
 
 def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
-    """Logged ego states at t = -1.5 .. -0.2 s ([B, 14, 11]) for history comfort.
+    """The human's past ego states as NAVSIM's HC reads them: [B, 14, 11] at t = -1.5 .. -0.2 s.
 
-    Pose, body velocity and acceleration from the log; steering angle, yaw rate and yaw
-    acceleration 0, as NAVSIM builds every ego state of the log (ego_status_to_ego_state:
-    tire_steering_angle=0.0, angular velocity and acceleration left at 0).
+    The logged 2 Hz frames at t = -1.5, -1.0, -0.5 and 0 s (log indices 0, 5, 10, 15), linearly
+    interpolated in time as nuPlan's ``InterpolatedTrajectory`` does (``EgoState.to_split_state``:
+    x, y, body velocity, body acceleration and steering angle linearly; the heading unwrapped,
+    linearly, then wrapped to [-pi, pi)); the 10 Hz log between the frames is not read. Steering
+    angle, steering rate, yaw rate and yaw acceleration are 0: NAVSIM builds every logged ego
+    state so (navsim_scenario_utils.py ``ego_status_to_ego_state``: tire_steering_angle=0.0,
+    angular velocity and acceleration left at 0) and the interpolated states keep them.
     """
     ego = scenes["world", "ego"]
-    sl = slice(0, NUM_HISTORY_COMFORT)
-    pose = ego["pose"].to(dtype)[:, sl]
-    b, n = pose.shape[:2]
-    s = torch.zeros(b, n, len(StateIndex), dtype=dtype, device=pose.device)
-    s[..., 0:3] = pose
-    s[..., 3:5] = ego["velocity"].to(dtype)[:, sl]
-    s[..., 5:7] = ego["acceleration"].to(dtype)[:, sl]
-    assert NUM_PAST >= NUM_HISTORY_COMFORT
+    frames = [CURRENT_INDEX + round(t * 1e-6 / DT) for t in HC_PAST_FRAMES_US]
+    if frames[0] < 0:
+        raise ValueError(f"HC's past needs the log from t = {HC_PAST_FRAMES_US[0] * 1e-6} s (log index {frames[0]})")
+    pose = ego["pose"].to(dtype)[:, frames]  # [B, 4, 3]
+    linear = torch.cat([pose[..., :2], ego["velocity"].to(dtype)[:, frames], ego["acceleration"].to(dtype)[:, frames]], -1)  # [B, 4, 6]
+    weights = _past_interpolation(str(pose.device), dtype)  # [14, 4]
+    b = pose.shape[0]
+    s = torch.zeros(b, NUM_HISTORY_COMFORT, len(StateIndex), dtype=dtype, device=pose.device)
+    lin = weights @ linear  # [B, 14, 6]
+    s[..., 0:2] = lin[..., 0:2]
+    s[..., 2] = wrap_angle(weights @ phase_unwrap(pose[..., 2])[..., None])[..., 0]
+    s[..., 3:7] = lin[..., 2:6]
     return s
+
+
+@functools.lru_cache(maxsize=8)
+def _past_interpolation(device: str, dtype: torch.dtype) -> torch.Tensor:
+    """[14, 4] weights of the 2 Hz frames at each HC past sample (linear in time, as scipy's
+    interp1d that InterpolatedTrajectory uses)."""
+    frames = np.asarray(HC_PAST_FRAMES_US, dtype=np.float64)
+    w = np.zeros((NUM_HISTORY_COMFORT, len(frames)))
+    for i, t in enumerate(HC_PAST_TIMES_US):
+        j = min(int(np.searchsorted(frames, t, side="right")) - 1, len(frames) - 2)
+        a = (t - frames[j]) / (frames[j + 1] - frames[j])
+        w[i, j], w[i, j + 1] = 1.0 - a, a
+    return torch.as_tensor(w, dtype=dtype, device=device)

@@ -36,7 +36,9 @@ VERSIONS = ("v1", "v2")
 #: 3: PDM-Closed's 41 states at 0.1 s are the EP normaliser's reference (not 8 poses of them),
 #: and its IDM follows NAVSIM's PDMGenerator (lead refreshed every second step, the path's end
 #: a stopped lead, its driving corridor; ``IDMConfig.navsim_lead_quirks``).
-SCORER_RULES = 3
+#: 4: HC's past is NAVSIM's: the 2 Hz log frames at t = -1.5 .. 0 s interpolated to the 14
+#: samples t = -1.5 .. -0.2 s (:func:`idol_rl.sim.metrics.past_states`), not the 10 Hz log.
+SCORER_RULES = 4
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),

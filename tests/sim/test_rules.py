@@ -10,6 +10,7 @@ import torch
 
 from idol_rl.data.keys import CURRENT_INDEX, EGO_REAR_AXLE_TO_CENTER, NUM_LOG, AreaKind, ObjectClass
 from idol_rl.sim import PDMScorer
+from idol_rl.sim.metrics import HC_PAST_TIMES_US, NUM_HISTORY_COMFORT, past_states
 from tests.sim.builders import LANE_WIDTH, SceneBuilder, constant_plan, junction, polyline, stack_scenes, straight_road
 from tests.sim.reference import score_reference, score_reference_human_filtered
 
@@ -147,6 +148,44 @@ def test_hc_past_has_zero_yaw_rate():
     bd.set_ego_log(bd.ego_pose, bd.ego_vel, bd.ego_acc, yaw_rate=np.full(NUM_LOG, 1.5))
     m = score_both("v2", bd, constant_plan(10.0))
     assert m["hc"] == (1.0, 1.0)  # with the logged yaw rate: 0
+
+
+def test_hc_past_is_navsims_interpolated_2hz_log():
+    """HC's past is NAVSIM's: the 2 Hz frames at t = -1.5, -1.0, -0.5 and 0 s (log indices 0,
+    5, 10, 15; the current frame included) interpolated linearly (heading as an angle) and
+    sampled at np.arange(-1.5, 0, 0.1)[:-1]: 14 samples, t = -1.5 .. -0.2 s. The 10 Hz log
+    between the frames is not read; steering, yaw rate and yaw acceleration are 0."""
+    assert HC_PAST_TIMES_US == tuple(range(-1_500_000, -100_000, 100_000)) and NUM_HISTORY_COMFORT == 14
+    bd = straight_road(10.0, lanes=1)
+    rng = np.random.default_rng(0)
+    pose, vel, acc = bd.ego_pose.copy(), bd.ego_vel.copy(), rng.normal(0, 5, (NUM_LOG, 2))  # noise between frames
+    acc[[0, 5, 10, 15], 0] = [1.0, 2.0, -1.0, 3.0]
+    vel[[0, 5, 10, 15], 1] = [0.0, 0.5, 0.5, 0.0]
+    pose[[0, 5, 10, 15], 2] = [3.0, -3.1, -3.0, -3.0]  # across +-pi: through pi, not through 0
+    bd.set_ego_log(pose, vel, acc, yaw_rate=np.full(NUM_LOG, 0.7), steering=np.full(NUM_LOG, 0.2))
+    past = past_states(stack_scenes([bd]))[0].numpy()  # [14, 11]
+    assert past.shape == (14, 11)
+    a_x = [1.0, 1.2, 1.4, 1.6, 1.8, 2.0, 1.4, 0.8, 0.2, -0.4, -1.0, -0.2, 0.6, 1.4]  # -0.4 .. -0.2 s: toward frame t = 0
+    np.testing.assert_allclose(past[:, 5], a_x, atol=1e-12)
+    np.testing.assert_allclose(past[:, 4], [0.0, 0.1, 0.2, 0.3, 0.4] + [0.5] * 6 + [0.4, 0.3, 0.2], atol=1e-12)
+    np.testing.assert_allclose(past[:, 0], pose[0, 0] + 10.0 * 0.1 * np.arange(14), atol=1e-5)  # constant 10 m/s
+    step = (2 * math.pi - 6.1) / 5  # 3.0 -> 2 pi - 3.1 unwrapped
+    heading = np.angle(np.exp(1j * (3.0 + step * np.arange(6))))
+    np.testing.assert_allclose(past[:6, 2], heading, atol=1e-6)
+    assert np.all(np.abs(past[1:5, 2]) > 3.0)
+    assert np.all(past[:, 7:] == 0.0)  # steering angle and rate, yaw rate and acceleration
+
+
+def test_hc_misses_a_brake_pulse_between_2hz_frames():
+    """A -8 m/s^2 pulse in the 10 Hz log at t = -0.9 .. -0.6 s falls between NAVSIM's 2 Hz
+    frames (-1.0 and -0.5 s): HC does not see it (it did when idol-rl read the 10 Hz log,
+    scorer rules <= 3). The same pulse over the frame at -0.5 s makes HC 0."""
+    for pulse, hc in ((slice(6, 10), 1.0), (slice(8, 13), 0.0)):
+        bd = straight_road(10.0, lanes=1)
+        acc = np.zeros((NUM_LOG, 2))
+        acc[pulse, 0] = -8.0
+        bd.set_ego_log(bd.ego_pose, bd.ego_vel, acc)
+        assert score_both("v2", bd, constant_plan(10.0))["hc"] == (hc, hc)
 
 
 def test_lane_offset_held_is_lk_zero():

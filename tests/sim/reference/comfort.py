@@ -7,6 +7,7 @@ results rounded to 8 decimals, headings unwrapped), as SCORER.md section 2 says.
 from __future__ import annotations
 
 import numpy as np
+from scipy.interpolate import interp1d
 from scipy.signal import savgol_filter
 
 from idol_rl.data import keys
@@ -74,19 +75,21 @@ def comfort_v1(states: np.ndarray) -> float:
 
 
 def past_ego_series(ego: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Logged ego at t = -1.5 .. -0.2 s (14 samples): heading, a_x, a_y, yaw rate, yaw acceleration.
+    """The human's past as NAVSIM's HC reads it: heading, a_x, a_y, yaw rate, yaw acceleration
+    at t = -1.5 .. -0.2 s (14 samples).
 
-    Yaw rate and yaw acceleration are 0, as in the tracker's start state: NAVSIM's ego states
-    from the log carry no angular velocity or acceleration.
+    NAVSIM keeps the 2 Hz log frames at t = -1.5, -1.0, -0.5, 0 s (get_ego_past_trajectory(0,
+    1.5)), interpolates them as nuPlan's InterpolatedTrajectory (interp1d over time; heading
+    np.unwrap-ped, then wrapped to [-pi, pi)) and samples np.arange(start, end, 0.1 s)[:-1].
+    Yaw rate and yaw acceleration are 0: NAVSIM's ego states from the log carry none.
     """
-    lo, hi = keys.CURRENT_INDEX - 15, keys.CURRENT_INDEX - 1  # log indices of -1.5 s and -0.1 s
-    return (
-        ego["pose"][lo:hi, 2],
-        ego["acceleration"][lo:hi, 0],
-        ego["acceleration"][lo:hi, 1],
-        np.zeros(hi - lo),
-        np.zeros(hi - lo),
-    )
+    log_us = np.round((np.arange(keys.NUM_LOG) - keys.CURRENT_INDEX) * keys.DT * 1e6).astype(np.int64)
+    frames = np.flatnonzero((log_us >= -1_500_000) & (log_us <= 0) & (log_us % 500_000 == 0))
+    times = np.arange(log_us[frames[0]], log_us[frames[-1]], 100_000, dtype=np.int64)[:-1]
+    linear = interp1d(log_us[frames], ego["acceleration"][frames, :2], axis=0)(times)
+    heading = interp1d(log_us[frames], np.unwrap(ego["pose"][frames, 2]))(times)
+    heading = (heading + np.pi) % (2 * np.pi) - np.pi
+    return heading, linear[:, 0], linear[:, 1], np.zeros(len(times)), np.zeros(len(times))
 
 
 def history_comfort(states: np.ndarray, ego: dict) -> float:

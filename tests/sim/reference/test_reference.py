@@ -10,6 +10,7 @@ from scipy.signal import savgol_filter
 from idol_rl.data import keys, validate
 from tests.sim.reference import aggregate, score_reference, score_reference_human_filtered, simulate_reference
 from tests.sim.reference import scorer as ref
+from tests.sim.reference.comfort import past_ego_series
 from tests.sim.reference.geometry import build_geometry, ego_geometry, scene_arrays
 from tests.sim.reference.scenes import (
     LOG_T,
@@ -471,6 +472,19 @@ def test_hc_sees_the_logged_past():
     scene = make_scene(ego_acceleration=accel)
     assert score(scene, constant_speed_plan(10.0), version="v2")["hc"] == 0.0
     assert score(make_scene(), constant_speed_plan(10.0), version="v2")["hc"] == 1.0
+
+
+def test_hc_past_reads_only_the_2hz_frames():
+    # NAVSIM's past: the frames at -1.5, -1.0, -0.5, 0 s interpolated to -1.5 .. -0.2 s; a pulse
+    # between two frames is not seen, the frame at t = 0 is (it pulls -0.4 .. -0.2 s).
+    accel = np.zeros((keys.NUM_LOG, 2))
+    accel[keys.CURRENT_INDEX - 9 : keys.CURRENT_INDEX - 5, 0] = -8.0
+    accel[keys.CURRENT_INDEX, 0] = 1.0
+    ego = scene_arrays(make_scene(ego_acceleration=accel))["world"]["ego"]
+    heading, ax, ay, w, alpha = past_ego_series(ego)
+    assert len(ax) == 14
+    np.testing.assert_allclose(ax, [0.0] * 11 + [0.2, 0.4, 0.6], atol=1e-6)
+    assert not (w.any() or alpha.any() or ay.any())
 
 
 def test_hc_shifts_accelerations_to_the_box_centre():
