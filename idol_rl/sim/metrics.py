@@ -5,12 +5,22 @@ sub-metric (before EP normalisation and aggregation) as [B, P] tensors. Each pro
 measured on its own (its own NC and TTC ignore lists of not-at-fault objects, kept apart as
 in NAVSIM), so metrics of a candidate never depend on the other candidates of the batch
 (SCORER.md section 2b).
+
+Each metric has its own function, named after NAVSIM's ``PDMScorer._calculate_*``:
+:func:`no_at_fault_collisions`, :func:`drivable_area_compliance`,
+:func:`driving_direction_compliance`, :func:`traffic_light_compliance`,
+:func:`ego_progress_raw`, :func:`time_to_collision`, :func:`lane_keeping`,
+:func:`history_comfort` and :func:`extended_comfort` (v1 comfort:
+:func:`idol_rl.sim.comfort.comfort_v1`). They share the per-step ego geometry
+(:class:`EgoGeometry`, :func:`ego_geometry`) and, for NC and TTC, the ego / object pairs that
+may touch (:class:`ObjectPairs`, :func:`object_pairs`), each computed once.
 """
 
 from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -23,8 +33,9 @@ from idol_rl.data.keys import (
     EGO_LENGTH,
     EGO_WIDTH,
     NUM_LOG,
+    PLAN_STRIDE,
 )
-from idol_rl.sim.comfort import comfort_v1, extended_comfort, history_comfort
+from idol_rl.sim import comfort
 from idol_rl.sim.geometry import (
     angle_to,
     box_corners,
@@ -127,243 +138,390 @@ def measure(
         dict of [B, P] float tensors: nc, dac, ttc, progress (raw, m), and comfort (v1) or
         ddc, tlc, lk, hc and, with ``previous_states``, ec (v2).
     """
-    b, p, t_len, _ = states.shape
-    dtype, device = states.dtype, states.device
-    full = states
-    # Geometry in float32 (cm-level decisions need no more); comfort keeps the full dtype.
-    states = states.float()
-    gdtype = torch.float32
-    centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
-    scene_idx = torch.arange(b, device=device)[:, None, None].expand(b, p, t_len)
-    speed = torch.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y])  # [B, P, T]
-    ego_u = torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # [B, P, T, 2]
-    rear = states[..., :2]
+    dtype = states.dtype
+    geo = ego_geometry(version, index, states)
+    pairs = object_pairs(version, scenes, index, geo)
+    out = {
+        "nc": no_at_fault_collisions(geo, pairs).to(dtype),
+        "ttc": time_to_collision(geo, pairs).to(dtype),
+        "dac": drivable_area_compliance(geo).to(dtype),
+        "progress": ego_progress_raw(scenes, states),
+    }
+    if version == "v1":
+        out["comfort"] = comfort.comfort_v1(states).to(dtype)
+        return out
+    out["ddc"] = driving_direction_compliance(geo)
+    out["tlc"] = traffic_light_compliance(scenes, geo).to(dtype)
+    out["lk"] = lane_keeping(geo).to(dtype)
+    out["hc"] = history_comfort(scenes, states).to(dtype)
+    if previous_states is not None:
+        out["ec"] = extended_comfort(states, previous_states).to(dtype)
+    return out
 
-    # ---------------- ego-area flags (section 1) ------------------------------------
+
+# ---------------- shared per-step geometry (section 1) --------------------------------------
+@dataclass
+class EgoGeometry:
+    """The ego boxes of P simulated proposals per scene at every step, with the ego-area
+    flags every proposal needs. Float32 (cm-level decisions need no more; progress and comfort
+    read the states in their own dtype). Shapes [B, P, T, ...]."""
+
+    centre: torch.Tensor  # [B, P, T, 2] box centre
+    heading: torch.Tensor  # [B, P, T]
+    corners: torch.Tensor  # [B, P, T, 4, 2], the front bumper from corner 0 to corner 3
+    ego_u: torch.Tensor  # [B, P, T, 2] heading unit vector
+    rear: torch.Tensor  # [B, P, T, 2] rear axle
+    speed: torch.Tensor  # [B, P, T] m/s
+    non_drivable: torch.Tensor  # [B, P, T] fewer than 4 corners in the drivable area
+    # v2 only (DDC, LK): the centre's relations to the route, else None
+    on_route: torch.Tensor | None = None  # [B, P, T] centre in an on-route lane
+    near_route: torch.Tensor | None = None  # [B, P, T] centre within LK's distance of the route
+    centre_in_intersection: torch.Tensor | None = None  # [B, P, T]
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """(B, P, T)."""
+        return tuple(self.heading.shape)
+
+    def step_index(self, ib: torch.Tensor, ip: torch.Tensor, it: torch.Tensor) -> torch.Tensor:
+        """Flat indices into [B x P x T] of ego steps (scene, proposal, step)."""
+        _, p, t = self.shape
+        return (ib * p + ip) * t + it
+
+
+def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeometry:
+    """:class:`EgoGeometry` of states [B, P, T, 11] (v2: with the centre's route relations)."""
+    b, p, t_len, _ = states.shape
+    states = states.float()
+    centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
+    flat_scene = torch.arange(b, device=states.device)[:, None, None].expand(b, p, t_len).reshape(-1)
     # DAC needs every corner's drivability; the lane and intersection flags matter only at
-    # the steps where NC or TTC meets an object, so they are looked up there (below).
-    flat_scene = scene_idx.reshape(-1)
+    # the steps where NC or TTC meets an object, so they are looked up there (area_flags).
     qc = index.query(corners.reshape(-1, 2), flat_scene.repeat_interleave(4))
-    non_drivable = qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4  # [B, P, T]
+    geo = EgoGeometry(
+        centre=centre,
+        heading=heading,
+        corners=corners,
+        ego_u=torch.stack([torch.cos(heading), torch.sin(heading)], -1),
+        rear=states[..., :2],
+        speed=torch.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y]),
+        non_drivable=qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4,
+    )
     if version == "v2":  # DDC and LK need the centre's route relations
         qp = index.query(centre.reshape(-1, 2), flat_scene, route=True)
-        on_route = qp.on_route.reshape(b, p, t_len)
-        near_route = qp.near_route.reshape(b, p, t_len)
-        centre_in_intersection = qp.intersection.reshape(b, p, t_len)
-        oncoming = ~on_route
+        geo.on_route = qp.on_route.reshape(b, p, t_len)
+        geo.near_route = qp.near_route.reshape(b, p, t_len)
+        geo.centre_in_intersection = qp.intersection.reshape(b, p, t_len)
+    return geo
 
-    def area_flags(steps, scene):
-        """multiple_lanes and rear axle in an intersection at flat ego steps ``steps`` [N]
-        (of scenes ``scene`` [N])."""
-        c = corners.reshape(-1, 4, 2).index_select(0, steps)  # [N, 4, 2]
-        q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True)
-        per_lane = q_lane.lane.reshape(steps.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
-        multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
-        rear_in = index.query(rear.reshape(-1, 2).index_select(0, steps), scene, corridors=False).intersection
-        return multiple, rear_in
 
-    out: dict[str, torch.Tensor] = {}
+def area_flags(index: MapIndex, geo: EgoGeometry, steps: torch.Tensor, scene: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """multiple_lanes and rear axle in an intersection at flat ego steps ``steps`` [N] (of
+    scenes ``scene`` [N])."""
+    c = geo.corners.reshape(-1, 4, 2).index_select(0, steps)  # [N, 4, 2]
+    q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True)
+    per_lane = q_lane.lane.reshape(steps.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
+    multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
+    rear_in = index.query(geo.rear.reshape(-1, 2).index_select(0, steps), scene, corridors=False).intersection
+    return multiple, rear_in
 
-    # ---------------- objects ---------------------------------------------------------
-    ttc_steps = t_len if version == "v1" else t_len - TTC_OFFSETS[-1]
-    obj = scenes["world", "objects"]
-    m = obj["pose"].shape[1]
-    last_log = CURRENT_INDEX + max(t_len - 1, ttc_steps - 1 + TTC_OFFSETS[-1])
+
+def _take(x: torch.Tensor, i: torch.Tensor, lead: int = 3) -> torch.Tensor:
+    """Rows ``i`` of ``x`` with its ``lead`` leading dimensions flattened (index_select is
+    several times faster than multi-index gathers on these lists)."""
+    return x.reshape(-1, *x.shape[lead:]).index_select(0, i)
+
+
+# ---------------- objects: the pairs NC and TTC test -----------------------------------------
+@dataclass
+class ObjectPairs:
+    """The scenes' objects over the horizon (log steps from t = 0) and the ego / object pairs
+    whose boxes may touch, found once for NC and TTC (circumscribed-circle screening).
+
+    Pairs are index lists (scene, proposal, step, object) of equal length, in no particular
+    order; object samples are addressed by flat indices into [B x M x H]."""
+
+    num_objects: int  # M
+    horizon: int  # H log steps from t = 0
+    ttc_steps: int  # TTC's steps t = 0 .. ttc_steps - 1
+    pose: torch.Tensor  # [B x M x H, 3] box centre and heading
+    u: torch.Tensor  # [B x M x H, 2] heading unit vector
+    length: torch.Tensor  # [B x M]
+    width: torch.Tensor  # [B x M]
+    is_static: torch.Tensor  # [B x M] not an agent, or stopped at its first appearance
+    penalty: torch.Tensor  # [B x M] NC at fault: 0 (vehicle, pedestrian, bicycle) or 0.5
+    nc: tuple[torch.Tensor, ...]  # (ib, ip, it, im): ego box at t near the object at t
+    # per TTC offset k: (k, the shifted ego centres [B, P, ttc_steps, 2], (ib, ip, it, im)
+    # near the object at t + k)
+    ttc: list[tuple[int, torch.Tensor, tuple[torch.Tensor, ...]]]
+    multiple_lanes: torch.Tensor  # [B x P x T] at the steps some pair needs, else False
+    fault_area: torch.Tensor  # [B x P x T] multiple_lanes | non_drivable | rear axle in an intersection
+
+    def sample(self, ib: torch.Tensor, im: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """Flat indices into [B x M x H] of object ``im`` of scene ``ib`` at log step ``step``."""
+        return (ib * self.num_objects + im) * self.horizon + step
+
+
+def ttc_steps(version: str, t_len: int) -> int:
+    """TTC's steps: every step (v1), the steps whose furthest offset stays in the horizon (v2)."""
+    return t_len if version == "v1" else t_len - TTC_OFFSETS[-1]
+
+
+def object_pairs(version: str, scenes: TensorDictBase, index: MapIndex, geo: EgoGeometry) -> ObjectPairs | None:
+    """:class:`ObjectPairs` of the scenes' objects against ``geo``; None without objects."""
+    b, p, t_len = geo.shape
+    n_ttc = ttc_steps(version, t_len)
+    last_log = CURRENT_INDEX + max(t_len - 1, n_ttc - 1 + TTC_OFFSETS[-1])
     if last_log >= NUM_LOG:
         raise ValueError(f"the object log ends at index {NUM_LOG - 1}; TTC needs index {last_log}")
-    nc = torch.ones(b, p, dtype=gdtype, device=device)
-    ttc = torch.ones(b, p, dtype=gdtype, device=device)
-    if m:
-        o_pose = obj["pose"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H, 3]
-        o_valid = obj["valid"][:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H]
-        o_size = obj["size"].to(gdtype)  # [B, M, 3]
-        o_vel = obj["velocity"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]
-        o_u = torch.stack([torch.cos(o_pose[..., 2]), torch.sin(o_pose[..., 2])], -1)  # [B, M, H, 2]
-        seen = o_valid.any(-1)
-        first = torch.where(seen, o_valid.float().argmax(-1), torch.zeros_like(o_valid[..., 0], dtype=torch.long))  # [B, M]
-        first_speed = torch.linalg.vector_norm(torch.gather(o_vel, 2, first[..., None, None].expand(b, m, 1, 2))[:, :, 0], dim=-1)
-        # "Stopped" is decided once, at the object's first appearance in the horizon (NAVSIM
-        # keeps the first-seen tracked object per token); geometry uses the current box.
-        is_static = ~obj["is_agent"] | (first_speed <= TRACK_STOPPED_SPEED)  # [B, M]
-        agent_class = torch.zeros_like(obj["is_agent"])
-        for c in AGENT_CLASSES:
-            agent_class |= obj["class"] == int(c)
-        penalty = torch.where(agent_class, torch.zeros_like(nc[:, :1]), torch.full_like(nc[:, :1], 0.5))  # [B, M]
-        o_len, o_wid = o_size[..., 0], o_size[..., 1]
+    obj = scenes["world", "objects"]
+    m = obj["pose"].shape[1]
+    if not m:
+        return None
+    gdtype, device = geo.centre.dtype, geo.centre.device
+    o_pose = obj["pose"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H, 3]
+    o_valid = obj["valid"][:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H]
+    o_size = obj["size"].to(gdtype)  # [B, M, 3]
+    o_vel = obj["velocity"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]
+    o_u = torch.stack([torch.cos(o_pose[..., 2]), torch.sin(o_pose[..., 2])], -1)  # [B, M, H, 2]
+    seen = o_valid.any(-1)
+    first = torch.where(seen, o_valid.float().argmax(-1), torch.zeros_like(o_valid[..., 0], dtype=torch.long))  # [B, M]
+    first_speed = torch.linalg.vector_norm(torch.gather(o_vel, 2, first[..., None, None].expand(b, m, 1, 2))[:, :, 0], dim=-1)
+    # "Stopped" is decided once, at the object's first appearance in the horizon (NAVSIM
+    # keeps the first-seen tracked object per token); geometry uses the current box.
+    is_static = ~obj["is_agent"] | (first_speed <= TRACK_STOPPED_SPEED)  # [B, M]
+    agent_class = torch.zeros_like(obj["is_agent"])
+    for c in AGENT_CLASSES:
+        agent_class |= obj["class"] == int(c)
+    one = torch.ones(b, 1, dtype=gdtype, device=device)
+    penalty = torch.where(agent_class, torch.zeros_like(one), torch.full_like(one, 0.5))  # [B, M]
+    o_len, o_wid = o_size[..., 0], o_size[..., 1]
 
-        # Circumscribed-circle screening: only pairs that can touch get the exact tests.
-        ego_radius = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2)
-        reach = ego_radius + torch.hypot(o_len, o_wid) / 2 + 1e-3  # [B, M]
+    # Circumscribed-circle screening: only pairs that can touch get the exact tests.
+    ego_radius = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2)
+    reach = ego_radius + torch.hypot(o_len, o_wid) / 2 + 1e-3  # [B, M]
 
-        def candidate_pairs(ego_xy, t0, steps):
-            """(b, p, t, m) index lists of ego boxes at ``ego_xy`` [B, P, steps, 2] near
-            objects at log steps t0 .. t0 + steps - 1 (in no particular order)."""
-            oc = o_pose[:, :, t0 : t0 + steps, :2]  # [B, M, steps, 2]
-            ov = o_valid[:, :, t0 : t0 + steps]
-            # First (proposal, object) pairs whose tracks' bounding boxes come within reach,
-            # then their steps one by one.
-            inf = torch.full_like(oc, float("inf"))
-            o_lo, o_hi = torch.where(ov[..., None], oc, inf).amin(2), torch.where(ov[..., None], oc, -inf).amax(2)  # [B, M, 2]
-            e_lo, e_hi = ego_xy.amin(2), ego_xy.amax(2)  # [B, P, 2]
-            gap = (o_lo[:, None] - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi[:, None]).clamp_min(0)  # [B, P, M, 2]
-            tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2)[:, None, :]).nonzero(as_tuple=True)
-            bm = tb * m + tm
-            d = ego_xy.reshape(b * p, steps, 2).index_select(0, tb * p + tp) - oc.reshape(b * m, steps, 2).index_select(0, bm)  # [N, steps, 2]
-            near = ((d * d).sum(-1) <= (reach**2).reshape(-1).index_select(0, bm)[:, None]) & ov.reshape(b * m, steps).index_select(0, bm)
-            i, it = near.nonzero(as_tuple=True)
-            return tb[i], tp[i], it, tm[i]
+    def candidate_pairs(ego_xy, t0, steps):
+        """(b, p, t, m) index lists of ego boxes at ``ego_xy`` [B, P, steps, 2] near
+        objects at log steps t0 .. t0 + steps - 1 (in no particular order)."""
+        oc = o_pose[:, :, t0 : t0 + steps, :2]  # [B, M, steps, 2]
+        ov = o_valid[:, :, t0 : t0 + steps]
+        # First (proposal, object) pairs whose tracks' bounding boxes come within reach,
+        # then their steps one by one.
+        inf = torch.full_like(oc, float("inf"))
+        o_lo, o_hi = torch.where(ov[..., None], oc, inf).amin(2), torch.where(ov[..., None], oc, -inf).amax(2)  # [B, M, 2]
+        e_lo, e_hi = ego_xy.amin(2), ego_xy.amax(2)  # [B, P, 2]
+        gap = (o_lo[:, None] - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi[:, None]).clamp_min(0)  # [B, P, M, 2]
+        tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2)[:, None, :]).nonzero(as_tuple=True)
+        bm = tb * m + tm
+        d = ego_xy.reshape(b * p, steps, 2).index_select(0, tb * p + tp) - oc.reshape(b * m, steps, 2).index_select(0, bm)  # [N, steps, 2]
+        near = ((d * d).sum(-1) <= (reach**2).reshape(-1).index_select(0, bm)[:, None]) & ov.reshape(b * m, steps).index_select(0, bm)
+        i, it = near.nonzero(as_tuple=True)
+        return tb[i], tp[i], it, tm[i]
 
-        nc_pairs = candidate_pairs(centre, 0, t_len)
-        direction = ego_u[:, :, :ttc_steps]  # [B, P, Tt, 2]
-        ttc_pairs = []
-        for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
-            shift = centre[:, :, :ttc_steps] + direction * (speed[:, :, :ttc_steps, None] * (k * 0.1))
-            ttc_pairs.append((k, shift, candidate_pairs(shift, k, ttc_steps)))
-        # Pairs address ego steps and object samples by flat indices (index_select is several
-        # times faster than multi-index gathers on these lists).
-        h_obj = o_pose.shape[2]
-        ego_step = lambda ib, ip, it: (ib * p + ip) * t_len + it  # noqa: E731
-        take = lambda x, i, lead=3: x.reshape(-1, *x.shape[lead:]).index_select(0, i)  # noqa: E731
-        o_flat = o_pose.reshape(b * m * h_obj, 3)
-        o_u_flat = o_u.reshape(b * m * h_obj, 2)
-        # The lane / intersection flags at every ego step some pair needs, looked up once.
-        needed = torch.unique(torch.cat([ego_step(*nc_pairs[:3])] + [ego_step(*pairs[:3]) for _, _, pairs in ttc_pairs]))
-        multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
-        rear_in_intersection = torch.zeros_like(multiple_lanes)
-        if needed.numel():
-            multiple_lanes[needed], rear_in_intersection[needed] = area_flags(needed, needed // (p * t_len))
-        fault_area = multiple_lanes | non_drivable.reshape(-1) | rear_in_intersection  # [B x P x T] flat
+    nc_pairs = candidate_pairs(geo.centre, 0, t_len)
+    direction = geo.ego_u[:, :, :n_ttc]  # [B, P, Tt, 2]
+    ttc_pairs = []
+    for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
+        shift = geo.centre[:, :, :n_ttc] + direction * (geo.speed[:, :, :n_ttc, None] * (k * 0.1))
+        ttc_pairs.append((k, shift, candidate_pairs(shift, k, n_ttc)))
+    # The lane / intersection flags at every ego step some pair needs, looked up once.
+    needed = torch.unique(torch.cat([geo.step_index(*nc_pairs[:3])] + [geo.step_index(*pairs[:3]) for _, _, pairs in ttc_pairs]))
+    multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
+    rear_in_intersection = torch.zeros_like(multiple_lanes)
+    if needed.numel():
+        multiple_lanes[needed], rear_in_intersection[needed] = area_flags(index, geo, needed, needed // (p * t_len))
+    return ObjectPairs(
+        num_objects=m,
+        horizon=o_pose.shape[2],
+        ttc_steps=n_ttc,
+        pose=o_pose.reshape(-1, 3),
+        u=o_u.reshape(-1, 2),
+        length=o_len.reshape(-1),
+        width=o_wid.reshape(-1),
+        is_static=is_static.reshape(-1),
+        penalty=penalty.reshape(-1),
+        nc=nc_pairs,
+        ttc=ttc_pairs,
+        multiple_lanes=multiple_lanes,
+        fault_area=multiple_lanes | geo.non_drivable.reshape(-1) | rear_in_intersection,
+    )
 
-        # NC over steps 0..T-1: the ego box against the object boxes of the same step.
-        ib, ip, it, im = nc_pairs
-        es, bm = ego_step(ib, ip, it), ib * m + im
-        o_i = bm * h_obj + it
-        o_sel = o_flat.index_select(0, o_i)
-        o_xy, o_h = o_sel[:, :2], o_sel[:, 2]
-        lw = (o_len.reshape(-1).index_select(0, bm), o_wid.reshape(-1).index_select(0, bm))
-        e_c, e_h = take(centre, es), take(heading, es)
-        touch = boxes_intersect_u(e_c, take(ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy, o_u_flat.index_select(0, o_i), *lw)
-        ego_stopped = take(speed, es) <= EGO_STOPPED_SPEED
-        behind = angle_to(take(rear, es), e_h, o_xy) > BEHIND_ANGLE
-        c_front = take(corners, es)  # [N, 4, 2]
-        front = segment_intersects_box(c_front[:, 0], c_front[:, 3], o_xy, o_h, *lw)
-        lateral_fault = multiple_lanes.index_select(0, es) | take(non_drivable, es)
-        fault = ~ego_stopped & (is_static.reshape(-1).index_select(0, bm) | (~behind & (front | lateral_fault)))
-        # Per (proposal, object): the first not-at-fault contact; at-fault contacts before it
-        # count (sparse over the contact pairs, not a dense [B, P, T, M] grid).
-        pair_bpm = (ib * p + ip) * m + im
-        first_nf = torch.full((b * p * m,), t_len, dtype=torch.long, device=device)
-        nf = touch & ~fault
-        first_nf.scatter_reduce_(0, pair_bpm[nf], it[nf], reduce="amin")
-        counted = touch & fault & (it < first_nf[pair_bpm])
-        nc = torch.ones(b * p, dtype=gdtype, device=device)
-        nc.scatter_reduce_(0, (ib * p + ip)[counted], penalty.reshape(-1)[bm[counted]], reduce="amin")
-        nc = nc.reshape(b, p)
 
-        # TTC keeps its own ignore list, empty at the start of each proposal (NAVSIM's
-        # _calculate_ttc: steps outer, offsets inner): an object found not at fault at
-        # (t, k) is skipped at every later (step, offset) in that order; an at-fault contact
-        # before it counts. NC's list does not reach TTC.
-        n_off = len(TTC_OFFSETS)
-        t_pair, t_order, t_fault = [], [], []
-        for j, (k, shift, (ib, ip, it, im)) in enumerate(ttc_pairs):
-            es, bm = ego_step(ib, ip, it), ib * m + im
-            o_i = bm * h_obj + it + k
-            o_xy = o_flat.index_select(0, o_i)[:, :2]
-            inter = boxes_intersect_u(
-                take(shift, (ib * p + ip) * ttc_steps + it), take(ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy,
-                o_u_flat.index_select(0, o_i), o_len.reshape(-1).index_select(0, bm), o_wid.reshape(-1).index_select(0, bm),
-            )
-            ang = angle_to(take(rear, es), take(heading, es), o_xy)
-            fault = (ang < AHEAD_ANGLE) | (fault_area.index_select(0, es) & (ang <= BEHIND_ANGLE))
-            checked = inter & (take(speed, es) >= TTC_STOPPED_SPEED)  # a slow ego: skipped, not listed
-            t_pair.append(((ib * p + ip) * m + im)[checked])
-            t_order.append((it * n_off + j)[checked])
-            t_fault.append(fault[checked])
-        t_pair, t_order, t_fault = torch.cat(t_pair), torch.cat(t_order), torch.cat(t_fault)
-        first_nf_ttc = torch.full((b * p * m,), ttc_steps * n_off, dtype=torch.long, device=device)
-        first_nf_ttc.scatter_reduce_(0, t_pair[~t_fault], t_order[~t_fault], reduce="amin")
-        ok = t_fault & (t_order < first_nf_ttc.index_select(0, t_pair))
-        hit = torch.zeros(b * p, dtype=torch.bool, device=device)
-        hit[t_pair[ok] // m] = True
-        hit = hit.reshape(b, p)
-        ttc = torch.where(hit, torch.zeros_like(ttc), ttc)
-    out["nc"] = nc.to(dtype)
-    out["ttc"] = ttc.to(dtype)
-    out["dac"] = (~non_drivable.any(-1)).to(dtype)
+# ---------------- the multiplicative metrics ------------------------------------------------
+def no_at_fault_collisions(geo: EgoGeometry, pairs: ObjectPairs | None) -> torch.Tensor:
+    """NC [B, P] (float32): the ego box against the object boxes of the same step, steps
+    0 .. T-1 (NAVSIM ``_calculate_no_at_fault_collision``). Each (proposal, object)'s first
+    not-at-fault contact puts the object on the proposal's ignore list; at-fault contacts
+    before it count: 0 for an agent class, 0.5 for a static class; NC is the minimum."""
+    b, p, t_len = geo.shape
+    if pairs is None:
+        return torch.ones(b, p, dtype=geo.centre.dtype, device=geo.centre.device)
+    m = pairs.num_objects
+    ib, ip, it, im = pairs.nc
+    es, bm = geo.step_index(ib, ip, it), ib * m + im
+    o_i = pairs.sample(ib, im, it)
+    o_sel = pairs.pose.index_select(0, o_i)
+    o_xy, o_h = o_sel[:, :2], o_sel[:, 2]
+    lw = (pairs.length.index_select(0, bm), pairs.width.index_select(0, bm))
+    e_c, e_h = _take(geo.centre, es), _take(geo.heading, es)
+    touch = boxes_intersect_u(e_c, _take(geo.ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy, pairs.u.index_select(0, o_i), *lw)
+    ego_stopped = _take(geo.speed, es) <= EGO_STOPPED_SPEED
+    behind = angle_to(_take(geo.rear, es), e_h, o_xy) > BEHIND_ANGLE
+    c_front = _take(geo.corners, es)  # [N, 4, 2]
+    front = segment_intersects_box(c_front[:, 0], c_front[:, 3], o_xy, o_h, *lw)
+    lateral_fault = pairs.multiple_lanes.index_select(0, es) | _take(geo.non_drivable, es)
+    fault = ~ego_stopped & (pairs.is_static.index_select(0, bm) | (~behind & (front | lateral_fault)))
+    # Per (proposal, object): the first not-at-fault contact; at-fault contacts before it
+    # count (sparse over the contact pairs, not a dense [B, P, T, M] grid).
+    pair_bpm = (ib * p + ip) * m + im
+    first_nf = torch.full((b * p * m,), t_len, dtype=torch.long, device=ib.device)
+    nf = touch & ~fault
+    first_nf.scatter_reduce_(0, pair_bpm[nf], it[nf], reduce="amin")
+    counted = touch & fault & (it < first_nf[pair_bpm])
+    nc = torch.ones(b * p, dtype=geo.centre.dtype, device=ib.device)
+    nc.scatter_reduce_(0, (ib * p + ip)[counted], pairs.penalty[bm[counted]], reduce="amin")
+    return nc.reshape(b, p)
 
-    # ---------------- progress ---------------------------------------------------------
-    # The route with its straight runs merged (10 um, as the map index): the projection
-    # then scans tens of segments instead of hundreds.
-    route, rvalid = route_polyline(scenes, dtype)
-    centre_full = ego_boxes(full[:, :, [0, -1]])[0]  # progress in full precision [B, P, 2, 2]
-    # Every proposal of a scene starts from the same logged state: project its start once.
-    start = route_arclength(centre_full[:, :1, 0], route, rvalid)  # [B, 1]
-    end = route_arclength(centre_full[:, :, 1], route, rvalid)  # [B, P]
-    out["progress"] = (end - start).clamp_min(0.0)
 
-    if version == "v1":
-        out["comfort"] = comfort_v1(full).to(dtype)
-        return out
+def drivable_area_compliance(geo: EgoGeometry) -> torch.Tensor:
+    """DAC [B, P] (bool): every corner in the drivable area at every step."""
+    return ~geo.non_drivable.any(-1)
 
-    # ---------------- v2: DDC, TLC, LK, HC, EC -----------------------------------------
-    step = torch.linalg.vector_norm(torch.diff(centre, dim=2), dim=-1)  # [B, P, T-1]
+
+def driving_direction_compliance(geo: EgoGeometry) -> torch.Tensor:
+    """DDC [B, P] (float32, v2): the largest centre progress against the route's direction
+    over any window of 1 s: < 2 m -> 1, < 6 m -> 0.5, else 0. Steps inside an intersection
+    count no progress."""
+    step = torch.linalg.vector_norm(torch.diff(geo.centre, dim=2), dim=-1)  # [B, P, T-1]
     step = torch.cat([torch.zeros_like(step[..., :1]), step], -1)
-    step = torch.where(oncoming & ~centre_in_intersection, step, torch.zeros_like(step))
+    step = torch.where(~geo.on_route & ~geo.centre_in_intersection, step, torch.zeros_like(step))
     csum = torch.cumsum(step, -1)
     lagged = torch.cat([torch.zeros_like(csum[..., : DDC_HORIZON + 1]), csum[..., : -(DDC_HORIZON + 1)]], -1)
     window = (csum - lagged).amax(-1)
-    out["ddc"] = torch.where(
+    return torch.where(
         window < DDC_COMPLIANCE, torch.ones_like(window), torch.where(window < DDC_VIOLATION, torch.full_like(window, 0.5), torch.zeros_like(window))
     )
 
-    lights = scenes["world", "lights"]
-    tlc = torch.ones(b, p, dtype=dtype, device=device)
-    if lights["polygon"].shape[1]:
-        active = lights["valid"] & lights["on_route"] & (lights["vertex_valid"].long().sum(-1) >= 3)  # [B, C]
-        red = lights["red"][:, :, torch.arange(t_len, device=device) // 5] & active[..., None]  # [B, C, T]
-        if bool(red.any()):
-            verts = lights["polygon"].to(gdtype)  # [B, C, V, 2]
-            vval = lights["vertex_valid"]
-            big = torch.finfo(gdtype).max
-            lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
-            hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
-            # Screen (proposal, step, light) triples by the ego's circumscribed circle against
-            # the light polygon's bounding box, then test the few candidates exactly.
-            gap = (torch.maximum(lo[:, None, None] - centre[:, :, :, None], torch.zeros_like(lo[:, None, None]))
-                   + torch.maximum(centre[:, :, :, None] - hi[:, None, None], torch.zeros_like(lo[:, None, None])))
-            near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
-            near &= red.transpose(1, 2)[:, None]
-            ib, ip, it, ic = near.nonzero(as_tuple=True)
-            # The ego box against the polygon's bounding box (separating axes), then exactly.
-            box_c, box_size = (lo + hi) / 2, hi - lo  # [B, C, 2]
-            axis_x = torch.zeros_like(box_c[ib, ic])
-            axis_x[:, 0] = 1.0
-            maybe = boxes_intersect_u(
-                centre[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, box_c[ib, ic], axis_x, box_size[ib, ic, 0], box_size[ib, ic, 1]
-            )
-            ib, ip, it, ic = ib[maybe], ip[maybe], it[maybe], ic[maybe]
-            touch = box_intersects_polygon(centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic])
-            bad = torch.zeros(b, p, dtype=torch.bool, device=device)
-            bad[ib[touch], ip[touch]] = True
-            tlc = torch.where(bad, torch.zeros_like(tlc), tlc)
-    out["tlc"] = tlc
 
-    counter = torch.zeros(b, p, dtype=torch.long, device=device)
-    failed = torch.zeros(b, p, dtype=torch.bool, device=device)
+def traffic_light_compliance(scenes: TensorDictBase, geo: EgoGeometry) -> torch.Tensor:
+    """TLC [B, P] (float32, v2): 0 if the ego box touches a red light's polygon at any step (the 2 Hz
+    light states held for 5 steps)."""
+    b, p, t_len = geo.shape
+    centre, heading, ego_u = geo.centre, geo.heading, geo.ego_u
+    device, gdtype = centre.device, centre.dtype
+    lights = scenes["world", "lights"]
+    tlc = torch.ones(b, p, dtype=gdtype, device=device)
+    if not lights["polygon"].shape[1]:
+        return tlc
+    active = lights["valid"] & lights["on_route"] & (lights["vertex_valid"].long().sum(-1) >= 3)  # [B, C]
+    red = lights["red"][:, :, torch.arange(t_len, device=device) // 5] & active[..., None]  # [B, C, T]
+    if not bool(red.any()):
+        return tlc
+    verts = lights["polygon"].to(gdtype)  # [B, C, V, 2]
+    vval = lights["vertex_valid"]
+    big = torch.finfo(gdtype).max
+    lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
+    hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
+    # Screen (proposal, step, light) triples by the ego's circumscribed circle against
+    # the light polygon's bounding box, then test the few candidates exactly.
+    gap = (torch.maximum(lo[:, None, None] - centre[:, :, :, None], torch.zeros_like(lo[:, None, None]))
+           + torch.maximum(centre[:, :, :, None] - hi[:, None, None], torch.zeros_like(lo[:, None, None])))
+    near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
+    near &= red.transpose(1, 2)[:, None]
+    ib, ip, it, ic = near.nonzero(as_tuple=True)
+    # The ego box against the polygon's bounding box (separating axes), then exactly.
+    box_c, box_size = (lo + hi) / 2, hi - lo  # [B, C, 2]
+    axis_x = torch.zeros_like(box_c[ib, ic])
+    axis_x[:, 0] = 1.0
+    maybe = boxes_intersect_u(
+        centre[ib, ip, it], ego_u[ib, ip, it], EGO_LENGTH, EGO_WIDTH, box_c[ib, ic], axis_x, box_size[ib, ic, 0], box_size[ib, ic, 1]
+    )
+    ib, ip, it, ic = ib[maybe], ip[maybe], it[maybe], ic[maybe]
+    touch = box_intersects_polygon(centre[ib, ip, it], heading[ib, ip, it], EGO_LENGTH, EGO_WIDTH, verts[ib, ic], vval[ib, ic])
+    bad = torch.zeros(b, p, dtype=torch.bool, device=device)
+    bad[ib[touch], ip[touch]] = True
+    return torch.where(bad, torch.zeros_like(tlc), tlc)
+
+
+# ---------------- the weighted metrics ------------------------------------------------------
+def ego_progress_raw(scenes: TensorDictBase, states: torch.Tensor) -> torch.Tensor:
+    """Raw progress [B, P] (m, the states' dtype): arc length along the route of the final
+    box centre minus that of the initial one, clipped at 0 (NAVSIM ``_calculate_progress``
+    before normalisation; :func:`idol_rl.sim.aggregate.ego_progress` normalises it)."""
+    # The route with its straight runs merged (10 um, as the map index): the projection
+    # then scans tens of segments instead of hundreds.
+    route, rvalid = route_polyline(scenes, states.dtype)
+    centre = ego_boxes(states[:, :, [0, -1]])[0]  # progress in full precision [B, P, 2, 2]
+    # Every proposal of a scene starts from the same logged state: project its start once.
+    start = route_arclength(centre[:, :1, 0], route, rvalid)  # [B, 1]
+    end = route_arclength(centre[:, :, 1], route, rvalid)  # [B, P]
+    return (end - start).clamp_min(0.0)
+
+
+def time_to_collision(geo: EgoGeometry, pairs: ObjectPairs | None) -> torch.Tensor:
+    """TTC [B, P] (float32, NAVSIM ``_calculate_ttc``): for each step t, the ego box moved by
+    speed x dt along its heading (dt = 0, 0.3, 0.6, 0.9 s) against the objects at t + dt.
+
+    TTC keeps its own ignore list, empty at the start of each proposal (steps outer, offsets
+    inner): an object found not at fault at (t, k) is skipped at every later (step, offset) in
+    that order; an at-fault contact before it counts. NC's list does not reach TTC."""
+    b, p, _ = geo.shape
+    ttc = torch.ones(b, p, dtype=geo.centre.dtype, device=geo.centre.device)
+    if pairs is None:
+        return ttc
+    m, n_ttc, n_off = pairs.num_objects, pairs.ttc_steps, len(TTC_OFFSETS)
+    t_pair, t_order, t_fault = [], [], []
+    for j, (k, shift, (ib, ip, it, im)) in enumerate(pairs.ttc):
+        es, bm = geo.step_index(ib, ip, it), ib * m + im
+        o_i = pairs.sample(ib, im, it + k)
+        o_xy = pairs.pose.index_select(0, o_i)[:, :2]
+        inter = boxes_intersect_u(
+            _take(shift, (ib * p + ip) * n_ttc + it), _take(geo.ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy,
+            pairs.u.index_select(0, o_i), pairs.length.index_select(0, bm), pairs.width.index_select(0, bm),
+        )
+        ang = angle_to(_take(geo.rear, es), _take(geo.heading, es), o_xy)
+        fault = (ang < AHEAD_ANGLE) | (pairs.fault_area.index_select(0, es) & (ang <= BEHIND_ANGLE))
+        checked = inter & (_take(geo.speed, es) >= TTC_STOPPED_SPEED)  # a slow ego: skipped, not listed
+        t_pair.append(((ib * p + ip) * m + im)[checked])
+        t_order.append((it * n_off + j)[checked])
+        t_fault.append(fault[checked])
+    t_pair, t_order, t_fault = torch.cat(t_pair), torch.cat(t_order), torch.cat(t_fault)
+    first_nf = torch.full((b * p * m,), n_ttc * n_off, dtype=torch.long, device=ttc.device)
+    first_nf.scatter_reduce_(0, t_pair[~t_fault], t_order[~t_fault], reduce="amin")
+    ok = t_fault & (t_order < first_nf.index_select(0, t_pair))
+    hit = torch.zeros(b * p, dtype=torch.bool, device=ttc.device)
+    hit[t_pair[ok] // m] = True
+    return torch.where(hit.reshape(b, p), torch.zeros_like(ttc), ttc)
+
+
+def lane_keeping(geo: EgoGeometry) -> torch.Tensor:
+    """LK [B, P] (bool, v2): fails once the centre has been further than 0.5 m from the route
+    centreline for 20 steps in a row; steps inside an intersection neither count nor reset."""
+    b, p, t_len = geo.shape
+    counter = torch.zeros(b, p, dtype=torch.long, device=geo.centre.device)
+    failed = torch.zeros(b, p, dtype=torch.bool, device=geo.centre.device)
     for t in range(t_len):
-        skip = centre_in_intersection[..., t]
-        far = ~near_route[..., t]
+        skip = geo.centre_in_intersection[..., t]
+        far = ~geo.near_route[..., t]
         counter = torch.where(skip, counter, torch.where(far, counter + 1, torch.zeros_like(counter)))
         failed |= counter >= LK_COUNTER
-    out["lk"] = (~failed).to(dtype)
+    return ~failed
 
-    past = past_states(scenes, dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11] (NAVSIM's interpolated 2 Hz past)
-    out["hc"] = history_comfort(torch.cat([past, full], dim=2)).to(dtype)
-    if previous_states is not None:
-        shift = 5  # 0.5 s between the plans
-        out["ec"] = extended_comfort(full[:, :, :-shift], previous_states[:, :, shift:]).to(dtype)
-    return out
+
+def history_comfort(scenes: TensorDictBase, states: torch.Tensor) -> torch.Tensor:
+    """HC [B, P] (bool, v2): comfort of the human's past (:func:`past_states`) followed by the
+    simulated states [B, P, 41, 11] (:func:`idol_rl.sim.comfort.history_comfort`)."""
+    b, p = states.shape[:2]
+    past = past_states(scenes, states.dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11] (NAVSIM's interpolated 2 Hz past)
+    return comfort.history_comfort(torch.cat([past, states], dim=2))
+
+
+def extended_comfort(states: torch.Tensor, previous_states: torch.Tensor) -> torch.Tensor:
+    """EC [B, P] (bool, v2): this plan's states against those of the plan made 0.5 s earlier,
+    over their overlap (t = 0 .. 3.5 s: states[:-5] vs previous[5:])."""
+    shift = PLAN_STRIDE  # 0.5 s between the plans
+    return comfort.extended_comfort(states[:, :, :-shift], previous_states[:, :, shift:])
 
 
 def past_states(scenes: TensorDictBase, dtype=torch.float64) -> torch.Tensor:
