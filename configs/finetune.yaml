@@ -51,6 +51,8 @@ train:
   offset_lr: 0.0                 # the offset head (planning.offset_head); 0 freezes it
   selection_lr: 3.0e-3           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
   freeze_batchnorm: true         # BatchNorm in eval mode (running statistics frozen) while the rest trains
+  ema_decay: 0.0                 # > 0: end with (and val-check) the exponential moving average of the weights, w_ema <- d w_ema + (1 - d) w
+                                 #   after each step (torch.optim.swa_utils.AveragedModel); the collector drives the live weights; 0: off
   weight_decay: 1.0e-4
   warmup_steps: 0
   min_lr_ratio: 1.0

@@ -31,6 +31,13 @@ equal ones; step 0, the pretrained planner, takes part), so the step count is ch
 never on test. The checks leave every RNG as they found it: with ``keep: last`` a run with
 checks trains exactly as one without.
 
+Weight averaging (``train.ema_decay`` = d > 0): an exponential moving average of the weights
+(:class:`torch.optim.swa_utils.AveragedModel`, ``w_ema <- d w_ema + (1 - d) w`` after every
+step) is what the val checks score and what the run ends with; the collector keeps driving the
+live weights it learns from. The selection head's chosen candidate flips between updates
+(val PDMS moved by up to 4.7 points between checks 25 steps apart), so the average is the
+steadier policy. The live weights stay in the checkpoint (``last_model``) for a resume.
+
 Which features the reward heads score (``reward_candidates``) defaults to the pretrained
 planner's own choice (``anchor``: the closed-loop rollout of anchor k, whose selected
 trajectory is candidate k = anchor k + offset k). The online label of candidate k is then
@@ -59,6 +66,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm import tqdm
 
 from idol_rl.collectors import (
@@ -344,6 +352,9 @@ def finetune(cfg: DictConfig) -> int:
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     val = Validation(load_scenes(data["val"]) if "val" in data else None, data.get("val_features"), scorer,
                      every=int(cfg.eval.val_every), keep=str(cfg.eval.keep), batch_size=int(cfg.eval.batch_size))
+    decay = float(cfg.train.ema_decay)
+    # the averaged weights (train.ema_decay > 0): what the checks score and the run ends with
+    ema = AveragedModel(planner, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True) if decay > 0 else None
     step = 0
     history = []  # per-step loss terms (losses.json: the report's curves whatever the logger), kept across resumes
     if state is not None:
@@ -361,6 +372,8 @@ def finetune(cfg: DictConfig) -> int:
         history = list(state.get("history", []))
         if "validation" in state:
             val.load_state_dict(state["validation"])
+        if ema is not None:
+            ema.load_state_dict(state["ema"], strict=True)
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "finetune")
     collect_iter = iter(collector)
@@ -371,9 +384,13 @@ def finetune(cfg: DictConfig) -> int:
     running: dict[str, float] = {}
     prioritized = str(cfg.buffer.sampler) == "prioritized"
 
+    def averaged() -> nn.Module:
+        """The weights a check scores and the run ends with."""
+        return planner if ema is None or int(ema.n_averaged) == 0 else ema.module
+
     def validate() -> None:
         if val.due(step, steps):
-            row = val.check(planner, step)
+            row = val.check(averaged(), step)
             log_scalars(logger, {f"val/{k}": v for k, v in row.items() if k != "step"}, step)
             print(f"val step {step}: {val.key} {100 * row[val.key]:.1f}", flush=True)
 
@@ -382,7 +399,8 @@ def finetune(cfg: DictConfig) -> int:
                 "collector": collector.state_dict(), "rng": rng_state(), "step": step,
                 "model_config": planner.config_dict(), "anchors": source["anchors"],
                 "config": source["config"], "finetune_config": OmegaConf.to_container(cfg, resolve=True),
-                "history": history, "validation": val.state_dict()}
+                "history": history, "validation": val.state_dict(),
+                **({"ema": ema.state_dict()} if ema is not None else {})}
 
     try:
         validate()
@@ -408,6 +426,8 @@ def finetune(cfg: DictConfig) -> int:
                 torch.nn.utils.clip_grad_norm_([p for p in planner.parameters() if p.requires_grad], float(cfg.train.grad_clip))
             opt.step()
             sched.step()
+            if ema is not None:
+                ema.update_parameters(planner)
             if prioritized:
                 sample.set("td_error", reward_head_error(out, metrics))
                 rb.update_tensordict_priority(sample)
@@ -441,14 +461,20 @@ def finetune(cfg: DictConfig) -> int:
     if val.history:
         dump_json(run_dir / "val.json", {"split": str(data["val"]), "scenes": int(val.scenes.shape[0]), "metric": val.key,
                                          "keep": val.keep, "kept_step": int(kept["step"]) if kept else int(step),
-                                         "checks": val.history})
+                                         "ema_decay": decay, "checks": val.history})
+    final = None  # the weights the run ends with, when they are not the live ones
     if kept is not None and int(kept["step"]) != step:
-        # the weights of the best val check become the run's model; the last ones stay for a resume
-        last = {k: v.detach().clone() for k, v in planner.state_dict().items()}
-        planner.load_state_dict(val.best_model, strict=True)
-        save_checkpoint(run_dir, {**checkpoint_state(), "last_model": last})
+        final = val.best_model
         print(f"kept the weights of step {kept['step']} (val {val.key} {100 * kept[val.key]:.1f}; step {step}: "
               f"{100 * val.history[-1][val.key]:.1f})", flush=True)
+    elif averaged() is not planner:
+        final = averaged().state_dict()
+    if final is not None:
+        # the kept / averaged weights become the run's model; the live ones stay for a resume
+        state = checkpoint_state()
+        last = {k: v.detach().clone() for k, v in planner.state_dict().items()}
+        planner.load_state_dict(final, strict=True)
+        save_checkpoint(run_dir, {**state, "model": planner.state_dict(), "last_model": last})
     moved = weight_change(initial, planner)
     dump_json(run_dir / "weight_change.json", moved)
     log_scalars(logger, {f"weights/{k}": v for k, v in moved.items()}, step)

@@ -11,7 +11,7 @@ from omegaconf import OmegaConf
 from idol_rl.cli import main
 from idol_rl.trainers.finetune import freeze_batchnorm, parameter_groups
 from tests.modules.helpers import build, make_obs
-from tests.trainers.test_pretrain import FINETUNE
+from tests.trainers.test_pretrain import FINETUNE, kill_in_step
 
 BN_STATS = ("running_mean", "running_var")
 
@@ -115,3 +115,45 @@ def test_finetune_validation_checks_leave_training_unchanged_and_best_val_keeps_
     capsys.readouterr()
     assert main([*base, f"run_dir={tmp_path / 'bad'}", "eval.keep=best_val"]) == 1
     assert "eval.val_scenes" in capsys.readouterr().err and not (tmp_path / "bad").exists()
+
+
+def test_finetune_weight_average_is_what_the_checks_score_and_the_run_keeps_and_resumes_exactly(pretrained, tmp_path, monkeypatch):
+    """train.ema_decay: the run ends with the averaged weights (the live ones in last_model), the
+    val checks score the average, and a run killed after a checkpoint resumes to the same end."""
+    import idol_rl.trainers.finetune as F
+    from idol_rl.data import load_scenes
+    from idol_rl.data.keys import Split
+    from idol_rl.evaluation import evaluate_agents, planner_agent
+    from idol_rl.sensors import load_features
+    from idol_rl.sim import PDMScorer
+    from idol_rl.trainers.common import split_dir
+    from idol_rl.trainers.finetune import planner_from_checkpoint
+
+    args = ["finetune", f"checkpoint={pretrained}", "collector.workers=0", *FINETUNE, "train.selection_lr=0.5",
+            "eval.val_scenes=2", "eval.val_every=2", "train.checkpoint_every=2"]
+    load = lambda run: torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)  # noqa: E731
+    assert main([*args, f"run_dir={tmp_path / 'live'}", "train.ema_decay=1e-9"]) == 0  # an average of one step: the live weights
+    live = load("live")
+    assert all(torch.allclose(live["model"][k].double(), live["last_model"][k].double(), atol=1e-6) for k in live["model"])
+    assert main([*args, f"run_dir={tmp_path / 'ema'}", "train.ema_decay=0.5"]) == 0
+    ema = load("ema")
+    selection = [k for k in ema["model"] if k.startswith("selection.") and ema["model"][k].is_floating_point()]
+    assert selection and any(not torch.equal(ema["model"][k], ema["last_model"][k]) for k in selection)
+    assert all(torch.equal(ema["last_model"][k], live["last_model"][k]) for k in selection)  # averaging does not change training
+    checks = json.loads((tmp_path / "ema" / "val.json").read_text())["checks"]
+    pre_cfg = OmegaConf.create(ema["config"])
+    scenes_dir = split_dir(pre_cfg.data.root, pre_cfg.world.name, Split.VAL, 2, int(pre_cfg.data.seed))
+    scores = evaluate_agents(load_scenes(scenes_dir), load_features(scenes_dir),
+                             {"idol": planner_agent(planner_from_checkpoint(ema, "anchor"))}, PDMScorer(str(pre_cfg.scorer_version)),
+                             batch_size=2)
+    assert checks[-1]["step"] == 4 and scores["idol"]["pdms"] == pytest.approx(checks[-1]["pdms"], abs=1e-12)
+
+    real = kill_in_step(monkeypatch, F, 3)  # killed in step 3, after the step-2 checkpoint
+    with pytest.raises(KeyboardInterrupt):
+        main([*args, f"run_dir={tmp_path / 'cut'}", "train.ema_decay=0.5"])
+    monkeypatch.setattr(F, "total_loss", real)
+    assert main([*args, f"run_dir={tmp_path / 'cut'}", "train.ema_decay=0.5", "resume=true"]) == 0
+    cut = load("cut")
+    for part in ("model", "last_model"):
+        assert all(torch.equal(ema[part][k], cut[part][k]) for k in ema[part]), part
+    assert json.loads((tmp_path / "cut" / "val.json").read_text())["checks"] == checks

@@ -177,21 +177,27 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     assert "key 'data.train_scenes' must be >= 1, got 0" in capsys.readouterr().err
 
 
+def kill_in_step(monkeypatch, trainer_module, step: int):
+    """Make ``trainer_module.total_loss`` raise KeyboardInterrupt in the given training step (a
+    killed run); returns the real function, to be set back before the resume."""
+    real, calls = trainer_module.total_loss, {"n": 0}
+
+    def dying(losses):
+        calls["n"] += 1
+        if calls["n"] == step:
+            raise KeyboardInterrupt
+        return real(losses)
+
+    monkeypatch.setattr(trainer_module, "total_loss", dying)
+    return real
+
+
 def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     args = ["train.steps=6", "train.checkpoint_every=3", "eval.baselines=false"]
     assert main(["pretrain", *tiny(data_root, tmp_path / "full", *args)]) == 0
     import idol_rl.trainers.pretrain as P
 
-    calls = {"n": 0}
-    real = P.total_loss
-
-    def dying(losses):
-        calls["n"] += 1
-        if calls["n"] == 5:  # killed in step 5, after the step-3 checkpoint
-            raise KeyboardInterrupt
-        return real(losses)
-
-    monkeypatch.setattr(P, "total_loss", dying)
+    real = kill_in_step(monkeypatch, P, 5)  # killed in step 5, after the step-3 checkpoint
     with pytest.raises(KeyboardInterrupt):
         main(["pretrain", *tiny(data_root, tmp_path / "cut", *args)])
     assert torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)["step"] == 3
