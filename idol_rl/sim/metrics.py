@@ -123,6 +123,7 @@ def measure(
     states: torch.Tensor,
     *,
     previous_states: torch.Tensor | None = None,
+    objects: TensorDictBase | None = None,
 ) -> dict[str, torch.Tensor]:
     """Raw sub-metrics of simulated proposals.
 
@@ -133,6 +134,12 @@ def measure(
         states: [B, P, 41, 11] simulated states (current rear-axle frame).
         previous_states: v2 only, [B, P, 41, 11] states of the plan made 0.5 s earlier
             (t = -0.5 .. 3.5 s); EC is computed when given.
+        objects: optional per-proposal objects, a TensorDict [B, P] as
+            :func:`idol_rl.sim.traffic.reactive_traffic` returns it (``pose`` [M, H, 3],
+            ``velocity`` [M, H, 2], ``valid`` [M, H], ``size`` [M, 3], ``class`` [M],
+            ``is_agent`` [M]; index h is log index ``CURRENT_INDEX + h``): NC and TTC test
+            each proposal against its own objects instead of the scene's logged
+            ``world.objects`` (see :func:`object_pairs`).
 
     Returns:
         dict of [B, P] float tensors: nc, dac, ttc, progress (raw, m), and comfort (v1) or
@@ -140,7 +147,7 @@ def measure(
     """
     dtype = states.dtype
     geo = ego_geometry(version, index, states)
-    pairs = object_pairs(version, scenes, index, geo)
+    pairs = object_pairs(version, scenes, index, geo, objects=objects)
     out = {
         "nc": no_at_fault_collisions(geo, pairs).to(dtype),
         "ttc": time_to_collision(geo, pairs).to(dtype),
@@ -239,17 +246,21 @@ class ObjectPairs:
     whose boxes may touch, found once for NC and TTC (circumscribed-circle screening).
 
     Pairs are index lists (scene, proposal, step, object) of equal length, in no particular
-    order; object samples are addressed by flat indices into [B x M x H]."""
+    order. Objects belong to an owner: the scene (the logged objects, shared by its
+    proposals; O = B) or, with per-proposal objects (reactive traffic), the (scene, proposal)
+    (O = B x P). An object is addressed by its flat index into [O x M]
+    (:meth:`object_index`), a sample of it by a flat index into [O x M x H] (:meth:`sample`)."""
 
+    per_proposal: int  # 0: one object set per scene; P: one per (scene, proposal)
     num_objects: int  # M
     horizon: int  # H log steps from t = 0
     ttc_steps: int  # TTC's steps t = 0 .. ttc_steps - 1
-    pose: torch.Tensor  # [B x M x H, 3] box centre and heading
-    u: torch.Tensor  # [B x M x H, 2] heading unit vector
-    length: torch.Tensor  # [B x M]
-    width: torch.Tensor  # [B x M]
-    is_static: torch.Tensor  # [B x M] not an agent, or stopped at its first appearance
-    penalty: torch.Tensor  # [B x M] NC at fault: 0 (vehicle, pedestrian, bicycle) or 0.5
+    pose: torch.Tensor  # [O x M x H, 3] box centre and heading
+    u: torch.Tensor  # [O x M x H, 2] heading unit vector
+    length: torch.Tensor  # [O x M]
+    width: torch.Tensor  # [O x M]
+    is_static: torch.Tensor  # [O x M] not an agent, or stopped at its first appearance
+    penalty: torch.Tensor  # [O x M] NC at fault: 0 (vehicle, pedestrian, bicycle) or 0.5
     nc: tuple[torch.Tensor, ...]  # (ib, ip, it, im): ego box at t near the object at t
     # per TTC offset k: (k, the shifted ego centres [B, P, ttc_steps, 2], (ib, ip, it, im)
     # near the object at t + k)
@@ -257,9 +268,15 @@ class ObjectPairs:
     multiple_lanes: torch.Tensor  # [B x P x T] at the steps some pair needs, else False
     fault_area: torch.Tensor  # [B x P x T] multiple_lanes | non_drivable | rear axle in an intersection
 
-    def sample(self, ib: torch.Tensor, im: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-        """Flat indices into [B x M x H] of object ``im`` of scene ``ib`` at log step ``step``."""
-        return (ib * self.num_objects + im) * self.horizon + step
+    def object_index(self, ib: torch.Tensor, ip: torch.Tensor, im: torch.Tensor) -> torch.Tensor:
+        """Flat indices into [O x M] of object ``im`` as proposal ``ip`` of scene ``ib`` sees it."""
+        owner = ib * self.per_proposal + ip if self.per_proposal else ib
+        return owner * self.num_objects + im
+
+    def sample(self, om: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+        """Flat indices into [O x M x H] of objects ``om`` (:meth:`object_index`) at step
+        ``step`` of the horizon."""
+        return om * self.horizon + step
 
 
 def ttc_steps(version: str, t_len: int) -> int:
@@ -267,55 +284,88 @@ def ttc_steps(version: str, t_len: int) -> int:
     return t_len if version == "v1" else t_len - TTC_OFFSETS[-1]
 
 
-def object_pairs(version: str, scenes: TensorDictBase, index: MapIndex, geo: EgoGeometry) -> ObjectPairs | None:
-    """:class:`ObjectPairs` of the scenes' objects against ``geo``; None without objects."""
+def _proposal_objects(objects: TensorDictBase, b: int, p: int, horizon: int) -> TensorDictBase:
+    """Per-proposal objects [B, P] (:func:`measure`) with their leading dimensions flattened
+    to [B x P]; refuses other shapes and horizons shorter than ``horizon``, naming them."""
+    if not isinstance(objects, TensorDictBase) or tuple(objects.batch_size) != (b, p):
+        got = list(objects.batch_size) if isinstance(objects, TensorDictBase) else type(objects).__name__
+        raise ValueError(f"objects: expected a TensorDict of batch size [B, P] = [{b}, {p}], got {got}")
+    missing = [k for k in ("pose", "velocity", "valid", "size", "class", "is_agent") if k not in objects.keys()]
+    if missing:
+        raise KeyError(f"objects: missing {missing}")
+    h = objects["pose"].shape[3]
+    if h < horizon:
+        raise ValueError(f"objects: NC and TTC need {horizon} steps (t = 0 .. {(horizon - 1) * DT:.1f} s), got {h}")
+    return objects.select("pose", "velocity", "valid", "size", "class", "is_agent").reshape(b * p)
+
+
+def object_pairs(
+    version: str, scenes: TensorDictBase, index: MapIndex, geo: EgoGeometry, *, objects: TensorDictBase | None = None
+) -> ObjectPairs | None:
+    """:class:`ObjectPairs` of the scenes' objects against ``geo``; None without objects.
+
+    ``objects`` (optional, [B, P], see :func:`measure`) replaces the scenes' logged objects
+    with one object set per proposal (reactive traffic): each proposal is tested against its
+    own. "Stopped" and the first appearance are then read per proposal too (step 0 is the log
+    in reactive traffic, so they equal the log's for every object present at t = 0)."""
     b, p, t_len = geo.shape
     n_ttc = ttc_steps(version, t_len)
-    last_log = CURRENT_INDEX + max(t_len - 1, n_ttc - 1 + TTC_OFFSETS[-1])
-    if last_log >= NUM_LOG:
-        raise ValueError(f"the object log ends at index {NUM_LOG - 1}; TTC needs index {last_log}")
-    obj = scenes["world", "objects"]
+    horizon = max(t_len, n_ttc + TTC_OFFSETS[-1])  # steps from t = 0 that NC and TTC read
+    if objects is None:
+        last_log = CURRENT_INDEX + horizon - 1
+        if last_log >= NUM_LOG:
+            raise ValueError(f"the object log ends at index {NUM_LOG - 1}; TTC needs index {last_log}")
+        obj = scenes["world", "objects"]
+        sl = slice(CURRENT_INDEX, last_log + 1)
+        per_proposal = 0
+    else:
+        obj = _proposal_objects(objects, b, p, horizon)  # [B x P]
+        sl = slice(0, horizon)
+        per_proposal = p
     m = obj["pose"].shape[1]
     if not m:
         return None
     gdtype, device = geo.centre.dtype, geo.centre.device
-    o_pose = obj["pose"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H, 3]
-    o_valid = obj["valid"][:, :, CURRENT_INDEX : last_log + 1]  # [B, M, H]
-    o_size = obj["size"].to(gdtype)  # [B, M, 3]
-    o_vel = obj["velocity"].to(gdtype)[:, :, CURRENT_INDEX : last_log + 1]
-    o_u = torch.stack([torch.cos(o_pose[..., 2]), torch.sin(o_pose[..., 2])], -1)  # [B, M, H, 2]
+    o_pose = obj["pose"].to(gdtype)[:, :, sl]  # [O, M, H, 3]
+    o_valid = obj["valid"][:, :, sl]  # [O, M, H]
+    o_size = obj["size"].to(gdtype)  # [O, M, 3]
+    o_vel = obj["velocity"].to(gdtype)[:, :, sl]
+    n_own = o_pose.shape[0]  # O owners: B scenes, or B x P proposals
+    q = p if per_proposal else 1  # owners per scene
+    o_u = torch.stack([torch.cos(o_pose[..., 2]), torch.sin(o_pose[..., 2])], -1)  # [O, M, H, 2]
     seen = o_valid.any(-1)
-    first = torch.where(seen, o_valid.float().argmax(-1), torch.zeros_like(o_valid[..., 0], dtype=torch.long))  # [B, M]
-    first_speed = torch.linalg.vector_norm(torch.gather(o_vel, 2, first[..., None, None].expand(b, m, 1, 2))[:, :, 0], dim=-1)
+    first = torch.where(seen, o_valid.float().argmax(-1), torch.zeros_like(o_valid[..., 0], dtype=torch.long))  # [O, M]
+    first_speed = torch.linalg.vector_norm(torch.gather(o_vel, 2, first[..., None, None].expand(n_own, m, 1, 2))[:, :, 0], dim=-1)
     # "Stopped" is decided once, at the object's first appearance in the horizon (NAVSIM
     # keeps the first-seen tracked object per token); geometry uses the current box.
-    is_static = ~obj["is_agent"] | (first_speed <= TRACK_STOPPED_SPEED)  # [B, M]
+    is_static = ~obj["is_agent"] | (first_speed <= TRACK_STOPPED_SPEED)  # [O, M]
     agent_class = torch.zeros_like(obj["is_agent"])
     for c in AGENT_CLASSES:
         agent_class |= obj["class"] == int(c)
-    one = torch.ones(b, 1, dtype=gdtype, device=device)
-    penalty = torch.where(agent_class, torch.zeros_like(one), torch.full_like(one, 0.5))  # [B, M]
+    one = torch.ones(n_own, 1, dtype=gdtype, device=device)
+    penalty = torch.where(agent_class, torch.zeros_like(one), torch.full_like(one, 0.5))  # [O, M]
     o_len, o_wid = o_size[..., 0], o_size[..., 1]
 
     # Circumscribed-circle screening: only pairs that can touch get the exact tests.
     ego_radius = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2)
-    reach = ego_radius + torch.hypot(o_len, o_wid) / 2 + 1e-3  # [B, M]
+    reach = ego_radius + torch.hypot(o_len, o_wid) / 2 + 1e-3  # [O, M]
 
     def candidate_pairs(ego_xy, t0, steps):
         """(b, p, t, m) index lists of ego boxes at ``ego_xy`` [B, P, steps, 2] near
         objects at log steps t0 .. t0 + steps - 1 (in no particular order)."""
-        oc = o_pose[:, :, t0 : t0 + steps, :2]  # [B, M, steps, 2]
+        oc = o_pose[:, :, t0 : t0 + steps, :2]  # [O, M, steps, 2]
         ov = o_valid[:, :, t0 : t0 + steps]
         # First (proposal, object) pairs whose tracks' bounding boxes come within reach,
         # then their steps one by one.
         inf = torch.full_like(oc, float("inf"))
-        o_lo, o_hi = torch.where(ov[..., None], oc, inf).amin(2), torch.where(ov[..., None], oc, -inf).amax(2)  # [B, M, 2]
+        o_lo, o_hi = torch.where(ov[..., None], oc, inf).amin(2), torch.where(ov[..., None], oc, -inf).amax(2)  # [O, M, 2]
+        o_lo, o_hi = o_lo.reshape(b, q, m, 2), o_hi.reshape(b, q, m, 2)  # [B, 1 or P, M, 2]
         e_lo, e_hi = ego_xy.amin(2), ego_xy.amax(2)  # [B, P, 2]
-        gap = (o_lo[:, None] - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi[:, None]).clamp_min(0)  # [B, P, M, 2]
-        tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2)[:, None, :]).nonzero(as_tuple=True)
-        bm = tb * m + tm
-        d = ego_xy.reshape(b * p, steps, 2).index_select(0, tb * p + tp) - oc.reshape(b * m, steps, 2).index_select(0, bm)  # [N, steps, 2]
-        near = ((d * d).sum(-1) <= (reach**2).reshape(-1).index_select(0, bm)[:, None]) & ov.reshape(b * m, steps).index_select(0, bm)
+        gap = (o_lo - e_hi[:, :, None]).clamp_min(0) + (e_lo[:, :, None] - o_hi).clamp_min(0)  # [B, P, M, 2]
+        tb, tp, tm = ((gap * gap).sum(-1) <= (reach**2).reshape(b, q, m)).nonzero(as_tuple=True)
+        bm = ((tb * p + tp) if per_proposal else tb) * m + tm  # ObjectPairs.object_index
+        d = ego_xy.reshape(b * p, steps, 2).index_select(0, tb * p + tp) - oc.reshape(n_own * m, steps, 2).index_select(0, bm)  # [N, steps, 2]
+        near = ((d * d).sum(-1) <= (reach**2).reshape(-1).index_select(0, bm)[:, None]) & ov.reshape(n_own * m, steps).index_select(0, bm)
         i, it = near.nonzero(as_tuple=True)
         return tb[i], tp[i], it, tm[i]
 
@@ -332,6 +382,7 @@ def object_pairs(version: str, scenes: TensorDictBase, index: MapIndex, geo: Ego
     if needed.numel():
         multiple_lanes[needed], rear_in_intersection[needed] = area_flags(index, geo, needed, needed // (p * t_len))
     return ObjectPairs(
+        per_proposal=per_proposal,
         num_objects=m,
         horizon=o_pose.shape[2],
         ttc_steps=n_ttc,
@@ -359,8 +410,8 @@ def no_at_fault_collisions(geo: EgoGeometry, pairs: ObjectPairs | None) -> torch
         return torch.ones(b, p, dtype=geo.centre.dtype, device=geo.centre.device)
     m = pairs.num_objects
     ib, ip, it, im = pairs.nc
-    es, bm = geo.step_index(ib, ip, it), ib * m + im
-    o_i = pairs.sample(ib, im, it)
+    es, bm = geo.step_index(ib, ip, it), pairs.object_index(ib, ip, im)
+    o_i = pairs.sample(bm, it)
     o_sel = pairs.pose.index_select(0, o_i)
     o_xy, o_h = o_sel[:, :2], o_sel[:, 2]
     lw = (pairs.length.index_select(0, bm), pairs.width.index_select(0, bm))
@@ -473,8 +524,8 @@ def time_to_collision(geo: EgoGeometry, pairs: ObjectPairs | None) -> torch.Tens
     m, n_ttc, n_off = pairs.num_objects, pairs.ttc_steps, len(TTC_OFFSETS)
     t_pair, t_order, t_fault = [], [], []
     for j, (k, shift, (ib, ip, it, im)) in enumerate(pairs.ttc):
-        es, bm = geo.step_index(ib, ip, it), ib * m + im
-        o_i = pairs.sample(ib, im, it + k)
+        es, bm = geo.step_index(ib, ip, it), pairs.object_index(ib, ip, im)
+        o_i = pairs.sample(bm, it + k)
         o_xy = pairs.pose.index_select(0, o_i)[:, :2]
         inter = boxes_intersect_u(
             _take(shift, (ib * p + ip) * n_ttc + it), _take(geo.ego_u, es), EGO_LENGTH, EGO_WIDTH, o_xy,
