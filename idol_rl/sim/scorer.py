@@ -12,6 +12,17 @@ the larger of its own and PDM-Closed's progress x multiplier. Nothing of one can
 influences another, so B x K batching equals K separate two-proposal runs. PDM-Closed enters
 as NAVSIM caches it: its 41 states at 0.1 s, tracked as they are (pdm_score.py), while a
 candidate's 8 poses are interpolated to 0.1 s first.
+
+Traffic (``traffic=``): "log" (default) replays the logged objects, as NAVSIM v1 and NAVSIM
+v2's one-stage default (``traffic_agents: non_reactive``, common/default_common.yaml:22);
+"reactive" (v2 only) scores every candidate against NAVSIM v2's reactive IDM traffic rolled
+out for that candidate (:func:`idol_rl.sim.traffic.reactive_traffic`), what NAVSIM's
+two-stage run_pdm_score.py always uses (:77-78, :132-133) and run_pdm_score_one_stage.py uses
+with ``traffic_agents=reactive`` (:60-67). As pdm_score.py:146-169 does for its one agent
+proposal, PDM-Closed (the EP normaliser) is scored against the candidate's traffic, so each
+candidate has its own normaliser, and the human (human filter) against the traffic rolled out
+for the human (:178-182). PDM-Closed's own trajectory is planned on the log, as NAVSIM's metric
+cache plans it (metric_cache_processor.py:319-322, before and without any traffic policy).
 """
 
 from __future__ import annotations
@@ -26,8 +37,12 @@ from idol_rl.sim.map_index import MapIndex
 from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure, query_region
 from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals, plan_poses
 from idol_rl.sim.tracker import NUM_STATES, TrackerConfig, initial_state_from_log, interpolate_plan, track
+from idol_rl.sim.traffic import ReactiveTrafficConfig, reactive_traffic
 
 VERSIONS = ("v1", "v2")
+#: The background traffic a scorer measures NC and TTC against: the logged objects, or
+#: NAVSIM v2's reactive IDM agents (:func:`idol_rl.sim.traffic.reactive_traffic`).
+TRAFFIC = ("log", "reactive")
 #: The revision of the rules the scorer follows. Bump it with every change that moves a score
 #: (a rule read anew from NAVSIM's code, a tracker or IDM default): metric caches record it and
 #: one written under other rules is refused (:func:`idol_rl.sim.cache.load_metric_cache`).
@@ -77,6 +92,11 @@ class PDMScorer:
         dtype: computation dtype (float64 matches NAVSIM's numpy code; outputs are float32).
         cell: map-index grid cell (m); a speed knob, results do not depend on it.
         tracker: LQR / bicycle parameters; idm: PDM-Closed parameters.
+        traffic: "log" (default: the logged objects, NAVSIM v1 and NAVSIM v2's one-stage
+            default) or "reactive" (v2 only: NAVSIM v2's reactive IDM traffic, rolled out per
+            candidate; see the module docstring).
+        traffic_config: :class:`ReactiveTrafficConfig` of ``traffic="reactive"`` (default:
+            NAVSIM's navsim_IDM_traffic_agents.yaml values).
 
     Call with ``scenes`` (TensorDict [B], scene contract of :mod:`idol_rl.data.keys`) and
     ``trajectories`` [B, K, 8, 3] (rear-axle x, y, heading at t = 0.5 .. 4.0 s, current
@@ -97,9 +117,21 @@ class PDMScorer:
         cell: float = 1.0,
         tracker: TrackerConfig | None = None,
         idm: IDMConfig | None = None,
+        traffic: str = "log",
+        traffic_config: ReactiveTrafficConfig | None = None,
     ):
         if version not in VERSIONS:
             raise ValueError(f"PDMScorer version must be one of {VERSIONS}, got {version!r}")
+        if traffic not in TRAFFIC:
+            raise ValueError(f"PDMScorer traffic must be one of {TRAFFIC}, got {traffic!r}")
+        if traffic == "reactive" and version != "v2":
+            raise ValueError(
+                "PDMScorer('v1', traffic='reactive'): reactive traffic is a NAVSIM v2 feature (NAVSIM v1 replays the log, "
+                "and v1's TTC reads objects up to t = 4.9 s while the reactive rollout covers t = 0 .. 4.0 s); "
+                "use version='v2' or traffic='log'"
+            )
+        if traffic_config is not None and traffic != "reactive":
+            raise ValueError("traffic_config configures traffic='reactive'; this scorer replays the log (traffic='log')")
         if human_filter is None:
             human_filter = version == "v2"
         if human_filter and version != "v2":
@@ -110,6 +142,8 @@ class PDMScorer:
         self.cell = cell
         self.tracker = tracker or TrackerConfig()
         self.idm = idm or IDMConfig()
+        self.traffic = traffic
+        self.traffic_config = (traffic_config or ReactiveTrafficConfig()) if traffic == "reactive" else None
         self.metric_keys = METRIC_KEYS[version]
         self.aggregate_key = AGGREGATE_KEY[version]
 
@@ -147,15 +181,41 @@ class PDMScorer:
         states = track(init, references.reshape(b * k, NUM_STATES, 3), self.tracker)
         return states.reshape(b, k, *states.shape[1:])
 
-    def _raw(self, scenes, proposals, previous=None):
+    def _simulate_with_previous(self, scenes, proposals, previous=None):
+        """States of the proposals and (EC) of the plans made 0.5 s earlier, or None."""
         states = self.simulate(scenes, proposals)
+        if previous is None:
+            return states, None
+        return states, self.simulate(scenes, previous, log_index=CURRENT_INDEX - PLAN_STRIDE)
+
+    def _raw(self, scenes, proposals, previous=None):
+        """Raw metrics of proposals against the logged objects (and their states)."""
+        states, prev_states = self._simulate_with_previous(scenes, proposals, previous)
+        return self._measure(scenes, states, prev_states), states
+
+    def _measure(self, scenes, states, prev_states=None, objects=None):
         # The map index covers only where these states' boxes go (module map_index).
         index = MapIndex(scenes, cell=self.cell, region=query_region(states))
-        prev_states = None
-        if previous is not None:
-            prev_states = self.simulate(scenes, previous, log_index=CURRENT_INDEX - PLAN_STRIDE)
-        raw = measure(self.version, scenes, index, states, previous_states=prev_states)
-        return raw, states
+        return measure(self.version, scenes, index, states, previous_states=prev_states, objects=objects)
+
+    def _raw_reactive(self, scenes, proposals, previous, k: int):
+        """Raw metrics [B, 2K (+1)] of proposals [B, K + 1 (+1)] (candidates, PDM-Closed, the
+        human) in reactive traffic: the K candidates, PDM-Closed once against each candidate's
+        traffic (pdm_score.py:146-169), then the human against its own (:178-192)."""
+        states, prev_states = self._simulate_with_previous(scenes, proposals, previous)  # [B, K + 1 (+1), 41, 11]
+        human = list(range(k + 1, proposals.shape[1]))
+        traffic = reactive_traffic(scenes, states[:, list(range(k)) + human], self.traffic_config, dtype=self.dtype)  # [B, K (+1)]
+        # NC and TTC read the tracks in float32 (EgoGeometry): store them so, before the
+        # PDM-Closed rows repeat them.
+        traffic = traffic.select("pose", "velocity", "valid", "size", "class", "is_agent").apply(
+            lambda x: x.float() if x.is_floating_point() else x)
+        rows = torch.tensor(list(range(k)) + [k] * k + human, device=states.device)  # state rows
+        tracks = torch.tensor(list(range(k)) * 2 + list(range(k, k + len(human))), device=states.device)  # their traffic
+        objects = traffic[:, tracks]
+        states = states.index_select(1, rows)
+        if prev_states is not None:
+            prev_states = prev_states.index_select(1, rows)
+        return self._measure(scenes, states, prev_states, objects), states
 
     def _finish(self, raw: dict, ref_progress: torch.Tensor, ref_product: torch.Tensor) -> dict:
         out = dict(raw)
@@ -257,12 +317,18 @@ class PDMScorer:
             # EC of PDM-Closed and the human is never read: their rows only keep the shapes.
             prev = self.reference(scenes, previous_trajectory, log_index=CURRENT_INDEX - PLAN_STRIDE)
             previous = torch.cat([prev, proposals[:, k:]], 1)
-        raw, states = self._raw(scenes, proposals, previous)
+        if self.traffic == "log":
+            raw, states = self._raw(scenes, proposals, previous)
+            n_ref = 1  # PDM-Closed's row, one for every candidate
+        else:
+            raw, states = self._raw_reactive(scenes, proposals, previous, k)
+            n_ref = k  # PDM-Closed's rows, one in each candidate's traffic
         prod = multiplier(raw, self.version)
-        ref_p, ref_m = raw["progress"][:, k : k + 1], prod[:, k : k + 1]
+        ref_p, ref_m = raw["progress"][:, k : k + n_ref], prod[:, k : k + n_ref]  # [B, 1 or K]
         metrics = self._finish({n: v[:, :k] for n, v in raw.items()}, ref_p, ref_m)
         if self.human_filter:
-            human_raw = {n: v[:, k + 1 : k + 2] for n, v in raw.items()}
+            h = k + n_ref
+            human_raw = {n: v[:, h : h + 1] for n, v in raw.items()}
             # NAVSIM scores the human alone and without its logged past, so its HC is 1
             # (_calculate_history_comfort without a past trajectory): HC is never lifted.
             human_raw["hc"] = torch.ones_like(human_raw["hc"])
