@@ -7,8 +7,9 @@ dataset: ???          # dataset folder written by `idol-rl generate`
 anchors: ???          # anchor file: `idol-rl anchors` output or any torch.save'd [K, 8, 3] tensor
 version: v2           # v1 (PDMS: nc dac ep ttc comfort) or v2 (EPDMS: nc dac ddc tlc ep ttc lk hc ec)
 human_filter: null    # v2: lift sub-metrics the logged human fails (NAVSIM's EPDMS filter); null: NAVSIM's default (on for v2, off for v1)
+traffic: log          # NC / TTC against the logged objects (log: NAVSIM v1, NAVSIM v2 one-stage default) or NAVSIM v2's reactive IDM traffic (reactive: v2 only, NAVSIM's two-stage default)
 batch_size: 8         # scenes per scoring call (x K anchors proposals)
-out: null             # cache folder; null: DATASET/metric_cache_<anchors file stem>_<version>
+out: null             # cache folder; null: DATASET/metric_cache_<anchors file stem>_<version> (+ _reactive)
 overwrite: false      # rebuild a finished cache of the same name
 progress: true        # one line per batch
 threads: 0            # torch CPU threads; 0 keeps torch's default

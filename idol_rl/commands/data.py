@@ -165,16 +165,17 @@ def cache(cfg: DictConfig) -> int:
         cfg.anchors,
         version=str(cfg.version),
         human_filter=None if cfg.human_filter is None else bool(cfg.human_filter),
+        traffic=str(cfg.traffic),
         batch_size=int(cfg.batch_size),
         out=cfg.out,
         overwrite=bool(cfg.overwrite),
         progress=bool(cfg.progress),
     )
     meta = json.loads((out / META).read_text())
-    td = load_metric_cache(out)
+    td = load_metric_cache(out, traffic=str(cfg.traffic))
     elapsed = time.perf_counter() - start
     total = meta["num_scenes"] * meta["num_anchors"]
-    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
+    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {meta['traffic']} traffic, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
     print("| metric | mean |\n|---|---:|")
     for m in meta["metrics"]:
         key = "score" if m in ("pdms", "epdms") else m

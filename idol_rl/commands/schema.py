@@ -201,6 +201,7 @@ class Cache:
     anchors: str = MISSING
     version: str = _choice("v1", "v2")
     human_filter: bool | None = MISSING
+    traffic: str = _choice("log", "reactive")
     batch_size: int = _int(ge=1)
     out: str | None = MISSING
     overwrite: bool = MISSING

@@ -1,8 +1,9 @@
 """``idol-rl cache``: the metric cache, every anchor of the vocabulary scored on every scene.
 
-Layout next to the dataset (``DATASET/metric_cache_<anchors>_<version>/`` by default)::
+Layout next to the dataset (``DATASET/metric_cache_<anchors>_<version>/`` by default,
+``..._<version>_reactive/`` for labels scored against reactive traffic)::
 
-    meta.json      version, metric names, K, anchor-file digest, dataset scene count
+    meta.json      version, traffic, metric names, K, anchor-file digest, dataset scene count
     labels.npy     [N, K, M] float32, memory-mapped: the sub-metrics, the aggregate, progress
     done.npy       [N] uint8: 1 once a scene's row is on disk
 
@@ -43,7 +44,7 @@ from idol_rl.data.dataset import (
     write_manifest,
 )
 from idol_rl.data.keys import PLAN_STEPS
-from idol_rl.sim.scorer import SCORER_RULES, PDMScorer
+from idol_rl.sim.scorer import SCORER_RULES, TRAFFIC, PDMScorer
 
 CACHE_FORMAT_VERSION = 2  # 2: meta.json records the arrays' sizes and SHA-256
 META, LABELS, DONE = "meta.json", "labels.npy", "done.npy"
@@ -75,8 +76,12 @@ def _digest(anchors: torch.Tensor) -> str:
     return hashlib.sha256(anchors.contiguous().numpy().tobytes()).hexdigest()
 
 
-def default_cache_dir(dataset: str | os.PathLike, anchors: str | os.PathLike, version: str) -> Path:
-    return Path(dataset) / f"metric_cache_{Path(anchors).stem}_{version}"
+def default_cache_dir(dataset: str | os.PathLike, anchors: str | os.PathLike, version: str, traffic: str = "log") -> Path:
+    """``DATASET/metric_cache_<anchors stem>_<version>`` (log traffic) or ``..._reactive``."""
+    if traffic not in TRAFFIC:
+        raise ValueError(f"traffic must be one of {TRAFFIC}, got {traffic!r}")
+    suffix = "" if traffic == "log" else f"_{traffic}"
+    return Path(dataset) / f"metric_cache_{Path(anchors).stem}_{version}{suffix}"
 
 
 def build_metric_cache(
@@ -85,6 +90,7 @@ def build_metric_cache(
     *,
     version: str = "v2",
     human_filter: bool | None = None,
+    traffic: str = "log",
     batch_size: int = 8,
     out: str | os.PathLike | None = None,
     overwrite: bool = False,
@@ -96,16 +102,16 @@ def build_metric_cache(
     Args:
         dataset: dataset folder (``idol-rl generate``).
         anchors: anchor file ([K, 8, 3]).
-        version, human_filter: scorer options (``PDMScorer``; human_filter None: its default,
-            NAVSIM's: on for v2).
+        version, human_filter, traffic: scorer options (``PDMScorer``; human_filter None: its
+            default, NAVSIM's: on for v2; traffic "log" or "reactive", v2 only).
         batch_size: scenes per scoring call.
         out: cache folder (default :func:`default_cache_dir`).
         overwrite: replace a finished cache with the same name.
-        scorer: a ready scorer (tests); overrides version and human_filter.
+        scorer: a ready scorer (tests); overrides version, human_filter and traffic.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    scorer = scorer or PDMScorer(version, human_filter=human_filter)
+    scorer = scorer or PDMScorer(version, human_filter=human_filter, traffic=traffic)
     anchor_tensor = read_anchor_tensor(anchors)
     manifest = load_manifest(dataset)
     scenes = load_scenes(dataset)
@@ -116,6 +122,8 @@ def build_metric_cache(
         "version": scorer.version,
         "rules": SCORER_RULES,
         "human_filter": scorer.human_filter,
+        "traffic": scorer.traffic,
+        "traffic_config": None if scorer.traffic_config is None else dataclasses.asdict(scorer.traffic_config),
         "tracker": dataclasses.asdict(scorer.tracker),
         "idm": dataclasses.asdict(scorer.idm),
         "metrics": names,
@@ -128,7 +136,7 @@ def build_metric_cache(
         "dataset_split": manifest.get("split"),
     }
     meta = json.loads(json.dumps(meta))  # as meta.json reads back (tuples become lists), so an interrupted build compares equal
-    final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version)
+    final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version, scorer.traffic)
     with folder_lock(final):
         _build(final, meta, scenes, anchor_tensor, scorer, names, batch_size=batch_size, overwrite=overwrite, progress=progress)
     return final
@@ -197,10 +205,18 @@ def cache_rules(meta_or_path: dict | str | os.PathLike) -> int:
     return int(meta.get("rules", 1))
 
 
-def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> TensorDict:
+def cache_traffic(meta_or_path: dict | str | os.PathLike) -> str:
+    """The traffic a metric cache was scored against, "log" or "reactive" (its meta.json, or
+    the cache folder); caches written before the traffic was recorded replayed the log."""
+    meta = meta_or_path if isinstance(meta_or_path, dict) else json.loads((Path(meta_or_path) / META).read_text())
+    return str(meta.get("traffic", "log"))
+
+
+def load_metric_cache(path: str | os.PathLike, *, verify: bool = False, traffic: str | None = None) -> TensorDict:
     """A finished metric cache as a TensorDict [N] of memory-mapped ("candidates", metric)
     entries [N, K], ("candidates", "score") (the aggregate) and ("candidates", "label_valid").
-    The arrays' sizes (with ``verify`` their SHA-256 too) are checked against ``meta.json``."""
+    The arrays' sizes (with ``verify`` their SHA-256 too) are checked against ``meta.json``.
+    With ``traffic`` ("log" or "reactive"), a cache scored against the other traffic is refused."""
     path = Path(path)
     if not (path / META).is_file():
         partial = path.with_name(f".{path.name}.partial")
@@ -212,6 +228,9 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False) -> Tenso
     if rules != SCORER_RULES:
         raise MetricCacheError(f"'{path}' holds labels scored under scorer rules {rules}, this idol-rl scores under rules "
                                f"{SCORER_RULES} (idol_rl.sim.scorer.SCORER_RULES): rebuild it (`idol-rl cache ... overwrite=true`)")
+    if traffic is not None and cache_traffic(meta) != traffic:
+        raise MetricCacheError(f"'{path}' holds labels scored against {cache_traffic(meta)} traffic, this run scores against "
+                               f"{traffic} traffic: use a cache of {traffic} traffic (`idol-rl cache ... traffic={traffic}`)")
     check_files(path, meta, path / META, checksums=verify, error=MetricCacheError)
     # copy-on-write map: reads come from disk, a stray write never reaches the file
     labels = torch.from_numpy(np.load(path / LABELS, mmap_mode="c"))  # [N, K, M]

@@ -110,7 +110,7 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     sensors = configured_sensors(sensor_overrides(OmegaConf.to_container(cfg.model)))
     return {
         "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,
-        "cache": load_metric_cache(cache_dir),
+        "cache": load_metric_cache(cache_dir, traffic="log"),  # pretraining scores against the log
         "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
         "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
     }

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -11,6 +13,8 @@ from idol_rl.data.dataset import save_scenes
 from idol_rl.sim import PDMScorer
 from idol_rl.sim.cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
 from tests.sim.builders import random_plans, random_scene, stack_scenes
+from tests.sim.test_scorer_traffic import busy_scenes as traffic_scenes
+from tests.sim.test_scorer_traffic import candidates as traffic_candidates
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +114,54 @@ def test_cache_of_other_scorer_rules_is_refused_until_rebuilt(dataset, tmp_path)
         load_metric_cache(out)
     build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out, overwrite=True)
     assert torch.equal(load_metric_cache(out)["candidates", "score"], want)
+
+
+def test_cache_records_the_traffic_and_refuses_the_other(tmp_path):
+    from idol_rl.data.dataset import save_scenes
+    from idol_rl.sim.cache import (
+        META,
+        MetricCacheError,
+        build_metric_cache,
+        cache_traffic,
+        default_cache_dir,
+        load_metric_cache,
+    )
+
+    scenes = traffic_scenes()
+    save_scenes(scenes, tmp_path / "ds", {"world": "test", "split": "train"})
+    torch.save(traffic_candidates()[0], tmp_path / "anchors.pt")
+    ds, anchors = tmp_path / "ds", tmp_path / "anchors.pt"
+    log = build_metric_cache(ds, anchors, version="v2", batch_size=2)
+    reactive = build_metric_cache(ds, anchors, version="v2", traffic="reactive", batch_size=2)
+    assert log == default_cache_dir(ds, anchors, "v2") and reactive == default_cache_dir(ds, anchors, "v2", "reactive") != log
+    assert cache_traffic(log) == "log" and cache_traffic(reactive) == "reactive"
+    assert json.loads((reactive / META).read_text())["traffic_config"]["headway_time"] == 1.5
+    direct = PDMScorer("v2", traffic="reactive")(scenes, traffic_candidates())
+    torch.testing.assert_close(load_metric_cache(reactive, traffic="reactive")["candidates", "score"], direct["epdms"])
+    with pytest.raises(MetricCacheError, match="scored against reactive traffic, this run scores against log traffic"):
+        load_metric_cache(reactive, traffic="log")
+    with pytest.raises(MetricCacheError, match="scored against log traffic, this run scores against reactive traffic"):
+        load_metric_cache(log, traffic="reactive")
+    # A cache written before the traffic was recorded replayed the log.
+    meta = json.loads((log / META).read_text())
+    meta.pop("traffic")
+    (log / META).write_text(json.dumps(meta))
+    assert cache_traffic(log) == "log"
+    load_metric_cache(log, traffic="log")
+    with pytest.raises(ValueError, match="reactive traffic is a NAVSIM v2 feature"):
+        build_metric_cache(ds, anchors, version="v1", traffic="reactive")
+
+
+def test_cli_cache_traffic(tmp_path, capsys):
+    from idol_rl.cli import main
+    from idol_rl.data.dataset import save_scenes
+    from idol_rl.sim.cache import cache_traffic, default_cache_dir
+
+    save_scenes(traffic_scenes(), tmp_path / "ds", {"world": "test", "split": "train"})
+    torch.save(traffic_candidates()[0], tmp_path / "anchors.pt")
+    args = ["cache", f"dataset={tmp_path / 'ds'}", f"anchors={tmp_path / 'anchors.pt'}", "version=v2", "progress=false"]
+    assert main(args + ["traffic=reactive"]) == 0
+    assert "reactive traffic" in capsys.readouterr().out
+    assert cache_traffic(default_cache_dir(tmp_path / "ds", tmp_path / "anchors.pt", "v2", "reactive")) == "reactive"
+    assert main(args + ["traffic=idm"]) == 1
+    assert "key 'traffic' must be one of ['log', 'reactive'], got 'idm'" in capsys.readouterr().err
