@@ -126,7 +126,13 @@ def test_each_candidate_scores_as_a_two_proposal_run_in_its_own_traffic(human_fi
         alone = scorer(scenes, plans[:, j : j + 1], pdm_closed=pdm)
         for key in batch.keys():
             assert torch.equal(batch[key][:, j : j + 1], alone[key]), (j, key)
-    if human_filter:
+    if human_filter:  # with EC's previous plans and a synthetic scene (no filter there) too
+        kw = {"pdm_closed": pdm, "synthetic": torch.tensor([False, True])}
+        batch = scorer(scenes, plans, previous_trajectory=plans.flip(1), **kw)
+        for j in range(plans.shape[1]):
+            alone = scorer(scenes, plans[:, j : j + 1], previous_trajectory=plans.flip(1)[:, j : j + 1], **kw)
+            for key in batch.keys():
+                assert torch.equal(batch[key][:, j : j + 1], alone[key]), (j, key)
         return
     # NAVSIM's two-proposal run by hand: the candidate's traffic, rolled out once for it, and
     # PDM-Closed scored against that same traffic; EP normalised by the larger of the two.
@@ -134,9 +140,7 @@ def test_each_candidate_scores_as_a_two_proposal_run_in_its_own_traffic(human_fi
     for j in range(plans.shape[1]):
         pair = torch.cat([scorer.reference(scenes, plans[:, j : j + 1]), ref], 1)  # [B, 2, 41, 3]
         states = scorer.simulate(scenes, pair)
-        traffic = reactive_traffic(scenes, states[:, :1], dtype=torch.float64)
-        traffic = traffic.select("pose", "velocity", "valid", "size", "class", "is_agent")
-        objects = traffic[:, [0, 0]].apply(lambda x: x.float() if x.is_floating_point() else x)
+        objects = reactive_traffic(scenes, states[:, :1])[:, [0, 0]]
         raw = measure("v2", scenes, MapIndex(scenes, region=query_region(states)), states, objects=objects)
         prod = multiplier(raw, "v2")
         ep = ego_progress("v2", raw["progress"][:, :1], prod[:, :1], raw["progress"][:, 1:], prod[:, 1:], PROGRESS_THRESHOLD)
