@@ -2,8 +2,10 @@
 
 Scores the same batch (B scenes x K anchor-like proposals, up to 32 objects per scene) with
 ``idol_rl.sim.PDMScorer`` and with ``tests.sim.reference.score_reference`` (on a subset:
-it is slow), prints proposals per second for each and their ratio. The last line is one
-JSON object with the keys ``proposals_per_s``, ``reference_per_s`` and ``ratio``.
+it is slow), prints proposals per second for each and their ratio; for v2 also the batched
+scorer against reactive traffic (``traffic="reactive"``: one IDM rollout per proposal). The
+last line is one JSON object with the keys ``proposals_per_s``, ``reference_per_s``, ``ratio``
+and (v2) ``reactive_per_s``.
 
     python benchmarks/bench_scorer.py --version v1 --scenes 8 --anchors 256 --world highway
 """
@@ -47,6 +49,7 @@ def main(argv=None) -> dict:
     p.add_argument("--scenes", type=int, default=8)
     p.add_argument("--anchors", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--reactive-repeats", type=int, default=2, help="v2: timed calls with traffic='reactive' (0: skip)")
     p.add_argument("--reference", type=int, default=48, help="proposals scored by the reference")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="cpu")
@@ -80,6 +83,18 @@ def main(argv=None) -> dict:
     best = min(times)
     rate = n / best
     end_to_end = n / (best + pdm_s)
+    reactive_times = []
+    if args.version == "v2" and args.reactive_repeats > 0:
+        reactive = PDMScorer("v2", traffic="reactive")
+        reactive(scenes_d, plans_d[:, :8], pdm_closed=pdm)  # warm-up
+        for _ in range(args.reactive_repeats):
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            reactive(scenes_d, plans_d, pdm_closed=pdm)
+            if device.type == "cuda":
+                torch.cuda.synchronize()
+            reactive_times.append(time.perf_counter() - t0)
 
     from tests.sim.reference import score_reference, score_reference_human_filtered
 
@@ -100,9 +115,14 @@ def main(argv=None) -> dict:
           f"device={device} threads={torch.get_num_threads()} human_filter={scorer.human_filter} load average={load:.2f}")
     print(f"batched scorer : {rate:10.1f} proposals/s  (best of {args.repeats}: {best:.3f} s for {n}; runs {[round(t, 3) for t in times]})")
     print(f"  + PDM-Closed : {end_to_end:10.1f} proposals/s  (PDM-Closed {pdm_s:.3f} s for {args.scenes} scenes x 15 proposals)")
+    if reactive_times:
+        print(f"reactive       : {n / min(reactive_times):10.1f} proposals/s  (traffic='reactive', best of {len(reactive_times)}: "
+              f"{min(reactive_times):.3f} s for {n}; runs {[round(t, 3) for t in reactive_times]})")
     print(f"reference      : {ref_rate:10.1f} proposals/s  ({len(pairs)} proposals in {ref_s:.2f} s; {same}/{len(pairs)} agree on {agg})")
     print(f"ratio          : {rate / ref_rate:10.1f} x")
     result = {"proposals_per_s": round(rate, 1), "reference_per_s": round(ref_rate, 2), "ratio": round(rate / ref_rate, 1)}
+    if reactive_times:
+        result["reactive_per_s"] = round(n / min(reactive_times), 1)
     print(json.dumps(result))
     return result
 
