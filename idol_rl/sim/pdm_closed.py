@@ -14,9 +14,15 @@ t = 0 .. 4.0 s), and the chosen one is what NAVSIM caches and tracks as the EP n
 The leading agent follows NAVSIM's ``PDMGenerator._update_leading_agents`` as its code runs
 (``IDMConfig.navsim_lead_quirks``): refreshed at every second step only, so step 1 reads the
 never-filled zero lead (a moving ego brakes at ``decel_max`` for 0.1 s); with nothing ahead
-the end of the path is a stopped lead. Leading obstacles are the logged objects (privileged:
-their true future) whose boxes overlap the driving corridor (the path over the ego's width,
-5 s at the highest target speed), and red on-route lights.
+the end of the path is a stopped lead. Leading obstacles are the objects whose boxes overlap
+the driving corridor (the path over the ego's width, 5 s at the highest target speed), and
+red on-route lights, as PDM-Closed observes them in NAVSIM's metric cache: the planner is
+given only the objects and the lights of t = 0 (metric_cache_processor.py
+``_get_planner_inputs``: a history of one frame, the lights of iteration 0), and
+``PDMObservation.update`` forecasts each agent's box at constant speed along its heading from
+t = 0 (static objects stay; the lights of t = 0 hold). ``IDMConfig.leads_from_logged_future``
+reads the objects' logged future and each step's lights instead (privileged, idol-rl's rule
+before ``SCORER_RULES`` 5).
 """
 
 from __future__ import annotations
@@ -26,7 +32,15 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 
-from idol_rl.data.keys import CURRENT_INDEX, EGO_FRONT_LENGTH, EGO_LENGTH, EGO_WIDTH, PLAN_STEPS, PLAN_STRIDE
+from idol_rl.data.keys import (
+    CURRENT_INDEX,
+    EGO_FRONT_LENGTH,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WIDTH,
+    PLAN_STEPS,
+    PLAN_STRIDE,
+)
 from idol_rl.sim.metrics import route_arclength, route_polyline
 
 
@@ -58,6 +72,20 @@ class IDMConfig:
     #: is not clamped at 0. False: a corrected IDM (scores then differ from NAVSIM's): the lead
     #: is refreshed every step, nothing ahead is a free road, no carry-over, speed >= 0.
     navsim_lead_quirks: bool = True
+    #: False (default): what NAVSIM's PDM-Closed observes (pdm_observation.py ``update``, fed
+    #: by metric_cache_processor.py ``_get_planner_inputs`` with t = 0 only): the objects
+    #: valid at t = 0, each agent's box moved at its speed along its heading (turned by pi
+    #: when it drives backwards, pdm_object_manager.py ``add_object``) with the heading held,
+    #: sampled every second step (``observation_sample_res`` 2: steps 2k and 2k + 1 see the
+    #: forecast of 0.2 k s), static objects held; objects more than ``map_radius`` from the
+    #: ego's centre are unseen; a lead's speed is that of t = 0 along its heading; the red
+    #: lights of t = 0 hold over the horizon. True: privileged, the objects' logged future
+    #: (each step's log sample) and each step's lights (2 Hz log), as idol-rl planned before
+    #: ``SCORER_RULES`` 5.
+    leads_from_logged_future: bool = False
+    #: m: NAVSIM's PDM-Closed drops objects whose centre lies farther than this from the ego's
+    #: centre at t = 0 (metric_cache_processor.py ``_map_radius``; the default observation only).
+    map_radius: float = 100.0
 
 
 def _polyline_frames(route: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -102,6 +130,65 @@ def _carry_over(values: torch.Tensor) -> torch.Tensor:
     return torch.where(idx < 0, torch.zeros_like(out), out)
 
 
+def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, steps: int, cfg: IDMConfig,
+                                dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The objects as NAVSIM's ``PDMObservation.update`` forecasts them from t = 0: poses
+    [B, M, T, 3], valid [B, M, T] and velocity [B, M, T, 2] at the steps t = 0 .. ``steps``.
+
+    An agent's box moves at its speed along its heading, turned by pi when its velocity points
+    backwards (pdm_object_manager.py ``add_object``), with the heading held; the forecast is
+    sampled every second step and held for the next (``observation_sample_res`` 2), so step t
+    sees the forecast of 0.1 * 2 * (t // 2) s. Static objects stay where they are. Objects
+    absent at t = 0 or farther than ``cfg.map_radius`` from the ego's centre are never seen. The
+    velocity is that of t = 0 along the box heading (``_get_leading_agent_velocity``: the
+    agent's speed, its heading)."""
+    obj = scenes["world", "objects"]
+    pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
+    vel = obj["velocity"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 2]
+    agent = obj["is_agent"]  # [B, M]
+    speed = torch.linalg.vector_norm(vel, dim=-1) * agent.to(dtype)
+    heading = pose[..., 2]
+    backwards = torch.cos(heading - torch.atan2(vel[..., 1], vel[..., 0])) <= 0.0  # |angle| >= pi / 2
+    track = torch.where(backwards & agent, heading + torch.pi, heading)
+    step = torch.arange(steps + 1, device=pose.device)
+    t = (step // 2 * 2).to(dtype) * cfg.dt  # [T] the forecast each step reads
+    dxy = speed[..., None] * torch.stack([torch.cos(track), torch.sin(track)], -1)  # [B, M, 2]
+    xy = pose[:, :, None, :2] + t[None, None, :, None] * dxy[:, :, None]  # [B, M, T, 2]
+    o_pose = torch.cat([xy, heading[:, :, None, None].expand(-1, -1, steps + 1, 1)], -1)
+    ego_heading = ego_pose[:, 2:3]
+    ego_centre = ego_pose[:, :2] + EGO_REAR_AXLE_TO_CENTER * torch.cat([torch.cos(ego_heading), torch.sin(ego_heading)], -1)
+    near = torch.linalg.vector_norm(pose[..., :2] - ego_centre[:, None], dim=-1) <= cfg.map_radius  # [B, M]
+    seen = obj["valid"][:, :, CURRENT_INDEX] & near
+    o_valid = seen[:, :, None].expand(-1, -1, steps + 1)
+    along = speed[..., None] * torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # a lead's speed, its heading
+    o_vel = along[:, :, None].expand(-1, -1, steps + 1, -1)
+    return o_pose, o_valid, o_vel
+
+
+def pdm_closed_observation(scenes: TensorDictBase, cfg: IDMConfig | None = None) -> TensorDictBase:
+    """The scenes as PDM-Closed observes them, which its own scorer ranks its proposals in
+    (NAVSIM's ``PDMClosedPlanner.compute_planner_trajectory`` scores them against its
+    ``PDMObservation``): from t = 0 on, the objects forecast from t = 0
+    (:func:`_constant_velocity_forecast`, over the whole logged future) and the red lights of
+    t = 0 held; the past is the log's. With ``cfg.leads_from_logged_future`` the scenes as
+    they are. A shallow copy: the input is not changed."""
+    cfg = cfg or IDMConfig()
+    if cfg.leads_from_logged_future:
+        return scenes
+    seen = scenes.clone(recurse=False)
+    obj = seen["world", "objects"]
+    pose0 = scenes["world", "ego", "pose"][:, CURRENT_INDEX].to(obj["pose"].dtype)
+    steps = obj["pose"].shape[2] - 1 - CURRENT_INDEX
+    pose, valid, vel = _constant_velocity_forecast(seen, pose0, steps, cfg, obj["pose"].dtype)
+    past = slice(0, CURRENT_INDEX)
+    obj.set("pose", torch.cat([obj["pose"][:, :, past], pose], 2))
+    obj.set("valid", torch.cat([obj["valid"][:, :, past], valid], 2))
+    obj.set("velocity", torch.cat([obj["velocity"][:, :, past], vel.to(obj["velocity"].dtype)], 2))
+    red = seen["world", "lights", "red"]
+    seen.set(("world", "lights", "red"), red[:, :, :1].expand_as(red).clone())
+    return seen
+
+
 def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, dtype=torch.float64) -> torch.Tensor:
     """The PDM-Closed proposals of each scene: [B, 15, 41, 3] rear-axle poses at t = 0, 0.1,
     .., 4.0 s (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0).
@@ -140,14 +227,18 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     corridor_lo = s0 - EGO_WIDTH / 2  # [B]
     corridor_hi = torch.minimum(s0 + fractions.max() * limit * cfg.corridor_horizon, end) + EGO_WIDTH / 2
 
-    # Obstacles along the path: objects (their logged future) and red on-route lights.
+    # Obstacles along the path: objects (forecast from t = 0, or their logged future) and red
+    # on-route lights.
     obj = scenes["world", "objects"]
     steps = cfg.steps
-    sl = slice(CURRENT_INDEX, CURRENT_INDEX + steps + 1)
-    o_pose = obj["pose"].to(dtype)[:, :, sl]  # [B, M, T, 3]
-    o_valid = obj["valid"][:, :, sl]
-    o_vel = obj["velocity"].to(dtype)[:, :, sl]
     o_size = obj["size"].to(dtype)
+    if cfg.leads_from_logged_future:
+        sl = slice(CURRENT_INDEX, CURRENT_INDEX + steps + 1)
+        o_pose = obj["pose"].to(dtype)[:, :, sl]  # [B, M, T, 3]
+        o_valid = obj["valid"][:, :, sl]
+        o_vel = obj["velocity"].to(dtype)[:, :, sl]
+    else:
+        o_pose, o_valid, o_vel = _constant_velocity_forecast(scenes, pose0, steps, cfg, dtype)
     m = o_pose.shape[1]
     if m:
         # Project only the valid object samples (padding is most of M): per scene, in one go.
@@ -175,7 +266,9 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         s_l = route_arclength(lverts.reshape(b, -1, 2), proj_route, proj_valid).reshape(b, c, -1)
         s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length [B, C]
         active = lights["valid"] & lights["on_route"] & (s_l <= corridor_hi[:, None])
-        red = lights["red"][:, :, torch.arange(steps + 1, device=device) // 5] & active[..., None]  # [B, C, T]
+        # 2 Hz log samples: each step's (privileged), or the lights of t = 0 held (NAVSIM's).
+        light_idx = torch.arange(steps + 1, device=device) // 5 if cfg.leads_from_logged_future else torch.zeros(steps + 1, dtype=torch.long, device=device)
+        red = lights["red"][:, :, light_idx] & active[..., None]  # [B, C, T]
 
     def leading_agents(ti: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """NAVSIM's lead row at step ``ti`` for egos at progress ``s`` [B, O, F] (step ti - 1):

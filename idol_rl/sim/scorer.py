@@ -35,7 +35,7 @@ from idol_rl.data.validate import validate
 from idol_rl.sim.aggregate import AGGREGATE_KEY, aggregate, ego_progress, human_filter, multiplier
 from idol_rl.sim.map_index import MapIndex
 from idol_rl.sim.metrics import PROGRESS_THRESHOLD, measure, query_region
-from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_proposals, plan_poses
+from idol_rl.sim.pdm_closed import IDMConfig, pdm_closed_observation, pdm_closed_proposals, plan_poses
 from idol_rl.sim.tracker import NUM_STATES, TrackerConfig, initial_state_from_log, interpolate_plan, track
 from idol_rl.sim.traffic import ReactiveTrafficConfig, reactive_traffic
 
@@ -53,7 +53,11 @@ TRAFFIC = ("log", "reactive")
 #: a stopped lead, its driving corridor; ``IDMConfig.navsim_lead_quirks``).
 #: 4: HC's past is NAVSIM's: the 2 Hz log frames at t = -1.5 .. 0 s interpolated to the 14
 #: samples t = -1.5 .. -0.2 s (:func:`idol_rl.sim.metrics.past_states`), not the 10 Hz log.
-SCORER_RULES = 4
+#: 5: PDM-Closed (the EP normaliser) sees what NAVSIM's does: the objects of t = 0 forecast at
+#: constant velocity and the lights of t = 0, for its IDM leads and for ranking its proposals
+#: (:func:`idol_rl.sim.pdm_closed.pdm_closed_observation`), not the logged future
+#: (``IDMConfig.leads_from_logged_future``).
+SCORER_RULES = 5
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),
@@ -232,7 +236,9 @@ class PDMScorer:
         on the chosen path."""
         scenes = self._prepare(scenes)
         proposals = pdm_closed_proposals(scenes, self.idm, self.dtype)  # [B, 15, 41, 3]
-        raw, _ = self._raw(scenes, proposals)
+        # Ranked in what PDM-Closed observes (NAVSIM's: the objects of t = 0 forecast at
+        # constant velocity, the lights of t = 0), not in the log the candidates are scored in.
+        raw, _ = self._raw(pdm_closed_observation(scenes, self.idm), proposals)
         group = (raw["progress"] * multiplier(raw, self.version)).amax(1, keepdim=True)
         metrics = self._finish(raw, group, torch.ones_like(group))
         score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]

@@ -23,6 +23,7 @@ from tests.sim.reference import score_reference
 from tests.sim.reference.pdm_closed import pdm_closed_proposals_reference
 
 CORRECTED = IDMConfig(navsim_lead_quirks=False)
+LOGGED = IDMConfig(leads_from_logged_future=True)  # privileged: the objects' logged future
 DT, DECEL_MAX = 0.1, 3.0
 
 
@@ -87,17 +88,20 @@ def test_a_moving_ego_brakes_for_the_first_step():
 
 
 def test_a_lead_appearing_at_an_odd_step_is_seen_one_step_later():
-    """A stopped car appears ahead at step 21: step 21 holds the lead of step 20 (none), so
-    the ego's speed first reacts at step 22 and its poses up to step 22 equal those of the
+    """A stopped car appears ahead at step 21 (read from the logged future: NAVSIM's
+    PDM-Closed, seeing t = 0 only, never sees it): step 21 holds the lead of step 20 (none),
+    so the ego's speed first reacts at step 22 and its poses up to step 22 equal those of the
     empty road; refreshed every step (corrected), the pose at step 22 already differs."""
     empty = straight_road(10.0, lanes=1, x1=300.0)
     car = straight_road(10.0, lanes=1, x1=300.0)
     _appearing_car(car, 42.0, 0.0, first_step=21)
     fastest = slice(4, None, 5)  # the slow targets brake at decel_max with or without the car
-    a, b = proposals(empty)[fastest], proposals(car)[fastest]
+    torch.testing.assert_close(proposals(car)[fastest], proposals(empty)[fastest], rtol=0, atol=0)
+    a, b = proposals(empty, LOGGED)[fastest], proposals(car, LOGGED)[fastest]
     torch.testing.assert_close(b[:, :23], a[:, :23], rtol=0, atol=0)
     assert (b[:, 23, 0] < a[:, 23, 0] - 1e-3).all()
-    ca, cb = proposals(empty, CORRECTED)[fastest], proposals(car, CORRECTED)[fastest]
+    corrected_logged = IDMConfig(navsim_lead_quirks=False, leads_from_logged_future=True)
+    ca, cb = proposals(empty, corrected_logged)[fastest], proposals(car, corrected_logged)[fastest]
     torch.testing.assert_close(cb[:, :22], ca[:, :22], rtol=0, atol=0)
     assert (cb[:, 22, 0] < ca[:, 22, 0] - 1e-3).all()
 
@@ -146,14 +150,15 @@ def _oncoming_scene():
 
 def test_the_lead_row_carries_over_between_proposals(monkeypatch):
     """NAVSIM's generator (transcribed) and ours agree on the scene; with a fresh lead row per
-    proposal the fast proposals would drive more than 0.5 m off NAVSIM's."""
+    proposal the fast proposals would drive more than 0.5 m off NAVSIM's. The car appears at
+    step 20, so the scene is read from the logged future (a forecast from t = 0 never sees it)."""
     import idol_rl.sim.pdm_closed as module
 
     bd = _carry_over_scene()
-    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0])
-    np.testing.assert_allclose(proposals(bd).numpy(), ref, rtol=0, atol=1e-6)
+    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0], logged_future=True)
+    np.testing.assert_allclose(proposals(bd, LOGGED).numpy(), ref, rtol=0, atol=1e-6)
     monkeypatch.setattr(module, "_carry_over", lambda values: torch.nan_to_num(values, nan=0.0))
-    assert np.abs(proposals(bd).numpy() - ref).max() > 0.5
+    assert np.abs(proposals(bd, LOGGED).numpy() - ref).max() > 0.5
 
 
 def test_the_idm_speed_is_not_clamped():
@@ -199,11 +204,91 @@ def _agreement_scenes() -> dict:
     return out
 
 
+@pytest.mark.parametrize("logged_future", [False, True], ids=["forecast", "logged"])
 @pytest.mark.parametrize("name", list(_agreement_scenes()))
-def test_proposals_agree_with_navsims_generator_transcribed(name):
+def test_proposals_agree_with_navsims_generator_transcribed(name, logged_future):
     bd = _agreement_scenes()[name]
-    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0])
-    np.testing.assert_allclose(proposals(bd).numpy(), ref, rtol=0, atol=1e-6)
+    ref = pdm_closed_proposals_reference(stack_scenes([bd])[0], logged_future=logged_future)
+    cfg = IDMConfig(leads_from_logged_future=logged_future)
+    np.testing.assert_allclose(proposals(bd, cfg).numpy(), ref, rtol=0, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------
+# What PDM-Closed sees: the objects of t = 0 forecast at constant velocity (SCORER_RULES 5)
+# --------------------------------------------------------------------------------------
+def _braking_lead(speed: float = 10.0, brake_at: float = 1.0, decel: float = 8.0):
+    """A car 20 m ahead at ``speed`` on a straight road that brakes hard (``decel`` m/s^2)
+    from ``brake_at`` s in the log until it stands."""
+    bd = straight_road(speed, lanes=1, x1=300.0)
+    t = np.clip(LOG_T, 0.0, None)
+    tb = np.clip(t - brake_at, 0.0, speed / decel)
+    x = 20.0 + speed * np.minimum(LOG_T, brake_at) + speed * tb - 0.5 * decel * tb**2
+    v = np.where(t < brake_at, speed, speed - decel * tb)
+    bd.add_object_log(np.stack([x, np.zeros_like(x), np.zeros_like(x)], -1), np.stack([v, np.zeros_like(v)], -1))
+    return bd
+
+
+def test_a_lead_braking_in_the_log_is_not_seen_braking():
+    """A lead 20 m ahead at 10 m/s brakes at 8 m/s^2 from t = 1 s in the log. NAVSIM's
+    PDM-Closed sees the lead of t = 0 only and forecasts it at 10 m/s: its proposals are
+    those of a lead driving on at 10 m/s for the whole horizon, exactly; reading the logged
+    future (privileged), PDM-Closed brakes for it and ends at least 3 m shorter at 4 s."""
+    braking = _braking_lead()
+    steady = _braking_lead(brake_at=100.0)  # the same lead, never braking
+    default, logged = proposals(braking), proposals(braking, LOGGED)
+    torch.testing.assert_close(default, proposals(steady), rtol=0, atol=0)
+    torch.testing.assert_close(proposals(steady, LOGGED), proposals(steady), rtol=0, atol=1e-9)
+    # the trajectories agree until the braking lead's gap first counts, then part
+    gap = default[:, -1, 0] - logged[:, -1, 0]  # [15] metres more driven by 4 s
+    assert gap[4::5].min().item() > 3.0
+    assert (gap >= -1e-9).all()
+    # and the EP normaliser, PDM-Closed's chosen trajectory, moves with it
+    scenes = stack_scenes([braking])
+    x_cv = PDMScorer("v1").pdm_closed_states(scenes)[0, -1, 0].item()
+    x_log = PDMScorer("v1", idm=LOGGED).pdm_closed_states(scenes)[0, -1, 0].item()
+    assert x_cv > x_log + 3.0
+    np.testing.assert_allclose(default.numpy(), pdm_closed_proposals_reference(scenes[0]), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(logged.numpy(), pdm_closed_proposals_reference(scenes[0], logged_future=True), rtol=0, atol=1e-6)
+
+
+def test_the_forecast_moves_along_the_heading_at_0_2_s_samples():
+    """A car at rest heading +x with a velocity pointing 30 deg off its heading is moved along
+    its heading at its full speed (NAVSIM's dxy), sampled every 0.2 s; a car whose velocity
+    points backwards is moved backwards; an object absent at t = 0 or beyond 100 m from the
+    ego's centre is not seen."""
+    from idol_rl.sim.pdm_closed import _constant_velocity_forecast
+
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    a = math.radians(30.0)
+    bd.add_object(30.0, 0.0, 0.0, 0.0)
+    bd.add_object_log(np.stack([np.full_like(LOG_T, 30.0), np.zeros_like(LOG_T), np.zeros_like(LOG_T)], -1),
+                      np.stack([np.full_like(LOG_T, 5.0 * math.cos(a)), np.full_like(LOG_T, 5.0 * math.sin(a))], -1))
+    bd.add_object_log(np.stack([np.full_like(LOG_T, 30.0), np.zeros_like(LOG_T), np.zeros_like(LOG_T)], -1),
+                      np.stack([np.full_like(LOG_T, -4.0), np.zeros_like(LOG_T)], -1))
+    _appearing_car(bd, 50.0, 5.0, first_step=1)
+    bd.add_object(102.0, 0.0, 0.0, 5.0)  # centre 100.5 m from the ego's centre
+    scenes = stack_scenes([bd])
+    pose0 = scenes["world", "ego", "pose"][:, CURRENT_INDEX].double()
+    pose, valid, vel = _constant_velocity_forecast(scenes, pose0, 40, IDMConfig(), torch.float64)
+    t = torch.arange(41) // 2 * 2 * 0.1
+    torch.testing.assert_close(pose[0, 1, :, 0], 30.0 + 5.0 * t.double())
+    torch.testing.assert_close(pose[0, 1, :, 1], torch.zeros(41, dtype=torch.float64))
+    torch.testing.assert_close(pose[0, 2, :, 0], 30.0 - 4.0 * t.double())
+    torch.testing.assert_close(pose[0, 1:3, :, 2], torch.zeros(2, 41, dtype=torch.float64))
+    assert valid[0, 1:3].all() and not valid[0, 3].any() and not valid[0, 4].any()
+    torch.testing.assert_close(vel[0, 2, :, 0], torch.full((41,), 4.0, dtype=torch.float64))  # its speed, its heading
+
+
+def test_the_lights_of_t_0_hold():
+    """A light turning red at 1 s in the log: NAVSIM's PDM-Closed holds the green of t = 0
+    (its proposals are those of the empty road); reading each step's lights, it stops."""
+    empty = straight_road(10.0, lanes=1, x1=300.0)
+    light = straight_road(10.0, lanes=1, x1=300.0)
+    red = np.zeros(11, dtype=bool)
+    red[2:] = True  # 1.0 s on
+    light.add_light([[40.0, -2.0], [46.0, -2.0], [46.0, 2.0], [40.0, 2.0]], red)
+    torch.testing.assert_close(proposals(light), proposals(empty), rtol=0, atol=0)
+    assert (proposals(light, LOGGED)[4::5, -1, 0] < proposals(empty)[4::5, -1, 0] - 1.0).all()
 
 
 # --------------------------------------------------------------------------------------
@@ -250,3 +335,17 @@ def test_pose_zero_is_the_ego_on_the_chosen_path():
     torch.testing.assert_close(props[:5, 0], torch.zeros(5, 3, dtype=props.dtype))
     torch.testing.assert_close(props[10:, 0, 1], torch.ones(5, dtype=props.dtype))
     torch.testing.assert_close(props[5:10, 0, 1], -torch.ones(5, dtype=props.dtype))
+
+
+def test_the_observation_leaves_the_scenes_unchanged():
+    """pdm_closed_observation forecasts into a copy: the scenes keep their logged future, and
+    the privileged option returns them as they are."""
+    from idol_rl.sim.pdm_closed import pdm_closed_observation
+
+    scenes = stack_scenes([_braking_lead()])
+    before = scenes["world", "objects", "pose"].clone()
+    seen = pdm_closed_observation(scenes)
+    assert torch.equal(scenes["world", "objects", "pose"], before)
+    assert not torch.equal(seen["world", "objects", "pose"], before)
+    torch.testing.assert_close(seen["world", "objects", "pose"][:, :, :CURRENT_INDEX + 1], before[:, :, :CURRENT_INDEX + 1])
+    assert pdm_closed_observation(scenes, LOGGED) is scenes

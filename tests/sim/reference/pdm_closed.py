@@ -17,10 +17,20 @@ not clamped.
 
 Where idol-rl's world differs (documented, not NAVSIM's): the path is the scene's route
 centreline (and its parallels at -1 / +1 m, NAVSIM's ``parallel_discrete_path``), with a
-vertex heading along its outgoing edge; the objects are the logged future (privileged, as
-idol-rl's PDM-Closed; NAVSIM forecasts them at constant velocity), a lead's velocity is its
-logged speed at that step along its heading, projected on the ego's heading. Not covered:
-red lights, objects the ego overlaps at t = 0 (NAVSIM's ``collided_track_ids``).
+vertex heading along its outgoing edge. Not covered: red lights, objects the ego overlaps at
+t = 0 (NAVSIM's ``collided_track_ids``), the caps on the number of objects
+(``MAX_DYNAMIC_OBJECTS``).
+
+The objects, as NAVSIM's PDM-Closed observes them (``PDMObservation.update``,
+observation/pdm_observation.py, fed by metric_cache_processor.py ``_get_planner_inputs`` with
+the objects of t = 0 only): each agent's box corners at t = 0 moved by t x its speed along its
+heading (turned by pi when it drives backwards, observation/pdm_object_manager.py
+``add_object``), static boxes held, the forecast sampled at 0.2 s and step t reading sample
+t // 2 (``observation_sample_res`` 2, ``__getitem__``); objects farther than 100 m from the
+ego's centre dropped (``_get_object_manager``); a lead's velocity is its speed at t = 0 along
+its heading at t = 0, projected on the ego's heading (``_get_leading_agent_velocity`` reads
+``unique_objects``, the objects of t = 0). With ``logged_future`` (idol-rl's privileged
+option): each step's logged box, speed and heading instead.
 """
 
 from __future__ import annotations
@@ -99,8 +109,12 @@ def _ego_polygon(state_se2: np.ndarray) -> Polygon:
     return Polygon(box_corners(cx, cy, h, keys.EGO_LENGTH, keys.EGO_WIDTH))
 
 
-def _objects_at(arrays: dict, step: int) -> dict[int, tuple[Polygon, float, float, bool]]:
-    """Valid objects at horizon ``step``: index -> (box, speed, heading, is an agent)."""
+MAP_RADIUS = 100.0  # metric_cache_processor.py: _map_radius
+OBSERVATION_SAMPLE_RES = 2  # PDMObservation default, as PDMClosedPlanner builds it
+
+
+def _logged_objects_at(arrays: dict, step: int) -> dict[int, tuple[Polygon, float, float, bool]]:
+    """Valid logged objects at horizon ``step``: index -> (box, speed, heading, is an agent)."""
     obj = arrays["world"]["objects"]
     t = keys.CURRENT_INDEX + step
     out = {}
@@ -111,9 +125,35 @@ def _objects_at(arrays: dict, step: int) -> dict[int, tuple[Polygon, float, floa
     return out
 
 
-def pdm_closed_proposals_reference(scene) -> np.ndarray:
+def _forecast_objects(arrays: dict, ego_centre: np.ndarray) -> list[dict[int, tuple[Polygon, float, float, bool]]]:
+    """``PDMObservation.update``: the objects of t = 0 at every step 0 .. 40, index -> (box,
+    speed at t = 0, heading at t = 0, is an agent)."""
+    obj = arrays["world"]["objects"]
+    t0 = keys.CURRENT_INDEX
+    corners, dxy, info = {}, {}, {}
+    for i in np.flatnonzero(obj["valid"][:, t0]):
+        x, y, h = obj["pose"][i, t0]
+        if np.hypot(x - ego_centre[0], y - ego_centre[1]) > MAP_RADIUS:
+            continue
+        corners[int(i)] = np.asarray(box_corners(x, y, h, obj["size"][i, 0], obj["size"][i, 1]), float)
+        vx, vy = obj["velocity"][i, t0]
+        speed = float(np.hypot(vx, vy))
+        agent = bool(obj["is_agent"][i])
+        forward = abs(_normalize(h - np.arctan2(vy, vx))) < np.pi / 2
+        track = h if forward else _normalize(h + np.pi)
+        dxy[int(i)] = np.array([np.cos(track) * speed, np.sin(track) * speed]) if agent else np.zeros(2)
+        info[int(i)] = (speed, float(h), agent)
+    samples = []
+    for sample in range(0, PROPOSAL_POSES + OBSERVATION_SAMPLE_RES, OBSERVATION_SAMPLE_RES):
+        delta_t = sample * DT
+        samples.append({i: (Polygon(c + delta_t * dxy[i]), *info[i]) for i, c in corners.items()})
+    return [samples[step // OBSERVATION_SAMPLE_RES] for step in range(PROPOSAL_POSES + 1)]
+
+
+def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.ndarray:
     """The 15 PDM-Closed proposals of one scene, [15, 41, 3] rear-axle poses at t = 0 .. 4.0 s
-    (centreline, -1 m, +1 m; within a path the targets 0.2 .. 1.0 of the speed limit)."""
+    (centreline, -1 m, +1 m; within a path the targets 0.2 .. 1.0 of the speed limit); the
+    objects forecast from t = 0 as NAVSIM's, or with ``logged_future`` their logged future."""
     arrays = scene_arrays(scene)
     if arrays["world"]["lights"]["red"].any():
         raise ValueError("pdm_closed_proposals_reference does not cover red lights")
@@ -129,7 +169,12 @@ def pdm_closed_proposals_reference(scene) -> np.ndarray:
     limit = limit if limit > 0 else FALLBACK_TARGET_VELOCITY
     targets = np.array(SPEED_LIMIT_FRACTIONS) * limit
     n_long = len(targets)
-    observation = [_objects_at(arrays, t) for t in range(PROPOSAL_POSES + 1)]
+    if logged_future:
+        observation = [_logged_objects_at(arrays, t) for t in range(PROPOSAL_POSES + 1)]
+    else:
+        h0 = rear_axle[2]
+        ego_centre = rear_axle[:2] + keys.EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(h0), np.sin(h0)])
+        observation = _forecast_objects(arrays, ego_centre)
 
     out = np.zeros((len(paths) * n_long, PROPOSAL_POSES + 1, 3))
     for lateral, path in enumerate(paths):
