@@ -231,7 +231,8 @@ class PDMScorer:
     def pdm_closed_states(self, scenes: TensorDictBase) -> torch.Tensor:
         """PDM-Closed's trajectory as NAVSIM's metric cache holds it, [B, 41, 3] rear-axle
         poses at t = 0, 0.1, .., 4.0 s: the best of its 15 proposals under this scorer (each
-        tracked as it is, EP normalised across the proposals, as PDM-Closed does). This is
+        tracked as it is, EP normalised across the proposals, as PDM-Closed does), scored in
+        what PDM-Closed observes (:func:`~idol_rl.sim.pdm_closed.pdm_closed_observation`). This is
         what ``pdm_closed=`` takes for NAVSIM's EP normaliser; pose 0 is the ego's projection
         on the chosen path."""
         scenes = self._prepare(scenes)
