@@ -1,7 +1,7 @@
 # idol-rl pretrain: imitation pretraining of the IDOL planner, end to end on the embedded
 # world (generate train / test, anchors, metric cache, feature caches, train, evaluate and
 # print the PDMS table; report.md / report.json in run_dir). Every key is read; an unknown
-# key is an error. With no arguments it is sized for a 2-core CPU (2026-12-17, tracked path: training 537 s, evaluation 74 s, data 342 s when idle: ~16 min with fresh data, ~10 reused). Examples:
+# key is an error. With no arguments it is sized for a 2-core CPU (README "Quick start" has the measured time). Examples:
 #   idol-rl pretrain
 #   idol-rl pretrain logger=csv train.steps=50 run_dir=runs/pretrain/short
 #   idol-rl pretrain run_dir=runs/pretrain/default resume=true      # continue a killed run
