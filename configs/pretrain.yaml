@@ -21,6 +21,8 @@ threads: 1                       # torch CPU threads (1 measured fastest on a sh
 progress: true                   # tqdm bars with running losses
 logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 scorer_version: v1               # PDMS (v1) or EPDMS (v2); must equal model.reward.metric_set
+scorer_traffic: log              # what NC / TTC are measured against: log (replayed objects; NAVSIM v1, v2's one-stage default) |
+                                 #   reactive (v2 only: NAVSIM v2's IDM traffic, rolled out per candidate; metric cache, training, eval)
 
 data:
   root: runs/pretrain_data       # datasets, anchors, caches: reused by later runs with the same sizes

@@ -15,8 +15,7 @@ def eval_command(cfg: DictConfig) -> int:
 
     from idol_rl.commands.schema import Eval, check_config
     from idol_rl.data import load_scenes
-    from idol_rl.sim import PDMScorer
-    from idol_rl.trainers.common import load_checkpoint, write_report_html
+    from idol_rl.trainers.common import load_checkpoint, run_scorer, scorer_label, write_report_html
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.trainers.pretrain import PLANNER_AGENT, evaluate, prepare_data
 
@@ -35,10 +34,10 @@ def eval_command(cfg: DictConfig) -> int:
     run_dir = Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent
     out = Path(cfg.out) if cfg.out else run_dir / "eval"
     out.mkdir(parents=True, exist_ok=True)
-    title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({run_cfg.scorer_version} scorer, values x 100)"
+    title = f"PDMS of {cfg.checkpoint} on {run_cfg.data.test_scenes} test scenes ({scorer_label(run_cfg)}, values x 100)"
     evaluation.write(out, title)
     write_report_html(cfg.report, out, evaluation, title, run_dir=run_dir, experiment="finetune" if "finetune_config" in state else "pretrain",
-                      scenes=load_scenes(data["test"]), features=data["test_features"], scorer=PDMScorer(str(run_cfg.scorer_version)),
+                      scenes=load_scenes(data["test"]), features=data["test_features"], scorer=run_scorer(run_cfg),
                       planner=planner, agent=PLANNER_AGENT, batch_size=int(cfg.batch_size))
     print(evaluation.markdown(title))
     print(f"report folder: {out}")

@@ -112,6 +112,7 @@ class Run:
 @dataclass
 class Pretrain(Run):
     scorer_version: str = _choice("v1", "v2")
+    scorer_traffic: str = _choice("log", "reactive")
     data: PretrainData = field(default_factory=PretrainData)
     train: PretrainTrain = field(default_factory=PretrainTrain)
     reward_stage: RewardStage = field(default_factory=RewardStage)
@@ -308,6 +309,9 @@ def check_pretrain(cfg: DictConfig) -> None:
     from idol_rl.worlds.config import scene_config
 
     check_config(cfg, Pretrain, groups=("world", "model", "loss", "buffer"))
+    if str(cfg.scorer_traffic) == "reactive" and str(cfg.scorer_version) != "v2":
+        raise ValueError(f"scorer_traffic=reactive needs scorer_version=v2, got {cfg.scorer_version} "
+                         "(NAVSIM v1 has no reactive traffic)")
     load_model_config(cfg.model)
     IDOLLoss.from_config(cfg.loss)
     scene_config(cfg.world)

@@ -82,8 +82,7 @@ def _scene_pictures(cfg: DictConfig, run: Path, out: Path, kinds: list[str]) -> 
     from idol_rl.data.keys import Split
     from idol_rl.evaluation import planner_agent, score_scenes
     from idol_rl.sensors.features import configured_sensors, load_features
-    from idol_rl.sim import PDMScorer
-    from idol_rl.trainers.common import load_checkpoint, sensor_overrides, split_dir
+    from idol_rl.trainers.common import load_checkpoint, run_scorer, sensor_overrides, split_dir
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.viz import explain_scenes, inputs_panel, parse_scene_selector, scene_bev, select_scenes
 
@@ -97,7 +96,7 @@ def _scene_pictures(cfg: DictConfig, run: Path, out: Path, kinds: list[str]) -> 
     features = load_features(test, configured_sensors(sensor_overrides(run_cfg.model)))
     reward = state["model_config"]["reward"]
     planner = planner_from_checkpoint(state, str(cfg.reward_candidates or reward["eval_candidates"] or reward["candidates"]))
-    scorer = PDMScorer(str(run_cfg.scorer_version))
+    scorer = run_scorer(run_cfg)
     batch_size = int(cfg.batch_size)
     if how == "indices":
         indices = what

@@ -111,6 +111,25 @@ def small_sensor_config(model: str = "idol_small"):
     return configured_sensors(sensor_overrides(OmegaConf.load(config_dir() / "model" / f"{model}.yaml")))
 
 
+def run_scorer(run_cfg: DictConfig):
+    """The scorer of a run: its ``scorer_version`` and ``scorer_traffic`` (log replay for a
+    run configured before that key existed)."""
+    from idol_rl.sim import PDMScorer
+
+    return PDMScorer(str(run_cfg.scorer_version), traffic=scorer_traffic(run_cfg))
+
+
+def scorer_traffic(run_cfg: DictConfig) -> str:
+    """``log`` or ``reactive``: what NC and TTC of a run's scores are measured against."""
+    return str(run_cfg.get("scorer_traffic", "log"))
+
+
+def scorer_label(run_cfg: DictConfig) -> str:
+    """How a report names the scorer: ``v1 scorer`` / ``v2 scorer, reactive traffic``."""
+    traffic = scorer_traffic(run_cfg)
+    return f"{run_cfg.scorer_version} scorer" + (", reactive traffic" if traffic == "reactive" else "")
+
+
 def split_dir(root: str | Path, world_name: str, split: Split, num_scenes: int, seed: int) -> Path:
     """Where :func:`prepare_split` keeps a split under a data root."""
     return Path(root) / f"{world_name}_{split.name.lower()}_n{int(num_scenes)}_s{int(seed)}"

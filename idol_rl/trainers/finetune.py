@@ -101,7 +101,10 @@ from idol_rl.trainers.common import (
     prepare_split,
     reapply_hyperparameters,
     rng_state,
+    run_scorer,
     save_checkpoint,
+    scorer_label,
+    scorer_traffic,
     seed_everything,
     set_rng_state,
     write_report_html,
@@ -133,6 +136,7 @@ def exploration_options(cfg: Mapping) -> dict:
 
 
 def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch.Tensor, *, version: str, noise_std: float,
+                   traffic: str = "log",
                    batch_size: int, seed: int, exploration: Mapping | None = None) -> CandidateCollector:
     """The fine-tuning collector: a copy of the planner over the memory-mapped train split and
     its feature cache, scored by PDMScorer against the precomputed PDM-Closed of each scene;
@@ -143,7 +147,7 @@ def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch
 
     explore = exploration_options(exploration) if exploration is not None else {}
     policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed, **explore)
-    return CandidateCollector(load_scenes(train), policy, PDMScorer(version), features=load_features(train, sensors),
+    return CandidateCollector(load_scenes(train), policy, PDMScorer(version, traffic=traffic), features=load_features(train, sensors),
                               batch_size=batch_size, total_scenes=-1, shuffle=True, seed=seed, pdm_closed=pdm_closed)
 
 
@@ -312,7 +316,7 @@ def finetune(cfg: DictConfig) -> int:
     data.update(finetune_split(cfg, pre_cfg, data))
     data.update(val_split(cfg, pre_cfg, data["sensors"]))
     version = str(pre_cfg.scorer_version)
-    scorer = PDMScorer(version)
+    scorer = run_scorer(pre_cfg)
     test = load_scenes(data["test"])
 
     mode = str(cfg.reward_candidates)
@@ -343,7 +347,7 @@ def finetune(cfg: DictConfig) -> int:
                                       int(cfg.eval.batch_size))
     # the collector's copy of the planner (in each worker), refreshed by update_policy_weights_
     create = partial(make_collector, data["train"], data["sensors"], planner, prepare_pdm_closed(data["train"], version),
-                     version=version, noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
+                     version=version, traffic=scorer_traffic(pre_cfg), noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
                      seed=int(cfg.seed), exploration=OmegaConf.to_container(cfg.collector.exploration, resolve=True))
     workers = int(cfg.collector.workers)
     if workers < 0:
@@ -495,7 +499,7 @@ def finetune(cfg: DictConfig) -> int:
                              squared=bool(cfg.loss.im.squared))
     evaluation = diagnose(test, {**before, **after}, scorer, priors)
     log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)
-    title = f"PDMS before / after reward fine-tuning ({int(test.shape[0])} test scenes, {version} scorer, values x 100)"
+    title = f"PDMS before / after reward fine-tuning ({int(test.shape[0])} test scenes, {scorer_label(pre_cfg)}, values x 100)"
     evaluation.write(run_dir, title)
     # the gallery draws the pretrained planner's choice (as the "before" agent scored it) beside the fine-tuned one
     html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="finetune",

@@ -37,7 +37,6 @@ from idol_rl.evaluation import (
 from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss, total_loss
 from idol_rl.objectives.common import flat_distance
-from idol_rl.sim import PDMScorer
 from idol_rl.sim.cache import META as CACHE_META
 from idol_rl.sim.cache import build_metric_cache, cache_rules, default_cache_dir, load_metric_cache
 from idol_rl.sim.scorer import SCORER_RULES
@@ -57,7 +56,10 @@ from idol_rl.trainers.common import (
     prepare_split,
     reapply_hyperparameters,
     rng_state,
+    run_scorer,
     save_checkpoint,
+    scorer_label,
+    scorer_traffic,
     seed_everything,
     sensor_overrides,
     set_rng_state,
@@ -106,11 +108,11 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
                   flush=True)
         if stale or not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False,
-                               overwrite=stale)
+                               overwrite=stale, traffic=scorer_traffic(cfg))
     sensors = configured_sensors(sensor_overrides(OmegaConf.to_container(cfg.model)))
     return {
         "train": train, "test": test, "anchor_file": anchor_file, "anchors": load_anchors(anchor_file, k), "sensors": sensors,
-        "cache": load_metric_cache(cache_dir, traffic="log"),  # pretraining scores against the log
+        "cache": load_metric_cache(cache_dir, traffic=scorer_traffic(cfg)),
         "train_features": prepare_features(train, sensors, int(d.workers), bool(cfg.progress)),
         "test_features": prepare_features(test, sensors, int(d.workers), bool(cfg.progress)),
     }
@@ -134,7 +136,8 @@ def _data_parts(cfg: DictConfig) -> list[Path]:
     d = cfg.data
     train, test = (split_dir(d.root, cfg.world.name, s, n, d.seed) for s, n in ((Split.TRAIN, d.train_scenes), (Split.TEST, d.test_scenes)))
     anchor_file = train / f"anchors_k{int(cfg.model.num_anchors)}_seed{int(d.seed)}.pt"
-    return [train, test, anchor_file, default_cache_dir(train, anchor_file, str(cfg.scorer_version)), features_path(train),
+    return [train, test, anchor_file, default_cache_dir(train, anchor_file, str(cfg.scorer_version), scorer_traffic(cfg)),
+            features_path(train),
             features_path(test)]
 
 
@@ -298,7 +301,7 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
     """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines;
     with the planner's reward-learning diagnostics (every candidate scored, heads against the
     per-anchor prior of the metric cache) and the per-family and per-scene figures."""
-    scorer = PDMScorer(str(cfg.scorer_version))
+    scorer = run_scorer(cfg)
     agents = {PLANNER_AGENT: planner_agent(planner)}
     train_scenes = load_scenes(data["train"])
     if with_baselines:
@@ -453,10 +456,10 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     eval_s = time.perf_counter() - t1
     log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)
     n_test = int(cfg.data.test_scenes)
-    title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {cfg.scorer_version} scorer, values x 100)"
+    title = f"PDMS on the {cfg.world.name} test split ({n_test} scenes, {scorer_label(cfg)}, values x 100)"
     evaluation.write(run_dir, title)
     html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="pretrain",
-                             scenes=load_scenes(data["test"]), features=data["test_features"], scorer=PDMScorer(str(cfg.scorer_version)),
+                             scenes=load_scenes(data["test"]), features=data["test_features"], scorer=run_scorer(cfg),
                              planner=planner, agent=PLANNER_AGENT, batch_size=int(cfg.eval.batch_size))
     report_s = 0.0 if html is None else html.seconds
     total_s = time.perf_counter() - wall

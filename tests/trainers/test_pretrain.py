@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from omegaconf import OmegaConf
 
 from idol_rl.cli import compose, main
 from idol_rl.data import DatasetError
@@ -359,3 +360,21 @@ def test_pdm_closed_cache_is_checked_and_named_by_the_scorer_rules(small_dataset
     path.write_bytes(bytes(data[:-8]))
     with pytest.raises(DatasetError, match="truncated or changed"):
         prepare_pdm_closed(ds, "v1")
+
+
+def test_scorer_traffic_selects_the_runs_scorer_and_v1_reactive_is_refused(capsys):
+    """scorer_traffic: the scorer every command of a run builds (run_scorer), how reports name
+    it, log replay for a run configured before the key; reactive traffic with v1 is refused
+    before any work, naming both keys."""
+    from idol_rl.trainers.common import run_scorer, scorer_label
+
+    assert compose("pretrain").scorer_traffic == "log"
+    old = OmegaConf.create({"scorer_version": "v1"})  # a run of before the key
+    assert run_scorer(old).traffic == "log" and scorer_label(old) == "v1 scorer"
+    reactive = OmegaConf.create({"scorer_version": "v2", "scorer_traffic": "reactive"})
+    assert run_scorer(reactive).traffic == "reactive" and scorer_label(reactive) == "v2 scorer, reactive traffic"
+    capsys.readouterr()
+    assert main(["pretrain", "scorer_traffic=reactive", "run_dir=/nonexistent/never"]) == 1
+    err = capsys.readouterr().err
+    assert "scorer_traffic=reactive needs scorer_version=v2" in err, err
+    assert main(["pretrain", "scorer_traffic=bogus"]) in (1, 2)
