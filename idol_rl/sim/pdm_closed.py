@@ -41,6 +41,7 @@ from idol_rl.data.keys import (
     PLAN_STEPS,
     PLAN_STRIDE,
 )
+from idol_rl.sim.driver_model import idm_acceleration
 from idol_rl.sim.metrics import route_arclength, route_polyline
 
 
@@ -308,14 +309,11 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     # NAVSIM's _leading_agent_array at step 0: zeros, never filled (read at step 1 when held).
     lead_s, lead_v, lead_rear = torch.zeros_like(s), torch.zeros_like(s), torch.zeros_like(s)
     update_rate = 2 if quirks else 1
-    root_ab = 2 * (cfg.accel_max * cfg.decel_max) ** 0.5
     for ti in range(1, steps + 1):  # NAVSIM's time_idx: from the state at ti - 1 to ti
         if ti % update_rate == 0:
             lead_s, lead_v, lead_rear = leading_agents(ti, s)
-        gap = (lead_s - s - lead_rear).clamp_min(cfg.min_gap_to_lead_agent)
-        s_star = cfg.min_gap_to_lead_agent + v * cfg.headway_time + v * (v - lead_v) / root_ab
-        acc = cfg.accel_max * (1 - (v / target_v.clamp_min(1e-6)) ** cfg.exponent - (s_star / gap) ** 2)
-        acc = acc.clamp(-cfg.decel_max, cfg.accel_max)
+        acc = idm_acceleration(v, target_v.clamp_min(1e-6), lead_s - s - lead_rear, lead_v, min_gap=cfg.min_gap_to_lead_agent,
+                               headway=cfg.headway_time, accel_max=cfg.accel_max, decel_max=cfg.decel_max, exponent=cfg.exponent)
         s = s + cfg.dt * v
         v = v + cfg.dt * acc
         if not quirks:

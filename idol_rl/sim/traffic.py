@@ -128,7 +128,6 @@ call.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -144,6 +143,7 @@ from idol_rl.data.keys import (
     LaneKind,
     ObjectClass,
 )
+from idol_rl.sim.driver_model import idm_acceleration
 from idol_rl.sim.geometry import boxes_intersect_u, points_in_polygons
 from idol_rl.sim.map_index import simplify_polylines
 from idol_rl.sim.pdm_closed import _polyline_frames, _sample
@@ -732,7 +732,6 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
     hl, hw = (length_a / 2)[:, None], (width_a / 2)[:, None]  # [B, 1, A]
     v0 = v_target[:, None]
     s_min = cfg.min_gap_to_lead_agent
-    root_ab = 2.0 * math.sqrt(cfg.accel_max * cfg.decel_max)
     not_self = ~torch.eye(n_a, dtype=torch.bool, device=device)
     inf = torch.tensor(float("inf"), dtype=dtype, device=device)
     sb = torch.minimum(s.clamp_min(0.0), end)
@@ -797,10 +796,8 @@ def reactive_traffic(scenes: TensorDictBase, states: torch.Tensor, cfg: Reactive
         l_rear = torch.where(found, torch.zeros_like(gap), hl.expand_as(gap))
         v_lead = torch.where(found, v_lead, torch.zeros_like(v_lead))
         # 4. nuPlan's IDMPolicy (forward Euler: the acceleration at the step's start).
-        s_alpha = (rel - l_rear).clamp_min(s_min)
-        s_star = s_min + v * cfg.headway_time + v * (v - v_lead) / root_ab
-        acc = cfg.accel_max * (1 - (v / v0) ** cfg.acceleration_exponent - (s_star / s_alpha) ** 2)
-        return acc.clamp(-cfg.decel_max, cfg.accel_max)
+        return idm_acceleration(v, v0, rel - l_rear, v_lead, min_gap=s_min, headway=cfg.headway_time, accel_max=cfg.accel_max,
+                                decel_max=cfg.decel_max, exponent=cfg.acceleration_exponent)
 
     moved = torch.zeros_like(active)
     for k in range(1, cfg.steps + 1):
