@@ -267,8 +267,7 @@ class Validation:
         """Score the planner on the val scenes at this step, leaving every RNG and the
         planner's train / eval mode as they were."""
         rng, training = rng_state(), planner.training
-        scores = evaluate_agents(self.scenes, self.features, {"idol": planner_agent(planner)}, self.scorer,
-                                 batch_size=self.batch_size)["idol"]
+        scores = chosen_scores(planner, self.scenes, self.features, self.scorer, int(self.scenes.shape[0]), self.batch_size)
         set_rng_state(rng)
         planner.train(training)
         row = {"step": int(step), **scores}
@@ -284,9 +283,10 @@ class Validation:
         self.history, self.best_model = list(state["history"]), state["best_model"]
 
 
-def train_split_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer, count: int, batch_size: int) -> dict[str, float]:
+def chosen_scores(planner: IDOLPlanner, scenes, features, scorer: PDMScorer, count: int, batch_size: int) -> dict[str, float]:
     """Mean sub-metrics and aggregate of the planner's chosen candidate on the first ``count``
-    train scenes (``eval.train_scenes``): did the selection improve where it was trained?"""
+    scenes of a split (``eval.train_scenes`` on the train split: did the selection improve where
+    it was trained?; the val checks on the val split)."""
     count = min(int(count), int(scenes.shape[0]))
     return evaluate_agents(scenes[:count], features[:count], {"idol": planner_agent(planner)}, scorer, batch_size=batch_size)["idol"]
 
@@ -330,7 +330,7 @@ def finetune(cfg: DictConfig) -> int:
     train_scenes = load_scenes(data["train"])
     on_train = {}
     if int(cfg.eval.train_scenes) > 0:
-        on_train["before"] = train_split_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
+        on_train["before"] = chosen_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
                                                 int(cfg.eval.batch_size))
     loss_fn = IDOLLoss.from_config(cfg.loss)
     needs_samples = "group_offset" in loss_fn.enabled_terms or (
@@ -486,7 +486,7 @@ def finetune(cfg: DictConfig) -> int:
           f"{moved.get('selection_max', 0.0):.3g}, planning max {moved.get('planning_max', 0.0):.3g}); BatchNorm running "
           f"statistics max change {moved['batchnorm_running_stats_max']:.3g}", flush=True)
     if on_train:
-        on_train["after"] = train_split_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
+        on_train["after"] = chosen_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
                                                int(cfg.eval.batch_size))
         dump_json(run_dir / "train_split.json", on_train)
         print(f"train split, first {int(cfg.eval.train_scenes)} scenes (chosen candidate, values x 100): "
