@@ -65,6 +65,7 @@ reward:
   hidden: 32
   path_features: semantic      # also read along each scored trajectory: none | latent (BEV tokens) | semantic (own BEV prediction under the ego box)
   path_tracking: true          # semantic: read the path the scorer's tracker drives (from the ego status), not the 8 planned poses
+  path_far_read_m: null        # semantic: poses beyond this x (m) read the BEV map at this x (the road continues as at the far edge); null: nothing beyond the map
   score:
     imitation: 0.1
     log: {nc: 0.5, dac: 0.5}

@@ -151,6 +151,10 @@ class RewardConfig:
     #: (:func:`idol_rl.modules.reward.tracked_path`; semantic: evidence at its 41 states at 10 Hz,
     #: features at the plan's 8 times; latent: the 8) instead of the 8 planned poses (none: no path read, no effect). The default lets checkpoints written before the key existed load as they were built.
     path_tracking: bool = False
+    #: semantic path features: a pose beyond this x (m) reads the BEV map at this x, heading kept
+    #: (the road taken to continue as near the map's far edge; :class:`idol_rl.modules.reward.SemanticPathNet`).
+    #: null reads nothing beyond the map, as checkpoints written before the key existed were built.
+    path_far_read_m: float | None = None
     score: ScoreConfig = field(default_factory=ScoreConfig)
 
 
@@ -285,6 +289,12 @@ def check_model_config(cfg: ModelConfig) -> None:
     _require(r.eval_candidates is None or r.eval_candidates in REWARD_CANDIDATES,
              f"reward.eval_candidates must be null or one of {REWARD_CANDIDATES}, got '{r.eval_candidates}'")
     _require(r.path_features in PATH_FEATURES, f"reward.path_features must be one of {PATH_FEATURES}, got '{r.path_features}'")
+    if r.path_far_read_m is not None:
+        x0, x1 = cfg.geometry.bev_x_range_m
+        _require(r.path_features == "semantic", f"reward.path_far_read_m={r.path_far_read_m} reads the semantic map: it needs "
+                 f"reward.path_features=semantic, got '{r.path_features}'")
+        _require(x0 < r.path_far_read_m <= x1, f"reward.path_far_read_m={r.path_far_read_m} must lie in geometry.bev_x_range_m "
+                 f"({x0}, {x1}]")
     _require(r.metric_set in METRIC_SETS, f"reward.metric_set must be one of {tuple(METRIC_SETS)}, got '{r.metric_set}'")
     names = METRIC_SETS[r.metric_set]
     for part in ("log", "sum"):

@@ -187,13 +187,14 @@ class IDOLPlanner(TensorDictModuleBase):
         self.reward = RewardModel(d, self.metrics, rw.conv_channels, rw.conv_layers, rw.hidden, self.grid,
                                   num_anchors=self.anchors.shape[0], path_features=rw.path_features, range_m=g.lidar_range_m,
                                   bev_x_range_m=g.bev_x_range_m, bev_y_range_m=g.bev_y_range_m, path_tracking=rw.path_tracking,
-                                  center_x_m=g.lidar_center_x_m)
+                                  center_x_m=g.lidar_center_x_m, path_far_read_m=rw.path_far_read_m)
         self.score_fusion = ScoreFusion(rw.score.imitation, rw.score.log, rw.score.sum_weight, rw.score.sum)
         self.bev_decoder = BEVSemanticDecoder(d, c.bev_decoder.channels, self.grid, g.lidar_range_m, g.bev_x_range_m,
                                               g.bev_y_range_m, g.bev_size, lidar_center_x_m=g.lidar_center_x_m)
         # built last: the other steps' initial weights do not depend on whether it exists
         self.selection = (SelectionHead(d, self.metrics, rw.hidden, self.anchors.shape[0], bev_x_range_m=g.bev_x_range_m,
-                                        bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m, path_tracking=rw.path_tracking)
+                                        bev_y_range_m=g.bev_y_range_m, scale_m=g.lidar_range_m, path_tracking=rw.path_tracking,
+                                        path_far_read_m=rw.path_far_read_m)
                           if rw.score.selection > 0 else None)
 
         self.in_keys = [CAMERA_KEY, LIDAR_KEY, EGO_STATUS_KEY]

@@ -149,12 +149,22 @@ class SemanticPathNet(nn.Module):
     candidate of 200 validation scenes, where the comfort head agreed on 92%). Nothing here
     reads the map or the other agents: only the planner's own prediction and the ego's own
     motion.
+
+    With ``far_read_x_m``, a pose beyond that x (m, inside the map) reads the map at that x,
+    heading kept: the road is taken to continue as it is near the map's far edge. The default
+    world's highways are driven at 20-30 m/s, so 4 s of plan end 80-120 m ahead of a 32 m map,
+    and without it a lane change that leaves the road out there reads nothing; on the val
+    split's candidates, reading at 30 m raised the within-scene AUC of the predicted off-road
+    evidence for DAC on highways from 0.90-0.92 to 0.995-0.999 (README, issue 11).
     """
 
     def __init__(self, d_model: int, hidden: int, num_classes: int, x_range_m, y_range_m, scale_m: float, *,
-                 track: bool = False) -> None:
+                 track: bool = False, far_read_x_m: float | None = None) -> None:
         super().__init__()
         self.x_range = (float(x_range_m[0]), float(x_range_m[1]))
+        if far_read_x_m is not None and not self.x_range[0] < float(far_read_x_m) <= self.x_range[1]:
+            raise ValueError(f"SemanticPathNet: far_read_x_m={far_read_x_m} must lie in the map's x range {self.x_range} (m)")
+        self.far_read_x_m = None if far_read_x_m is None else float(far_read_x_m)
         self.y_range = (float(y_range_m[0]), float(y_range_m[1]))
         self.scale_m = float(scale_m)
         self.track = bool(track)
@@ -192,6 +202,8 @@ class SemanticPathNet(nn.Module):
         b, c = bev_logits.shape[:2]
         traj = trajectory.expand(b, *trajectory.shape[1:])  # [B, K, T, 3]
         k, t = traj.shape[1:3]
+        if self.far_read_x_m is not None:  # poses beyond it read the map there (see the class docstring)
+            traj = torch.cat([traj[..., :1].clamp(max=self.far_read_x_m), traj[..., 1:]], dim=-1)
         pts = self.box_points_xy(traj)  # [B, K, T, 5, 2]
         (x0, x1), (y0, y1) = self.x_range, self.y_range
         # grid_sample: x indexes the columns (y), y the rows (x); align_corners=False: -1 / +1 are the map's edges
@@ -257,6 +269,7 @@ class RewardModel(StepModule):
     def __init__(self, d_model: int, metrics: Sequence[str], conv_channels: int, conv_layers: int, hidden: int, grid: int, *,
                  num_anchors: int | None = None, path_features: str = "none", range_m: float | None = None,
                  bev_x_range_m=None, bev_y_range_m=None, path_tracking: bool = False, center_x_m: float = 0.0,
+                 path_far_read_m: float | None = None,
                  in_keys=None, out_keys=None) -> None:
         if path_features not in PATH_FEATURES:
             raise ValueError(f"RewardModel: path_features must be one of {PATH_FEATURES}, got '{path_features}'")
@@ -279,7 +292,7 @@ class RewardModel(StepModule):
             self.path_net = TrajectoryFeatureNet(d_model, hidden, grid, range_m, center_x_m)
         elif path_features == "semantic":
             self.path_net = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, range_m,
-                                            track=self.path_tracking)
+                                            track=self.path_tracking, far_read_x_m=path_far_read_m)
             # one linear read-out of the path evidence per metric head, zero at the start
             self.evidence_heads = nn.Linear(self.path_net.num_evidence, len(self.metrics))
             nn.init.zeros_(self.evidence_heads.weight)

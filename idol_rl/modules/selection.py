@@ -56,11 +56,13 @@ class SelectionHead(StepModule):
     """
 
     def __init__(self, d_model: int, metrics: Sequence[str], hidden: int, num_anchors: int, *, bev_x_range_m: Sequence[float],
-                 bev_y_range_m: Sequence[float], scale_m: float, path_tracking: bool = False) -> None:
+                 bev_y_range_m: Sequence[float], scale_m: float, path_tracking: bool = False,
+                 path_far_read_m: float | None = None) -> None:
         self.metrics = tuple(metrics)
         keys = [LATENT_PLAN_FEATURE, IMITATION_KEY, *(metric_key(m) for m in self.metrics), BEV_LOGITS_KEY, TRAJECTORY_KEY]
         super().__init__(keys + ([EGO_STATUS_KEY] if path_tracking else []), [SELECTION_LOGIT_KEY])
-        self.path = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, scale_m, track=path_tracking)
+        self.path = SemanticPathNet(d_model, hidden, NUM_BEV_CLASSES, bev_x_range_m, bev_y_range_m, scale_m, track=path_tracking,
+                                    far_read_x_m=path_far_read_m)
         self.net = mlp(2 * d_model + 1 + len(self.metrics) + self.path.num_evidence, hidden, 1)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)

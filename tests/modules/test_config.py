@@ -128,6 +128,7 @@ def _mutations(tmp_path) -> dict[str, object]:
         "reward.metric_set": {"reward.metric_set": "v2", "reward.score.sum": {"ttc": 7.0, "ep": 7.0, "lk": 3.0}},
         "reward.conv_channels": 24, "reward.conv_layers": 2, "reward.hidden": 48, "reward.path_features": "latent",
         "reward.path_tracking": False,
+        "reward.path_far_read_m": 8.0,
         "reward.score.imitation": 1.0, "reward.score.log": {"nc": 2.0}, "reward.score.sum_weight": 3.0,
         "reward.score.sum": {"ttc": 1.0, "ep": 9.0, "comfort": 2.0},
         "reward.score.selection": 0.0,

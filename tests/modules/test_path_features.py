@@ -105,6 +105,48 @@ def test_semantic_path_reads_the_prediction_under_the_ego_box():
     assert bool(inside[:2].eq(1).all()) and bool(inside[2].eq(0).all()) and bool(read[2].eq(0).all())
 
 
+def test_far_read_takes_the_road_beyond_the_map_as_at_its_far_edge():
+    """A straight road on -4 < y < 4 (background beside it) and two straight paths 40-80 m
+    ahead, beyond a 32 m map: one in the lane, one 10 m to the left. Without ``far_read_x_m``
+    both read nothing (out of view, zero off-road evidence); reading at 30 m (the rear axle's
+    pose there) the left path is off the road and the lane path on it, and poses inside the
+    map read as before."""
+    from idol_rl.modules.reward import SemanticPathNet
+
+    logits = torch.full((1, 8, 32, 64), -20.0)
+    logits[0, 0] = 20.0  # background
+    logits[0, 0, :, 28:36] = -20.0
+    logits[0, 1, :, 28:36] = 20.0  # road on -4 < y < 4 (1 m columns from y = -32)
+    x = torch.linspace(40.0, 80.0, 5)
+    far = torch.stack([torch.stack([x, torch.full_like(x, y), torch.zeros_like(x)], -1) for y in (0.0, 10.0)])[None]  # [1, 2, 5, 3]
+    near = far.clone()
+    near[..., 0] -= 35.0  # 5-45 m: partly inside the map
+    plain = SemanticPathNet(4, 8, 8, [0.0, 32.0], [-32.0, 32.0], 32.0)
+    read_far = SemanticPathNet(4, 8, 8, [0.0, 32.0], [-32.0, 32.0], 32.0, far_read_x_m=30.0)
+    ev = plain.evidence(*plain.read_under_box(logits, far))  # [1, 2, 3]: off-road, obstacle, in view
+    torch.testing.assert_close(ev[0, :, 0], torch.zeros(2))
+    torch.testing.assert_close(ev[0, :, 2], torch.zeros(2))
+    ev = read_far.evidence(*read_far.read_under_box(logits, far))
+    assert float(ev[0, 0, 0]) < 0.01 and float(ev[0, 1, 0]) > 0.99
+    torch.testing.assert_close(ev[0, :, 2], torch.full((2,), 0.6))  # the box centre and rear corners: its front lies past 32 m
+    inside = near[..., 0] < 25.0  # these poses' boxes lie inside the map and are read where they are
+    read_a, _ = plain.read_under_box(logits, near)
+    read_b, _ = read_far.read_under_box(logits, near)
+    torch.testing.assert_close(read_a[inside], read_b[inside])
+    with pytest.raises(ValueError, match="far_read_x_m=40.0 must lie in the map's x range"):
+        SemanticPathNet(4, 8, 8, [0.0, 32.0], [-32.0, 32.0], 32.0, far_read_x_m=40.0)
+
+
+def test_far_read_key_is_checked_against_the_map():
+    from idol_rl.modules.config import ModelConfigError, load_model_config
+
+    assert load_model_config("idol_small", overrides=["reward.path_far_read_m=30.0"]).reward.path_far_read_m == 30.0
+    with pytest.raises(ModelConfigError, match=r"reward.path_far_read_m=40.0 must lie in geometry.bev_x_range_m"):
+        load_model_config("idol_small", overrides=["reward.path_far_read_m=40.0"])
+    with pytest.raises(ModelConfigError, match="needs reward.path_features=semantic"):
+        load_model_config("idol_small", overrides=["reward.path_far_read_m=30.0", "reward.path_features=latent"])
+
+
 def test_tracked_path_reads_where_the_tracker_drives():
     """A plan that stops at x = 20 m from 20 m/s: the scorer's tracker overshoots it (7 m here),
     so with road only up to x = 27 m the planned poses read road all the way while the tracked
