@@ -33,8 +33,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: mappings whose keys are data, not configuration: metric -> weight of the score fusion (the
+#: model config checks that each names a head of its metric set). ``+KEY.name=value`` may add a
+#: key under them (and ``~KEY.name`` drop one), so a v2 metric set can be written as overrides:
+#: ``model.reward.metric_set=v2 ~model.reward.score.sum.comfort +model.reward.score.sum.lk=3.0 ...``
+OPEN_MAPPINGS = ("model.reward.score.log", "model.reward.score.sum")
+
+
 def compose(name: str, overrides: list[str] | None = None) -> DictConfig:
-    """Compose ``configs/<name>.yaml`` with hydra ``key=value`` overrides (strict)."""
+    """Compose ``configs/<name>.yaml`` with hydra ``key=value`` overrides (strict: an appended
+    ``+key`` is refused unless it lies under one of :data:`OPEN_MAPPINGS`)."""
     from hydra import compose as hydra_compose
     from hydra import initialize_config_dir
 
@@ -43,7 +51,7 @@ def compose(name: str, overrides: list[str] | None = None) -> DictConfig:
         if any(o.lstrip().startswith("+") for o in overrides or []):
             # hydra's `+key=value` appends keys; nothing would read them, so refuse them too
             base = hydra_compose(config_name=name, overrides=[o for o in overrides if "/" in o.split("=")[0] and not o.startswith("+")])
-            extra = sorted(_leaf_keys(cfg) - _leaf_keys(base))
+            extra = sorted(k for k in _leaf_keys(cfg) - _leaf_keys(base) if not k.startswith(tuple(m + "." for m in OPEN_MAPPINGS)))
             if extra:
                 raise ConfigKeyError(f"unknown configuration key(s) {extra} for `idol-rl {name}`")
     OmegaConf.set_struct(cfg, True)

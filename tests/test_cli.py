@@ -24,6 +24,20 @@ def test_unknown_subcommand_and_keys_are_errors(capsys):
     assert "unknown configuration key(s) ['extra']" in capsys.readouterr().err
 
 
+def test_score_weight_maps_take_new_metric_names_and_nothing_else_does():
+    """The fusion's metric -> weight maps (OPEN_MAPPINGS) may gain and lose keys by override, so
+    a v2 metric set can be written on the command line; any other appended key is refused."""
+    from idol_rl.cli import ConfigKeyError
+
+    cfg = compose("pretrain", ["model.reward.metric_set=v2", "~model.reward.score.sum.comfort", "+model.reward.score.sum.lk=3.0",
+                               "+model.reward.score.log.tlc=0.1"])
+    assert dict(cfg.model.reward.score.sum) == {"ttc": 5.0, "ep": 5.0, "lk": 3.0} and cfg.model.reward.score.log.tlc == 0.1
+    with pytest.raises(ConfigKeyError, match=r"unknown configuration key\(s\) \['model.reward.scores'\]"):
+        compose("pretrain", ["+model.reward.scores=1"])
+    with pytest.raises(ConfigKeyError, match=r"\['model.reward.score.sum_weights'\]"):
+        compose("pretrain", ["+model.reward.score.sum_weights=1"])
+
+
 def test_every_command_config_composes():
     for name in COMMANDS:
         assert (config_dir() / f"{name}.yaml").is_file(), f"configs/{name}.yaml missing"

@@ -119,6 +119,22 @@ def run_scorer(run_cfg: DictConfig):
     return PDMScorer(str(run_cfg.scorer_version), traffic=scorer_traffic(run_cfg))
 
 
+def check_sim_metrics(loss_cfg: DictConfig, metric_set: str) -> None:
+    """Refuse, before any work, an L_sim (``loss.weights.sim`` > 0) over metrics the planner
+    has no head for: ``loss.sim.metrics`` is its own key (v1 by default), so a v2 planner
+    needs ``loss.sim.metrics=v2`` (or a list of its heads)."""
+    from idol_rl.objectives.sim_reward import METRIC_SETS, resolve_metrics
+
+    if float(loss_cfg.weights.sim) == 0.0:
+        return
+    wanted = resolve_metrics(OmegaConf.to_object(loss_cfg.sim.metrics) if isinstance(loss_cfg.sim.metrics, DictConfig | list)
+                             else loss_cfg.sim.metrics)
+    missing = [m for m in wanted if m not in METRIC_SETS[metric_set]]
+    if missing:
+        raise ValueError(f"loss.sim.metrics={loss_cfg.sim.metrics} trains heads {missing} that model.reward.metric_set={metric_set} "
+                         f"has none of: set loss.sim.metrics={metric_set} (or loss.weights.sim=0)")
+
+
 def scorer_traffic(run_cfg: DictConfig) -> str:
     """``log`` or ``reactive``: what NC and TTC of a run's scores are measured against."""
     return str(run_cfg.get("scorer_traffic", "log"))

@@ -88,6 +88,7 @@ from idol_rl.trainers.common import (
     CHECKPOINT,
     Throughput,
     check_resume,
+    check_sim_metrics,
     close_logger,
     dump_json,
     freeze_batchnorm,
@@ -300,6 +301,7 @@ def finetune(cfg: DictConfig) -> int:
         torch.set_num_threads(int(cfg.threads))
     source = load_checkpoint(cfg.checkpoint)
     pre_cfg = OmegaConf.create(source["config"])
+    check_sim_metrics(cfg.loss, str(source["model_config"]["reward"]["metric_set"]))
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
     # a resume is checked against the checkpoint's configuration before any work

@@ -45,6 +45,7 @@ from idol_rl.trainers.common import (
     Distributed,
     Throughput,
     check_resume,
+    check_sim_metrics,
     close_logger,
     dump_json,
     gather,
@@ -324,6 +325,7 @@ def pretrain(cfg: DictConfig) -> int:
     ckpt_path = run_dir / CHECKPOINT
     if str(cfg.model.reward.metric_set) != str(cfg.scorer_version):
         raise ValueError(f"scorer_version={cfg.scorer_version} but model.reward.metric_set={cfg.model.reward.metric_set}: they must agree")
+    check_sim_metrics(cfg.loss, str(cfg.model.reward.metric_set))
     ddp = Distributed()
     try:
         return _pretrain(cfg, run_dir, ckpt_path, ddp, wall)

@@ -378,3 +378,59 @@ def test_scorer_traffic_selects_the_runs_scorer_and_v1_reactive_is_refused(capsy
     err = capsys.readouterr().err
     assert "scorer_traffic=reactive needs scorer_version=v2" in err, err
     assert main(["pretrain", "scorer_traffic=bogus"]) in (1, 2)
+
+
+#: idol_small with v2 heads and Hydra-MDP-like fusion, as overrides (the score maps are open: idol_rl.cli.OPEN_MAPPINGS)
+V2_SMALL = ["scorer_version=v2", "model.reward.metric_set=v2", "loss.sim.metrics=v2", "~model.reward.score.sum.comfort", "+model.reward.score.sum.lk=3.0",
+            "+model.reward.score.log.tlc=0.1", "+model.reward.score.log.ddc=0.2"]
+
+
+def test_v2_pretraining_against_reactive_traffic_end_to_end(data_root, tmp_path):
+    """scorer_version=v2 scorer_traffic=reactive through the whole pretraining job: the metric
+    cache it trains on is the reactive one (refused as log traffic), the report names the
+    traffic, and the test split's per-scene EPDMS of the chosen plans is what PDMScorer('v2',
+    traffic='reactive') gives them."""
+    from idol_rl.data import load_scenes
+    from idol_rl.evaluation.agents import score_scenes
+    from idol_rl.sim import PDMScorer
+    from idol_rl.sim.cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
+    from idol_rl.trainers.finetune import planner_from_checkpoint
+    from idol_rl.trainers.pretrain import PLANNER_AGENT, prepare_data
+
+    run = tmp_path / "run"
+    v1_loss = [o for o in V2_SMALL if o != "loss.sim.metrics=v2"]
+    with pytest.raises(ValueError, match=r"loss.sim.metrics=v1 trains heads \['comfort'\] that model.reward.metric_set=v2 has none of"):
+        _pretrain_raises(tiny(data_root, run, *v1_loss))
+    assert not run.exists()
+    assert main(["pretrain", *tiny(data_root, run, "train.steps=2", "eval.baselines=false", "scorer_traffic=reactive", *V2_SMALL)]) == 0
+    cfg = OmegaConf.create(json.loads((run / "config.json").read_text()))
+    assert cfg.scorer_traffic == "reactive" and cfg.model.reward.metric_set == "v2"
+    assert "v2 scorer, reactive traffic" in (run / "report.md").read_text()
+    data = prepare_data(cfg, build=False)
+    cache = default_cache_dir(data["train"], data["anchor_file"], "v2", "reactive")
+    assert len(load_metric_cache(cache, traffic="reactive")) == 24
+    with pytest.raises(MetricCacheError):
+        load_metric_cache(cache, traffic="log")
+    # and its labels are not those of log replay (else the checks below could not tell them apart)
+    log = load_metric_cache(build_metric_cache(data["train"], data["anchor_file"], version="v2", out=tmp_path / "log_cache"))
+    reactive = load_metric_cache(cache)
+    assert any(not torch.equal(reactive["candidates", m], log["candidates", m]) for m in ("nc", "ttc", "epdms"))
+    planner = planner_from_checkpoint(torch.load(run / "checkpoint.pt", weights_only=True), "anchor")
+    scenes = load_scenes(data["test"])
+    rows = [r for r in (run / "per_scene.csv").read_text().splitlines()[1:] if r.startswith(PLANNER_AGENT)]
+    header = (run / "per_scene.csv").read_text().splitlines()[0].split(",")
+    reported = torch.tensor([float(r.split(",")[header.index("epdms")]) for r in rows])
+    fresh = score_scenes(scenes, data["test_features"], {PLANNER_AGENT: planner_agent_of(planner)}, PDMScorer("v2", traffic="reactive"))
+    torch.testing.assert_close(fresh[PLANNER_AGENT]["epdms"], reported, atol=1e-6, rtol=0)
+
+
+def planner_agent_of(planner):
+    from idol_rl.evaluation.agents import planner_agent
+
+    return planner_agent(planner)
+
+
+def _pretrain_raises(overrides):
+    from idol_rl.trainers.pretrain import pretrain
+
+    pretrain(compose("pretrain", overrides))
