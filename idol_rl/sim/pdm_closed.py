@@ -23,6 +23,10 @@ given only the objects and the lights of t = 0 (metric_cache_processor.py
 t = 0 (static objects stay; the lights of t = 0 hold). ``IDMConfig.leads_from_logged_future``
 reads the objects' logged future and each step's lights instead (privileged, idol-rl's rule
 before ``SCORER_RULES`` 5).
+
+Of the objects of t = 0, PDM-Closed's observation holds only the nearest of each type
+(:func:`_nearest_per_type`: 50 vehicles, 25 pedestrians, 10 bicycles, 50 static objects), as
+NAVSIM's ``PDMObjectManager`` does (``SCORER_RULES`` 6).
 """
 
 from __future__ import annotations
@@ -40,6 +44,7 @@ from idol_rl.data.keys import (
     EGO_WIDTH,
     PLAN_STEPS,
     PLAN_STRIDE,
+    ObjectClass,
 )
 from idol_rl.sim.driver_model import idm_acceleration
 from idol_rl.sim.metrics import route_arclength, route_polyline
@@ -87,6 +92,15 @@ class IDMConfig:
     #: m: NAVSIM's PDM-Closed drops objects whose centre lies farther than this from the ego's
     #: centre at t = 0 (metric_cache_processor.py ``_map_radius``; the default observation only).
     map_radius: float = 100.0
+    #: How many objects of each type NAVSIM's PDM-Closed observes (pdm_object_manager.py:13-18
+    #: ``MAX_DYNAMIC_OBJECTS``, ``MAX_STATIC_OBJECTS``): the nearest to the ego's centre within
+    #: ``map_radius`` (:func:`_nearest_per_type`); None: no cap (idol-rl's rule before
+    #: ``SCORER_RULES`` 6). The default observation only.
+    max_vehicles: int | None = 50
+    max_pedestrians: int | None = 25
+    max_bicycles: int | None = 10
+    #: traffic cones, barriers, construction-zone signs and generic objects, counted together
+    max_static_objects: int | None = 50
 
 
 def _polyline_frames(route: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -131,6 +145,57 @@ def _carry_over(values: torch.Tensor) -> torch.Tensor:
     return torch.where(idx < 0, torch.zeros_like(out), out)
 
 
+def _ego_centre(ego_pose: torch.Tensor) -> torch.Tensor:
+    """[B, 2] the ego's box centre (NAVSIM's ``ego_state.center``) from its rear-axle pose [B, 3]."""
+    heading = ego_pose[:, 2:3]
+    return ego_pose[:, :2] + EGO_REAR_AXLE_TO_CENTER * torch.cat([torch.cos(heading), torch.sin(heading)], -1)
+
+
+def _nearest_per_type(candidates: torch.Tensor, distance: torch.Tensor, cls: torch.Tensor, cfg: IDMConfig) -> torch.Tensor:
+    """[B, M] the ``candidates`` [B, M] NAVSIM's ``PDMObjectManager.get_nearest_objects`` keeps:
+    per type, the ``cap`` nearest by ``distance`` [B, M] (box centre to the ego's centre).
+
+    NAVSIM (pdm_object_manager.py): agents (``AGENT_TYPES``: vehicle, pedestrian, bicycle) are
+    filed by type (:61, :140), static objects (cone, barrier, construction-zone sign, generic
+    object) in one list (:81, :156); each list is sorted by the distance of the box centre to
+    the ego's centre (``ego_state.center``, pdm_observation.py:150) and cut at
+    ``MAX_DYNAMIC_OBJECTS[type]`` (:13-17, :178-186: 50 vehicles, 25 pedestrians, 10 bicycles)
+    or ``MAX_STATIC_OBJECTS`` (:18, :207-214: 50). The lists are filled after the
+    ``map_radius`` filter (pdm_observation.py:362-370), so the caps count objects within it.
+
+    Our types are NAVSIM's (``ObjectClass`` numbers ``TrackedObjectType``; there is no EGO
+    object), the type read from ``class``. Ties in distance keep the scene's object order
+    (a stable sort; NAVSIM's ``np.argsort`` quicksort is not stable beyond 16 objects)."""
+    groups = (
+        (cls == int(ObjectClass.VEHICLE), cfg.max_vehicles),
+        (cls == int(ObjectClass.PEDESTRIAN), cfg.max_pedestrians),
+        (cls == int(ObjectClass.BICYCLE), cfg.max_bicycles),
+    )
+    agent = groups[0][0] | groups[1][0] | groups[2][0]
+    keep = torch.zeros_like(candidates)
+    for member, cap in (*groups, (~agent, cfg.max_static_objects)):
+        member = member & candidates
+        if cap is None:
+            keep |= member
+            continue
+        key = torch.where(member, distance, torch.full_like(distance, float("inf")))
+        order = torch.sort(key, dim=1, stable=True).indices  # [B, M] nearest first
+        rank = torch.empty_like(order).scatter_(1, order, torch.arange(order.shape[1], device=order.device).expand_as(order))
+        keep |= member & (rank < cap)
+    return keep
+
+
+def _observed_objects(scenes: TensorDictBase, ego_pose: torch.Tensor, cfg: IDMConfig, dtype) -> torch.Tensor:
+    """[B, M] the objects of t = 0 NAVSIM's PDM-Closed observes and heeds: valid at t = 0,
+    within ``cfg.map_radius`` of the ego's centre (pdm_observation.py:365) and the nearest of
+    their type (:func:`_nearest_per_type`)."""
+    obj = scenes["world", "objects"]
+    pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
+    distance = torch.linalg.vector_norm(pose[..., :2] - _ego_centre(ego_pose)[:, None], dim=-1)  # [B, M]
+    seen = obj["valid"][:, :, CURRENT_INDEX] & (distance <= cfg.map_radius)
+    return _nearest_per_type(seen, distance, obj["class"], cfg)
+
+
 def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, steps: int, cfg: IDMConfig,
                                 dtype) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The objects as NAVSIM's ``PDMObservation.update`` forecasts them from t = 0: poses
@@ -140,9 +205,10 @@ def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, 
     backwards (pdm_object_manager.py ``add_object``), with the heading held; the forecast is
     sampled every second step and held for the next (``observation_sample_res`` 2), so step t
     sees the forecast of 0.1 * 2 * (t // 2) s. Static objects stay where they are. Objects
-    absent at t = 0 or farther than ``cfg.map_radius`` from the ego's centre are never seen. The
-    velocity is that of t = 0 along the box heading (``_get_leading_agent_velocity``: the
-    agent's speed, its heading)."""
+    absent at t = 0, farther than ``cfg.map_radius`` from the ego's centre or beyond their
+    type's cap are never seen (:func:`_observed_objects`). The velocity is
+    that of t = 0 along the box heading (``_get_leading_agent_velocity``: the agent's speed, its
+    heading)."""
     obj = scenes["world", "objects"]
     pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
     vel = obj["velocity"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 2]
@@ -156,10 +222,7 @@ def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, 
     dxy = speed[..., None] * torch.stack([torch.cos(track), torch.sin(track)], -1)  # [B, M, 2]
     xy = pose[:, :, None, :2] + t[None, None, :, None] * dxy[:, :, None]  # [B, M, T, 2]
     o_pose = torch.cat([xy, heading[:, :, None, None].expand(-1, -1, steps + 1, 1)], -1)
-    ego_heading = ego_pose[:, 2:3]
-    ego_centre = ego_pose[:, :2] + EGO_REAR_AXLE_TO_CENTER * torch.cat([torch.cos(ego_heading), torch.sin(ego_heading)], -1)
-    near = torch.linalg.vector_norm(pose[..., :2] - ego_centre[:, None], dim=-1) <= cfg.map_radius  # [B, M]
-    seen = obj["valid"][:, :, CURRENT_INDEX] & near
+    seen = _observed_objects(scenes, ego_pose, cfg, dtype)  # [B, M]
     o_valid = seen[:, :, None].expand(-1, -1, steps + 1)
     along = speed[..., None] * torch.stack([torch.cos(heading), torch.sin(heading)], -1)  # a lead's speed, its heading
     o_vel = along[:, :, None].expand(-1, -1, steps + 1, -1)

@@ -57,7 +57,12 @@ TRAFFIC = ("log", "reactive")
 #: constant velocity and the lights of t = 0, for its IDM leads and for ranking its proposals
 #: (:func:`idol_rl.sim.pdm_closed.pdm_closed_observation`), not the logged future
 #: (``IDMConfig.leads_from_logged_future``).
-SCORER_RULES = 5
+#: 6: PDM-Closed observes at most the 50 vehicles, 25 pedestrians, 10 bicycles and 50 static
+#: objects nearest to the ego's centre (pdm_object_manager.py ``MAX_DYNAMIC_OBJECTS``,
+#: ``MAX_STATIC_OBJECTS``), as leads and for ranking its proposals
+#: (:func:`idol_rl.sim.pdm_closed._observed_objects`); ``IDMConfig(max_vehicles=None,
+#: max_pedestrians=None, max_bicycles=None, max_static_objects=None)`` follows rules 5.
+SCORER_RULES = 6
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),

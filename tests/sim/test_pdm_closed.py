@@ -179,6 +179,31 @@ def test_objects_beyond_the_driving_corridor_are_not_leads():
     assert (proposals(near)[:, -1, 0] < empty[:, -1, 0] - 1e-3).any()
 
 
+LEAD_X = 60.0  # a stopped lead in the ego's lane, its centre 58.5 m from the ego's centre
+STATIC_CLASSES = (ObjectClass.BARRIER, ObjectClass.CZONE_SIGN, ObjectClass.GENERIC_OBJECT, ObjectClass.TRAFFIC_CONE)
+SIZES = {ObjectClass.VEHICLE: (4.5, 2.0, 1.6), ObjectClass.PEDESTRIAN: (0.8, 0.8, 1.8), ObjectClass.BICYCLE: (1.8, 0.8, 1.6)}
+
+
+def _side_objects(bd, cls, n: int) -> None:
+    """``n`` standing objects of class ``cls`` (static classes: a mix of all four) 20 m to
+    either side of the road, every one nearer to the ego than the lead and outside every
+    path's corridor."""
+    for k in range(n):
+        c = STATIC_CLASSES[k % 4] if cls == ObjectClass.TRAFFIC_CONE else cls
+        bd.add_object(-48.0 + 4.0 * (k // 2), 20.0 if k % 2 else -20.0, 0.0, 0.0, size=SIZES.get(c, (0.5, 0.5, 0.8)), cls=c)
+
+
+def _capped_scene(lead_cls, side_cls, n_side: int, *, lead: bool = True):
+    """A straight road at 10 m/s with a standing lead of class ``lead_cls`` in the lane at
+    ``LEAD_X``, first in the scene's order (arrival order would keep it), then ``n_side``
+    nearer objects of class ``side_cls`` beside the road."""
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    if lead:
+        bd.add_object(LEAD_X, 0.0, 0.0, 0.0, size=SIZES.get(lead_cls, (0.5, 0.5, 0.8)), cls=lead_cls)
+    _side_objects(bd, side_cls, n_side)
+    return bd
+
+
 def _agreement_scenes() -> dict:
     out = {"free road": straight_road(10.0, lanes=2, x1=300.0), "short road": straight_road(10.0, lanes=2, x1=40.0)}
     bd = straight_road(10.0, lanes=2)
@@ -201,6 +226,7 @@ def _agreement_scenes() -> dict:
     out["crawl"] = straight_road(0.2, lanes=2)
     out["carry-over"] = _carry_over_scene()
     out["oncoming"] = _oncoming_scene()
+    out["over the cap"] = _capped_scene(ObjectClass.VEHICLE, ObjectClass.VEHICLE, 50)
     return out
 
 
@@ -349,3 +375,64 @@ def test_the_observation_leaves_the_scenes_unchanged():
     assert not torch.equal(seen["world", "objects", "pose"], before)
     torch.testing.assert_close(seen["world", "objects", "pose"][:, :, :CURRENT_INDEX + 1], before[:, :, :CURRENT_INDEX + 1])
     assert pdm_closed_observation(scenes, LOGGED) is scenes
+
+
+# --------------------------------------------------------------------------------------
+# What PDM-Closed sees: the nearest objects of each type (SCORER_RULES 6)
+# --------------------------------------------------------------------------------------
+UNCAPPED = IDMConfig(max_vehicles=None, max_pedestrians=None, max_bicycles=None, max_static_objects=None)
+
+
+@pytest.mark.parametrize(("lead_cls", "side_cls", "n_side", "seen"), [
+    (ObjectClass.VEHICLE, ObjectClass.VEHICLE, 50, False),
+    (ObjectClass.VEHICLE, ObjectClass.VEHICLE, 49, True),
+    (ObjectClass.PEDESTRIAN, ObjectClass.PEDESTRIAN, 25, False),
+    (ObjectClass.PEDESTRIAN, ObjectClass.PEDESTRIAN, 24, True),
+    (ObjectClass.BICYCLE, ObjectClass.BICYCLE, 10, False),
+    (ObjectClass.BICYCLE, ObjectClass.BICYCLE, 9, True),
+    (ObjectClass.TRAFFIC_CONE, ObjectClass.TRAFFIC_CONE, 50, False),  # cones, barriers, signs, generic: one list
+    (ObjectClass.TRAFFIC_CONE, ObjectClass.TRAFFIC_CONE, 49, True),
+    (ObjectClass.PEDESTRIAN, ObjectClass.VEHICLE, 50, True),  # each type has its own cap
+    (ObjectClass.TRAFFIC_CONE, ObjectClass.VEHICLE, 50, True),
+    (ObjectClass.VEHICLE, ObjectClass.BICYCLE, 10, True),
+], ids=lambda v: v.name.lower() if isinstance(v, ObjectClass) else str(v))
+def test_pdm_closed_sees_the_nearest_of_each_type(lead_cls, side_cls, n_side, seen):
+    """NAVSIM's object manager keeps the 50 vehicles, 25 pedestrians, 10 bicycles and 50 static
+    objects nearest to the ego's centre (pdm_object_manager.py:13-18, :178-186, :207-214). A
+    lead standing 58.5 m ahead, first in the scene's order, behind ``n_side`` nearer objects
+    beside the road: past its type's cap it is unseen (PDM-Closed drives as on the empty road),
+    under it PDM-Closed stops for it as for the lead alone; uncapped it is always seen."""
+    scene, alone = _capped_scene(lead_cls, side_cls, n_side), _capped_scene(lead_cls, side_cls, 0)
+    empty = proposals(straight_road(10.0, lanes=1, x1=300.0))
+    stops = proposals(alone)
+    assert (stops[4::5, -1, 0] < empty[4::5, -1, 0] - 1.0).all()  # the lead alone stops PDM-Closed
+    torch.testing.assert_close(proposals(scene), stops if seen else empty, rtol=0, atol=1e-9)
+    torch.testing.assert_close(proposals(scene, UNCAPPED), stops, rtol=0, atol=1e-9)
+
+
+def test_the_cap_moves_the_ep_normaliser():
+    """51 vehicles, the lead the farthest: PDM-Closed's chosen trajectory (the EP normaliser) is
+    the empty road's, 10 m and more ahead of the one that stops for the lead (uncapped); both
+    agree with NAVSIM's generator, transcribed with its caps."""
+    bd = _capped_scene(ObjectClass.VEHICLE, ObjectClass.VEHICLE, 50)
+    scenes = stack_scenes([bd])
+    capped = PDMScorer("v1").pdm_closed_states(scenes)[0]
+    uncapped = PDMScorer("v1", idm=UNCAPPED).pdm_closed_states(scenes)[0]
+    empty = PDMScorer("v1").pdm_closed_states(stack_scenes([straight_road(10.0, lanes=1, x1=300.0)]))[0]
+    torch.testing.assert_close(capped, empty, rtol=0, atol=1e-6)
+    assert capped[-1, 0].item() > uncapped[-1, 0].item() + 10.0
+    np.testing.assert_allclose(proposals(bd).numpy(), pdm_closed_proposals_reference(scenes[0]), rtol=0, atol=1e-6)
+
+
+def test_the_caps_rank_by_distance_ties_in_scene_order():
+    """The caps keep the nearest, not the first in the scene's order; of equally distant objects
+    the earlier ones (a stable sort)."""
+    from idol_rl.sim.pdm_closed import _nearest_per_type
+
+    cfg = IDMConfig(max_vehicles=2, max_static_objects=1)
+    veh, cone = int(ObjectClass.VEHICLE), int(ObjectClass.TRAFFIC_CONE)
+    cls = torch.tensor([[veh, veh, cone, veh, veh, int(ObjectClass.BARRIER)]])
+    distance = torch.tensor([[30.0, 10.0, 50.0, 10.0, 10.0, 5.0]])
+    candidates = torch.tensor([[True, True, True, True, False, True]])
+    keep = _nearest_per_type(candidates, distance, cls, cfg)
+    assert keep.tolist() == [[False, True, False, True, False, True]]

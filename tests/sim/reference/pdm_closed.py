@@ -18,8 +18,7 @@ not clamped.
 Where idol-rl's world differs (documented, not NAVSIM's): the path is the scene's route
 centreline (and its parallels at -1 / +1 m, NAVSIM's ``parallel_discrete_path``), with a
 vertex heading along its outgoing edge. Not covered: red lights, objects the ego overlaps at
-t = 0 (NAVSIM's ``collided_track_ids``), the caps on the number of objects
-(``MAX_DYNAMIC_OBJECTS``).
+t = 0 (NAVSIM's ``collided_track_ids``).
 
 The objects, as NAVSIM's PDM-Closed observes them (``PDMObservation.update``,
 observation/pdm_observation.py, fed by metric_cache_processor.py ``_get_planner_inputs`` with
@@ -27,10 +26,13 @@ the objects of t = 0 only): each agent's box corners at t = 0 moved by t x its s
 heading (turned by pi when it drives backwards, observation/pdm_object_manager.py
 ``add_object``), static boxes held, the forecast sampled at 0.2 s and step t reading sample
 t // 2 (``observation_sample_res`` 2, ``__getitem__``); objects farther than 100 m from the
-ego's centre dropped (``_get_object_manager``); a lead's velocity is its speed at t = 0 along
-its heading at t = 0, projected on the ego's heading (``_get_leading_agent_velocity`` reads
+ego's centre dropped (``_get_object_manager``); of the others, the nearest 50 vehicles, 25
+pedestrians, 10 bicycles and 50 static objects kept (``PDMObjectManager.get_nearest_objects``,
+``MAX_DYNAMIC_OBJECTS``, ``MAX_STATIC_OBJECTS``: per type, ``np.argsort`` of the centre's
+distance to the ego's centre). A lead's velocity is its speed at t = 0 along its heading at
+t = 0, projected on the ego's heading (``_get_leading_agent_velocity`` reads
 ``unique_objects``, the objects of t = 0). With ``logged_future`` (idol-rl's privileged
-option): each step's logged box, speed and heading instead.
+option): each step's logged box, speed and heading instead, no caps.
 """
 
 from __future__ import annotations
@@ -111,6 +113,9 @@ def _ego_polygon(state_se2: np.ndarray) -> Polygon:
 
 MAP_RADIUS = 100.0  # metric_cache_processor.py: _map_radius
 OBSERVATION_SAMPLE_RES = 2  # PDMObservation default, as PDMClosedPlanner builds it
+# pdm_object_manager.py: MAX_DYNAMIC_OBJECTS per agent type, MAX_STATIC_OBJECTS for the rest
+MAX_DYNAMIC_OBJECTS = {int(keys.ObjectClass.VEHICLE): 50, int(keys.ObjectClass.PEDESTRIAN): 25, int(keys.ObjectClass.BICYCLE): 10}
+MAX_STATIC_OBJECTS = 50
 
 
 def _logged_objects_at(arrays: dict, step: int) -> dict[int, tuple[Polygon, float, float, bool]]:
@@ -125,16 +130,38 @@ def _logged_objects_at(arrays: dict, step: int) -> dict[int, tuple[Polygon, floa
     return out
 
 
+def _nearest_objects(arrays: dict, ego_centre: np.ndarray) -> list[int]:
+    """``_get_object_manager`` then ``get_nearest_objects``: the objects of t = 0 within the
+    map radius, filed by type in the scene's order (agents by their type, the rest in one
+    list), each list ``np.argsort``-ed by the centre's distance to the ego's centre and cut at
+    its cap; vehicles, pedestrians, bicycles, then the static objects."""
+    obj = arrays["world"]["objects"]
+    t0 = keys.CURRENT_INDEX
+    lists: dict[int | None, list[tuple[int, float]]] = {c: [] for c in MAX_DYNAMIC_OBJECTS}
+    lists[None] = []
+    for i in np.flatnonzero(obj["valid"][:, t0]):
+        x, y, _ = obj["pose"][i, t0]
+        distance = float(np.hypot(x - ego_centre[0], y - ego_centre[1]))
+        if distance > MAP_RADIUS:
+            continue
+        cls = int(obj["class"][i])
+        lists[cls if cls in MAX_DYNAMIC_OBJECTS else None].append((int(i), distance))
+    kept = []
+    for cls, members in lists.items():
+        cap = MAX_STATIC_OBJECTS if cls is None else MAX_DYNAMIC_OBJECTS[cls]
+        order = np.argsort(np.array([d for _, d in members], dtype=np.float64))
+        kept += [members[j][0] for j in order][:cap]
+    return kept
+
+
 def _forecast_objects(arrays: dict, ego_centre: np.ndarray) -> list[dict[int, tuple[Polygon, float, float, bool]]]:
     """``PDMObservation.update``: the objects of t = 0 at every step 0 .. 40, index -> (box,
     speed at t = 0, heading at t = 0, is an agent)."""
     obj = arrays["world"]["objects"]
     t0 = keys.CURRENT_INDEX
     corners, dxy, info = {}, {}, {}
-    for i in np.flatnonzero(obj["valid"][:, t0]):
+    for i in _nearest_objects(arrays, ego_centre):
         x, y, h = obj["pose"][i, t0]
-        if np.hypot(x - ego_centre[0], y - ego_centre[1]) > MAP_RADIUS:
-            continue
         corners[int(i)] = np.asarray(box_corners(x, y, h, obj["size"][i, 0], obj["size"][i, 1]), float)
         vx, vy = obj["velocity"][i, t0]
         speed = float(np.hypot(vx, vy))
