@@ -25,8 +25,9 @@ reads the objects' logged future and each step's lights instead (privileged, ido
 before ``SCORER_RULES`` 5).
 
 Of the objects of t = 0, PDM-Closed's observation holds only the nearest of each type
-(:func:`_nearest_per_type`: 50 vehicles, 25 pedestrians, 10 bicycles, 50 static objects), as
-NAVSIM's ``PDMObjectManager`` does (``SCORER_RULES`` 6).
+(:func:`_nearest_per_type`: 50 vehicles, 25 pedestrians, 10 bicycles, 50 static objects) and
+ignores those whose box touches the ego's at t = 0 (:func:`_overlapping_ego`), as NAVSIM's
+``PDMObjectManager`` and ``PDMObservation.update`` do (``SCORER_RULES`` 6).
 """
 
 from __future__ import annotations
@@ -47,6 +48,7 @@ from idol_rl.data.keys import (
     ObjectClass,
 )
 from idol_rl.sim.driver_model import idm_acceleration
+from idol_rl.sim.geometry import boxes_intersect
 from idol_rl.sim.metrics import route_arclength, route_polyline
 
 
@@ -101,6 +103,11 @@ class IDMConfig:
     max_bicycles: int | None = 10
     #: traffic cones, barriers, construction-zone signs and generic objects, counted together
     max_static_objects: int | None = 50
+    #: True (default): objects whose box touches the ego's box at t = 0 are ignored by
+    #: PDM-Closed, as leads and when it ranks its proposals (NAVSIM's ``collided_track_ids``,
+    #: :func:`_overlapping_ego`); False: idol-rl's rule before ``SCORER_RULES`` 6. The default
+    #: observation only.
+    ignore_initial_overlaps: bool = True
 
 
 def _polyline_frames(route: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -185,15 +192,42 @@ def _nearest_per_type(candidates: torch.Tensor, distance: torch.Tensor, cls: tor
     return keep
 
 
+def _overlapping_ego(scenes: TensorDictBase, ego_pose: torch.Tensor, dtype) -> torch.Tensor:
+    """[B, M] the objects whose box at t = 0 intersects or touches the ego's box at t = 0
+    (``ego_pose`` [B, 3], the rear axle), which NAVSIM's PDM-Closed ignores.
+
+    NAVSIM (pdm_observation.py:206-220, ``update``): the tokens of the occupancy map of t = 0
+    (the kept objects' boxes, after the caps of :func:`_nearest_per_type`) that shapely's
+    ``intersects`` finds for ``ego_state.car_footprint.geometry`` (the ego's box) become
+    ``collided_track_ids``. The objects stay in the occupancy maps, but every reader skips
+    them: the IDM's lead search (pdm_generator.py:263) and the scoring of PDM-Closed's
+    proposals, NC (pdm_scorer.py:369-383) and TTC (:498-551); so dropping them is the same.
+    A red light's polygon joins the list only when the ego's box lies within it
+    (pdm_observation.py:212-215);
+    ours needs no rule for that: a light leads only while its entry is ahead of the ego's
+    front (:func:`pdm_closed_proposals`), never when it holds the ego. The scoring of the
+    candidates is not touched: NAVSIM's scoring observation has no ``collided_track_ids``
+    (metric_cache_processor.py ``_build_pdm_observation``, pdm_observation.py:349)."""
+    obj = scenes["world", "objects"]
+    pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
+    size = obj["size"].to(dtype)
+    return boxes_intersect(_ego_centre(ego_pose)[:, None], ego_pose[:, 2:3], EGO_LENGTH, EGO_WIDTH, pose[..., :2], pose[..., 2], size[..., 0], size[..., 1])
+
+
 def _observed_objects(scenes: TensorDictBase, ego_pose: torch.Tensor, cfg: IDMConfig, dtype) -> torch.Tensor:
     """[B, M] the objects of t = 0 NAVSIM's PDM-Closed observes and heeds: valid at t = 0,
-    within ``cfg.map_radius`` of the ego's centre (pdm_observation.py:365) and the nearest of
-    their type (:func:`_nearest_per_type`)."""
+    within ``cfg.map_radius`` of the ego's centre (pdm_observation.py:365), the nearest of
+    their type (:func:`_nearest_per_type`) and, with ``cfg.ignore_initial_overlaps``, not
+    touching the ego at t = 0 (:func:`_overlapping_ego`), in NAVSIM's order: an object the ego
+    overlaps takes its place under the cap before it is ignored."""
     obj = scenes["world", "objects"]
     pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
     distance = torch.linalg.vector_norm(pose[..., :2] - _ego_centre(ego_pose)[:, None], dim=-1)  # [B, M]
     seen = obj["valid"][:, :, CURRENT_INDEX] & (distance <= cfg.map_radius)
-    return _nearest_per_type(seen, distance, obj["class"], cfg)
+    seen = _nearest_per_type(seen, distance, obj["class"], cfg)
+    if cfg.ignore_initial_overlaps:
+        seen = seen & ~_overlapping_ego(scenes, ego_pose, dtype)
+    return seen
 
 
 def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, steps: int, cfg: IDMConfig,
@@ -205,8 +239,8 @@ def _constant_velocity_forecast(scenes: TensorDictBase, ego_pose: torch.Tensor, 
     backwards (pdm_object_manager.py ``add_object``), with the heading held; the forecast is
     sampled every second step and held for the next (``observation_sample_res`` 2), so step t
     sees the forecast of 0.1 * 2 * (t // 2) s. Static objects stay where they are. Objects
-    absent at t = 0, farther than ``cfg.map_radius`` from the ego's centre or beyond their
-    type's cap are never seen (:func:`_observed_objects`). The velocity is
+    absent at t = 0, farther than ``cfg.map_radius`` from the ego's centre, beyond their type's
+    cap or touching the ego at t = 0 are never seen (:func:`_observed_objects`). The velocity is
     that of t = 0 along the box heading (``_get_leading_agent_velocity``: the agent's speed, its
     heading)."""
     obj = scenes["world", "objects"]

@@ -59,9 +59,11 @@ TRAFFIC = ("log", "reactive")
 #: (``IDMConfig.leads_from_logged_future``).
 #: 6: PDM-Closed observes at most the 50 vehicles, 25 pedestrians, 10 bicycles and 50 static
 #: objects nearest to the ego's centre (pdm_object_manager.py ``MAX_DYNAMIC_OBJECTS``,
-#: ``MAX_STATIC_OBJECTS``), as leads and for ranking its proposals
+#: ``MAX_STATIC_OBJECTS``) and ignores the objects whose box touches the ego's at t = 0
+#: (pdm_observation.py ``collided_track_ids``), as leads and for ranking its proposals
 #: (:func:`idol_rl.sim.pdm_closed._observed_objects`); ``IDMConfig(max_vehicles=None,
-#: max_pedestrians=None, max_bicycles=None, max_static_objects=None)`` follows rules 5.
+#: max_pedestrians=None, max_bicycles=None, max_static_objects=None,
+#: ignore_initial_overlaps=False)`` follows rules 5.
 SCORER_RULES = 6
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),

@@ -16,7 +16,15 @@ import numpy as np
 import pytest
 import torch
 
-from idol_rl.data.keys import CURRENT_INDEX, EGO_LENGTH, EGO_REAR_AXLE_TO_CENTER, NUM_LOG, ObjectClass
+from idol_rl.data.keys import (
+    CURRENT_INDEX,
+    EGO_FRONT_LENGTH,
+    EGO_LENGTH,
+    EGO_REAR_AXLE_TO_CENTER,
+    EGO_WIDTH,
+    NUM_LOG,
+    ObjectClass,
+)
 from idol_rl.sim import IDMConfig, PDMScorer, pdm_closed_proposals
 from tests.sim.builders import LOG_T, constant_plan, stack_scenes, straight_road
 from tests.sim.reference import score_reference
@@ -204,6 +212,24 @@ def _capped_scene(lead_cls, side_cls, n_side: int, *, lead: bool = True):
     return bd
 
 
+def _front_car(gap: float, *, speed: float = 0.0):
+    """A car standing in the lane with ``gap`` m between the ego's front bumper and its rear
+    at t = 0 (negative: the boxes overlap; its centre stays outside the ego's box)."""
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    bd.add_object(EGO_FRONT_LENGTH + 2.25 + gap, 0.0, 0.0, speed)
+    return bd
+
+
+def _overlap_then_cap_scene():
+    """The over-the-cap scene with the nearest of its 50 vehicles overlapping the ego: the
+    car beside the ego, its box 0.2 m over the ego's left side."""
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    bd.add_object(LEAD_X, 0.0, 0.0, 0.0)
+    bd.add_object(EGO_REAR_AXLE_TO_CENTER, EGO_WIDTH / 2 + 1.0 - 0.2, 0.0, 10.0)
+    _side_objects(bd, ObjectClass.VEHICLE, 49)
+    return bd
+
+
 def _agreement_scenes() -> dict:
     out = {"free road": straight_road(10.0, lanes=2, x1=300.0), "short road": straight_road(10.0, lanes=2, x1=40.0)}
     bd = straight_road(10.0, lanes=2)
@@ -227,6 +253,8 @@ def _agreement_scenes() -> dict:
     out["carry-over"] = _carry_over_scene()
     out["oncoming"] = _oncoming_scene()
     out["over the cap"] = _capped_scene(ObjectClass.VEHICLE, ObjectClass.VEHICLE, 50)
+    out["overlap at t = 0"] = _front_car(-0.3)
+    out["overlap, then the cap"] = _overlap_then_cap_scene()
     return out
 
 
@@ -436,3 +464,69 @@ def test_the_caps_rank_by_distance_ties_in_scene_order():
     candidates = torch.tensor([[True, True, True, True, False, True]])
     keep = _nearest_per_type(candidates, distance, cls, cfg)
     assert keep.tolist() == [[False, True, False, True, False, True]]
+
+
+# --------------------------------------------------------------------------------------
+# What PDM-Closed sees: objects the ego overlaps at t = 0 are ignored (SCORER_RULES 6)
+# --------------------------------------------------------------------------------------
+KEEP_OVERLAPS = IDMConfig(ignore_initial_overlaps=False)
+
+
+def test_an_object_the_ego_overlaps_at_t_0_is_ignored():
+    """A car standing 0.3 m into the ego's front at t = 0 (its centre outside the ego's box):
+    NAVSIM puts it on ``collided_track_ids`` (pdm_observation.py:206-220, shapely
+    ``intersects`` of the boxes of t = 0) and PDM-Closed ignores it as a lead
+    (pdm_generator.py:263) and when it ranks its proposals (NC, TTC): PDM-Closed drives as on
+    the empty road. Kept (opt-out), PDM-Closed brakes for it at ``decel_max`` from the start
+    (and, unable to stop in time, drives through it: its fastest proposals end 8.4 m short of the
+    empty road's at 4 s);
+    0.3 m clear of the ego it is seen either way. The candidates' own NC still counts it (NAVSIM's scoring observation has
+    no ``collided_track_ids``)."""
+    empty_bd, overlap_bd, clear_bd = straight_road(10.0, lanes=1, x1=300.0), _front_car(-0.3), _front_car(0.3)
+    empty = proposals(empty_bd)
+    torch.testing.assert_close(proposals(overlap_bd), empty, rtol=0, atol=1e-9)
+    fastest = slice(4, None, 5)  # the slower targets brake to their speed anyway
+    assert (proposals(overlap_bd, KEEP_OVERLAPS)[fastest, -1, 0] < empty[fastest, -1, 0] - 5.0).all()
+    assert (proposals(clear_bd)[fastest, -1, 0] < empty[fastest, -1, 0] - 5.0).all()
+    torch.testing.assert_close(proposals(clear_bd), proposals(clear_bd, KEEP_OVERLAPS), rtol=0, atol=0)
+    # the EP normaliser: PDM-Closed's chosen trajectory
+    scorer = PDMScorer("v1")
+    overlap, empty_scenes = stack_scenes([overlap_bd]), stack_scenes([empty_bd])
+    torch.testing.assert_close(scorer.pdm_closed_states(overlap), scorer.pdm_closed_states(empty_scenes), rtol=0, atol=1e-6)
+    kept = PDMScorer("v1", idm=KEEP_OVERLAPS).pdm_closed_states(overlap)
+    assert kept[0, -1, 0].item() < scorer.pdm_closed_states(overlap)[0, -1, 0].item() - 5.0
+    assert scorer(overlap, constant_plan(10.0)[None, None])["nc"].item() == 0.0
+
+
+def test_the_overlap_test_is_box_intersection():
+    """"Overlap" is the boxes of t = 0 intersecting (touching counts, as shapely's
+    ``intersects``), not the object's centre in the ego's box: a car 0.2 m over the ego's
+    side, centre outside, is ignored; 1 mm clear it is not. The ego's box is its footprint
+    about the box centre (rear axle + 1.461 m): a car 5 cm behind the rear bumper is clear,
+    though a box about the rear axle would hold it; the object's box turns with its heading."""
+    from idol_rl.sim.pdm_closed import _overlapping_ego
+
+    bd = straight_road(10.0, lanes=1, x1=300.0)
+    half_w = EGO_WIDTH / 2 + 1.0  # ego's half width + the car's
+    bd.add_object(EGO_REAR_AXLE_TO_CENTER, half_w - 0.2, 0.0, 0.0)  # 0.2 m over the left side
+    bd.add_object(EGO_REAR_AXLE_TO_CENTER, -(half_w + 1e-3), 0.0, 0.0)  # 1 mm clear of the right side
+    bd.add_object(EGO_FRONT_LENGTH + 2.25 - 0.05, 0.0, 0.0, 0.0)  # 5 cm into the front bumper
+    bd.add_object(-(EGO_LENGTH - EGO_FRONT_LENGTH) - 2.25 - 0.05, 0.0, 0.0, 0.0)  # 5 cm behind the rear bumper
+    bd.add_object(EGO_FRONT_LENGTH + 1.5, 0.0, 0.0, 0.0)  # along the road: 0.75 m into the front bumper
+    bd.add_object(EGO_FRONT_LENGTH + 1.5, 0.0, math.pi / 2, 0.0)  # across it, same centre: 0.5 m clear
+    scenes = stack_scenes([bd])
+    pose0 = scenes["world", "ego", "pose"][:, CURRENT_INDEX].double()
+    assert _overlapping_ego(scenes, pose0, torch.float64)[0].tolist() == [True, False, True, False, True, False]
+
+
+def test_an_overlapped_object_takes_its_place_under_the_cap():
+    """NAVSIM caps the objects first (``get_nearest_objects``) and finds the overlapped ones in
+    what it kept: with a car overlapping the ego, 49 beside the road and the lead, the lead is
+    the 51st vehicle and unseen although the overlapped car is ignored; overlaps kept or not,
+    the same. Uncapped, PDM-Closed stops for the lead."""
+    bd = _overlap_then_cap_scene()
+    empty = proposals(straight_road(10.0, lanes=1, x1=300.0))
+    torch.testing.assert_close(proposals(bd), empty, rtol=0, atol=1e-9)
+    uncapped = proposals(bd, UNCAPPED)
+    assert (uncapped[4::5, -1, 0] < empty[4::5, -1, 0] - 1.0).all()
+    torch.testing.assert_close(uncapped, proposals(_capped_scene(ObjectClass.VEHICLE, ObjectClass.VEHICLE, 0)), rtol=0, atol=1e-9)

@@ -17,8 +17,7 @@ not clamped.
 
 Where idol-rl's world differs (documented, not NAVSIM's): the path is the scene's route
 centreline (and its parallels at -1 / +1 m, NAVSIM's ``parallel_discrete_path``), with a
-vertex heading along its outgoing edge. Not covered: red lights, objects the ego overlaps at
-t = 0 (NAVSIM's ``collided_track_ids``).
+vertex heading along its outgoing edge. Not covered: red lights.
 
 The objects, as NAVSIM's PDM-Closed observes them (``PDMObservation.update``,
 observation/pdm_observation.py, fed by metric_cache_processor.py ``_get_planner_inputs`` with
@@ -29,10 +28,12 @@ t // 2 (``observation_sample_res`` 2, ``__getitem__``); objects farther than 100
 ego's centre dropped (``_get_object_manager``); of the others, the nearest 50 vehicles, 25
 pedestrians, 10 bicycles and 50 static objects kept (``PDMObjectManager.get_nearest_objects``,
 ``MAX_DYNAMIC_OBJECTS``, ``MAX_STATIC_OBJECTS``: per type, ``np.argsort`` of the centre's
-distance to the ego's centre). A lead's velocity is its speed at t = 0 along its heading at
+distance to the ego's centre); those whose box at t = 0 intersects the ego's footprint
+(``collided_track_ids``, ``PDMObservation.update``) are skipped by the lead search
+(``_update_leading_agents``). A lead's velocity is its speed at t = 0 along its heading at
 t = 0, projected on the ego's heading (``_get_leading_agent_velocity`` reads
 ``unique_objects``, the objects of t = 0). With ``logged_future`` (idol-rl's privileged
-option): each step's logged box, speed and heading instead, no caps.
+option): each step's logged box, speed and heading instead, no caps, nothing skipped.
 """
 
 from __future__ import annotations
@@ -196,12 +197,16 @@ def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.nda
     limit = limit if limit > 0 else FALLBACK_TARGET_VELOCITY
     targets = np.array(SPEED_LIMIT_FRACTIONS) * limit
     n_long = len(targets)
+    collided: set[int] = set()
     if logged_future:
         observation = [_logged_objects_at(arrays, t) for t in range(PROPOSAL_POSES + 1)]
     else:
         h0 = rear_axle[2]
         ego_centre = rear_axle[:2] + keys.EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(h0), np.sin(h0)])
         observation = _forecast_objects(arrays, ego_centre)
+        # PDMObservation.update: the boxes of t = 0 that ego_state.car_footprint.geometry intersects
+        footprint = Polygon(box_corners(*ego_centre, h0, keys.EGO_LENGTH, keys.EGO_WIDTH))
+        collided = {i for i, o in observation[0].items() if footprint.intersects(o[0])}
 
     out = np.zeros((len(paths) * n_long, PROPOSAL_POSES + 1, 3))
     for lateral, path in enumerate(paths):
@@ -222,7 +227,7 @@ def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.nda
             else:
                 row = np.zeros(3)  # one row for every proposal of the path, as NAVSIM's
                 objects = {i: o for i, o in observation[time_idx].items() if o[0].intersects(corridor)}
-                object_progress = {i: path.linestring.project(o[0].centroid) for i, o in objects.items()}
+                object_progress = {i: path.linestring.project(o[0].centroid) for i, o in objects.items() if i not in collided}
                 for p in range(n_long):
                     ego_progress = idm[p, time_idx - 1, 0]
                     ahead = [i for i, prog in object_progress.items() if prog > ego_progress]
