@@ -79,7 +79,8 @@ loss:
     policy: 0.0                  # selection-policy term off: at weight 0.1 (lr 2e-4, 40 steps) it cost 2.9 PDMS (71.0 vs 73.9); it pushes the metric logits away from calibrated probabilities
     group_offset: 0.0            # group-relative offsets (needs collector.exploration.samples >= 1 and train.offset_lr > 0)
     group_selection: 1.0         # the selection logit, group-relative over each scene's candidates
-    ref: 0.1                     # KL to the pretrained selection (and BC of the offsets when they train)
+    ref: 1.0                     # KL to the pretrained selection (and BC of the offsets when they train); 0.1 let seed 1 collapse onto the
+                                 #   stopping anchor (README: 3 seeds each, val and test)
   "off":
     winner: best_score           # L_off pulls the best-scoring candidate towards the expert
   im:
