@@ -127,8 +127,8 @@ def check_sim_metrics(loss_cfg: DictConfig, metric_set: str) -> None:
 
     if float(loss_cfg.weights.sim) == 0.0:
         return
-    wanted = resolve_metrics(OmegaConf.to_object(loss_cfg.sim.metrics) if isinstance(loss_cfg.sim.metrics, DictConfig | list)
-                             else loss_cfg.sim.metrics)
+    metrics = loss_cfg.sim.metrics
+    wanted = resolve_metrics(list(metrics) if OmegaConf.is_list(metrics) else str(metrics))
     missing = [m for m in wanted if m not in METRIC_SETS[metric_set]]
     if missing:
         raise ValueError(f"loss.sim.metrics={loss_cfg.sim.metrics} trains heads {missing} that model.reward.metric_set={metric_set} "

@@ -430,6 +430,21 @@ def planner_agent_of(planner):
     return planner_agent(planner)
 
 
+def test_sim_metrics_must_be_heads_of_the_model():
+    from idol_rl.trainers.common import check_sim_metrics
+
+    def loss(metrics, sim=1.0):
+        return OmegaConf.create({"weights": {"sim": sim}, "sim": {"metrics": metrics}})
+
+    check_sim_metrics(loss("v2"), "v2")
+    check_sim_metrics(loss(["nc", "dac", "lk"]), "v2")
+    check_sim_metrics(loss("v1", sim=0.0), "v2")  # an L_sim of weight 0 reads no head
+    with pytest.raises(ValueError, match=r"loss.sim.metrics=\['nc', 'comfort'\] trains heads \['comfort'\]"):
+        check_sim_metrics(loss(["nc", "comfort"]), "v2")
+    with pytest.raises(ValueError, match=r"trains heads \['lk', 'ddc', 'tlc', 'ec', 'hc'\]|trains heads \["):
+        check_sim_metrics(loss("v2"), "v1")
+
+
 def _pretrain_raises(overrides):
     from idol_rl.trainers.pretrain import pretrain
 
