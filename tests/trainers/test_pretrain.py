@@ -441,7 +441,7 @@ def test_sim_metrics_must_be_heads_of_the_model():
     check_sim_metrics(loss("v1", sim=0.0), "v2")  # an L_sim of weight 0 reads no head
     with pytest.raises(ValueError, match=r"loss.sim.metrics=\['nc', 'comfort'\] trains heads \['comfort'\]"):
         check_sim_metrics(loss(["nc", "comfort"]), "v2")
-    with pytest.raises(ValueError, match=r"trains heads \['lk', 'ddc', 'tlc', 'ec', 'hc'\]|trains heads \["):
+    with pytest.raises(ValueError, match=r"loss.sim.metrics=v2 trains heads \['ddc', 'tlc', 'lk', 'hc', 'ec'\] that model.reward.metric_set=v1"):
         check_sim_metrics(loss("v2"), "v1")
 
 
