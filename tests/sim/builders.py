@@ -240,6 +240,30 @@ def straight_road(speed: float = 10.0, *, lanes: int = 2, oncoming: int = 0, x0:
     return bd
 
 
+def curved_road(speed: float = 10.0, *, radius: float = 30.0, turn: float = math.pi / 2, x0: float = -20.0, y_end: float = 60.0,
+                lanes: int = 2) -> SceneBuilder:
+    """A left curve: a straight from (x0, 0) to the ego at the origin (heading +x), then an arc
+    of ``radius`` turning by ``turn`` about (0, radius), then a straight reaching ``y_end``
+    past the arc's end (lane 0 is the route, the others to the left, 3.5 m apart)."""
+    bd = SceneBuilder(speed)
+    for k in range(lanes):
+        r = radius - k * LANE_WIDTH
+        bend = arc((0.0, radius), r, -math.pi / 2, -math.pi / 2 + turn)
+        out = np.array([math.cos(turn), math.sin(turn)])  # the arc's end tangent
+        line = np.concatenate([polyline((x0, k * LANE_WIDTH), (0.0, k * LANE_WIDTH))[:-1], bend, polyline(bend[-1], bend[-1] + y_end * out)[1:]])
+        bd.add_lane(line, LANE_WIDTH, on_route=True)
+        if k == 0:
+            bd.set_route(line)
+    return bd
+
+
+def curve_point(radius: float, angle: float, lateral: float = 0.0) -> tuple[float, float, float]:
+    """(x, y, heading) on :func:`curved_road`'s arc, ``angle`` (rad) past the ego, ``lateral`` m
+    to the left of the route."""
+    r = radius - lateral
+    return r * math.sin(angle), radius - r * math.cos(angle), angle
+
+
 def junction(speed: float = 8.0, *, red: bool = True, seed: int = 0) -> SceneBuilder:
     """A four-way junction at x in [20, 34], y in [-7, 7]; the ego approaches from the west in
     the lane y = 0 and goes straight through a lane connector behind a light."""
