@@ -48,8 +48,9 @@ from idol_rl.data.keys import (
     ObjectClass,
 )
 from idol_rl.sim.driver_model import idm_acceleration
-from idol_rl.sim.geometry import boxes_intersect
-from idol_rl.sim.metrics import route_arclength, route_polyline
+from idol_rl.sim.geometry import boxes_intersect, boxes_intersect_u, segment_intersects_box
+from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, simplify_polylines
+from idol_rl.sim.metrics import route_arclength
 
 
 @dataclass(frozen=True)
@@ -287,125 +288,306 @@ def pdm_closed_observation(scenes: TensorDictBase, cfg: IDMConfig | None = None)
     return seen
 
 
+def _unwrap(angle: torch.Tensor) -> torch.Tensor:
+    """``np.unwrap`` along the last dim: steps of more than pi lose whole turns."""
+    d = torch.diff(angle, dim=-1)
+    wrapped = torch.remainder(d + torch.pi, 2 * torch.pi) - torch.pi
+    wrapped = torch.where((wrapped == -torch.pi) & (d > 0), torch.full_like(d, torch.pi), wrapped)
+    step = torch.where(d.abs() < torch.pi, torch.zeros_like(d), wrapped - d)
+    return angle + torch.cat([torch.zeros_like(angle[..., :1]), torch.cumsum(step, -1)], -1)
+
+
+@dataclass(frozen=True)
+class _Paths:
+    """PDM-Closed's proposal paths as NAVSIM's ``PDMPath``s (pdm_path.py:27-41), one per
+    lateral offset (abstract_pdm_closed_planner.py:89-107): the
+    states (x, y, heading unwrapped) [B, O, R, 3] with a valid prefix (the tail repeats the
+    last state), their own arc length [B, O, R] and length [B, O], and the polylines [B * O,
+    R', 2] with valid prefixes [B * O, R'] that projections onto them read (straight runs
+    merged, :func:`idol_rl.sim.metrics.route_polyline`'s tolerance)."""
+
+    states: torch.Tensor
+    arc: torch.Tensor
+    length: torch.Tensor
+    proj: torch.Tensor
+    proj_valid: torch.Tensor
+
+    def interpolate(self, s: torch.Tensor) -> torch.Tensor:
+        """``PDMPath.interpolate`` (pdm_path.py:68-87, scipy's ``interp1d`` over the states
+        unwrapped at :38): [B, O, ...] progress -> [B, O, ..., 3] poses, the states
+        interpolated linearly in the path's arc length (the heading too, then normalised),
+        the progress clipped to [1e-5, length]."""
+        b, o, r = self.arc.shape
+        shape = s.shape
+        s = s.reshape(b, o, -1)
+        s = torch.minimum(s.clamp_min(1e-5), self.length[..., None])
+        pose = _sample(self.arc.reshape(b * o, r), self.states.reshape(b * o, r, 3), s.reshape(b * o, -1))
+        heading = torch.atan2(torch.sin(pose[..., 2]), torch.cos(pose[..., 2]))
+        return torch.cat([pose[..., :2], heading[..., None]], -1).reshape(*shape, 3)
+
+    def project(self, points: torch.Tensor) -> torch.Tensor:
+        """``linestring.project``: [B, O, Q, 2] points -> [B, O, Q] arc length of the nearest
+        point on each point's own path."""
+        b, o = self.length.shape
+        return route_arclength(points.reshape(b * o, -1, 2), self.proj, self.proj_valid).reshape(points.shape[:-1])
+
+
+def _proposal_paths(route: torch.Tensor, valid: torch.Tensor, offsets: torch.Tensor) -> _Paths:
+    """The centreline (each vertex heading along its outgoing edge, the last along its
+    incoming one) and its parallels at ``offsets`` [O] m to the left: NAVSIM's
+    ``parallel_discrete_path`` (pdm_geometry_utils.py:21-34) moves each state along its normal
+    and keeps its heading, so an
+    offset path is a polyline of its own whose length differs from the centreline's on a
+    curve (by offset x the turned angle)."""
+    pts, _, tangent, normal = _polyline_frames(route, valid)  # [B, R, 2]
+    count = valid.long().sum(1).clamp_min(1)
+    idx = torch.minimum(torch.arange(route.shape[1], device=route.device)[None], count[:, None] - 1)  # [B, R]
+    heading = torch.atan2(tangent[..., 1], tangent[..., 0]).gather(1, idx)  # the tail repeats the last state
+    normal = normal.gather(1, idx[..., None].expand(-1, -1, 2))
+    xy = pts[:, None] + offsets[None, :, None, None] * normal[:, None]  # [B, O, R, 2]
+    seg_len = torch.linalg.vector_norm(torch.diff(xy, dim=2), dim=-1)
+    arc = torch.cat([torch.zeros_like(seg_len[..., :1]), torch.cumsum(seg_len, -1)], -1)  # [B, O, R]
+    states = torch.cat([xy, _unwrap(heading)[:, None, :, None].expand(-1, offsets.numel(), -1, -1)], -1)
+    b, o, r = arc.shape
+    proj, proj_valid = simplify_polylines(xy.reshape(b * o, r, 2), valid[:, None].expand(b, o, r).reshape(b * o, r), MERGE_BLOCK, MERGE_TOLERANCE)
+    return _Paths(states, arc, arc[..., -1], proj, proj_valid)
+
+
+def _point_box_distance(p: torch.Tensor, centre: torch.Tensor, u: torch.Tensor, length, width) -> torch.Tensor:
+    """Distance (m) of points p [..., 2] to oriented boxes (centre [..., 2], unit heading
+    [..., 2]), 0 inside."""
+    d = p - centre
+    along = (d * u).sum(-1).abs() - length / 2
+    side = (d[..., 1] * u[..., 0] - d[..., 0] * u[..., 1]).abs() - width / 2
+    return torch.hypot(along.clamp_min(0.0), side.clamp_min(0.0))
+
+
+def _point_segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Distance (m) of points p [..., 2] to segments a-b [..., 2]."""
+    ab = b - a
+    t = (((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-18)).clamp(0, 1)
+    return torch.linalg.vector_norm(p - a - t[..., None] * ab, dim=-1)
+
+
+def _box_corners_u(centre: torch.Tensor, u: torch.Tensor, length, width) -> torch.Tensor:
+    """[..., 4, 2] corners of oriented boxes given by their unit heading u [..., 2]."""
+    v = torch.stack([-u[..., 1], u[..., 0]], -1)
+    sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]], dtype=centre.dtype, device=centre.device)
+    hl = torch.as_tensor(length, dtype=centre.dtype, device=centre.device)[..., None, None] / 2
+    hw = torch.as_tensor(width, dtype=centre.dtype, device=centre.device)[..., None, None] / 2
+    return centre[..., None, :] + sign[:, :1] * hl * u[..., None, :] + sign[:, 1:] * hw * v[..., None, :]
+
+
+def _box_distance(c1: torch.Tensor, u1: torch.Tensor, l1, w1, c2: torch.Tensor, u2: torch.Tensor, l2, w2) -> torch.Tensor:
+    """Distance (m) between two oriented boxes (centre [..., 2], unit heading [..., 2], length,
+    width), 0 where they touch: shapely's ``Polygon.distance`` of two rectangles (apart, the
+    nearest points are a corner of one and an edge of the other)."""
+    l1, w1, l2, w2 = (torch.as_tensor(x, dtype=c1.dtype, device=c1.device) for x in (l1, w1, l2, w2))
+    one = _point_box_distance(_box_corners_u(c1, u1, l1, w1), c2[..., None, :], u2[..., None, :], l2[..., None], w2[..., None])
+    two = _point_box_distance(_box_corners_u(c2, u2, l2, w2), c1[..., None, :], u1[..., None, :], l1[..., None], w1[..., None])
+    apart = torch.minimum(one.amin(-1), two.amin(-1))
+    return torch.where(boxes_intersect_u(c1, u1, l1, w1, c2, u2, l2, w2), torch.zeros_like(apart), apart)
+
+
+def _project_and_meet_corridor(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, centre: torch.Tensor,
+                               u: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Q boxes (centre [Q, 2], unit heading [Q, 2], length, width [Q]) against the O paths of
+    one scene (states' xy [O, R, 2], arc length [O, R]): the arc length of each box centre's
+    projection onto each path (shapely's ``project``: the first nearest edge) and whether the
+    box meets the path's driving corridor, its polyline from arc length ``lo`` to ``hi`` [O]
+    buffered by half the ego's width with round joins and square caps (shapely's
+    ``buffer(w / 2, cap_style=square)``): within w / 2 of the polyline or over a cap. Both
+    [O, Q]."""
+    half = EGO_WIDTH / 2
+    a, b = xy[:, None, :-1], xy[:, None, 1:]  # [O, 1, E, 2]
+    a0, a1 = arc[:, None, :-1], arc[:, None, 1:]  # [O, 1, E]
+    ab = b - a
+    seg_len2 = (ab * ab).sum(-1)
+    p = centre[None, :, None]  # [1, Q, 1, 2]
+    t = (((p - a) * ab).sum(-1) / seg_len2.clamp_min(1e-18)).clamp(0, 1)  # [O, Q, E]
+    dist = torch.linalg.vector_norm(p - a - t[..., None] * ab, dim=-1)
+    dist = torch.where(seg_len2 > 0, dist, torch.full_like(dist, float("inf")))
+    nearest = dist.argmin(-1, keepdim=True)  # the first minimum, as GEOS's scan
+    s = (a0.expand_as(t).gather(-1, nearest) + t.gather(-1, nearest) * (a1 - a0).expand_as(t).gather(-1, nearest))[..., 0]
+    # The corridor's edges, cut to [lo, hi]: exact tests only where an edge is within the box's
+    # half-diagonal plus w / 2 of its centre.
+    live = (a0 < hi[:, None, None]) & (a1 > lo[:, None, None]) & (seg_len2 > 0)
+    reach = torch.hypot(length, width)[None, :, None] / 2 + half
+    oi, qi, ei = (live & (dist <= reach)).nonzero(as_tuple=True)
+    e0, e1 = a0[oi, 0, ei], a1[oi, 0, ei]
+    span = (e1 - e0).clamp_min(1e-12)
+    p0, p1 = xy[oi, ei], xy[oi, ei + 1]
+    pa = p0 + ((lo[oi] - e0) / span).clamp(0, 1)[:, None] * (p1 - p0)
+    pb = p0 + ((hi[oi] - e0) / span).clamp(0, 1)[:, None] * (p1 - p0)
+    c, uu, ln, wd = centre[qi], u[qi], length[qi], width[qi]
+    cross = segment_intersects_box(pa, pb, c, torch.atan2(uu[:, 1], uu[:, 0]), ln, wd)
+    near = _point_segment_distance(_box_corners_u(c, uu, ln, wd), pa[:, None], pb[:, None]).amin(-1)
+    near = torch.minimum(near, torch.minimum(_point_box_distance(pa, c, uu, ln, wd), _point_box_distance(pb, c, uu, ln, wd)))
+    meets = torch.zeros(xy.shape[0], centre.shape[0], dtype=torch.bool, device=xy.device)
+    meets[oi[cross | (near <= half)], qi[cross | (near <= half)]] = True
+    # The square caps: w / 2 beyond either end of the polyline, along its end edge.
+    n_r = arc.shape[1]
+    for at, right, sign in ((lo, True, -1.0), (hi, False, 1.0)):
+        k = (torch.searchsorted(arc.contiguous(), at[:, None].contiguous(), right=right)[:, 0] - 1).clamp(0, n_r - 2)  # [O]
+        q0, q1 = xy[torch.arange(len(k)), k], xy[torch.arange(len(k)), k + 1]
+        k0, k1 = arc.gather(1, k[:, None])[:, 0], arc.gather(1, k[:, None] + 1)[:, 0]
+        tip = q0 + ((at - k0) / (k1 - k0).clamp_min(1e-12)).clamp(0, 1)[:, None] * (q1 - q0)
+        d = (q1 - q0) / torch.linalg.vector_norm(q1 - q0, dim=-1, keepdim=True).clamp_min(1e-12)
+        cap = tip + sign * half / 2 * d  # [O, 2]
+        meets |= boxes_intersect_u(cap[:, None], d[:, None], half, EGO_WIDTH, centre[None], u[None], length[None], width[None])
+    return s, meets
+
+
 def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, dtype=torch.float64) -> torch.Tensor:
     """The PDM-Closed proposals of each scene: [B, 15, 41, 3] rear-axle poses at t = 0, 0.1,
     .., 4.0 s (path-major: centreline, -1 m, +1 m; within a path, IDM targets 0.2 .. 1.0).
 
-    Pose 0 is the ego's projection on the proposal's path, not the ego's pose (NAVSIM's
-    ``_initialize_states``); pose t is the path at the IDM progress of step t, clipped to the
-    path (``PDMPath.interpolate``)."""
+    Each path is a ``PDMPath`` of its own (:func:`_proposal_paths`): the IDM progress is
+    measured along it from the ego's projection onto it, and pose t is the path's state
+    interpolated at the IDM progress of step t, clipped to the path (``PDMPath.interpolate``);
+    pose 0 is the ego's projection, not the ego's pose (NAVSIM's ``_initialize_states``).
+    The ego's progress starts at its rear axle's projection onto each path
+    (pdm_generator.py:194-203). A lead is an object whose box meets the driving corridor of
+    the path (:344-365: the path's vertices from the ego's progress to 5 s at the highest
+    target, pdm_path.py:89-106, buffered by half the ego's width with square caps) and whose
+    centre projects ahead of the ego's progress on the path (pdm_generator.py:262-278); its
+    gap is the distance between its box and the ego's box at the previous state (:281-295),
+    its speed the speed along its heading projected on the ego's heading (:298-302,
+    :313-331); with nothing ahead the lead is the end of this path (:304-309)."""
     cfg = cfg or IDMConfig()
     quirks = cfg.navsim_lead_quirks
     route = scenes["world", "route", "centerline"].to(dtype)
     rvalid = scenes["world", "route", "valid"]
     b = route.shape[0]
     device = route.device
-    pts, arc, tangent, normal = _polyline_frames(route, rvalid)
-    end = arc.gather(1, (rvalid.long().sum(1).clamp_min(1) - 1)[:, None])[:, 0]  # [B] path length
-    proj_route, proj_valid = route_polyline(scenes, dtype)  # for projections onto the route
+    offsets = torch.tensor(cfg.lateral_offsets, dtype=dtype, device=device)  # [O]
+    fractions = torch.tensor(cfg.speed_limit_fractions, dtype=dtype, device=device)  # [F]
+    n_o, n_f = offsets.numel(), fractions.numel()
+    paths = _proposal_paths(route, rvalid, offsets)
+    end = paths.length  # [B, O]
 
     ego = scenes["world", "ego"]
     pose0 = ego["pose"].to(dtype)[:, CURRENT_INDEX]  # [B, 3]
     v_start = ego["velocity"].to(dtype)[:, CURRENT_INDEX, 0]  # rear-axle body vx, as NAVSIM's
     if not quirks:
         v_start = v_start.clamp_min(0.0)
-    s0 = route_arclength(pose0[:, None, :2], proj_route, proj_valid)[:, 0]  # [B]
+    s0 = paths.project(pose0[:, None, None, :2].expand(b, n_o, 1, 2))[..., 0]  # [B, O] on each path
     # Speed limit at the ego's place along the route.
     limits = scenes["world", "route", "speed_limit"].to(dtype)
-    near = torch.searchsorted(arc.contiguous(), s0[:, None].contiguous()).clamp(0, arc.shape[1] - 1)[:, 0]
+    centre_path = list(cfg.lateral_offsets).index(0.0) if 0.0 in cfg.lateral_offsets else 0
+    arc_c = paths.arc[:, centre_path]
+    near = torch.searchsorted(arc_c.contiguous(), s0[:, centre_path, None].contiguous()).clamp(0, arc_c.shape[1] - 1)[:, 0]
     limit = limits.gather(1, near[:, None])[:, 0]
     limit = torch.where(limit > 0, limit, torch.full_like(limit, cfg.fallback_target_velocity))
-
-    offsets = torch.tensor(cfg.lateral_offsets, dtype=dtype, device=device)  # [O]
-    fractions = torch.tensor(cfg.speed_limit_fractions, dtype=dtype, device=device)  # [F]
-    n_o, n_f = offsets.numel(), fractions.numel()
     target_v = (fractions[None] * limit[:, None])[:, None, :].expand(b, n_o, n_f)  # [B, O, F]
-    # The driving corridor: the path from the ego over max target speed x horizon, buffered by
-    # half the ego's width with square caps (NAVSIM's _get_driving_corridor), in path coordinates.
-    corridor_lo = s0 - EGO_WIDTH / 2  # [B]
-    corridor_hi = torch.minimum(s0 + fractions.max() * limit * cfg.corridor_horizon, end) + EGO_WIDTH / 2
+    # The driving corridor (NAVSIM's _get_driving_corridor): the path from the ego over max
+    # target speed x horizon, buffered by half the ego's width with square caps. PDMPath's
+    # substring keeps the path's vertices in that range (when two or more are): it starts at
+    # the first vertex past the ego and ends at the last one before the reach.
+    reach = torch.minimum(s0 + (fractions.max() * limit * cfg.corridor_horizon)[:, None], end)  # [B, O]
+    inside = (paths.arc >= s0[..., None]) & (paths.arc <= reach[..., None])  # [B, O, R]
+    big = torch.full_like(paths.arc, float("inf"))
+    lo_v = torch.where(inside, paths.arc, big).amin(-1)
+    hi_v = torch.where(inside, paths.arc, -big).amax(-1)
+    snapped = inside.sum(-1) > 1  # arc lengths repeat on the padded tail: the count is of states
+    corridor_lo = torch.where(snapped, lo_v, s0)  # [B, O]
+    corridor_hi = torch.where(snapped, hi_v, reach)
 
-    # Obstacles along the path: objects (forecast from t = 0, or their logged future) and red
-    # on-route lights.
+    # Obstacles: objects (forecast from t = 0, or their logged future) and red on-route lights.
     obj = scenes["world", "objects"]
     steps = cfg.steps
+    update_rate = 2 if quirks else 1
     o_size = obj["size"].to(dtype)
     if cfg.leads_from_logged_future:
         sl = slice(CURRENT_INDEX, CURRENT_INDEX + steps + 1)
         o_pose = obj["pose"].to(dtype)[:, :, sl]  # [B, M, T, 3]
         o_valid = obj["valid"][:, :, sl]
         o_vel = obj["velocity"].to(dtype)[:, :, sl]
+        o_speed = torch.linalg.vector_norm(o_vel, dim=-1) * obj["is_agent"][:, :, None].to(dtype)
     else:
         o_pose, o_valid, o_vel = _constant_velocity_forecast(scenes, pose0, steps, cfg, dtype)
+        o_speed = torch.linalg.vector_norm(o_vel, dim=-1)  # 0 for static objects
     m = o_pose.shape[1]
+    lead_steps = list(range(update_rate, steps + 1, update_rate))  # the steps whose lead row is computed
     if m:
-        # Project only the valid object samples (padding is most of M): per scene, in one go.
-        s_obj = torch.zeros(b, m, steps + 1, dtype=dtype, device=device)
+        # The objects at the lead steps only, against every path: per scene, the valid
+        # samples only (padding is most of M).
+        n_u = len(lead_steps)
+        u_pose = o_pose[:, :, lead_steps]  # [B, M, U, 3]
+        u_valid = o_valid[:, :, lead_steps]
+        u_dir = torch.stack([torch.cos(u_pose[..., 2]), torch.sin(u_pose[..., 2])], -1)  # [B, M, U, 2]
+        u_xy = u_pose[..., :2]
+        s_obj = torch.zeros(b, n_o, m, n_u, dtype=dtype, device=device)
+        in_corridor = torch.zeros(b, n_o, m, n_u, dtype=torch.bool, device=device)
+        length, width = o_size[..., None, 0].expand(-1, -1, n_u), o_size[..., None, 1].expand(-1, -1, n_u)
         for i in range(b):
-            sel = o_valid[i]
+            sel = u_valid[i]
             if bool(sel.any()):
-                s_obj[i][sel] = route_arclength(o_pose[i][sel][None, :, :2], proj_route[i : i + 1], proj_valid[i : i + 1])[0]
-        foot = _sample(arc, pts, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
-        tan = _sample(arc, tangent, s_obj.reshape(b, -1)).reshape(b, m, steps + 1, 2)
-        nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
-        lat = ((o_pose[..., :2] - foot) * nrm).sum(-1)  # signed lateral offset [B, M, T]
-        rel_h = o_pose[..., 2] - torch.atan2(tan[..., 1], tan[..., 0])
-        hl, hw = o_size[..., 0, None] / 2, o_size[..., 1, None] / 2
-        along_ext = hl * torch.cos(rel_h).abs() + hw * torch.sin(rel_h).abs()
-        lat_ext = hl * torch.sin(rel_h).abs() + hw * torch.cos(rel_h).abs()
-        # A lead's speed along the path; a static object's is 0 (NAVSIM's _get_leading_agent_velocity).
-        v_along = (o_vel * tan).sum(-1) * obj["is_agent"][:, :, None].to(dtype)
-        in_reach = (s_obj + along_ext >= corridor_lo[:, None, None]) & (s_obj - along_ext <= corridor_hi[:, None, None])  # [B, M, T]
+                s_obj[i][:, sel], in_corridor[i][:, sel] = _project_and_meet_corridor(
+                    paths.states[i, ..., :2], paths.arc[i], corridor_lo[i], corridor_hi[i], u_xy[i][sel], u_dir[i][sel], length[i][sel], width[i][sel])
+        u_speed = o_speed[:, :, lead_steps]
     lights = scenes["world", "lights"]
     c = lights["polygon"].shape[1]
     if c:
-        lverts = lights["polygon"].to(dtype)
-        lvalid = lights["vertex_valid"]
-        s_l = route_arclength(lverts.reshape(b, -1, 2), proj_route, proj_valid).reshape(b, c, -1)
-        s_l = torch.where(lvalid, s_l, torch.full_like(s_l, float("inf"))).amin(-1)  # entry arc length [B, C]
-        active = lights["valid"] & lights["on_route"] & (s_l <= corridor_hi[:, None])
         # 2 Hz log samples: each step's (privileged), or the lights of t = 0 held (NAVSIM's).
         light_idx = torch.arange(steps + 1, device=device) // 5 if cfg.leads_from_logged_future else torch.zeros(steps + 1, dtype=torch.long, device=device)
-        red = lights["red"][:, :, light_idx] & active[..., None]  # [B, C, T]
+        red = lights["red"][:, :, light_idx]  # [B, C, T]
+        # A red light's entry: its polygon's first arc length along each path (only the lights
+        # that can lead are projected).
+        leads = lights["valid"] & lights["on_route"] & red.any(-1)  # [B, C]
+        s_l = torch.full((b, n_o, c), float("inf"), dtype=dtype, device=device)
+        bi, ci = leads.nonzero(as_tuple=True)
+        if bi.numel():
+            verts = lights["polygon"].to(dtype)[bi, ci]  # [N, V, 2]
+            row = (bi[:, None] * n_o + torch.arange(n_o, device=device)).reshape(-1)  # [N * O]
+            at = route_arclength(verts.repeat_interleave(n_o, 0), paths.proj[row], paths.proj_valid[row]).reshape(-1, n_o, verts.shape[1])
+            at = torch.where(lights["vertex_valid"][bi, ci][:, None], at, torch.full_like(at, float("inf"))).amin(-1)  # [N, O]
+            s_l[bi, :, ci] = at
+        active = leads[:, None] & (s_l <= corridor_hi[..., None] + EGO_WIDTH / 2)
+        red = red[:, None] & active[..., None]  # [B, O, C, T]
 
     def leading_agents(ti: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """NAVSIM's lead row at step ``ti`` for egos at progress ``s`` [B, O, F] (step ti - 1):
         (progress, velocity, rear length), each [B, O, F]."""
         front = s + EGO_FRONT_LENGTH
-        dist = torch.full_like(s, float("inf"))  # ego box -> nearest obstacle ahead, along the path
+        dist = torch.full_like(s, float("inf"))  # ego box -> nearest obstacle ahead
         v_lead = torch.zeros_like(s)
         light = torch.zeros_like(s, dtype=torch.bool)
+        ego_pose = paths.interpolate(s)  # [B, O, F, 3] the state at ti - 1
+        ego_dir = torch.stack([torch.cos(ego_pose[..., 2]), torch.sin(ego_pose[..., 2])], -1)
         if m:
-            corridor = o_valid[:, :, ti, None] & in_reach[:, :, ti, None] & (
-                (lat[:, :, ti, None] - offsets[None, None]).abs() < lat_ext[:, :, ti, None] + EGO_WIDTH / 2
-            )  # [B, M, O]
-            ahead = corridor[..., None] & (s_obj[:, :, ti, None, None] > s[:, None])  # centroid ahead [B, M, O, F]
-            gap = ((s_obj[:, :, ti] - along_ext[:, :, ti])[:, :, None, None] - front[:, None]).clamp_min(0.0)
+            k = lead_steps.index(ti)
+            ahead = in_corridor[..., k, None] & (s_obj[..., k, None] > s[:, :, None])  # centre ahead [B, O, M, F]
+            centre = ego_pose[..., :2] + EGO_REAR_AXLE_TO_CENTER * ego_dir
+            gap = _box_distance(centre[:, :, None], ego_dir[:, :, None], EGO_LENGTH, EGO_WIDTH,
+                                u_xy[:, None, :, k, None], u_dir[:, None, :, k, None],
+                                o_size[:, None, :, 0, None], o_size[:, None, :, 1, None])  # [B, O, M, F]
             gap = torch.where(ahead, gap, torch.full_like(gap, float("inf")))
-            dist, arg = gap.min(1)
-            v_lead = torch.gather(v_along[:, :, ti, None, None].expand_as(gap), 1, arg[:, None])[:, 0]
+            dist, arg = gap.min(2)
+            cos = (u_dir[:, None, :, k, None] * ego_dir[:, :, None]).sum(-1)  # [B, O, M, F]
+            v_along = u_speed[:, None, :, k, None] * cos
+            v_lead = torch.gather(v_along, 2, arg[:, :, None])[:, :, 0]
         if c:
-            stop = torch.where(red[:, :, ti], s_l, torch.full_like(s_l, float("inf")))[:, :, None, None]  # [B, C, 1, 1]
-            stop = torch.where(stop > front[:, None], stop - front[:, None], torch.full_like(stop.expand(-1, -1, n_o, n_f), float("inf")))
-            stop_d = stop.amin(1)
+            stop = torch.where(red[..., ti], s_l, torch.full_like(s_l, float("inf")))[..., None]  # [B, O, C, 1]
+            stop = torch.where(stop > front[:, :, None], stop - front[:, :, None], torch.full_like(stop.expand(-1, -1, -1, n_f), float("inf")))
+            stop_d = stop.amin(2)
             light = stop_d < dist
             dist = torch.where(light, stop_d, dist)
         found = torch.isfinite(dist)
         if not quirks:
             progress = torch.where(found, s + dist, torch.full_like(s, 1e9))  # nothing ahead: free road
             return progress, torch.where(found & ~light, v_lead, torch.zeros_like(v_lead)), torch.zeros_like(s)
-        progress = torch.where(found, s + dist, end[:, None, None].expand_as(s))  # nothing ahead: the path's end
+        progress = torch.where(found, s + dist, end[..., None].expand_as(s))  # nothing ahead: the path's end
         nan = torch.full_like(s, float("nan"))
         velocity = _carry_over(torch.where(found & ~light, v_lead, nan))
         rear = _carry_over(torch.where(found, nan, torch.full_like(s, EGO_LENGTH / 2)))
         return progress, velocity, rear
 
-    s = s0[:, None, None].expand(b, n_o, n_f).clone()
+    s = s0[:, :, None].expand(b, n_o, n_f).clone()
     v = v_start[:, None, None].expand(b, n_o, n_f).clone()
     progress = [s]
     # NAVSIM's _leading_agent_array at step 0: zeros, never filled (read at step 1 when held).
     lead_s, lead_v, lead_rear = torch.zeros_like(s), torch.zeros_like(s), torch.zeros_like(s)
-    update_rate = 2 if quirks else 1
     for ti in range(1, steps + 1):  # NAVSIM's time_idx: from the state at ti - 1 to ti
         if ti % update_rate == 0:
             lead_s, lead_v, lead_rear = leading_agents(ti, s)
@@ -416,16 +598,8 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         if not quirks:
             v = v.clamp_min(0.0)
         progress.append(s)
-    prog = torch.stack(progress, -1).clamp_min(1e-5)  # [B, O, F, 41]
-    prog = torch.minimum(prog, end[:, None, None, None])
-    n_t = prog.shape[-1]
-    flat = prog.reshape(b, -1)
-    base = _sample(arc, pts, flat).reshape(b, n_o, n_f, n_t, 2)
-    tan = _sample(arc, tangent, flat).reshape(b, n_o, n_f, n_t, 2)
-    nrm = torch.stack([-tan[..., 1], tan[..., 0]], -1)
-    xy = base + offsets[None, :, None, None, None] * nrm
-    heading = torch.atan2(tan[..., 1], tan[..., 0])
-    return torch.cat([xy, heading[..., None]], -1).reshape(b, n_o * n_f, n_t, 3)
+    prog = torch.stack(progress, -1)  # [B, O, F, 41]
+    return paths.interpolate(prog).reshape(b, n_o * n_f, steps + 1, 3)
 
 
 def plan_poses(states: torch.Tensor) -> torch.Tensor:

@@ -64,7 +64,14 @@ TRAFFIC = ("log", "reactive")
 #: (:func:`idol_rl.sim.pdm_closed._observed_objects`); ``IDMConfig(max_vehicles=None,
 #: max_pedestrians=None, max_bicycles=None, max_static_objects=None,
 #: ignore_initial_overlaps=False)`` follows rules 5.
-SCORER_RULES = 6
+#: 7: PDM-Closed's geometry is NAVSIM's on curves too (pdm_generator.py, pdm_path.py): each
+#: offset path a polyline of its own (``parallel_discrete_path``) with its own arc length, onto
+#: which the ego is projected and along which its (x, y, heading) states are interpolated; the
+#: lead gap is the distance between the ego's box and the lead's, the lead's speed is projected
+#: on the ego's heading, the driving corridor is the buffered polyline
+#: (:func:`idol_rl.sim.pdm_closed.pdm_closed_proposals`). Rules 6's path-coordinate geometry
+#: (along the centreline, exact on straight roads only) is not kept.
+SCORER_RULES = 7
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),

@@ -104,7 +104,7 @@ Where this implementation departs, and why
   still batched over scenes and proposals). On 8 highway scenes x 16 tracked random plans
   the two differ by at most 0.38 m (mean 1.5 cm) in agent positions over 4 s; sequential
   costs ~3x the time.
-* Geometry in path coordinates, as PDM-Closed here (pdm_closed.py): an obstacle (the ego
+* Geometry in path coordinates, as PDM-Closed here was before ``SCORER_RULES`` 7: an obstacle (the ego
   box, another agent's projected footprint, taken as a rectangle around the middle of the
   footprint's stretch of rail, along the rail there) is projected on the agent's rail; its extent there is the
   bounding box of the rotated rectangle in (arc length, lateral offset). "Meets the

@@ -4,8 +4,9 @@ and its 0.1 s trajectory as the EP normaliser (item 7).
 The IDM quirks are pinned two ways: by known answers on hand-built straight roads (each test
 fails if its quirk is removed: ``IDMConfig(navsim_lead_quirks=False)`` is the corrected IDM)
 and by exact agreement with ``tests/sim/reference/pdm_closed.py``, a per-path shapely
-transcription of NAVSIM's generator. On a straight road the batched code's path-coordinate
-geometry is exact, so the two must agree to rounding.
+transcription of NAVSIM's generator, on straight roads and curves: the batched code builds
+the same paths (each offset path a polyline of its own), gaps (box distances) and corridors
+(buffered polylines), so the two must agree to rounding.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from idol_rl.data.keys import (
     ObjectClass,
 )
 from idol_rl.sim import IDMConfig, PDMScorer, pdm_closed_proposals
-from tests.sim.builders import LOG_T, constant_plan, stack_scenes, straight_road
+from tests.sim.builders import LOG_T, constant_plan, curve_point, curved_road, stack_scenes, straight_road
 from tests.sim.reference import score_reference
 from tests.sim.reference.pdm_closed import pdm_closed_proposals_reference
 
@@ -255,12 +256,36 @@ def _agreement_scenes() -> dict:
     out["over the cap"] = _capped_scene(ObjectClass.VEHICLE, ObjectClass.VEHICLE, 50)
     out["overlap at t = 0"] = _front_car(-0.3)
     out["overlap, then the cap"] = _overlap_then_cap_scene()
+    out.update(_curve_scenes())
+    return out
+
+
+RADIUS = 30.0  # curved_road's: the ego enters a 30 m left curve
+
+
+def _curve_scenes() -> dict:
+    """A 30 m left curve, where each path is a polyline of its own, the lead gap a distance
+    between boxes and the corridor a polygon (the old path-coordinate code missed each)."""
+    out = {"curve": curved_road(10.0, radius=RADIUS)}
+    bd = curved_road(10.0, radius=RADIUS)
+    bd.add_object(*curve_point(RADIUS, 1.3), 0.0)
+    out["curve, stopped car"] = bd
+    bd = curved_road(10.0, radius=RADIUS)
+    bd.add_object(*curve_point(RADIUS, 0.5), 5.0)
+    out["curve, slower car"] = bd
+    bd = curved_road(10.0, radius=RADIUS)
+    # a car standing in the lane to the left: its box reaches into the +1 m path's corridor
+    # on the inside of the curve, not in path coordinates at its centre's projection
+    bd.add_object(*curve_point(RADIUS, 0.9, lateral=3.2), 0.0)
+    out["curve, car beside the corridor"] = bd
     return out
 
 
 @pytest.mark.parametrize("logged_future", [False, True], ids=["forecast", "logged"])
 @pytest.mark.parametrize("name", list(_agreement_scenes()))
 def test_proposals_agree_with_navsims_generator_transcribed(name, logged_future):
+    """Poses and headings, every path, every step; on the curves too (the path-coordinate
+    geometry before SCORER_RULES 7 missed them by 0.1 to 1.6 m)."""
     bd = _agreement_scenes()[name]
     ref = pdm_closed_proposals_reference(stack_scenes([bd])[0], logged_future=logged_future)
     cfg = IDMConfig(leads_from_logged_future=logged_future)
