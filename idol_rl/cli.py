@@ -20,6 +20,7 @@ from idol_rl.paths import config_dir  # noqa: F401 - re-exported for callers of 
 #: sub-command -> (implementation, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "generate": ("idol_rl.commands.data:generate", "generate scenes of a world into an on-disk dataset"),
+    "export": ("idol_rl.commands.navsim:export", "write a dataset's scenes in NAVSIM's layout: 2 Hz log pickles and a nuPlan GeoPackage map"),
     "validate": ("idol_rl.commands.data:validate_command", "check a dataset and its caches: sizes, SHA-256, key contract, finite values"),
     "features": ("idol_rl.commands.data:features", "render camera, LiDAR and BEV targets of a dataset into its feature cache"),
     "anchors": ("idol_rl.commands.data:anchors", "k-means anchor vocabulary over a train split's expert trajectories, with coverage"),

@@ -55,9 +55,14 @@ def generate(cfg: DictConfig) -> int:
     check_config(cfg, Generate, groups=("world",))
 
     world = cfg.world
+    if world.name == "navsim":
+        from idol_rl.commands.navsim import generate_navsim
+
+        return generate_navsim(cfg)
     if world.name != "highway":
-        raise ValueError(f"world={world.name!r}: only the embedded 'highway' world generates scenes; "
-                         "the NAVSIM world reads existing OpenScene logs")
+        raise ValueError(f"world={world.name!r}: the worlds are 'highway' (embedded) and 'navsim' (OpenScene logs)")
+    if cfg.num_scenes is None:
+        raise ValueError("num_scenes=null (every scene) is for world=navsim; the highway world needs a number")
     from idol_rl.worlds.highway import generate_dataset
 
     start = time.perf_counter()

@@ -176,7 +176,7 @@ class Finetune(Run):
 @dataclass
 class Generate:
     split: str = _choice("train", "val", "test", "hard")
-    num_scenes: int = _int(ge=1)
+    num_scenes: int | None = field(default=MISSING, metadata={"ge": 1})  # null: every scene (world=navsim only)
     seed: int = _int(ge=0)
     out: str = MISSING
     workers: int = _int(ge=1)
@@ -232,6 +232,30 @@ class Features:
     overwrite: bool = MISSING
     progress: bool = MISSING
     workers: int = _int(ge=1)
+
+
+@dataclass
+class Export:
+    dataset: str = MISSING
+    out: str = MISSING
+    split: str | None = MISSING
+    location: str = MISSING
+    map_version: str = MISSING
+    overwrite: bool = MISSING
+
+
+@dataclass
+class NavsimWorld:
+    """configs/world/navsim.yaml without its ``scene`` block (typed by :class:`idol_rl.worlds.navsim.Sizes`)."""
+
+    name: str = MISSING
+    data_root: str | None = MISSING
+    maps_root: str | None = MISSING
+    log_folder: str | None = MISSING
+    scene_filter: str | None = MISSING
+    frame_interval: int | None = field(default=MISSING, metadata={"ge": 1})
+    has_route: bool = MISSING
+    on_error: str = _choice("raise", "skip")
 
 
 @dataclass

@@ -20,14 +20,38 @@ def families(names) -> list[Family] | None:
     return out
 
 
-def scene_config(world: DictConfig):
-    """The world's SceneConfig from its ``scene`` block (every field must be given)."""
+def _scene_block(world: DictConfig, cls: type, what: str):
+    """``cls`` (a dataclass) from the world's ``scene`` block, whose keys must be its fields."""
     from dataclasses import fields
 
+    given = OmegaConf.to_container(world.scene, resolve=True)
+    names = {f.name for f in fields(cls)}
+    if set(given) != names:
+        raise ValueError(f"world.scene: keys {sorted(set(given) ^ names)} do not match {what} fields")
+    return cls(**given)
+
+
+def scene_config(world: DictConfig):
+    """The world's SceneConfig from its ``scene`` block (every field must be given)."""
     from idol_rl.worlds.highway import SceneConfig
 
-    given = OmegaConf.to_container(world.scene, resolve=True)
-    names = {f.name for f in fields(SceneConfig)}
-    if set(given) != names:
-        raise ValueError(f"world.scene: keys {sorted(set(given) ^ names)} do not match SceneConfig fields")
-    return SceneConfig(**given)
+    return _scene_block(world, SceneConfig, "SceneConfig")
+
+
+def navsim_sizes(world: DictConfig):
+    """The NAVSIM world's Sizes from its ``scene`` block (every field must be given)."""
+    from idol_rl.worlds.navsim.map_reader import Sizes
+
+    return _scene_block(world, Sizes, "the NAVSIM world's Sizes")
+
+
+def navsim_scene_filter(world: DictConfig, max_scenes: int | None):
+    """The NAVSIM SceneFilter of ``world`` (frame_interval, has_route; a ``scene_filter``
+    YAML's keys win) with at most ``max_scenes`` scenes (the smaller of it and the YAML's)."""
+    from idol_rl.worlds.navsim.logs import SceneFilter
+
+    defaults = {"frame_interval": world.frame_interval, "has_route": bool(world.has_route)}
+    sf = SceneFilter.from_yaml(world.scene_filter, **defaults) if world.scene_filter else SceneFilter(**defaults)
+    if max_scenes is not None:
+        sf.max_scenes = max_scenes if sf.max_scenes is None else min(sf.max_scenes, max_scenes)
+    return sf

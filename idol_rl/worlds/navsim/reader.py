@@ -1,0 +1,189 @@
+"""NAVSIM scenes (OpenScene log pickles + nuPlan GeoPackage maps) into the scene contract.
+
+``read_scene`` turns one 14-frame window into the arrays of :mod:`idol_rl.data.keys` in the
+current rear-axle frame; ``import_dataset`` reads a split into a dataset folder as
+``idol-rl generate`` writes them (memory-mapped TensorDict + manifest, atomically). What is
+derived and how NAVSIM's metric caching derives it: :mod:`tracks` (10 Hz ego and objects),
+:mod:`map_reader` (map, lights, route on-route flags), :mod:`route` (the route centreline).
+
+Entries with no NAVSIM source: ``meta.seed`` (a 63-bit hash of the scene's token),
+``meta.family`` (-1: not a highway family), ``meta.scene_id`` (the scene's index in the
+dataset, in log-name then frame order).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from idol_rl.data import dataset as D
+from idol_rl.data import keys as K
+from idol_rl.data.keys import SCENE_KEYS, DrivingCommand, Split
+from idol_rl.data.validate import validate
+from idol_rl.worlds.navsim import layout as L
+from idol_rl.worlds.navsim.logs import LogError, SceneFilter, SceneRef, cut_scenes, load_log, log_files
+from idol_rl.worlds.navsim.map_file import MapFileError
+from idol_rl.worlds.navsim.map_reader import MapDataError, NavsimMap, Sizes, find_map
+from idol_rl.worlds.navsim.tracks import CURRENT_FRAME, ego_log, object_tracks
+
+WORLD_VERSION = "navsim-1"
+#: the errors of bad input that ``on_error=skip`` skips (and reports)
+INPUT_ERRORS = (LogError, MapFileError, MapDataError)
+
+
+def scene_seed(token: str) -> int:
+    """A non-negative int64 from a scene token (meta.seed of a NAVSIM scene)."""
+    return int.from_bytes(hashlib.sha256(token.encode()).digest()[:8], "big") >> 1
+
+
+def command_of(one_hot, where: str) -> DrivingCommand:
+    v = np.asarray(one_hot, np.float64)
+    if v.shape != (4,) or v.sum() != 1 or not set(np.unique(v)) <= {0.0, 1.0}:
+        raise LogError(f"{where}: 'driving_command' {v.tolist()} is not a one-hot of 4 (left, straight, right, unknown)")
+    return DrivingCommand(int(np.argmax(v)))
+
+
+def read_scene(ref: SceneRef, world_map: NavsimMap, sizes: Sizes) -> dict[str, np.ndarray]:
+    """The scene arrays (dotted keys, contract dtypes) of one 14-frame window."""
+    frames = ref.frames
+    where = f"log '{ref.log_file}', scene {ref.token}"
+    current = frames[CURRENT_FRAME]
+    origin = np.array([*np.asarray(current["ego2global_translation"], np.float64)[:2],
+                       L.quaternion_yaw(current["ego2global_rotation"])])
+    ego = ego_log(frames, origin)
+    objects = object_tracks(frames, ego["frame_pose"], sizes.max_objects)
+    lights: dict[str, list[bool]] = {}
+    for i, frame in enumerate(frames[CURRENT_FRAME:]):  # t = 0 .. 5.0 s
+        for entry in frame["traffic_lights"]:
+            try:
+                conn, red = entry
+            except (TypeError, ValueError):
+                raise LogError(f"{where}: frame {frame['token']}: 'traffic_lights' entry {entry!r} is not "
+                               "(lane connector id, is_red)") from None
+            lights.setdefault(str(conn), [False] * K.NUM_LIGHT_STEPS)[i] = bool(red)
+    route_ids = {str(r) for r in current["roadblock_ids"]}
+    mp = world_map.crop(origin, route_ids, list(lights.items()), sizes, where)
+    command = command_of(current["driving_command"], where)
+    c = K.CURRENT_INDEX
+    status = np.zeros(K.EGO_STATUS_DIM)
+    status[int(command)] = 1.0
+    status[4:6] = ego["velocity"][c]
+    status[6:8] = ego["acceleration"][c]
+    pose = ego["pose"]
+    plan_idx = c + K.PLAN_STRIDE * np.arange(1, K.PLAN_STEPS + 1)
+    hist_idx = c - K.PLAN_STRIDE * np.arange(K.HISTORY_STEPS - 1, -1, -1)
+    f32 = np.float32
+    arrays = {
+        "meta.seed": np.int64(scene_seed(ref.token)),
+        "meta.family": np.int64(-1),
+        "world.ego.pose": pose.astype(f32),
+        "world.ego.velocity": ego["velocity"].astype(f32),
+        "world.ego.acceleration": ego["acceleration"].astype(f32),
+        "world.ego.yaw_rate": ego["yaw_rate"].astype(f32),
+        "world.ego.steering_angle": ego["steering_angle"].astype(f32),
+        **{f"world.objects.{k}": (v.astype(f32) if v.dtype == np.float64 else v) for k, v in objects.items() if k != "num_tracks"},
+        **{k: (v.astype(f32) if v.dtype == np.float64 else v) for k, v in mp.items()},
+        "world.route.command": np.int64(command),
+        "expert.trajectory": pose[plan_idx].astype(f32),
+        "obs.ego_status": status.astype(f32),
+        "obs.history": pose[hist_idx].astype(f32),
+    }
+    return arrays
+
+
+def to_tensordict(arrays: dict[str, np.ndarray]) -> TensorDict:
+    td = TensorDict({}, batch_size=[])
+    for name, value in arrays.items():
+        td.set(tuple(name.split(".")), torch.as_tensor(np.asarray(value)))
+    return td
+
+
+@dataclass
+class ReadReport:
+    """What a read skipped: ``skipped`` [(file, token or None, reason)], and the scenes read."""
+
+    scenes: int = 0
+    logs: int = 0
+    skipped: list[tuple[str, str | None, str]] = field(default_factory=list)
+
+
+def iter_scenes(data_root: str | Path, maps_root: str | Path, log_folder: str, scene_filter: SceneFilter, sizes: Sizes,
+                *, split: Split = Split.TEST, on_error: str = "raise", report: ReadReport | None = None
+                ) -> Iterator[tuple[SceneRef, TensorDict]]:
+    """Validated scenes (TensorDict []) of ``<data_root>/navsim_logs/<log_folder>`` in log-name
+    and frame order (``meta.scene_id`` their index, ``meta.split`` ``split``). ``on_error="skip"`` skips a log or scene with bad input (recorded in
+    ``report``); ``"raise"`` raises the error, which names the file and token."""
+    if on_error not in ("raise", "skip"):
+        raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+    report = report if report is not None else ReadReport()
+    maps: dict[str, NavsimMap] = {}
+    count = 0
+    for path in log_files(L.logs_dir(data_root, log_folder), scene_filter):
+        try:
+            frames = load_log(path)
+        except LogError as err:
+            if on_error == "raise":
+                raise
+            report.skipped.append((str(path), None, str(err)))
+            continue
+        report.logs += 1
+        for ref in cut_scenes(path, frames, scene_filter):
+            try:
+                location = str(ref.frames[CURRENT_FRAME]["map_location"])
+                if location not in maps:
+                    maps[location] = NavsimMap(find_map(maps_root, location))
+                arrays = read_scene(ref, maps[location], sizes)
+                arrays["meta.scene_id"], arrays["meta.split"] = np.int64(count), np.int64(int(split))
+                td = validate(to_tensordict(arrays))
+            except INPUT_ERRORS as err:
+                if on_error == "raise":
+                    raise
+                report.skipped.append((str(path), ref.token, str(err)))
+                continue
+            count += 1
+            report.scenes = count
+            yield ref, td
+            if scene_filter.max_scenes is not None and count >= scene_filter.max_scenes:
+                return
+
+
+def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path, *, split: Split, log_folder: str,
+                   scene_filter: SceneFilter, sizes: Sizes | None = None, on_error: str = "raise", overwrite: bool = False
+                   ) -> tuple[Path, dict]:
+    """Read NAVSIM scenes into the dataset folder ``out`` (as ``idol-rl generate`` writes one:
+    validated scenes, memory-mapped, a manifest with the file table, renamed into place once
+    complete). The manifest lists the tokens read and every skipped log / scene with why."""
+    if data_root in (None, "") or maps_root in (None, ""):
+        raise ValueError("world.data_root and world.maps_root must be set (or the environment variables "
+                         "OPENSCENE_DATA_ROOT and NUPLAN_MAPS_ROOT)")
+    sizes = sizes or Sizes()
+    start = time.perf_counter()
+    report = ReadReport()
+    out = Path(out)
+    with D.staged_dataset(out, overwrite=overwrite) as tmp:
+        scenes, tokens, logs = [], [], []
+        for ref, td in (iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error,
+                                                  split=split, report=report)):
+            scenes.append(td)
+            tokens.append(ref.token)
+            logs.append(ref.log_file.stem)
+        if not scenes:
+            raise LogError(f"no scene read from '{L.logs_dir(data_root, log_folder)}' ({report.logs} logs read, "
+                           f"{len(report.skipped)} skipped{': ' + report.skipped[0][2] if report.skipped else ''})")
+        stacked = validate(torch.stack(scenes))
+        stacked.memmap(tmp / D.SCENES, copy_existing=True)
+        manifest = D.write_dataset_manifest(tmp, {
+            "world": "navsim", "world_version": WORLD_VERSION, "split": split.name.lower(), "num_scenes": len(scenes),
+            "data_root": str(data_root), "maps_root": str(maps_root), "log_folder": log_folder, "tokens": tokens,
+            "log_names": logs, "skipped": [{"file": f, "token": t, "reason": r} for f, t, r in report.skipped],
+            "scene_filter": {k: v for k, v in asdict(scene_filter).items() if k not in ("tokens", "log_names")},
+            "config": asdict(sizes), "keys": [s.name for s in SCENE_KEYS], "generation_seconds": time.perf_counter() - start,
+        })
+    return out, manifest
