@@ -115,12 +115,14 @@ def check_frame(frame: dict, where: str) -> None:
     if not isinstance(anns, dict) or (gone := [k for k in _ANNS if k not in anns]):
         raise LogError(f"{where}: 'anns' lacks the key(s) {gone if isinstance(anns, dict) else list(_ANNS)}")
     n = len(anns["gt_names"])
-    boxes, velocity = np.asarray(anns["gt_boxes"], np.float64).reshape(-1, 7) if n else np.zeros((0, 7)), None
-    if n and np.asarray(anns["gt_boxes"]).shape != (n, 7):
-        raise LogError(f"{where}: 'anns.gt_boxes' has shape {list(np.asarray(anns['gt_boxes']).shape)}, expected [{n}, 7]")
-    velocity = np.asarray(anns["gt_velocity_3d"], np.float64).reshape(n, -1) if n else np.zeros((0, 3))
-    if velocity.shape != (n, 3):
+    boxes = np.asarray(anns["gt_boxes"], np.float64)
+    if boxes.shape != (n, 7) and not (n == 0 and boxes.size == 0):
+        raise LogError(f"{where}: 'anns.gt_boxes' has shape {list(boxes.shape)}, expected [{n}, 7]")
+    boxes = boxes.reshape(n, 7)
+    velocity = np.asarray(anns["gt_velocity_3d"], np.float64)
+    if velocity.shape != (n, 3) and not (n == 0 and velocity.size == 0):
         raise LogError(f"{where}: 'anns.gt_velocity_3d' has shape {list(velocity.shape)}, expected [{n}, 3]")
+    velocity = velocity.reshape(n, 3)
     if len(anns["track_tokens"]) != n or len(anns["instance_tokens"]) != n:
         raise LogError(f"{where}: 'anns' lists {n} names, {len(anns['track_tokens'])} track tokens and "
                        f"{len(anns['instance_tokens'])} instance tokens")
