@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tqdm import tqdm
 
 from idol_rl.data import dataset as D
 from idol_rl.data import keys as K
@@ -155,8 +156,8 @@ def iter_scenes(data_root: str | Path, maps_root: str | Path, log_folder: str, s
 
 
 def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path, *, split: Split, log_folder: str,
-                   scene_filter: SceneFilter, sizes: Sizes | None = None, on_error: str = "raise", overwrite: bool = False
-                   ) -> tuple[Path, dict]:
+                   scene_filter: SceneFilter, sizes: Sizes | None = None, on_error: str = "raise", overwrite: bool = False,
+                   progress: bool = False) -> tuple[Path, dict]:
     """Read NAVSIM scenes into the dataset folder ``out`` (as ``idol-rl generate`` writes one:
     validated scenes, memory-mapped, a manifest with the file table, renamed into place once
     complete). The manifest lists the tokens read and every skipped log / scene with why."""
@@ -169,8 +170,8 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
     out = Path(out)
     with D.staged_dataset(out, overwrite=overwrite) as tmp:
         scenes, tokens, logs = [], [], []
-        for ref, td in (iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error,
-                                                  split=split, report=report)):
+        it = iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error, split=split, report=report)
+        for ref, td in tqdm(it, disable=not progress, desc=f"read {log_folder}", unit="scene"):
             scenes.append(td)
             tokens.append(ref.token)
             logs.append(ref.log_file.stem)

@@ -1,0 +1,140 @@
+"""``idol-rl export`` and ``idol-rl generate world=navsim``: every key of configs/export.yaml
+and configs/world/navsim.yaml is read (each test changes one and sees its effect)."""
+
+from __future__ import annotations
+
+import pickle
+
+import pytest
+import torch
+
+from idol_rl.cli import compose, main
+from idol_rl.data import load_manifest, load_scenes, save_scenes
+from idol_rl.data.keys import Split
+
+
+@pytest.fixture(scope="module")
+def dataset(highway_scenes, tmp_path_factory):
+    out = tmp_path_factory.mktemp("navsim_cli") / "ds"
+    save_scenes(highway_scenes, out, {"world": "highway", "split": "test"})
+    return out
+
+
+@pytest.fixture(scope="module")
+def export_root(dataset, tmp_path_factory):
+    """``idol-rl export`` of the dataset with split, location and map_version set."""
+    root = tmp_path_factory.mktemp("navsim_cli") / "export"
+    assert main(["export", f"dataset={dataset}", f"out={root}", "split=mini", "location=us-ma-boston", "map_version=v9.9"]) == 0
+    return root
+
+
+def generate(root, out, *args):
+    return main(["generate", "world=navsim", f"world.data_root={root}", f"world.maps_root={root / 'maps'}", "split=val",
+                 "world.log_folder=mini", "num_scenes=null", f"out={out}", "progress=false", *args])
+
+
+def test_export_writes_the_layout_its_keys_name(export_root, dataset, capsys):
+    assert sorted(p.name for p in (export_root / "navsim_logs" / "mini").iterdir()) == [f"idol-mini-{i:06d}.pkl" for i in range(3)]
+    assert (export_root / "maps" / "us-ma-boston" / "v9.9" / "map.gpkg").is_file()
+    frames = pickle.loads((export_root / "navsim_logs" / "mini" / "idol-mini-000000.pkl").read_bytes())
+    assert frames[0]["map_location"] == "us-ma-boston"
+    # overwrite: refused without, replaces with
+    assert main(["export", f"dataset={dataset}", f"out={export_root}", "split=mini", "location=us-ma-boston",
+                 "map_version=v9.9"]) == 1
+    assert "pass overwrite=true" in capsys.readouterr().err
+    assert main(["export", f"dataset={dataset}", f"out={export_root}", "split=mini", "location=us-ma-boston",
+                 "map_version=v9.9", "overwrite=true"]) == 0
+    assert main(["export", f"out={export_root}"]) == 1  # dataset has no value
+    assert "dataset" in capsys.readouterr().err
+
+
+def test_generate_world_navsim_reads_the_export(export_root, tmp_path, highway_scenes, capsys):
+    out = tmp_path / "back"
+    assert generate(export_root, out) == 0
+    assert "read 3 NAVSIM scenes from 3 logs" in capsys.readouterr().out
+    scenes = load_scenes(out, verify=True)
+    manifest = load_manifest(out)
+    assert manifest["world"] == "navsim" and manifest["split"] == "val" and manifest["log_folder"] == "mini"
+    assert (scenes["meta", "split"] == int(Split.VAL)).all()
+    assert torch.allclose(scenes["expert", "trajectory"], highway_scenes["expert", "trajectory"], atol=1e-4)
+    # num_scenes caps the read; world.scene sizes the arrays; overwrite replaces
+    assert generate(export_root, out, "num_scenes=2", "world.scene.max_objects=12", "overwrite=true") == 0
+    scenes = load_scenes(out)
+    assert scenes.shape == (2,) and scenes["world", "objects", "pose"].shape[1] == 12
+
+
+def test_scene_filter_frame_interval_and_has_route(export_root, tmp_path):
+    manifest_tokens = load_manifest_tokens(export_root, tmp_path)
+    yaml = tmp_path / "filter.yaml"
+    yaml.write_text("_target_: navsim.common.dataclasses.SceneFilter\n_convert_: 'all'\nnum_history_frames: 4\n"
+                    f"num_future_frames: 10\nframe_interval: 1\nhas_route: true\nmax_scenes: null\nlog_names: null\n"
+                    f"tokens:\n  - '{manifest_tokens[1]}'\n")
+    assert generate(export_root, tmp_path / "one", f"world.scene_filter={yaml}") == 0
+    assert load_manifest(tmp_path / "one")["tokens"] == [manifest_tokens[1]]
+    # frame_interval=1 cuts a window at every frame; a 14-frame log holds one full window
+    assert generate(export_root, tmp_path / "every", "world.frame_interval=1") == 0
+    assert load_manifest(tmp_path / "every")["num_scenes"] == 3
+    yaml.write_text("num_history_frames: 2\nnum_future_frames: 10\n")
+    assert generate(export_root, tmp_path / "bad", f"world.scene_filter={yaml}") == 1
+
+
+def load_manifest_tokens(root, tmp_path):
+    assert generate(root, tmp_path / "all") == 0
+    return load_manifest(tmp_path / "all")["tokens"]
+
+
+def test_on_error_and_has_route(export_root, tmp_path, capsys):
+    import shutil
+
+    root = tmp_path / "broken"
+    shutil.copytree(export_root, root)
+    log = root / "navsim_logs" / "mini" / "idol-mini-000002.pkl"
+    frames = pickle.loads(log.read_bytes())
+    for f in frames:
+        f["roadblock_ids"] = []
+    log.write_bytes(pickle.dumps(frames))
+    assert generate(root, tmp_path / "a") == 0  # world.has_route=true drops the routeless scene
+    assert load_manifest(tmp_path / "a")["num_scenes"] == 2
+    assert generate(root, tmp_path / "b", "world.has_route=false") == 1
+    assert "none of the route's 0 roadblocks" in capsys.readouterr().err
+    assert generate(root, tmp_path / "c", "world.has_route=false", "world.on_error=skip") == 0
+    out = capsys.readouterr().out
+    assert "skipped 1 (world.on_error=skip" in out and "idol-mini-000002.pkl" in out
+    assert load_manifest(tmp_path / "c")["skipped"][0]["file"] == str(log)
+    assert generate(root, tmp_path / "d", "world.on_error=maybe") == 1
+    assert "key 'on_error' must be one of ['raise', 'skip']" in capsys.readouterr().err
+
+
+def test_roots_default_to_navsim_environment_variables(monkeypatch, tmp_path, capsys):
+    monkeypatch.setenv("OPENSCENE_DATA_ROOT", str(tmp_path / "openscene"))
+    monkeypatch.setenv("NUPLAN_MAPS_ROOT", str(tmp_path / "maps"))
+    cfg = compose("generate", ["world=navsim"])
+    assert cfg.world.data_root == str(tmp_path / "openscene") and cfg.world.maps_root == str(tmp_path / "maps")
+    monkeypatch.delenv("OPENSCENE_DATA_ROOT")
+    assert compose("generate", ["world=navsim"]).world.data_root is None
+    assert main(["generate", "world=navsim", f"out={tmp_path / 'x'}", "progress=false"]) == 1
+    assert "world.data_root and world.maps_root must be set" in capsys.readouterr().err
+    assert main(["generate", "num_scenes=null", f"out={tmp_path / 'y'}", "progress=false"]) == 1
+    assert "num_scenes=null (every scene) is for world=navsim" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists() and not (tmp_path / "y").exists()
+
+
+def test_world_blocks_become_sizes_and_scene_filters(exported):
+    """world.scene is the reader's Sizes; frame_interval and has_route its SceneFilter, whose
+    windows are NAVSIM's (a window every frame_interval frames, short ones dropped)."""
+    from idol_rl.worlds.config import navsim_scene_filter, navsim_sizes
+    from idol_rl.worlds.navsim import SceneFilter, Sizes, load_log
+    from idol_rl.worlds.navsim.logs import cut_scenes
+
+    world = compose("generate", ["world=navsim"]).world
+    assert navsim_sizes(world) == Sizes()
+    assert navsim_sizes(compose("generate", ["world=navsim", "world.scene.map_ahead=80"]).world).map_ahead == 80
+    sf = navsim_scene_filter(compose("generate", ["world=navsim", "world.frame_interval=1", "world.has_route=false"]).world, 5)
+    assert (sf.frame_interval, sf.has_route, sf.max_scenes) == (1, False, 5)
+    assert navsim_scene_filter(world, None).frame_interval == 14  # NAVSIM's default: the window length
+    root, manifest = exported
+    path = root / "navsim_logs" / "test" / f"{manifest['logs'][0]}.pkl"
+    frames = load_log(path)
+    longer = frames + [dict(f, token=f"{f['token']}x") for f in frames[:6]]  # 20 frames
+    assert [r.token for r in cut_scenes(path, longer, SceneFilter(frame_interval=1))] == [f["token"] for f in longer[3:10]]
+    assert len(list(cut_scenes(path, longer, SceneFilter()))) == 1
