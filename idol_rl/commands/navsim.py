@@ -44,7 +44,7 @@ def generate_navsim(cfg: DictConfig) -> int:
     start = time.perf_counter()
     out, manifest = import_dataset(Path(cfg.out), world.data_root, world.maps_root, split=split,
                                    log_folder=str(world.log_folder or cfg.split), scene_filter=scene_filter, sizes=sizes,
-                                   on_error=str(world.on_error), overwrite=bool(cfg.overwrite),
+                                   on_error=str(world.on_error), sensors=str(world.sensors), overwrite=bool(cfg.overwrite),
                                    progress=bool(cfg.progress))
     elapsed = time.perf_counter() - start
     print(f"read {manifest['num_scenes']} NAVSIM scenes from {len(set(manifest['log_names']))} logs of "

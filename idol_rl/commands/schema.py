@@ -256,6 +256,7 @@ class NavsimWorld:
     frame_interval: int | None = field(default=MISSING, metadata={"ge": 1})
     has_route: bool = MISSING
     on_error: str = _choice("raise", "skip")
+    sensors: str = _choice("ignore", "require")
 
 
 @dataclass

@@ -32,11 +32,12 @@ from idol_rl.worlds.navsim import layout as L
 from idol_rl.worlds.navsim.logs import LogError, SceneFilter, SceneRef, cut_scenes, load_log, log_files
 from idol_rl.worlds.navsim.map_file import MapFileError
 from idol_rl.worlds.navsim.map_reader import MapDataError, NavsimMap, Sizes, find_map
+from idol_rl.worlds.navsim.sensors import SensorFileError, check_sensor_files
 from idol_rl.worlds.navsim.tracks import CURRENT_FRAME, ego_log, object_tracks
 
 WORLD_VERSION = "navsim-1"
 #: the errors of bad input that ``on_error=skip`` skips (and reports)
-INPUT_ERRORS = (LogError, MapFileError, MapDataError)
+INPUT_ERRORS = (LogError, MapFileError, MapDataError, SensorFileError)
 
 
 def scene_seed(token: str) -> int:
@@ -116,13 +117,17 @@ class ReadReport:
 
 
 def iter_scenes(data_root: str | Path, maps_root: str | Path, log_folder: str, scene_filter: SceneFilter, sizes: Sizes,
-                *, split: Split = Split.TEST, on_error: str = "raise", report: ReadReport | None = None
-                ) -> Iterator[tuple[SceneRef, TensorDict]]:
+                *, split: Split = Split.TEST, on_error: str = "raise", sensors: str = "ignore",
+                report: ReadReport | None = None) -> Iterator[tuple[SceneRef, TensorDict]]:
     """Validated scenes (TensorDict []) of ``<data_root>/navsim_logs/<log_folder>`` in log-name
     and frame order (``meta.scene_id`` their index, ``meta.split`` ``split``). ``on_error="skip"`` skips a log or scene with bad input (recorded in
-    ``report``); ``"raise"`` raises the error, which names the file and token."""
+    ``report``); ``"raise"`` raises the error, which names the file and token.
+    ``sensors="require"``: a scene whose history frames name a missing or empty sensor file
+    under ``<data_root>/sensor_blobs/<log_folder>`` is such bad input (:mod:`sensors`)."""
     if on_error not in ("raise", "skip"):
         raise ValueError(f"on_error must be 'raise' or 'skip', got {on_error!r}")
+    if sensors not in ("ignore", "require"):
+        raise ValueError(f"sensors must be 'ignore' or 'require', got {sensors!r}")
     report = report if report is not None else ReadReport()
     maps: dict[str, NavsimMap] = {}
     count = 0
@@ -140,6 +145,8 @@ def iter_scenes(data_root: str | Path, maps_root: str | Path, log_folder: str, s
                 location = str(ref.frames[CURRENT_FRAME]["map_location"])
                 if location not in maps:
                     maps[location] = NavsimMap(find_map(maps_root, location))
+                if sensors == "require":
+                    check_sensor_files(ref.frames, L.sensors_dir(data_root, log_folder), f"log '{path}', scene {ref.token}")
                 arrays = read_scene(ref, maps[location], sizes)
                 arrays["meta.scene_id"], arrays["meta.split"] = np.int64(count), np.int64(int(split))
                 td = validate(to_tensordict(arrays))
@@ -156,8 +163,8 @@ def iter_scenes(data_root: str | Path, maps_root: str | Path, log_folder: str, s
 
 
 def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path, *, split: Split, log_folder: str,
-                   scene_filter: SceneFilter, sizes: Sizes | None = None, on_error: str = "raise", overwrite: bool = False,
-                   progress: bool = False) -> tuple[Path, dict]:
+                   scene_filter: SceneFilter, sizes: Sizes | None = None, on_error: str = "raise", sensors: str = "ignore",
+                   overwrite: bool = False, progress: bool = False) -> tuple[Path, dict]:
     """Read NAVSIM scenes into the dataset folder ``out`` (as ``idol-rl generate`` writes one:
     validated scenes, memory-mapped, a manifest with the file table, renamed into place once
     complete). The manifest lists the tokens read and every skipped log / scene with why."""
@@ -170,7 +177,8 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
     out = Path(out)
     with D.staged_dataset(out, overwrite=overwrite) as tmp:
         scenes, tokens, logs = [], [], []
-        it = iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error, split=split, report=report)
+        it = iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error, sensors=sensors, split=split,
+                         report=report)
         for ref, td in tqdm(it, disable=not progress, desc=f"read {log_folder}", unit="scene"):
             scenes.append(td)
             tokens.append(ref.token)
@@ -183,7 +191,7 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
         manifest = D.write_dataset_manifest(tmp, {
             "world": "navsim", "world_version": WORLD_VERSION, "split": split.name.lower(), "num_scenes": len(scenes),
             "data_root": str(data_root), "maps_root": str(maps_root), "log_folder": log_folder, "tokens": tokens,
-            "log_names": logs, "skipped": [{"file": f, "token": t, "reason": r} for f, t, r in report.skipped],
+            "log_names": logs, "sensors": sensors, "skipped": [{"file": f, "token": t, "reason": r} for f, t, r in report.skipped],
             "scene_filter": {k: v for k, v in asdict(scene_filter).items() if k not in ("tokens", "log_names")},
             "config": asdict(sizes), "keys": [s.name for s in SCENE_KEYS], "generation_seconds": time.perf_counter() - start,
         })

@@ -8,6 +8,7 @@ import pickle
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -144,3 +145,28 @@ def test_missing_optional_package_is_named():
             "except ImportError as e:\n    print(e)\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "needs the package 'pyogrio'" in out and "pip install 'idol-rl[navsim]'" in out
+
+
+def test_missing_sensor_files_are_named_or_skipped(root):
+    """sensors="require": every history frame's LiDAR and camera file must exist (export
+    writes none yet); a log whose files are all there is read, the others skipped and named."""
+    from idol_rl.worlds.navsim.sensors import SensorFileError, sensor_files
+
+    blobs = root / "sensor_blobs" / "test"
+    with pytest.raises(SensorFileError, match=rf"scene [0-9a-f]{{16}}: 36 sensor file\(s\) missing or empty under '{blobs}', "
+                                              r"first: frame [0-9a-f]{16} lidar '.*MergedPointCloud/[0-9a-f]{16}\.pcd'"):
+        read(root, sensors="require")
+    assert len(read(root)) == 3  # sensors="ignore" (the default) does not look
+    frames = pickle.loads(log_path(root, "idol-test-000000").read_bytes())
+    files = sensor_files(frames)
+    assert len(files) == 4 * 9  # 4 history frames x (LiDAR + 8 cameras)
+    for _, _, rel in files:
+        (blobs / rel).parent.mkdir(parents=True, exist_ok=True)
+        (blobs / rel).write_bytes(b"x")
+    (blobs / files[-1][2]).write_bytes(b"")  # an empty file counts as missing
+    with pytest.raises(SensorFileError, match=rf"1 sensor file\(s\) missing or empty .*'{blobs / files[-1][2]}'"):
+        read(root, sensors="require", scene_filter=SceneFilter(log_names=["idol-test-000000"]))
+    (blobs / files[-1][2]).write_bytes(b"x")
+    report = ReadReport()
+    assert len(read(root, sensors="require", on_error="skip", report=report)) == 1
+    assert [Path(f).stem for f, _, _ in report.skipped] == [LOG, "idol-test-000002"]

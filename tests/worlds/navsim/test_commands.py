@@ -103,6 +103,8 @@ def test_on_error_and_has_route(export_root, tmp_path, capsys):
     assert load_manifest(tmp_path / "c")["skipped"][0]["file"] == str(log)
     assert generate(root, tmp_path / "d", "world.on_error=maybe") == 1
     assert "key 'on_error' must be one of ['raise', 'skip']" in capsys.readouterr().err
+    assert generate(root, tmp_path / "e", "world.sensors=require") == 1  # export writes no sensor blobs yet
+    assert "sensor file(s) missing or empty" in capsys.readouterr().err
 
 
 def test_roots_default_to_navsim_environment_variables(monkeypatch, tmp_path, capsys):
