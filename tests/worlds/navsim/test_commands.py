@@ -140,3 +140,18 @@ def test_world_blocks_become_sizes_and_scene_filters(exported):
     longer = frames + [dict(f, token=f"{f['token']}x") for f in frames[:6]]  # 20 frames
     assert [r.token for r in cut_scenes(path, longer, SceneFilter(frame_interval=1))] == [f["token"] for f in longer[3:10]]
     assert len(list(cut_scenes(path, longer, SceneFilter()))) == 1
+
+
+def test_anchors_cache_features_and_validate_run_on_navsim_scenes(export_root, tmp_path, capsys):
+    """The rest of the pipeline reads NAVSIM scenes unchanged: a train split read from the
+    export -> anchors -> metric cache (v2) -> feature cache -> validate."""
+    data = tmp_path / "navsim_train"
+    assert main(["generate", "world=navsim", f"world.data_root={export_root}", f"world.maps_root={export_root / 'maps'}",
+                 "split=train", "world.log_folder=mini", "num_scenes=null", f"out={data}", "progress=false"]) == 0
+    assert main(["anchors", f"dataset={data}", "k=3"]) == 0
+    assert main(["cache", f"dataset={data}", f"anchors={data / 'anchors_k3_seed0.pt'}", "batch_size=3", "progress=false"]) == 0
+    assert "| epdms |" in capsys.readouterr().out
+    assert main(["features", f"dataset={data}", "progress=false"]) == 0
+    assert main(["validate", f"dataset={data}"]) == 0
+    out = capsys.readouterr().out
+    assert "| dataset |" in out and "| metric cache |" in out and "| feature cache |" in out and "FAILED" not in out
