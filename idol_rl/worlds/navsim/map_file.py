@@ -4,7 +4,8 @@ Layer and column names are those nuplan-devkit (v1.2, ``nuplan/common/maps/nupla
 reads; every feature's id is the layer's FID (GPKGMapsDB reads with ``fid_as_index`` and
 mirrors it to a ``fid`` column). Coordinates are metres in a projected frame, the CRS of the
 layers equal to the ``projectedCoordSystem`` row of the ``meta`` table (so nuPlan's
-``to_crs`` leaves them as they are).
+``to_crs`` leaves them as they are). A layer in another CRS is refused on read
+(:func:`check_crs`): nuPlan reprojects it, idol-rl does not yet.
 
 Written for the lanes and their connectors: ``lanes_polygons`` (lane polygon;
 ``lane_fid``, ``lane_group_fid``, ``lane_index``, ``speed_limit_mps``), ``lane_connectors``
@@ -131,6 +132,33 @@ def layer_names(path: str | os.PathLike) -> list[str]:
         raise MapFileError(f"map file '{path}' is not a readable GeoPackage: {err}") from err
 
 
+def projected_crs(path: str | os.PathLike) -> str | None:
+    """The ``projectedCoordSystem`` of the map's ``meta`` table (None without one)."""
+    raw = require("pyogrio").raw
+    if "meta" not in layer_names(path):
+        return None
+    _, _, _, (keys, values) = raw.read(path, layer="meta", columns=["key", "value"])
+    found = [str(v) for k, v in zip(keys, values, strict=True) if str(k) == "projectedCoordSystem"]
+    return found[0] if found else None
+
+
+def check_crs(path: str | os.PathLike, name: str, crs: str | None) -> None:
+    """Refuse a layer whose coordinates are not metres of the map's projected frame: a
+    geographic CRS (degrees), or an EPSG code other than the ``meta`` table's. nuPlan's
+    GPKGMapsDB reprojects such layers with geopandas ``to_crs``; idol-rl does not reproject
+    yet, so it says so instead of reading degrees as metres."""
+    if crs is None:
+        return
+    target = projected_crs(path)
+    text = str(crs)
+    geographic = text.upper() in ("EPSG:4326", "OGC:CRS84") or (text.startswith("GEOGCS") or "GEOGCRS[" in text[:10])
+    other = target is not None and text.upper().startswith("EPSG:") and str(target).upper().startswith("EPSG:") \
+        and text.upper() != str(target).upper()
+    if geographic or other:
+        raise MapFileError(f"map file '{path}': layer '{name}' is in {text}, not in the map's projected frame "
+                           f"({target or 'no projectedCoordSystem in meta'}); reprojecting layers is not built yet")
+
+
 def read_layer(path: str | os.PathLike, name: str, columns: tuple[str, ...] = (), optional: tuple[str, ...] = (),
                bbox: tuple[float, float, float, float] | None = None) -> Layer:
     """Layer ``name`` of the map file ``path`` (features whose envelope meets ``bbox`` =
@@ -146,6 +174,7 @@ def read_layer(path: str | os.PathLike, name: str, columns: tuple[str, ...] = ()
         meta, fids, geometry, data = raw.read(path, layer=name, return_fids=True, bbox=bbox)
     except Exception as err:
         raise MapFileError(f"map file '{path}': layer '{name}' cannot be read: {err}") from err
+    check_crs(path, name, meta.get("crs"))
     fields = [str(f) for f in meta["fields"]]
     missing = [c for c in columns if c not in fields]
     if missing:

@@ -125,6 +125,11 @@ class NavsimMap:
                 line = lines.get(fid)
                 if line is None or line.is_empty:
                     continue  # a connector with a polygon only (a light's), or a lane without a baseline
+                if line.geom_type == "MultiLineString":
+                    line = shapely.line_merge(line)
+                if line.geom_type != "LineString":
+                    raise MapFileError(f"map file '{self.path}': the baseline of {kind.name.lower()} {fid} is a "
+                                       f"{line.geom_type} that does not merge into one line")
                 width = float(widths[i])
                 if not np.isfinite(width):
                     poly = polygon_of(i, fid)

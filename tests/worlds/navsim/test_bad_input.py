@@ -170,3 +170,16 @@ def test_missing_sensor_files_are_named_or_skipped(root):
     report = ReadReport()
     assert len(read(root, sensors="require", on_error="skip", report=report)) == 1
     assert [Path(f).stem for f, _, _ in report.skipped] == [LOG, "idol-test-000002"]
+
+
+def test_layers_in_degrees_are_refused_not_read_as_metres(root, tmp_path):
+    from idol_rl.worlds.navsim.map_file import check_crs, projected_crs
+
+    path = map_path(root)
+    assert projected_crs(path) == "EPSG:32611"
+    check_crs(path, "lanes_polygons", "EPSG:32611")
+    check_crs(path, "lanes_polygons", None)
+    for crs in ("EPSG:4326", "EPSG:32617"):
+        with pytest.raises(MapFileError, match=rf"map file '{path}': layer 'lanes_polygons' is in {crs}, not in the map's "
+                                               r"projected frame \(EPSG:32611\)"):
+            check_crs(path, "lanes_polygons", crs)
