@@ -10,7 +10,6 @@ the whole lane).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -36,13 +35,15 @@ def densify(pts: np.ndarray, spacing: float) -> np.ndarray:
     ``spacing`` (m); the given points are kept as they are."""
     if len(pts) < 2:
         return pts
-    out = [pts[:1]]
-    for a, b in zip(pts[:-1], pts[1:], strict=True):
-        # 1e-3: float32 points of a 0.5 m polyline lie up to a few ulp beyond 0.5 m apart
-        n = max(int(math.ceil(float(np.linalg.norm(b - a)) / spacing - 1e-3)), 1)
-        t = np.arange(1, n + 1)[:, None] / n
-        out.append(a + t * (b - a))
-    return np.concatenate(out)
+    a, b = pts[:-1], pts[1:]
+    # 1e-3: float32 points of a 0.5 m polyline lie up to a few ulp beyond 0.5 m apart
+    n = np.maximum(np.ceil(np.linalg.norm(b - a, axis=1) / spacing - 1e-3), 1).astype(np.int64)  # [E] sub-edges
+    if (n == 1).all():
+        return pts
+    edge = np.repeat(np.arange(len(n)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n) + 1  # 1 .. n of each edge
+    t = (k / n[edge])[:, None]
+    return np.concatenate([pts[:1], a[edge] + t * (b - a)[edge]])
 
 
 def pieces(pts: np.ndarray, box: Box, size: int) -> list[np.ndarray]:

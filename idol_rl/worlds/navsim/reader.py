@@ -14,6 +14,7 @@ dataset, in log-name then frame order).
 from __future__ import annotations
 
 import hashlib
+import shutil
 import time
 from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
@@ -37,6 +38,10 @@ from idol_rl.worlds.navsim.tracks import CURRENT_FRAME, ego_log, object_tracks
 
 WORLD_VERSION = "navsim-1"
 #: the errors of bad input that ``on_error=skip`` skips (and reports)
+#: scenes held in memory while reading; each full batch goes to a memory-mapped chunk, so the
+#: memory of a read does not grow with the number of scenes
+CHUNK_SCENES = 512
+CHUNKS = ".chunks"
 INPUT_ERRORS = (LogError, MapFileError, MapDataError, SensorFileError)
 
 
@@ -167,7 +172,9 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
                    overwrite: bool = False, progress: bool = False) -> tuple[Path, dict]:
     """Read NAVSIM scenes into the dataset folder ``out`` (as ``idol-rl generate`` writes one:
     validated scenes, memory-mapped, a manifest with the file table, renamed into place once
-    complete). The manifest lists the tokens read and every skipped log / scene with why."""
+    complete). The manifest lists the tokens read and every skipped log / scene with why.
+    Scenes stream to disk in chunks of :data:`CHUNK_SCENES` (memory stays flat), then into
+    the dataset's memory-mapped storage."""
     if data_root in (None, "") or maps_root in (None, ""):
         raise ValueError("world.data_root and world.maps_root must be set (or the environment variables "
                          "OPENSCENE_DATA_ROOT and NUPLAN_MAPS_ROOT)")
@@ -176,20 +183,35 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
     report = ReadReport()
     out = Path(out)
     with D.staged_dataset(out, overwrite=overwrite) as tmp:
-        scenes, tokens, logs = [], [], []
+        chunks, pending, tokens, logs = [], [], [], []
+
+        def spill() -> None:  # the pending scenes to a memory-mapped chunk on disk
+            chunks.append(validate(torch.stack(pending)).memmap(tmp / CHUNKS / f"{len(chunks):06d}"))
+            pending.clear()
+
         it = iter_scenes(data_root, maps_root, log_folder, scene_filter, sizes, on_error=on_error, sensors=sensors, split=split,
                          report=report)
         for ref, td in tqdm(it, disable=not progress, desc=f"read {log_folder}", unit="scene"):
-            scenes.append(td)
+            pending.append(td)
             tokens.append(ref.token)
             logs.append(ref.log_file.stem)
-        if not scenes:
+            if len(pending) == CHUNK_SCENES:
+                spill()
+        if pending:
+            spill()
+        if not chunks:
             raise LogError(f"no scene read from '{L.logs_dir(data_root, log_folder)}' ({report.logs} logs read, "
                            f"{len(report.skipped)} skipped{': ' + report.skipped[0][2] if report.skipped else ''})")
-        stacked = validate(torch.stack(scenes))
-        stacked.memmap(tmp / D.SCENES, copy_existing=True)
+        storage = chunks[0][0].unsqueeze(0).expand(len(tokens)).memmap_like(tmp / D.SCENES)
+        at = 0
+        for chunk in chunks:
+            storage[at: at + chunk.shape[0]] = chunk
+            at += chunk.shape[0]
+        del storage
+        chunks.clear()
+        shutil.rmtree(tmp / CHUNKS)
         manifest = D.write_dataset_manifest(tmp, {
-            "world": "navsim", "world_version": WORLD_VERSION, "split": split.name.lower(), "num_scenes": len(scenes),
+            "world": "navsim", "world_version": WORLD_VERSION, "split": split.name.lower(), "num_scenes": len(tokens),
             "data_root": str(data_root), "maps_root": str(maps_root), "log_folder": log_folder, "tokens": tokens,
             "log_names": logs, "sensors": sensors, "skipped": [{"file": f, "token": t, "reason": r} for f, t, r in report.skipped],
             "scene_filter": {k: v for k, v in asdict(scene_filter).items() if k not in ("tokens", "log_names")},
