@@ -254,3 +254,47 @@ def test_import_streams_in_chunks_to_the_same_dataset(exported, read_back, tmp_p
     assert manifest["num_scenes"] == 3 and sorted(p.name for p in out.iterdir()) == ["manifest.json", "scenes"]
     for key in read_back.keys(include_nested=True, leaves_only=True):
         assert torch.equal(scenes[key], read_back[key]), key
+
+
+def test_tracks_follow_navsims_interpolation_rules(exported, tmp_path):
+    """A track first seen at t = 0 is absent before; a track seen in one frame only is held at
+    that state at every step (NAVSIM's StateInterpolator with start == end); a static object
+    has velocity 0 whatever its log says."""
+    import shutil
+
+    from idol_rl.worlds.navsim import SceneFilter, Sizes, iter_scenes
+
+    src, manifest = exported
+    root = tmp_path / "export"
+    shutil.copytree(src, root)
+    path = root / "navsim_logs" / "test" / f"{manifest['logs'][2]}.pkl"
+    frames = pickle.loads(path.read_bytes())
+    late, once = frames[3]["anns"]["track_tokens"][0], frames[3]["anns"]["track_tokens"][1]
+
+    def drop(frame, token):
+        anns = frame["anns"]
+        keep = [i for i, t in enumerate(anns["track_tokens"]) if t != token]
+        for k in ("gt_names", "instance_tokens", "track_tokens"):
+            anns[k] = [anns[k][i] for i in keep]
+        for k in ("gt_boxes", "gt_velocity_3d"):
+            anns[k] = np.asarray(anns[k])[keep]
+
+    for k, frame in enumerate(frames):
+        if k < 3:
+            drop(frame, late)
+        if k != 3:
+            drop(frame, once)
+    i = frames[3]["anns"]["track_tokens"].index(once)
+    frames[3]["anns"]["gt_names"][i] = "traffic_cone"
+    frames[3]["anns"]["gt_velocity_3d"][i] = [2.0, 1.0, 0.0]
+    box_once = np.asarray(frames[3]["anns"]["gt_boxes"][i])
+    path.write_bytes(pickle.dumps(frames))
+    scene = [td for _, td in iter_scenes(root, root / "maps", "test", SceneFilter(), Sizes())][2]
+    obj = scene["world", "objects"]
+    at0 = obj["pose"][:, CURRENT_INDEX, :2]
+    j_once = int((at0 - torch.tensor(box_once[:2], dtype=torch.float32)).norm(dim=-1).argmin())
+    assert obj["valid"][j_once].all() and int(obj["class"][j_once]) == 3  # held everywhere, a cone
+    assert (obj["pose"][j_once] - obj["pose"][j_once, CURRENT_INDEX]).abs().max() < 1e-6
+    assert obj["velocity"][j_once].abs().max() == 0 and not bool(obj["is_agent"][j_once])
+    starts = obj["valid"].float().argmax(1)
+    assert (starts[obj["valid"].any(1)] == CURRENT_INDEX).sum() == 1  # the late track starts at t = 0
