@@ -13,7 +13,7 @@ scene_filter: null    # a NAVSIM scene-filter YAML (frame_interval, has_route, m
 frame_interval: null  # frames between scene starts; null = NAVSIM's default, the window length (14)
 has_route: true       # drop scenes whose current frame has no roadblock ids (NAVSIM's default)
 on_error: raise       # raise | skip: a bad log or scene (missing, truncated, unknown map id) stops the read, or is skipped and listed in the manifest
-sensors: ignore       # ignore | require: the history frames' camera and LiDAR files must exist under <data_root>/sensor_blobs/<log_folder> (not read yet)
+sensors: ignore       # ignore | require: the current frame's LiDAR and CAM_L0 / F0 / R0 files (TransFuser's) must exist under <data_root>/sensor_blobs/<log_folder> (not read yet)
 scene:                # idol_rl.worlds.navsim.Sizes: array sizes and map crop (the highway world's defaults)
   max_objects: 32
   max_lane_segments: 256

@@ -18,11 +18,13 @@ def export(cfg: DictConfig) -> int:
     start = time.perf_counter()
     scenes = load_scenes(cfg.dataset)
     manifest = export_scenes(scenes, Path(cfg.out), split=cfg.split, location=str(cfg.location),
-                             map_version=str(cfg.map_version), overwrite=bool(cfg.overwrite), source=str(cfg.dataset))
+                             map_version=str(cfg.map_version), sensor_blobs=bool(cfg.sensor_blobs), overwrite=bool(cfg.overwrite),
+                             source=str(cfg.dataset))
     elapsed = time.perf_counter() - start
     print(f"exported {manifest['num_scenes']} scenes of '{cfg.dataset}' in {elapsed:.1f} s: "
           f"{len(manifest['logs'])} logs in {Path(cfg.out) / 'navsim_logs' / manifest['split']}, map "
-          f"{Path(cfg.out) / 'maps' / manifest['location'] / manifest['map_version'] / 'map.gpkg'} (no sensor blobs)")
+          f"{Path(cfg.out) / 'maps' / manifest['location'] / manifest['map_version'] / 'map.gpkg'}"
+          + (f", sensor blobs in {Path(cfg.out) / 'sensor_blobs' / manifest['split']}" if manifest["sensor_blobs"] else " (no sensor blobs)"))
     print(f"read back: idol-rl generate world=navsim world.data_root={cfg.out} world.maps_root={Path(cfg.out) / 'maps'} "
           f"split={manifest['split'] if manifest['split'] in ('train', 'val', 'test', 'hard') else 'test'} "
           f"world.log_folder={manifest['split']} num_scenes=null out=DIR")

@@ -241,6 +241,7 @@ class Export:
     split: str | None = MISSING
     location: str = MISSING
     map_version: str = MISSING
+    sensor_blobs: bool = MISSING
     overwrite: bool = MISSING
 
 

@@ -30,8 +30,10 @@ What each scene array becomes (see :mod:`idol_rl.worlds.navsim.layout` for the f
 * ``route.centerline`` is not written: NAVSIM has none in its logs (readers derive it from
   the roadblocks, as PDM-Closed does).
 
-Sensor blobs are not written yet: ``lidar_path`` and ``cams[...]["data_path"]`` name the files
-where they would be, and those files do not exist.
+Sensor blobs: ``lidar_path`` and ``cams`` (the three front cameras CAM_L0, CAM_F0, CAM_R0,
+with their calibration) name files under ``sensor_blobs/<split>/``; with ``sensor_blobs=True``
+the current frame's files are rendered and written (:mod:`blobs`; TransFuser reads only
+those, and idol-rl's renderer places the sensors at the current pose), else none are.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from idol_rl.data import keys as K
 from idol_rl.data.dataset import atomic_write, atomic_write_text, staged_folder, write_manifest
 from idol_rl.data.keys import AreaKind, LaneKind, Split
 from idol_rl.worlds.navsim import layout as L
+from idol_rl.worlds.navsim.blobs import camera_entries, write_frame_blobs
 from idol_rl.worlds.navsim.map_file import INTERSECTION_TYPE, ROUNDABOUT_TYPE, Layer, write_map
 from idol_rl.worlds.navsim.optional import require
 
@@ -81,8 +84,13 @@ def _np(td: TensorDictBase, *key) -> np.ndarray:
 # the log of one scene
 # ----------------------------------------------------------------------------------------
 def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location: str,
-                 roadblock_ids: list[str], light_ids: list[str | None], start_us: int) -> list[dict]:
-    """The 14 frame dicts (t = -1.5 .. 5.0 s, 2 Hz) of one scene (TensorDict [])."""
+                 roadblock_ids: list[str], light_ids: list[str | None], start_us: int, blobs: Path | None = None) -> list[dict]:
+    """The 14 frame dicts (t = -1.5 .. 5.0 s, 2 Hz) of one scene (TensorDict []); with
+    ``blobs`` (the split's sensor_blobs folder) the current frame's LiDAR and front cameras
+    are rendered and written there (:mod:`blobs`)."""
+    from idol_rl.sensors.config import CameraConfig
+
+    cameras = camera_entries(CameraConfig())
     ego = _np(scene, "world", "ego", "pose").astype(np.float64)  # [T, 3]
     vel = _np(scene, "world", "ego", "velocity").astype(np.float64)
     acc = _np(scene, "world", "ego", "acceleration").astype(np.float64)
@@ -95,6 +103,11 @@ def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location:
     command = np.zeros(4, np.int64)
     command[int(_np(scene, "world", "route", "command"))] = 1
     scene_token = token(name, "scene")
+    if blobs is not None:  # the current frame's, the one TransFuser reads (the renderer sees from t = 0)
+        k = L.NUM_HISTORY_FRAMES - 1
+        tok = token(name, "frame", k)
+        write_frame_blobs(scene, K.CURRENT_INDEX, blobs, f"{name}/MergedPointCloud/{tok}.pcd",
+                          {cam: f"{name}/{cam}/{tok}.jpg" for cam in cameras})
     track = [token(name, "track", m) for m in range(len(o_cls))]
     frames = []
     for k in range(L.NUM_HISTORY_FRAMES + L.NUM_FUTURE_FRAMES):
@@ -126,9 +139,7 @@ def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location:
             "roadblock_ids": list(roadblock_ids),
             "traffic_lights": lights,
             "lidar_path": f"{name}/MergedPointCloud/{tok}.pcd",
-            "cams": {cam: {"data_path": f"{name}/{cam}/{tok}.jpg", "sensor2lidar_rotation": np.eye(3),
-                           "sensor2lidar_translation": np.zeros(3), "cam_intrinsic": np.eye(3), "distortion": np.zeros(5)}
-                     for cam in L.CAMERAS},
+            "cams": {cam: {"data_path": f"{name}/{cam}/{tok}.jpg", **entry} for cam, entry in cameras.items()},
             "anns": {
                 "gt_boxes": boxes,
                 "gt_names": [L.NAME_OF_CLASS[int(c)] for c in o_cls[on]],
@@ -275,12 +286,14 @@ class MapBuilder:
 # ----------------------------------------------------------------------------------------
 def export_scenes(scenes: TensorDictBase, out: str | Path, *, split: str | None = None,
                   location: str = "us-nv-las-vegas-strip", map_version: str = "idol-highway-1",
-                  overwrite: bool = False, source: str = "") -> dict:
+                  sensor_blobs: bool = False, overwrite: bool = False, source: str = "") -> dict:
     """Write ``scenes`` (TensorDict [N], scene contract) in NAVSIM's layout under ``out``:
     ``navsim_logs/<split>/<log>.pkl`` and ``maps/<location>/<map_version>/map.gpkg`` plus
     ``maps/nuplan-maps-v1.0.json``. ``split`` defaults to the scenes' ``meta.split`` name.
     The folder is built under a temporary name and renamed (never half an export); returns
-    the export's manifest (also written to ``out/idol_rl_export.json``)."""
+    the export's manifest (also written to ``out/idol_rl_export.json``). With
+    ``sensor_blobs`` the current frame's LiDAR (PCD) and three front cameras (JPEG) are
+    rendered into ``sensor_blobs/<split>/`` (:mod:`blobs`)."""
     require("pyogrio")
     require("shapely")
     if scenes.batch_dims != 1 or scenes.shape[0] == 0:
@@ -293,13 +306,14 @@ def export_scenes(scenes: TensorDictBase, out: str | Path, *, split: str | None 
     builder = MapBuilder()
     logs = []
     with staged_folder(out, overwrite=overwrite, what="NAVSIM export", manifest_name=EXPORT_MANIFEST,
-                       payload=("navsim_logs", "maps")) as tmp:
+                       payload=("navsim_logs", "maps", "sensor_blobs")) as tmp:
         for i in range(scenes.shape[0]):
             scene = scenes[i]
             origin = scene_origin(i)
             name = log_name(split, int(_np(scene, "meta", "scene_id")))
             route, lights = builder.add_scene(scene, origin)
-            frames = scene_frames(scene, name, origin, location, route, lights, TIMESTAMP_US + i * 10**9)
+            frames = scene_frames(scene, name, origin, location, route, lights, TIMESTAMP_US + i * 10**9,
+                                  blobs=L.sensors_dir(tmp, split) if sensor_blobs else None)
             atomic_write(L.logs_dir(tmp, split) / f"{name}.pkl", lambda f, fr=frames: pickle.dump(fr, f, protocol=4))
             logs.append(name)
         maps = tmp / "maps"
@@ -308,7 +322,8 @@ def export_scenes(scenes: TensorDictBase, out: str | Path, *, split: str | None 
         manifest = write_manifest(tmp, {"format_version": EXPORT_VERSION, "source": str(source), "split": split,
                                         "num_scenes": int(scenes.shape[0]), "logs": logs, "location": location,
                                         "map_version": map_version, "origin": list(ORIGIN), "spacing_m": SPACING,
-                                        "sensor_blobs": False}, ["navsim_logs", "maps"], name=EXPORT_MANIFEST)
+                                        "sensor_blobs": bool(sensor_blobs)},
+                                        ["navsim_logs", "maps", *(["sensor_blobs"] if sensor_blobs else [])], name=EXPORT_MANIFEST)
     return manifest
 
 

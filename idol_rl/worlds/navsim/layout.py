@@ -24,7 +24,9 @@ Frame dict fields read here (units and frames):
   the ego rear-axle frame of that frame), ``gt_names`` [N] (nuPlan type names),
   ``gt_velocity_3d`` [N, 3] (m/s, ego frame), ``instance_tokens`` [N] (unique per frame),
   ``track_tokens`` [N] (one per object across frames);
-* ``lidar_path``, ``cams`` (paths into sensor_blobs, relative; not read yet).
+* ``lidar_path``, ``cams`` (paths into sensor_blobs, relative, and the cameras'
+  calibration; the reader checks the files exist with ``world.sensors=require`` and reads
+  nothing from them yet).
 """
 
 from __future__ import annotations
@@ -41,7 +43,6 @@ FRAME_DT = 1.0 / FRAME_HZ
 NUM_HISTORY_FRAMES = 4  # NAVSIM's SceneFilter default: t = -1.5 .. 0 s
 NUM_FUTURE_FRAMES = 10  # t = 0.5 .. 5.0 s
 MAP_VERSION = "nuplan-maps-v1.0"  # the name NAVSIM passes to get_maps_api
-CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 
 #: nuPlan's tracked-object type names (gt_names) <-> ObjectClass (NAVSIM's tracked_object_types)
 CLASS_NAMES = {

@@ -1,12 +1,13 @@
 """Which sensor files a scene's frames name, and which of them are missing.
 
 NAVSIM's loader opens ``<sensor_blobs>/<split>/<cams[CAM].data_path>`` and
-``<sensor_blobs>/<split>/<lidar_path>`` for the frames its SensorConfig asks for (by default
-the history frames, t = -1.5 .. 0 s). Partial downloads leave many of them missing; the
-reader does not read the blobs yet, but with ``world.sensors=require`` it checks that every
-history frame's files exist and are not empty, so a dataset built for camera / LiDAR
-features holds only scenes whose features can be made (the others are named, or skipped and
-listed with ``on_error=skip``).
+``<sensor_blobs>/<split>/<lidar_path>`` for the frames and sensors its agent's SensorConfig
+asks for; TransFuser (navsim/agents/transfuser/transfuser_agent.py) asks for CAM_L0, CAM_F0,
+CAM_R0 and the LiDAR of the current frame (history index 3) only. Partial downloads leave
+many of them missing; the reader does not read the blobs yet, but with
+``world.sensors=require`` it checks that those four files of every scene exist and are not
+empty, so a dataset built for TransFuser's features holds only scenes whose features can be
+made (the others are named, or skipped and listed with ``on_error=skip``).
 """
 
 from __future__ import annotations
@@ -15,20 +16,23 @@ from pathlib import Path
 
 from idol_rl.worlds.navsim.layout import NUM_HISTORY_FRAMES
 
+#: the cameras TransFuser reads (with the LiDAR), of the current frame
+CHECKED_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
+
 
 class SensorFileError(FileNotFoundError):
     """A scene's frame names a sensor file that is missing or empty; the message names it."""
 
 
 def sensor_files(frames: list[dict]) -> list[tuple[str, str, str]]:
-    """(frame token, sensor, relative path) of the history frames' LiDAR and camera files."""
-    out = []
-    for frame in frames[:NUM_HISTORY_FRAMES]:
-        if frame.get("lidar_path"):
-            out.append((str(frame["token"]), "lidar", str(frame["lidar_path"])))
-        for cam, entry in sorted((frame.get("cams") or {}).items()):
-            if isinstance(entry, dict) and entry.get("data_path"):
-                out.append((str(frame["token"]), cam, str(entry["data_path"])))
+    """(frame token, sensor, relative path) of the current frame's LiDAR and
+    :data:`CHECKED_CAMERAS` files; a sensor the frame does not name counts, with path ''."""
+    frame = frames[NUM_HISTORY_FRAMES - 1]
+    cams = frame.get("cams") or {}
+    out = [(str(frame["token"]), "lidar", str(frame.get("lidar_path") or ""))]
+    for cam in CHECKED_CAMERAS:
+        entry = cams.get(cam)
+        out.append((str(frame["token"]), cam, str(entry.get("data_path") or "") if isinstance(entry, dict) else ""))
     return out
 
 
@@ -38,7 +42,7 @@ def check_sensor_files(frames: list[dict], blobs: Path, where: str) -> None:
     missing = []
     for token, sensor, rel in sensor_files(frames):
         path = blobs / rel
-        if not path.is_file() or path.stat().st_size == 0:
+        if not rel or not path.is_file() or path.stat().st_size == 0:
             missing.append((token, sensor, path))
     if missing:
         token, sensor, path = missing[0]

@@ -148,18 +148,19 @@ def test_missing_optional_package_is_named():
 
 
 def test_missing_sensor_files_are_named_or_skipped(root):
-    """sensors="require": every history frame's LiDAR and camera file must exist (export
-    writes none yet); a log whose files are all there is read, the others skipped and named."""
+    """sensors="require": the current frame's LiDAR and three front camera files must exist
+    (an export writes them only with sensor_blobs); a log whose files are all there is read,
+    the others skipped and named."""
     from idol_rl.worlds.navsim.sensors import SensorFileError, sensor_files
 
     blobs = root / "sensor_blobs" / "test"
-    with pytest.raises(SensorFileError, match=rf"scene [0-9a-f]{{16}}: 36 sensor file\(s\) missing or empty under '{blobs}', "
+    with pytest.raises(SensorFileError, match=rf"scene [0-9a-f]{{16}}: 4 sensor file\(s\) missing or empty under '{blobs}', "
                                               r"first: frame [0-9a-f]{16} lidar '.*MergedPointCloud/[0-9a-f]{16}\.pcd'"):
         read(root, sensors="require")
     assert len(read(root)) == 3  # sensors="ignore" (the default) does not look
     frames = pickle.loads(log_path(root, "idol-test-000000").read_bytes())
     files = sensor_files(frames)
-    assert len(files) == 4 * 9  # 4 history frames x (LiDAR + 8 cameras)
+    assert [f[1] for f in files] == ["lidar", "CAM_L0", "CAM_F0", "CAM_R0"]
     for _, _, rel in files:
         (blobs / rel).parent.mkdir(parents=True, exist_ok=True)
         (blobs / rel).write_bytes(b"x")

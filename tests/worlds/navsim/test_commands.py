@@ -155,3 +155,38 @@ def test_anchors_cache_features_and_validate_run_on_navsim_scenes(export_root, t
     assert main(["validate", f"dataset={data}"]) == 0
     out = capsys.readouterr().out
     assert "| dataset |" in out and "| metric cache |" in out and "| feature cache |" in out and "FAILED" not in out
+
+
+def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_path, capsys):
+    """sensor_blobs=true: the current frame's LiDAR sweep (PCD, the simulated returns) and
+    three front views (JPEG, the stitched render cut in three) exist, and a read with
+    world.sensors=require accepts them."""
+    import cv2
+    import numpy as np
+
+    from idol_rl.sensors.camera import render_camera
+    from idol_rl.sensors.lidar import simulate_lidar
+    from idol_rl.worlds.navsim.blobs import read_pcd
+
+    data = tmp_path / "one"
+    save_scenes(highway_scenes[:1], data, {"world": "highway", "split": "test"})
+    root = tmp_path / "export"
+    assert main(["export", f"dataset={data}", f"out={root}", "sensor_blobs=true"]) == 0
+    assert "sensor blobs in" in capsys.readouterr().out
+    frames = pickle.loads((root / "navsim_logs" / "test" / "idol-test-000000.pkl").read_bytes())
+    blobs = root / "sensor_blobs" / "test"
+    scene = highway_scenes[0]
+    for k in (3,):  # the current frame
+        points = read_pcd(blobs / frames[k]["lidar_path"])
+        expected = simulate_lidar(scene, None, 5 * k).returns().numpy()
+        assert points.shape == (len(expected), 6) and np.array_equal(points[:, :3], expected)
+        image = render_camera(scene, None, 5 * k).permute(1, 2, 0).numpy()
+        left = cv2.imread(str(blobs / frames[k]["cams"]["CAM_L0"]["data_path"]))[..., ::-1]
+        front = cv2.imread(str(blobs / frames[k]["cams"]["CAM_F0"]["data_path"]))[..., ::-1]
+        assert left.shape[:2] == (256, 341) and front.shape[:2] == (256, 342)
+        assert np.abs(front.astype(int) - image[:, 341:683].astype(int)).mean() < 3  # JPEG quality 95
+        intrinsic = frames[k]["cams"]["CAM_F0"]["cam_intrinsic"]
+        assert abs(intrinsic[0, 2] - 171) < 1e-9 and abs(intrinsic[0, 0] - 171 / np.tan(np.radians(25))) < 1e-9
+    assert not (blobs / frames[2]["lidar_path"]).exists()  # other frames: none (TransFuser reads the current one)
+    assert main(["generate", "world=navsim", f"world.data_root={root}", f"world.maps_root={root / 'maps'}", "split=test",
+                 "num_scenes=null", f"out={tmp_path / 'back'}", "progress=false", "world.sensors=require"]) == 0
