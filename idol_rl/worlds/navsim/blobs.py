@@ -11,8 +11,10 @@ TransFuser reads no other, and the renderers place the sensors at the ego's pose
 * Cameras: the stitched front image of :func:`idol_rl.sensors.camera.render_camera` cut into
   its three pinhole views, written as CAM_L0, CAM_F0, CAM_R0 (the views TransFuser stitches),
   with each view's intrinsics and its camera-to-LiDAR rotation and translation. The other
-  five NAVSIM cameras are not rendered (the renderer has no yaw beyond the three views) and
-  are left out of the frame's ``cams``.
+  five NAVSIM cameras are not rendered (the renderer has no yaw beyond the three views); the
+  frames still list them (NAVSIM's ``Cameras.from_camera_dict`` needs all eight keys), with
+  placeholder calibration (identity rotation and intrinsics, zero translation) and a
+  ``data_path`` whose file is never written.
 """
 
 from __future__ import annotations
@@ -28,6 +30,8 @@ from idol_rl.data.dataset import atomic_write
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
 #: the three views of the stitched front image, left to right
 FRONT_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
+#: NAVSIM's eight cameras (every frame's ``cams`` has them all)
+CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
 #: camera axes (x right, y down, z forward) in a LiDAR frame looking along +x (x fwd, y left, z up)
 _CAMERA_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
 
@@ -57,12 +61,14 @@ def read_pcd(path: Path) -> np.ndarray:
 
 
 def camera_entries(cfg) -> dict[str, dict]:
-    """NAVSIM ``cams`` entries (without ``data_path``) of the three views of ``cfg`` (a
-    CameraConfig): pinhole intrinsics, no distortion, camera -> LiDAR rotation and translation."""
+    """NAVSIM ``cams`` entries (without ``data_path``) of all :data:`CAMERAS`: the three views
+    of ``cfg`` (a CameraConfig) with pinhole intrinsics, no distortion, camera -> LiDAR
+    rotation and translation; the others with placeholders (never rendered)."""
     h, _ = cfg.size
     n = cfg.num_views
     per_view = math.radians(cfg.horizontal_fov_deg / n)
-    out = {}
+    out = {cam: {"sensor2lidar_rotation": np.eye(3), "sensor2lidar_translation": np.zeros(3), "cam_intrinsic": np.eye(3),
+                 "distortion": np.zeros(5)} for cam in CAMERAS}
     for v, (a, b) in enumerate(cfg.view_columns()):
         w = b - a
         f = (w / 2) / math.tan(per_view / 2)

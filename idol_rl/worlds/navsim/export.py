@@ -30,8 +30,8 @@ What each scene array becomes (see :mod:`idol_rl.worlds.navsim.layout` for the f
 * ``route.centerline`` is not written: NAVSIM has none in its logs (readers derive it from
   the roadblocks, as PDM-Closed does).
 
-Sensor blobs: ``lidar_path`` and ``cams`` (the three front cameras CAM_L0, CAM_F0, CAM_R0,
-with their calibration) name files under ``sensor_blobs/<split>/``; with ``sensor_blobs=True``
+Sensor blobs: ``lidar_path`` and ``cams`` (NAVSIM's eight cameras; the three front ones
+CAM_L0, CAM_F0, CAM_R0 with their calibration) name files under ``sensor_blobs/<split>/``; with ``sensor_blobs=True``
 the current frame's files are rendered and written (:mod:`blobs`; TransFuser reads only
 those, and idol-rl's renderer places the sensors at the current pose), else none are.
 """
@@ -50,7 +50,7 @@ from idol_rl.data import keys as K
 from idol_rl.data.dataset import atomic_write, atomic_write_text, staged_folder, write_manifest
 from idol_rl.data.keys import AreaKind, LaneKind, Split
 from idol_rl.worlds.navsim import layout as L
-from idol_rl.worlds.navsim.blobs import camera_entries, write_frame_blobs
+from idol_rl.worlds.navsim.blobs import FRONT_CAMERAS, camera_entries, write_frame_blobs
 from idol_rl.worlds.navsim.map_file import INTERSECTION_TYPE, ROUNDABOUT_TYPE, Layer, write_map
 from idol_rl.worlds.navsim.optional import require
 
@@ -107,7 +107,7 @@ def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location:
         k = L.NUM_HISTORY_FRAMES - 1
         tok = token(name, "frame", k)
         write_frame_blobs(scene, K.CURRENT_INDEX, blobs, f"{name}/MergedPointCloud/{tok}.pcd",
-                          {cam: f"{name}/{cam}/{tok}.jpg" for cam in cameras})
+                          {cam: f"{name}/{cam}/{tok}.jpg" for cam in FRONT_CAMERAS})
     track = [token(name, "track", m) for m in range(len(o_cls))]
     frames = []
     for k in range(L.NUM_HISTORY_FRAMES + L.NUM_FUTURE_FRAMES):

@@ -188,5 +188,6 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
         intrinsic = frames[k]["cams"]["CAM_F0"]["cam_intrinsic"]
         assert abs(intrinsic[0, 2] - 171) < 1e-9 and abs(intrinsic[0, 0] - 171 / np.tan(np.radians(25))) < 1e-9
     assert not (blobs / frames[2]["lidar_path"]).exists()  # other frames: none (TransFuser reads the current one)
+    assert not (blobs / frames[3]["cams"]["CAM_B0"]["data_path"]).exists()  # nor the five cameras not rendered
     assert main(["generate", "world=navsim", f"world.data_root={root}", f"world.maps_root={root / 'maps'}", "split=test",
                  "num_scenes=null", f"out={tmp_path / 'back'}", "progress=false", "world.sensors=require"]) == 0

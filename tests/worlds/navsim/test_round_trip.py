@@ -214,7 +214,8 @@ def test_logs_have_the_fields_navsim_reads(exported, highway_scenes):
             n = len(f["anns"]["gt_names"])
             assert np.asarray(f["anns"]["gt_boxes"]).shape == (n, 7) and np.asarray(f["anns"]["gt_velocity_3d"]).shape == (n, 3)
             assert len(f["anns"]["track_tokens"]) == len(f["anns"]["instance_tokens"]) == n
-            assert set(f["cams"]) == {"CAM_L0", "CAM_F0", "CAM_R0"}  # the three front views idol-rl renders
+            # all eight (NAVSIM's Cameras.from_camera_dict reads every key); idol-rl renders the front three
+            assert set(f["cams"]) == {"CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0"}
             assert all(set(c) == {"data_path", "sensor2lidar_rotation", "sensor2lidar_translation", "cam_intrinsic", "distortion"}
                        for c in f["cams"].values())
             assert len(f["roadblock_ids"]) > 0 and (f["traffic_lights"] == []) == (k < 3 or name != "idol-test-000000")
