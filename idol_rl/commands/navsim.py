@@ -15,10 +15,15 @@ def export(cfg: DictConfig) -> int:
     from idol_rl.worlds.navsim import export_scenes
 
     check_config(cfg, Export)
+    renderer = None
+    if bool(cfg.sensor_blobs):
+        from idol_rl.sensors.blobs import SyntheticBlobs
+
+        renderer = SyntheticBlobs()
     start = time.perf_counter()
     scenes = load_scenes(cfg.dataset)
     manifest = export_scenes(scenes, Path(cfg.out), split=cfg.split, location=str(cfg.location),
-                             map_version=str(cfg.map_version), sensor_blobs=bool(cfg.sensor_blobs), overwrite=bool(cfg.overwrite),
+                             map_version=str(cfg.map_version), renderer=renderer, overwrite=bool(cfg.overwrite),
                              source=str(cfg.dataset))
     elapsed = time.perf_counter() - start
     print(f"exported {manifest['num_scenes']} scenes of '{cfg.dataset}' in {elapsed:.1f} s: "

@@ -6,6 +6,7 @@ the ``obs`` they write. Image axes: see :mod:`idol_rl.sensors.config`.
 """
 
 from idol_rl.sensors.bev import bev_grid, bev_targets, box_mask, future_steps, map_layer, scene_layer, stamp_ego
+from idol_rl.sensors.blobs import SyntheticBlobs
 from idol_rl.sensors.camera import camera_rays, render_camera
 from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
 from idol_rl.sensors.ego_status import ego_status
@@ -23,5 +24,5 @@ __all__ = [
     "BEVConfig", "CameraConfig", "Grid", "LidarConfig", "LidarScan", "SensorConfig", "SensorConfigError", "SensorInputError",
     "bev_grid", "bev_targets", "box_mask", "build_feature_cache", "camera_rays", "ego_status", "future_steps",
     "lidar_histogram", "load_features", "map_layer", "render_camera", "render_features", "render_lidar", "render_observation", "scene_layer",
-    "sensor_config", "simulate_lidar", "stamp_ego",
+    "sensor_config", "simulate_lidar", "stamp_ego", "SyntheticBlobs",
 ]

@@ -1,49 +1,52 @@
-"""Sensor blobs of an export: the current frame's LiDAR sweep (PCD) and front cameras (JPEG),
-rendered by idol-rl's synthetic sensors (:mod:`idol_rl.sensors`). Only the current frame:
-TransFuser reads no other, and the renderers place the sensors at the ego's pose at t = 0
-(a history frame's render would show that step's objects from the wrong place).
+"""Sensor blobs of an export: the files NAVSIM's logs name under ``sensor_blobs/<split>/``.
 
-* LiDAR: ``sensor_blobs/<split>/<log>/MergedPointCloud/<token>.pcd``, binary PCD with the
-  fields of OpenScene's merged clouds (x, y, z, intensity, ring, lidar_info; float32). The
-  points are :func:`idol_rl.sensors.lidar.simulate_lidar`'s returns at t = 0: the LiDAR
-  frame is the current rear-axle frame, z above the ground; intensity, ring and lidar_info
-  are 0 (the simulation has none).
-* Cameras: the stitched front image of :func:`idol_rl.sensors.camera.render_camera` cut into
-  its three pinhole views, written as CAM_L0, CAM_F0, CAM_R0 (the views TransFuser stitches),
-  with each view's intrinsics and its camera-to-LiDAR rotation and translation. The other
-  five NAVSIM cameras are not rendered (the renderer has no yaw beyond the three views); the
-  frames still list them (NAVSIM's ``Cameras.from_camera_dict`` needs all eight keys), with
-  placeholder calibration (identity rotation and intrinsics, zero translation) and a
-  ``data_path`` whose file is never written.
+* LiDAR: ``<log>/MergedPointCloud/<token>.pcd``, binary PCD with the six float32 fields of
+  OpenScene's merged clouds (x, y, z, intensity, ring, lidar_info; NAVSIM's LidarIndex);
+  the last three are 0 for points that have none.
+* Cameras: ``<log>/<CAM>/<token>.jpg``. Every frame's ``cams`` lists NAVSIM's eight cameras
+  (its ``Cameras.from_camera_dict`` reads all eight keys); those a renderer does not provide
+  carry placeholder calibration (identity rotation and intrinsics, zero translation, no
+  distortion) and a ``data_path`` whose file is never written.
+
+What is rendered comes from a *renderer* passed to the export (the command layer passes
+:class:`idol_rl.sensors.blobs.SyntheticBlobs`): an object with ``calibration()`` ->
+{camera: {sensor2lidar_rotation, sensor2lidar_translation, cam_intrinsic, distortion}} and
+``render(scene)`` -> (LiDAR points [N, 3], {camera: JPEG bytes}) for the current frame.
 """
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
-from tensordict import TensorDictBase
 
 from idol_rl.data.dataset import atomic_write
 
 PCD_FIELDS = ("x", "y", "z", "intensity", "ring", "lidar_info")
-#: the three views of the stitched front image, left to right
-FRONT_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
-#: NAVSIM's eight cameras (every frame's ``cams`` has them all)
+#: NAVSIM's eight cameras
 CAMERAS = ("CAM_F0", "CAM_L0", "CAM_L1", "CAM_L2", "CAM_R0", "CAM_R1", "CAM_R2", "CAM_B0")
-#: camera axes (x right, y down, z forward) in a LiDAR frame looking along +x (x fwd, y left, z up)
-_CAMERA_AXES = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+
+
+def placeholder_calibration() -> dict[str, np.ndarray]:
+    return {"sensor2lidar_rotation": np.eye(3), "sensor2lidar_translation": np.zeros(3), "cam_intrinsic": np.eye(3),
+            "distortion": np.zeros(5)}
+
+
+def camera_entries(renderer=None) -> dict[str, dict[str, np.ndarray]]:
+    """The ``cams`` calibration of all :data:`CAMERAS` (without ``data_path``): the renderer's
+    where it has one, else placeholders."""
+    given = renderer.calibration() if renderer is not None else {}
+    return {cam: given.get(cam, placeholder_calibration()) for cam in CAMERAS}
 
 
 def write_pcd(path: Path, points: np.ndarray) -> None:
-    """Points [N, 3] (m) as a binary PCD with :data:`PCD_FIELDS` (the last three 0)."""
+    """Points [N, 3] (m) as a binary PCD with :data:`PCD_FIELDS` (the last three 0), atomically."""
     data = np.zeros((len(points), len(PCD_FIELDS)), np.float32)
     data[:, :3] = points
+    n = len(PCD_FIELDS)
     header = (f"# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {' '.join(PCD_FIELDS)}\n"
-              f"SIZE {' '.join(['4'] * len(PCD_FIELDS))}\nTYPE {' '.join(['F'] * len(PCD_FIELDS))}\n"
-              f"COUNT {' '.join(['1'] * len(PCD_FIELDS))}\nWIDTH {len(data)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-              f"POINTS {len(data)}\nDATA binary\n")
+              f"SIZE {' '.join(['4'] * n)}\nTYPE {' '.join(['F'] * n)}\nCOUNT {' '.join(['1'] * n)}\n"
+              f"WIDTH {len(data)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(data)}\nDATA binary\n")
     atomic_write(path, lambda f: (f.write(header.encode("ascii")), f.write(data.tobytes())))
 
 
@@ -60,43 +63,9 @@ def read_pcd(path: Path) -> np.ndarray:
     return body.reshape(n, len(fields))
 
 
-def camera_entries(cfg) -> dict[str, dict]:
-    """NAVSIM ``cams`` entries (without ``data_path``) of all :data:`CAMERAS`: the three views
-    of ``cfg`` (a CameraConfig) with pinhole intrinsics, no distortion, camera -> LiDAR
-    rotation and translation; the others with placeholders (never rendered)."""
-    h, _ = cfg.size
-    n = cfg.num_views
-    per_view = math.radians(cfg.horizontal_fov_deg / n)
-    out = {cam: {"sensor2lidar_rotation": np.eye(3), "sensor2lidar_translation": np.zeros(3), "cam_intrinsic": np.eye(3),
-                 "distortion": np.zeros(5)} for cam in CAMERAS}
-    for v, (a, b) in enumerate(cfg.view_columns()):
-        w = b - a
-        f = (w / 2) / math.tan(per_view / 2)
-        yaw = ((n - 1) / 2 - v) * per_view
-        c, s = math.cos(yaw), math.sin(yaw)
-        rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-        out[FRONT_CAMERAS[v]] = {"sensor2lidar_rotation": rz @ _CAMERA_AXES, "sensor2lidar_translation": np.asarray(cfg.position, float),
-                                 "cam_intrinsic": np.array([[f, 0.0, w / 2], [0.0, f, h / 2], [0.0, 0.0, 1.0]]),
-                                 "distortion": np.zeros(5)}
-    return out
-
-
-def write_frame_blobs(scene: TensorDictBase, index: int, blobs: Path, lidar_rel: str, camera_rel: dict[str, str],
-                      lidar_cfg=None, camera_cfg=None) -> None:
-    """Render and write the LiDAR sweep and the three front views of ``scene`` at log step ``index``."""
-    import cv2
-
-    from idol_rl.sensors.camera import render_camera
-    from idol_rl.sensors.config import CameraConfig
-    from idol_rl.sensors.lidar import simulate_lidar
-
-    camera_cfg = camera_cfg or CameraConfig()
-    if camera_cfg.num_views != len(FRONT_CAMERAS):
-        raise ValueError(f"the export writes {len(FRONT_CAMERAS)} front views; camera.num_views is {camera_cfg.num_views}")
-    write_pcd(blobs / lidar_rel, simulate_lidar(scene, lidar_cfg, index).returns().numpy())
-    image = render_camera(scene, camera_cfg, index).permute(1, 2, 0).numpy()  # [H, W, 3] RGB
-    for (a, b), cam in zip(camera_cfg.view_columns(), FRONT_CAMERAS, strict=True):
-        ok, jpeg = cv2.imencode(".jpg", np.ascontiguousarray(image[:, a:b, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, 95])
-        if not ok:
-            raise RuntimeError(f"JPEG encoding of {cam} failed")
-        atomic_write(blobs / camera_rel[cam], lambda f, data=jpeg: f.write(data.tobytes()))
+def write_frame_blobs(renderer, scene, blobs: Path, lidar_rel: str, camera_rel: dict[str, str]) -> None:
+    """Render the current frame of ``scene`` with ``renderer`` and write its LiDAR and camera files."""
+    points, views = renderer.render(scene)
+    write_pcd(blobs / lidar_rel, points)
+    for cam, jpeg in views.items():
+        atomic_write(blobs / camera_rel[cam], lambda f, data=jpeg: f.write(data))

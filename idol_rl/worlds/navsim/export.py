@@ -30,10 +30,11 @@ What each scene array becomes (see :mod:`idol_rl.worlds.navsim.layout` for the f
 * ``route.centerline`` is not written: NAVSIM has none in its logs (readers derive it from
   the roadblocks, as PDM-Closed does).
 
-Sensor blobs: ``lidar_path`` and ``cams`` (NAVSIM's eight cameras; the three front ones
-CAM_L0, CAM_F0, CAM_R0 with their calibration) name files under ``sensor_blobs/<split>/``; with ``sensor_blobs=True``
-the current frame's files are rendered and written (:mod:`blobs`; TransFuser reads only
-those, and idol-rl's renderer places the sensors at the current pose), else none are.
+Sensor blobs: ``lidar_path`` and ``cams`` (NAVSIM's eight cameras) name files under
+``sensor_blobs/<split>/``; with a renderer (``idol-rl export sensor_blobs=true``: idol-rl's
+synthetic sensors, the three front cameras CAM_L0 / CAM_F0 / CAM_R0 and the LiDAR) the
+current frame's files are rendered and written (:mod:`blobs`; TransFuser reads only those,
+and the renderer places the sensors at the current pose), else none are.
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from idol_rl.data import keys as K
 from idol_rl.data.dataset import atomic_write, atomic_write_text, staged_folder, write_manifest
 from idol_rl.data.keys import AreaKind, LaneKind, Split
 from idol_rl.worlds.navsim import layout as L
-from idol_rl.worlds.navsim.blobs import FRONT_CAMERAS, camera_entries, write_frame_blobs
+from idol_rl.worlds.navsim.blobs import CAMERAS, camera_entries, write_frame_blobs
 from idol_rl.worlds.navsim.map_file import INTERSECTION_TYPE, ROUNDABOUT_TYPE, Layer, write_map
 from idol_rl.worlds.navsim.optional import require
 
@@ -84,13 +85,12 @@ def _np(td: TensorDictBase, *key) -> np.ndarray:
 # the log of one scene
 # ----------------------------------------------------------------------------------------
 def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location: str,
-                 roadblock_ids: list[str], light_ids: list[str | None], start_us: int, blobs: Path | None = None) -> list[dict]:
+                 roadblock_ids: list[str], light_ids: list[str | None], start_us: int, blobs: Path | None = None,
+                 renderer=None) -> list[dict]:
     """The 14 frame dicts (t = -1.5 .. 5.0 s, 2 Hz) of one scene (TensorDict []); with
-    ``blobs`` (the split's sensor_blobs folder) the current frame's LiDAR and front cameras
-    are rendered and written there (:mod:`blobs`)."""
-    from idol_rl.sensors.config import CameraConfig
-
-    cameras = camera_entries(CameraConfig())
+    ``blobs`` (the split's sensor_blobs folder) and a ``renderer`` the current frame's LiDAR
+    and cameras are rendered and written there (:mod:`blobs`)."""
+    cameras = camera_entries(renderer)
     ego = _np(scene, "world", "ego", "pose").astype(np.float64)  # [T, 3]
     vel = _np(scene, "world", "ego", "velocity").astype(np.float64)
     acc = _np(scene, "world", "ego", "acceleration").astype(np.float64)
@@ -103,11 +103,10 @@ def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location:
     command = np.zeros(4, np.int64)
     command[int(_np(scene, "world", "route", "command"))] = 1
     scene_token = token(name, "scene")
-    if blobs is not None:  # the current frame's, the one TransFuser reads (the renderer sees from t = 0)
-        k = L.NUM_HISTORY_FRAMES - 1
-        tok = token(name, "frame", k)
-        write_frame_blobs(scene, K.CURRENT_INDEX, blobs, f"{name}/MergedPointCloud/{tok}.pcd",
-                          {cam: f"{name}/{cam}/{tok}.jpg" for cam in FRONT_CAMERAS})
+    if blobs is not None and renderer is not None:  # the current frame's: TransFuser reads no other
+        tok = token(name, "frame", L.NUM_HISTORY_FRAMES - 1)
+        write_frame_blobs(renderer, scene, blobs, f"{name}/MergedPointCloud/{tok}.pcd",
+                          {cam: f"{name}/{cam}/{tok}.jpg" for cam in CAMERAS})
     track = [token(name, "track", m) for m in range(len(o_cls))]
     frames = []
     for k in range(L.NUM_HISTORY_FRAMES + L.NUM_FUTURE_FRAMES):
@@ -286,14 +285,15 @@ class MapBuilder:
 # ----------------------------------------------------------------------------------------
 def export_scenes(scenes: TensorDictBase, out: str | Path, *, split: str | None = None,
                   location: str = "us-nv-las-vegas-strip", map_version: str = "idol-highway-1",
-                  sensor_blobs: bool = False, overwrite: bool = False, source: str = "") -> dict:
+                  renderer=None, overwrite: bool = False, source: str = "") -> dict:
     """Write ``scenes`` (TensorDict [N], scene contract) in NAVSIM's layout under ``out``:
     ``navsim_logs/<split>/<log>.pkl`` and ``maps/<location>/<map_version>/map.gpkg`` plus
     ``maps/nuplan-maps-v1.0.json``. ``split`` defaults to the scenes' ``meta.split`` name.
     The folder is built under a temporary name and renamed (never half an export); returns
-    the export's manifest (also written to ``out/idol_rl_export.json``). With
-    ``sensor_blobs`` the current frame's LiDAR (PCD) and three front cameras (JPEG) are
-    rendered into ``sensor_blobs/<split>/`` (:mod:`blobs`)."""
+    the export's manifest (also written to ``out/idol_rl_export.json``). With a ``renderer``
+    (e.g. :class:`idol_rl.sensors.blobs.SyntheticBlobs`) each scene's current-frame LiDAR
+    (PCD) and cameras (JPEG) are rendered into ``sensor_blobs/<split>/`` (:mod:`blobs`)."""
+    sensor_blobs = renderer is not None
     require("pyogrio")
     require("shapely")
     if scenes.batch_dims != 1 or scenes.shape[0] == 0:
@@ -313,7 +313,7 @@ def export_scenes(scenes: TensorDictBase, out: str | Path, *, split: str | None 
             name = log_name(split, int(_np(scene, "meta", "scene_id")))
             route, lights = builder.add_scene(scene, origin)
             frames = scene_frames(scene, name, origin, location, route, lights, TIMESTAMP_US + i * 10**9,
-                                  blobs=L.sensors_dir(tmp, split) if sensor_blobs else None)
+                                  blobs=L.sensors_dir(tmp, split), renderer=renderer)
             atomic_write(L.logs_dir(tmp, split) / f"{name}.pkl", lambda f, fr=frames: pickle.dump(fr, f, protocol=4))
             logs.append(name)
         maps = tmp / "maps"
