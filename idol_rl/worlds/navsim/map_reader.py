@@ -240,6 +240,6 @@ class NavsimMap:
                              behind=sizes.route_behind, spacing=sizes.point_spacing)
         if route is None:
             raise MapDataError(f"{where}: none of the route's {len(route_ids)} roadblocks ({len(on_route)} lanes in map file "
-                               f"'{self.path}') has a lane within 10 m of the ego driving its way: no route centreline")
+                               f"'{self.path}') has a lane within 10 m of the ego: no route centreline")
         out.update({f"world.route.{k}": v for k, v in route.items()})
         return out

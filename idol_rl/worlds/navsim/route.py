@@ -6,16 +6,17 @@ baseline paths. Here the lanes and connectors of the route's roadblocks are chai
 geometry: a successor is a route lane whose baseline starts within ``JOIN_M`` of the current
 one's end, in the same direction (nuPlan's lanes and connectors meet end to start; the
 highway world's lanes overlap their successor by one 0.5 m point). The start lane is
-PDM-Closed's ``_get_starting_lane``: among the route lanes whose polygon (here: corridor)
-holds the ego's centre, the one whose heading is nearest the ego's; when none holds it,
-the route lane nearest the ego's centre, driving its way. Lanes
+PDM-Closed's ``_get_starting_lane`` (abstract_pdm_planner.py): among the route lanes whose
+polygon (here: corridor) holds the ego's rear axle, the one whose heading is nearest the
+ego's; when none holds it, the route lane nearest the ego (NAVSIM: nearest to the ego's
+footprint; here: its corridor nearest the ego's centre). Lanes
 before it are chained the same way backwards, so the centreline starts ``route_behind``
 metres behind the ego as the scene contract asks.
 
 Where this differs from the highway world's route: that route starts on the lane the ego
 left in its last lane change (its past) and follows highway-env's route plan to 290 m ahead;
-this one starts on the lane the ego is in now (NAVSIM's choice: mid lane change, the lane
-it is leaving may win) and ends where the map's
+this one starts on the lane the ego's rear axle is in now (NAVSIM's choice: mid lane change,
+the lane it is leaving may win) and ends where the map's
 route lanes end (an exported map holds the highway scene's 200 m crop).
 """
 
@@ -49,7 +50,7 @@ def chain(lines: list[np.ndarray], widths: list[float], ahead_m: float, behind_m
     """Chain the route lanes ``lines`` (each [N, 2], current rear-axle frame, in driving
     order; corridor ``widths``) into one polyline through the ego (rear axle at the origin,
     heading 0). Returns the points [R', 2] and the index of the line each point came from,
-    or None when no route lane passes the ego's way within 10 m."""
+    or None when no route lane's corridor comes within 10 m of the ego's centre."""
     keep = [i for i, p in enumerate(lines) if len(p) >= 2]
     lines, widths = [lines[i] for i in keep], [widths[i] for i in keep]
     if not lines:
@@ -57,15 +58,15 @@ def chain(lines: list[np.ndarray], widths: list[float], ahead_m: float, behind_m
     centre = np.array([EGO_REAR_AXLE_TO_CENTER, 0.0])
     holding, near = [], []
     for i, pts in enumerate(lines):
-        d, u = _distance_to(pts, centre)
-        error = abs(float(np.arctan2(u[1], u[0])))  # heading error to the ego's (0)
+        d, u = _distance_to(pts, np.zeros(2))  # the rear axle
         if d <= widths[i] / 2:
-            holding.append((error, d, i))
-        elif u[0] > 0.0 and d < 10.0:  # driving the ego's way
-            near.append((d, i))
+            holding.append((abs(float(np.arctan2(u[1], u[0]))), i))  # heading error to the ego's (0)
+        gap = _distance_to(pts, centre)[0] - widths[i] / 2
+        if gap < 10.0:
+            near.append((gap, i))
     if not holding and not near:
         return None
-    start = min(holding)[2] if holding else min(near)[1]
+    start = min(holding)[1] if holding else min(near)[1]
     used = {start}
     pts, owner = lines[start], np.full(len(lines[start]), start)
 

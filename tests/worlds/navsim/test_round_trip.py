@@ -136,9 +136,9 @@ def test_areas_and_lights_come_back_exactly(highway_scenes, read_back, group):
 
 def test_route_is_derived_as_pdm_closed_derives_it(highway_scenes, read_back):
     """The route centreline is derived from the roadblocks, starting on the route lane that
-    holds the ego's centre (PDM-Closed's starting lane). The highway world's route starts on
+    holds the ego's rear axle (PDM-Closed's starting lane). The highway world's route starts on
     the lane the ego is changing *to*: in scene 2 (dense highway) the ego is mid lane change
-    and its centre is still in the lane it leaves, so the derived route is one lane (4 m) over.
+    and its rear axle is still in the lane it leaves, so the derived route is one lane (4 m) over.
     In the other scenes it is the highway route over the expert's 4 s. It ends where the
     exported map crop ends (200 m ahead; the highway route runs 290 m)."""
     shapely = pytest.importorskip("shapely")
@@ -150,8 +150,8 @@ def test_route_is_derived_as_pdm_closed_derives_it(highway_scenes, read_back):
                 for p in highway_scenes[i]["expert", "trajectory"][:, :2].double().numpy()]
         if i == 2:
             assert abs(gaps[-1] - 4.0) < 0.05  # one lane over
-            centre = shapely.Point(1.461, 0.0)
-            assert lb.distance(centre) < la.distance(centre)  # the lane the ego's centre is in
+            rear_axle = shapely.Point(0.0, 0.0)
+            assert lb.distance(rear_axle) < la.distance(rear_axle)  # the lane the ego's rear axle is in
         else:
             assert max(gaps) < 1e-3, (i, gaps)
         assert int(rb["valid"].sum()) <= int(ra["valid"].sum())
