@@ -20,6 +20,9 @@ What each scene array becomes (see :mod:`idol_rl.worlds.navsim.layout` for the f
   is its own roadblock (lane group) or roadblock connector: the scene contract knows no
   grouping of parallel lanes, and one group per lane keeps ``lane_on_route`` exact;
 * ``lane_on_route`` -> the frames' ``roadblock_ids`` (the groups of on-route lanes);
+* the route beyond the map crop (the highway route runs 290 m ahead, its map 200 m) -> one
+  more on-route lane outside the crop (:func:`route_extension`), so that a reader's route,
+  derived from the roadblocks, does not end at the crop;
 * area polygons -> ``intersections`` (``intersection_type_fid`` 0, roundabout sectors 1)
   and ``carpark_areas``;
 * lights -> ``traffic_lights`` of the frames at t = 0 .. 5.0 s (the history frames get an
@@ -52,7 +55,9 @@ from idol_rl.data.dataset import atomic_write, atomic_write_text, staged_folder,
 from idol_rl.data.keys import AreaKind, LaneKind, Split
 from idol_rl.worlds.navsim import layout as L
 from idol_rl.worlds.navsim.blobs import CAMERAS, camera_entries, write_frame_blobs
+from idol_rl.worlds.navsim.crop import Box
 from idol_rl.worlds.navsim.map_file import INTERSECTION_TYPE, ROUNDABOUT_TYPE, Layer, write_map
+from idol_rl.worlds.navsim.map_reader import Sizes
 from idol_rl.worlds.navsim.optional import require
 
 #: global position of scene 0's ego at t = 0 (m; UTM 11N magnitudes, as nuPlan's Las Vegas map)
@@ -153,11 +158,41 @@ def scene_frames(scene: TensorDictBase, name: str, origin: np.ndarray, location:
 # ----------------------------------------------------------------------------------------
 # the map of one scene
 # ----------------------------------------------------------------------------------------
+def route_extension(scene: TensorDictBase, runs: list[dict], crop: Box) -> tuple[np.ndarray, float, float] | None:
+    """The scene's route beyond its map crop: (points [N, 2] from the last route point an
+    on-route lane covers, speed limit, width), or None when the route does not run on past
+    the lanes or comes back into ``crop`` (then the extension would add lane pieces).
+
+    The highway world's route runs 290 m ahead, its map crop 200 m; NAVSIM's route reaches
+    as far as its roadblocks, and PDM-Closed treats the end of its centreline as a stopped
+    lead. Without the extension a read-back route would end at the crop and PDM-Closed (EP's
+    normaliser) would brake for it."""
+    from scipy.spatial import cKDTree
+
+    route = scene["world", "route"]
+    pts = _np(route, "centerline").astype(np.float64)[_np(route, "valid")]
+    limits = _np(route, "speed_limit")[_np(route, "valid")]
+    on = [r for r in runs if r["route"] and len(r["points"]) >= 2]
+    if len(pts) < 2 or not on:
+        return None
+    gap, _ = cKDTree(np.concatenate([r["points"] for r in on])).query(pts)
+    covered = np.flatnonzero(gap < 1e-3)
+    if len(covered) == 0 or covered[-1] >= len(pts) - 1:
+        return None
+    tail = pts[covered[-1]:]
+    if crop.inside(tail).any():
+        return None
+    ends = [r for r in on if np.linalg.norm(r["points"][-1] - tail[0]) < 1e-3]
+    width = ends[0]["width"] if ends else float(np.median([r["width"] for r in on]))
+    return tail, float(limits[covered[-1]]), width
+
+
 class MapBuilder:
     """Collects the map features of every exported scene (global frame), with one FID counter
     for all layers (nuPlan's ids are unique across lanes, connectors and their groups)."""
 
-    def __init__(self):
+    def __init__(self, crop: Box | None = None):
+        self.crop = crop or Box(Sizes.map_behind, Sizes.map_ahead, Sizes.map_side)
         self.next_fid = 1
         self.rows: dict[str, dict[str, list]] = {}
 
@@ -225,6 +260,17 @@ class MapBuilder:
                 self.add("baseline_paths", self.fid(), line, lane_connector_fid=fid)
             if run["route"]:
                 route.append(str(group))
+        extension = route_extension(scene, runs, self.crop)
+        if extension is not None:  # the route beyond the map crop, as one more on-route lane
+            local, limit, width = extension
+            line = shapely.LineString(L.from_frame(local, origin))
+            polygon = line.buffer(width / 2, cap_style="flat", join_style="round")
+            fid, group = self.fid(), self.fid()
+            self.add("lanes_polygons", fid, polygon, lane_fid=fid, lane_group_fid=group, lane_index=0, speed_limit_mps=limit,
+                     width_m=width)
+            self.add("baseline_paths", self.fid(), line, lane_fid=fid)
+            self.add("lane_groups_polygons", group, polygon)
+            route.append(str(group))
         lanes = [r for r in runs if r["kind"] == LaneKind.LANE and "fid" in r]
 
         def touching(point, end):  # the lane whose end (or start) lies within 1 m of point

@@ -139,8 +139,9 @@ def test_route_is_derived_as_pdm_closed_derives_it(highway_scenes, read_back):
     holds the ego's rear axle (PDM-Closed's starting lane). The highway world's route starts on
     the lane the ego is changing *to*: in scene 2 (dense highway) the ego is mid lane change
     and its rear axle is still in the lane it leaves, so the derived route is one lane (4 m) over.
-    In the other scenes it is the highway route over the expert's 4 s. It ends where the
-    exported map crop ends (200 m ahead; the highway route runs 290 m)."""
+    In the other scenes it is the highway route over the expert's 4 s. Beyond the exported
+    map crop (200 m; the highway route runs 290 m) export writes the route as one more lane,
+    unless the route comes back into the crop (the roundabout: the route ends there)."""
     shapely = pytest.importorskip("shapely")
     for i in range(highway_scenes.shape[0]):
         ra, rb = highway_scenes[i]["world", "route"], read_back[i]["world", "route"]
