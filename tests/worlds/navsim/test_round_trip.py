@@ -157,6 +157,8 @@ def test_route_is_derived_as_pdm_closed_derives_it(highway_scenes, read_back):
             assert max(gaps) < 1e-3, (i, gaps)
         assert int(rb["valid"].sum()) <= int(ra["valid"].sum())
         assert int(ra["command"]) == int(rb["command"])
+        if i == 0:  # as long as the highway route (scene 2's runs one lane over, the roundabout's comes back into the crop)
+            assert abs(lb.length - la.length) < 1.0, (lb.length, la.length)
 
 
 def _plans(scenes):
@@ -300,3 +302,19 @@ def test_tracks_follow_navsims_interpolation_rules(exported, tmp_path):
     assert obj["velocity"][j_once].abs().max() == 0 and not bool(obj["is_agent"][j_once])
     starts = obj["valid"].float().argmax(1)
     assert (starts[obj["valid"].any(1)] == CURRENT_INDEX).sum() == 1  # the late track starts at t = 0
+
+
+def test_export_continues_the_route_beyond_the_map_crop(highway_scenes):
+    """route_extension: the dense-highway scene's route runs 290 m along the road, its map 200 m; the part
+    beyond the last on-route lane point becomes one lane, all of it outside the crop."""
+    from idol_rl.worlds.navsim.crop import Box
+    from idol_rl.worlds.navsim.export import route_extension
+
+    scene = highway_scenes[2]
+    mp = scene["world", "map"]
+    runs = [{"points": mp["lane_centerline"][k][mp["lane_point_valid"][k]].double().numpy(), "route": bool(mp["lane_on_route"][k]),
+             "width": float(mp["lane_width"][k])} for k in torch.nonzero(mp["lane_valid"]).flatten()]
+    box = Box(60.0, 200.0, 100.0)
+    tail, limit, width = route_extension(scene, runs, box)
+    assert not box.inside(tail).any() and tail[:, 0].max() > 270 and width == pytest.approx(4.0) and limit > 0
+    assert route_extension(scene, runs, Box(60.0, 400.0, 100.0)) is None  # the route never leaves a 400 m crop
