@@ -84,14 +84,41 @@ REQUIRED = ("token", "timestamp", "log_name", "scene_token", "map_location", *_A
             "lidar_path", "cams", "anns")
 
 
+#: the only globals a NAVSIM log pickle needs: numpy arrays, dtypes and scalars (the rest is
+#: dicts, lists, strings and numbers, which need none)
+_LOG_GLOBALS = frozenset({
+    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"),
+})
+
+
+class UnexpectedGlobal(pickle.UnpicklingError):
+    """A log pickle names a global a NAVSIM log does not hold."""
+
+
+class _LogUnpickler(pickle.Unpickler):
+    """Unpickles log data only: a pickle can run any callable it names, so a log that names
+    anything beyond numpy's array reconstruction is refused (the counterpart of
+    ``torch.load(weights_only=True)`` for the logs a user downloads)."""
+
+    def find_class(self, module: str, name: str):
+        if (module, name) not in _LOG_GLOBALS:
+            raise UnexpectedGlobal(f"it names {module}.{name}, which a NAVSIM log does not hold; refused")
+        return super().find_class(module, name)
+
+
 def load_log(path: str | Path) -> list[dict]:
-    """The frames of the log pickle ``path``, every one checked (LogError naming the file)."""
+    """The frames of the log pickle ``path``, every one checked (LogError naming the file).
+    Read with a restricted unpickler: numpy arrays and plain containers only."""
     path = Path(path)
     if not path.is_file():
         raise LogError(f"log '{path}' does not exist")
     try:
         with open(path, "rb") as f:
-            frames = pickle.load(f)
+            frames = _LogUnpickler(f).load()
+    except UnexpectedGlobal as err:
+        raise LogError(f"log '{path}' is not a NAVSIM log pickle: {err}") from err
     except (EOFError, pickle.UnpicklingError, ValueError, TypeError, AttributeError, ImportError, IndexError) as err:
         raise LogError(f"log '{path}' is not a readable log pickle (truncated or corrupted?): "
                        f"{type(err).__name__}: {err}") from err

@@ -77,6 +77,22 @@ def test_truncated_log_is_named_or_skipped_and_reported(root, tmp_path):
     assert manifest["log_names"] == ["idol-test-000000", "idol-test-000002"]
 
 
+class _Payload:
+    """Stands for what a hostile pickle could name: any importable callable."""
+
+    def __reduce__(self):
+        return (print, ("a log pickle ran code",))
+
+
+def test_a_log_naming_other_globals_is_refused_unrun(root, capsys):
+    """Logs are read with a restricted unpickler: numpy arrays and containers, nothing that a
+    pickle could call (the exporter's own logs read back, as the round-trip tests show)."""
+    edit_log(root, lambda fr: fr[0].__setitem__("extra", _Payload()))
+    with pytest.raises(LogError, match=rf"log '{log_path(root)}' is not a NAVSIM log pickle: it names builtins.print"):
+        read(root)
+    assert "ran code" not in capsys.readouterr().out
+
+
 def test_missing_log_and_folder_are_named(root):
     with pytest.raises(LogError, match=r"lacks 1 log\(s\) the scene filter lists, e.g. '.*nowhere.pkl'"):
         read(root, scene_filter=SceneFilter(log_names=[LOG, "nowhere"]))
