@@ -89,6 +89,8 @@ REQUIRED = ("token", "timestamp", "log_name", "scene_token", "map_location", *_A
 _LOG_GLOBALS = frozenset({
     ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
     ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
+    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),  # arrays in pickle protocol 5
+    ("_codecs", "encode"),  # array bytes in protocol 2 (str -> bytes; torch's weights_only unpickler allows it too)
     ("numpy", "ndarray"), ("numpy", "dtype"), ("collections", "OrderedDict"),
 })
 

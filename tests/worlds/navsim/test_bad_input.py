@@ -91,6 +91,13 @@ def test_a_log_naming_other_globals_is_refused_unrun(root, capsys):
     with pytest.raises(LogError, match=rf"log '{log_path(root)}' is not a NAVSIM log pickle: it names builtins.print"):
         read(root)
     assert "ran code" not in capsys.readouterr().out
+    # numpy arrays in any pickle protocol are log data
+    frames = pickle.loads(log_path(root).read_bytes())
+    frames[0].pop("extra")
+    frames[0]["ego2global_translation"] = np.asarray(frames[0]["ego2global_translation"], dtype=np.float64)
+    for protocol in (2, 4, 5):
+        log_path(root).write_bytes(pickle.dumps(frames, protocol=protocol))
+        assert len(read(root)) == 3
 
 
 def test_missing_log_and_folder_are_named(root):
