@@ -29,6 +29,10 @@ data:
   seed: 0                        # world seed (scene i of a split is a pure function of it)
   train_scenes: 160
   test_scenes: 200              # one scene is 0.5 PDMS points
+  train_dataset: null            # an existing dataset folder as the train split (e.g. NAVSIM scenes read by `idol-rl generate
+                                 #   world=navsim`); its scene count must equal train_scenes; anchors and caches are built inside it.
+                                 #   null: generate the world's split under root
+  test_dataset: null             # the same for the test split (its count must equal test_scenes)
   workers: 2                     # scene simulation / rendering processes
   cache_batch_size: 8            # scenes per metric-cache scoring call
 

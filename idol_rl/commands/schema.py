@@ -44,6 +44,8 @@ class PretrainData:
     test_scenes: int = _int(ge=1)
     workers: int = _int(ge=1)
     cache_batch_size: int = _int(ge=1)
+    train_dataset: str | None = None
+    test_dataset: str | None = None
 
 
 @dataclass

@@ -82,14 +82,14 @@ def _scene_pictures(cfg: DictConfig, run: Path, out: Path, kinds: list[str]) -> 
     from idol_rl.data.keys import Split
     from idol_rl.evaluation import planner_agent, score_scenes
     from idol_rl.sensors.features import configured_sensors, load_features
-    from idol_rl.trainers.common import load_checkpoint, run_scorer, sensor_overrides, split_dir
+    from idol_rl.trainers.common import load_checkpoint, run_scorer, run_split, sensor_overrides
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.viz import explain_scenes, inputs_panel, parse_scene_selector, scene_bev, select_scenes
 
     state = load_checkpoint(run)
     run_cfg = OmegaConf.create(state["config"])
     d = run_cfg.data
-    test = split_dir(d.root, run_cfg.world.name, Split.TEST, int(d.test_scenes), int(d.seed))
+    test = run_split(d, run_cfg.world.name, Split.TEST)
     spec = OmegaConf.to_container(cfg.scenes) if isinstance(cfg.scenes, ListConfig) else cfg.scenes
     how, what = parse_scene_selector(spec, int(d.test_scenes))
     scenes = load_scenes(test)

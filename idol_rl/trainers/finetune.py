@@ -93,6 +93,7 @@ from idol_rl.trainers.common import (
     dump_json,
     freeze_batchnorm,
     gather,
+    given_dataset,
     load_checkpoint,
     log_scalars,
     make_logger,
@@ -229,6 +230,19 @@ def finetune_split(cfg: DictConfig, pre_cfg: DictConfig, data: dict) -> dict:
             "labelled": data["train"]}
 
 
+def check_generated_splits(cfg: DictConfig, pre_cfg: DictConfig) -> None:
+    """Refuse, before any work, fine-tuning splits that would be generated from the world of a
+    pretraining run that read its splits from given datasets (``data.train_dataset`` /
+    ``data.test_dataset``, e.g. NAVSIM scenes): more train scenes or val scenes of its world."""
+    given = [given_dataset(pre_cfg.data, s) for s in (Split.TRAIN, Split.TEST)]
+    if given[0] is not None and cfg.data.train_scenes is not None:
+        raise ValueError(f"the pretraining run read its train split from data.train_dataset='{given[0]}': fine-tuning cannot "
+                         f"generate more scenes of it; set data.train_scenes=null (its train split)")
+    if any(g is not None for g in given) and int(cfg.eval.val_scenes) > 0:
+        raise ValueError("the pretraining run read its splits from data.train_dataset / data.test_dataset: fine-tuning cannot "
+                         "generate val scenes of that world; set eval.val_scenes=0")
+
+
 def val_split(cfg: DictConfig, pre_cfg: DictConfig, sensors) -> dict:
     """The validation scenes (``eval.val_scenes`` = N): the first N of the pretraining world's
     val split (``data.seed`` of the pretraining run), generated with their feature cache if
@@ -302,6 +316,7 @@ def finetune(cfg: DictConfig) -> int:
     source = load_checkpoint(cfg.checkpoint)
     pre_cfg = OmegaConf.create(source["config"])
     check_sim_metrics(cfg.loss, str(source["model_config"]["reward"]["metric_set"]))
+    check_generated_splits(cfg, pre_cfg)
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
     # a resume is checked against the checkpoint's configuration before any work

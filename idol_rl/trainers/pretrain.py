@@ -44,11 +44,13 @@ from idol_rl.trainers.common import (
     CHECKPOINT,
     Distributed,
     Throughput,
+    check_given_dataset,
     check_resume,
     check_sim_metrics,
     close_logger,
     dump_json,
     gather,
+    given_dataset,
     load_checkpoint,
     log_scalars,
     make_logger,
@@ -58,13 +60,13 @@ from idol_rl.trainers.common import (
     reapply_hyperparameters,
     rng_state,
     run_scorer,
+    run_split,
     save_checkpoint,
     scorer_label,
     scorer_traffic,
     seed_everything,
     sensor_overrides,
     set_rng_state,
-    split_dir,
     write_report_html,
 )
 from idol_rl.trainers.reward_stage import train_reward_stage
@@ -97,8 +99,10 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
                 raise FileNotFoundError(f"'{part}' is missing: this command reads the pretraining run's data and builds none; "
                                         f"data.root is '{root}'{where}")
     root.mkdir(parents=True, exist_ok=True)
-    train = prepare_split(cfg.world, Split.TRAIN, int(d.train_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
-    test = prepare_split(cfg.world, Split.TEST, int(d.test_scenes), int(d.seed), root, int(d.workers), bool(cfg.progress))
+    train, test = (
+        check_given_dataset(given, key, n) if (given := given_dataset(d, split)) is not None
+        else prepare_split(cfg.world, split, int(n), int(d.seed), root, int(d.workers), bool(cfg.progress))
+        for split, key, n in ((Split.TRAIN, "train_dataset", d.train_scenes), (Split.TEST, "test_dataset", d.test_scenes)))
     anchor_file, cache_dir = parts[2], parts[3]
     prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
@@ -135,7 +139,7 @@ def _data_parts(cfg: DictConfig) -> list[Path]:
     from idol_rl.sensors.features import features_path
 
     d = cfg.data
-    train, test = (split_dir(d.root, cfg.world.name, s, n, d.seed) for s, n in ((Split.TRAIN, d.train_scenes), (Split.TEST, d.test_scenes)))
+    train, test = (run_split(d, cfg.world.name, s) for s in (Split.TRAIN, Split.TEST))
     anchor_file = train / f"anchors_k{int(cfg.model.num_anchors)}_seed{int(d.seed)}.pt"
     return [train, test, anchor_file, default_cache_dir(train, anchor_file, str(cfg.scorer_version), scorer_traffic(cfg)),
             features_path(train),

@@ -191,3 +191,33 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
     assert not (blobs / frames[3]["cams"]["CAM_B0"]["data_path"]).exists()  # nor the five cameras not rendered
     assert main(["generate", "world=navsim", f"world.data_root={root}", f"world.maps_root={root / 'maps'}", "split=test",
                  "num_scenes=null", f"out={tmp_path / 'back'}", "progress=false", "world.sensors=require"]) == 0
+
+
+def test_pretrain_runs_on_navsim_scenes_and_finetune_refuses_to_generate_more(export_root, tmp_path, capsys):
+    """`idol-rl pretrain data.train_dataset=... data.test_dataset=...` on scenes read by the NAVSIM
+    world, end to end (anchors, metric cache, features, training, evaluation, report); a count
+    that is not the dataset's is refused naming both; fine-tuning that would generate scenes of
+    the pretraining world (more train scenes, val scenes) is refused before any work."""
+    train, test = tmp_path / "navsim_train", tmp_path / "navsim_test"
+    for split, out in (("train", train), ("test", test)):
+        assert main(["generate", "world=navsim", f"world.data_root={export_root}", f"world.maps_root={export_root / 'maps'}",
+                     f"split={split}", "world.log_folder=mini", "num_scenes=null", f"out={out}", "progress=false"]) == 0
+    run = tmp_path / "run"
+    args = ["pretrain", f"data.root={tmp_path / 'unused'}", f"data.train_dataset={train}", f"data.test_dataset={test}",
+            "data.train_scenes=3", "data.test_scenes=3", "model.num_anchors=3", f"run_dir={run}", "train.steps=2", "threads=1",
+            "buffer.batch_size=2", "eval.batch_size=2", "eval.baselines=false", "train.warmup_steps=1", "train.log_every=1",
+            "logger=none", "progress=false", "report.html=false", "data.workers=1"]
+    capsys.readouterr()
+    assert main([*args[:-1], "data.test_scenes=4"]) == 1
+    assert f"data.test_dataset='{test}' holds 3 scenes but data.test_scenes=4: set data.test_scenes=3" in capsys.readouterr().err
+    assert main(args) == 0
+    assert "| idol (ours) |" in (run / "report.md").read_text()
+    assert not (tmp_path / "unused").exists() or not any((tmp_path / "unused").glob("highway_*"))  # nothing generated
+    assert (train / "anchors_k3_seed0.pt").is_file()
+    capsys.readouterr()
+    assert main(["finetune", f"checkpoint={run}", f"run_dir={tmp_path / 'ft'}", "logger=none", "progress=false"]) == 1
+    assert "fine-tuning cannot generate more scenes of it; set data.train_scenes=null" in capsys.readouterr().err
+    assert main(["finetune", f"checkpoint={run}", f"run_dir={tmp_path / 'ft'}", "data.train_scenes=null", "eval.val_scenes=5",
+                 "logger=none", "progress=false"]) == 1
+    assert "set eval.val_scenes=0" in capsys.readouterr().err
+    assert not (tmp_path / "ft").exists()
