@@ -151,28 +151,31 @@ def split_dir(root: str | Path, world_name: str, split: Split, num_scenes: int, 
     return Path(root) / f"{world_name}_{split.name.lower()}_n{int(num_scenes)}_s{int(seed)}"
 
 
+#: split -> (the ``data`` key naming a given dataset for it, the ``data`` key of its scene count)
+SPLIT_KEYS = {Split.TRAIN: ("train_dataset", "train_scenes"), Split.TEST: ("test_dataset", "test_scenes")}
+
+
 def given_dataset(data: DictConfig, split: Split) -> Path | None:
     """The dataset folder a run names for ``split`` (``data.train_dataset`` / ``data.test_dataset``,
     absolute), or None when the run generates that split (and for runs from before the keys)."""
-    key = {Split.TRAIN: "train_dataset", Split.TEST: "test_dataset"}.get(split)
-    value = data.get(key) if key is not None else None
+    value = data.get(SPLIT_KEYS[split][0]) if split in SPLIT_KEYS else None
     return None if value in (None, "") else Path(str(value)).resolve()
 
 
 def run_split(data: DictConfig, world_name: str, split: Split) -> Path:
     """The folder of a run's train or test split: the dataset it names, else :func:`split_dir`."""
     given = given_dataset(data, split)
-    n = data.train_scenes if split is Split.TRAIN else data.test_scenes
-    return given if given is not None else split_dir(data.root, world_name, split, int(n), int(data.seed))
+    return given if given is not None else split_dir(data.root, world_name, split, int(data[SPLIT_KEYS[split][1]]), int(data.seed))
 
 
-def check_given_dataset(path: Path, key: str, num_scenes: int) -> Path:
-    """A dataset a run names (``data.<key>``) exists and holds ``num_scenes`` scenes."""
+def check_given_dataset(data: DictConfig, split: Split) -> Path:
+    """The dataset a run names for ``split``, checked: it exists and holds the run's scene count."""
+    key, count = SPLIT_KEYS[split]
+    path, num_scenes = given_dataset(data, split), data[count]
     if not (path / "manifest.json").is_file():
         raise FileNotFoundError(f"data.{key}='{path}' is not a dataset folder (no manifest.json): write one with `idol-rl generate`")
     n = int(load_manifest(path)["num_scenes"])
     if n != int(num_scenes):
-        count = "train_scenes" if key == "train_dataset" else "test_scenes"
         raise ValueError(f"data.{key}='{path}' holds {n} scenes but data.{count}={num_scenes}: set data.{count}={n}")
     return path
 

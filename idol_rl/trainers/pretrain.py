@@ -42,6 +42,7 @@ from idol_rl.sim.cache import build_metric_cache, cache_rules, default_cache_dir
 from idol_rl.sim.scorer import SCORER_RULES
 from idol_rl.trainers.common import (
     CHECKPOINT,
+    SPLIT_KEYS,
     Distributed,
     Throughput,
     check_given_dataset,
@@ -100,9 +101,9 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
                                         f"data.root is '{root}'{where}")
     root.mkdir(parents=True, exist_ok=True)
     train, test = (
-        check_given_dataset(given, key, n) if (given := given_dataset(d, split)) is not None
-        else prepare_split(cfg.world, split, int(n), int(d.seed), root, int(d.workers), bool(cfg.progress))
-        for split, key, n in ((Split.TRAIN, "train_dataset", d.train_scenes), (Split.TEST, "test_dataset", d.test_scenes)))
+        check_given_dataset(d, split) if given_dataset(d, split) is not None
+        else prepare_split(cfg.world, split, int(d[SPLIT_KEYS[split][1]]), int(d.seed), root, int(d.workers), bool(cfg.progress))
+        for split in (Split.TRAIN, Split.TEST))
     anchor_file, cache_dir = parts[2], parts[3]
     prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
