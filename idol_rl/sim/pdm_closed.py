@@ -51,6 +51,7 @@ from idol_rl.sim.driver_model import idm_acceleration
 from idol_rl.sim.geometry import boxes_intersect, boxes_intersect_u, segment_intersects_box
 from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, simplify_polylines
 from idol_rl.sim.metrics import route_arclength
+from idol_rl.sim.tracker import box_centre
 
 
 @dataclass(frozen=True)
@@ -153,12 +154,6 @@ def _carry_over(values: torch.Tensor) -> torch.Tensor:
     return torch.where(idx < 0, torch.zeros_like(out), out)
 
 
-def _ego_centre(ego_pose: torch.Tensor) -> torch.Tensor:
-    """[B, 2] the ego's box centre (NAVSIM's ``ego_state.center``) from its rear-axle pose [B, 3]."""
-    heading = ego_pose[:, 2:3]
-    return ego_pose[:, :2] + EGO_REAR_AXLE_TO_CENTER * torch.cat([torch.cos(heading), torch.sin(heading)], -1)
-
-
 def _nearest_per_type(candidates: torch.Tensor, distance: torch.Tensor, cls: torch.Tensor, cfg: IDMConfig) -> torch.Tensor:
     """[B, M] the ``candidates`` [B, M] NAVSIM's ``PDMObjectManager.get_nearest_objects`` keeps:
     per type, the ``cap`` nearest by ``distance`` [B, M] (box centre to the ego's centre).
@@ -212,7 +207,7 @@ def _overlapping_ego(scenes: TensorDictBase, ego_pose: torch.Tensor, dtype) -> t
     obj = scenes["world", "objects"]
     pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
     size = obj["size"].to(dtype)
-    return boxes_intersect(_ego_centre(ego_pose)[:, None], ego_pose[:, 2:3], EGO_LENGTH, EGO_WIDTH, pose[..., :2], pose[..., 2], size[..., 0], size[..., 1])
+    return boxes_intersect(box_centre(ego_pose)[:, None], ego_pose[:, 2:3], EGO_LENGTH, EGO_WIDTH, pose[..., :2], pose[..., 2], size[..., 0], size[..., 1])
 
 
 def _observed_objects(scenes: TensorDictBase, ego_pose: torch.Tensor, cfg: IDMConfig, dtype) -> torch.Tensor:
@@ -223,7 +218,7 @@ def _observed_objects(scenes: TensorDictBase, ego_pose: torch.Tensor, cfg: IDMCo
     overlaps takes its place under the cap before it is ignored."""
     obj = scenes["world", "objects"]
     pose = obj["pose"].to(dtype)[:, :, CURRENT_INDEX]  # [B, M, 3]
-    distance = torch.linalg.vector_norm(pose[..., :2] - _ego_centre(ego_pose)[:, None], dim=-1)  # [B, M]
+    distance = torch.linalg.vector_norm(pose[..., :2] - box_centre(ego_pose)[:, None], dim=-1)  # [B, M]
     seen = obj["valid"][:, :, CURRENT_INDEX] & (distance <= cfg.map_radius)
     seen = _nearest_per_type(seen, distance, obj["class"], cfg)
     if cfg.ignore_initial_overlaps:
