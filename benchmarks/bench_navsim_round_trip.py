@@ -12,28 +12,21 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from idol_rl.data.keys import CURRENT_INDEX, Family, Split
+from idol_rl.data.keys import Family, Split
 from idol_rl.sim import PDMScorer
 from idol_rl.worlds.highway import generate_scene
 from idol_rl.worlds.navsim import SceneFilter, Sizes, export_scenes, iter_scenes
 
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-def plans(scenes):
-    exp = scenes["expert", "trajectory"]
-    v = scenes["world", "ego", "velocity"][:, CURRENT_INDEX, 0]
-    t = torch.arange(1, 9) * 0.5
-    cv = torch.zeros_like(exp)
-    cv[..., 0] = v[:, None] * t
-    left = cv.clone()
-    left[..., 1] = 0.15 * t**2
-    left[..., 2] = 0.3 * t / 4
-    return torch.stack([exp, cv, left, torch.zeros_like(exp), exp * torch.tensor([1.2, 1.0, 1.0])], 1)
+from tests.worlds.navsim.plans import round_trip_plans  # noqa: E402
 
 
 def route_ahead(route) -> float:
@@ -60,7 +53,7 @@ def main() -> None:
     for version in ("v1", "v2"):
         scorer = PDMScorer(version)
         key = scorer.aggregate_key
-        p = plans(a)
+        p = round_trip_plans(a)
         ra, rb, rs = scorer(a, p), scorer(b, p), scorer(swapped, p)
         diff = (ra[key] - rb[key]).abs()
         moved = {m: [round(float(x), 4) for x in (ra[m] - rb[m]).abs().amax(1)] for m in scorer.metric_keys

@@ -13,6 +13,7 @@ import torch
 
 from idol_rl.data import validate
 from idol_rl.data.keys import CURRENT_INDEX, PLAN_STRIDE
+from tests.worlds.navsim.plans import round_trip_plans
 
 FRAME_STEPS = torch.arange(14) * PLAN_STRIDE  # log steps of the 2 Hz frames (t = -1.5 .. 5.0 s)
 EXACT = 1e-4  # m, rad, m/s: float32 values through float64 global UTM coordinates and back
@@ -161,20 +162,6 @@ def test_route_is_derived_as_pdm_closed_derives_it(highway_scenes, read_back):
             assert abs(lb.length - la.length) < 1.0, (lb.length, la.length)
 
 
-def _plans(scenes):
-    """Five plans per scene [B, 5, 8, 3]: the expert, constant velocity, a left drift, a stop,
-    the expert stretched by 20 %."""
-    exp = scenes["expert", "trajectory"]
-    v = scenes["world", "ego", "velocity"][:, CURRENT_INDEX, 0]
-    t = torch.arange(1, 9) * 0.5
-    cv = torch.zeros_like(exp)
-    cv[..., 0] = v[:, None] * t
-    left = cv.clone()
-    left[..., 1] = 0.15 * t**2
-    left[..., 2] = 0.3 * t / 4
-    return torch.stack([exp, cv, left, torch.zeros_like(exp), exp * torch.tensor([1.2, 1.0, 1.0])], 1)
-
-
 @pytest.mark.parametrize("version", ["v1", "v2"])
 def test_pdms_of_plans_on_read_back_scenes(highway_scenes, read_back, version):
     """Scores of five plans per scene on the read-back scenes. Every difference comes from the
@@ -186,7 +173,7 @@ def test_pdms_of_plans_on_read_back_scenes(highway_scenes, read_back, version):
     from idol_rl.sim import PDMScorer
 
     scorer = PDMScorer(version)
-    plans = _plans(highway_scenes)
+    plans = round_trip_plans(highway_scenes)
     a, b = scorer(highway_scenes, plans), scorer(read_back, plans)
     swapped = highway_scenes.clone()
     swapped["world", "route"] = read_back["world", "route"].clone()
