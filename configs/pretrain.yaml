@@ -40,6 +40,7 @@ train:
   steps: 300
   lr: 2.0e-4                     # AdamW, the paper's lr (trainable at 300 steps thanks to init below)
   reward_lr: 2.0e-3              # lr of the reward model (heads, path features, per-anchor priors); null: lr
+  planning_lr: null              # lr of the planning decoder (offset head, offset imitation head); null: lr
   weight_decay: 1.0e-4
   warmup_steps: 10
   min_lr_ratio: 0.1              # cosine decay to lr x this

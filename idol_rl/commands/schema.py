@@ -65,6 +65,7 @@ class Schedule:
 class PretrainTrain(Schedule):
     lr: float = _float(gt=0.0)
     reward_lr: float | None = field(default=MISSING, metadata={"gt": 0.0})
+    planning_lr: float | None = field(default=MISSING, metadata={"gt": 0.0})
 
 
 @dataclass

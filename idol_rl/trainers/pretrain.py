@@ -286,21 +286,29 @@ def _fit_prior_and_readout(evidence: torch.Tensor, labels: torch.Tensor, valid: 
 
 def reward_lr_groups(planner: IDOLPlanner, train: DictConfig) -> list[dict]:
     """AdamW groups: the reward model (heads, their features and per-anchor priors) at
-    ``train.reward_lr`` (null: ``train.lr``), everything else at ``train.lr``.
+    ``train.reward_lr`` (null: ``train.lr``), the planning decoder (offsets and the offset
+    imitation head) at ``train.planning_lr`` (null: ``train.lr``), everything else at
+    ``train.lr``.
 
-    Why a group of its own: AdamW moves each weight by about lr per step, so in a few hundred
+    Why groups of their own: AdamW moves each weight by about lr per step, so in a few hundred
     steps at the paper's lr no weight moves by more than ~lr x steps. The per-anchor priors
     are close to right on most scenes; what the heads have to learn is the scene-dependent
     deviation from them (a few logits where a turning anchor is on the road), which at that
-    budget they cannot reach while the perception trunk would be disturbed by a larger lr."""
-    reward = list(planner.reward.parameters())
-    ids = {id(p) for p in reward}
-    rest = [p for p in planner.parameters() if id(p) not in ids]
+    budget they cannot reach while the perception trunk would be disturbed by a larger lr.
+    The offset head starts at zero (``init.zero_offsets``) and has to reach offsets of metres."""
     lr = float(train.lr)
-    reward_lr = lr if train.reward_lr is None else float(train.reward_lr)
-    if reward_lr <= 0:
-        raise ValueError(f"train.reward_lr must be positive (or null for train.lr), got {train.reward_lr}")
-    return [{"params": rest, "lr": lr}, {"params": reward, "lr": reward_lr}]
+    groups = []
+    taken: set[int] = set()
+    for name, module in (("reward_lr", planner.reward), ("planning_lr", planner.planning)):
+        value = train.get(name)
+        group_lr = lr if value is None else float(value)
+        if group_lr <= 0:
+            raise ValueError(f"train.{name} must be positive (or null for train.lr), got {value}")
+        params = list(module.parameters())
+        taken |= {id(p) for p in params}
+        groups.append({"params": params, "lr": group_lr})
+    rest = [p for p in planner.parameters() if id(p) not in taken]
+    return [{"params": rest, "lr": lr}, *groups]
 
 
 def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> Evaluation:

@@ -237,10 +237,14 @@ def test_reward_lr_groups():
     from idol_rl.trainers.pretrain import reward_lr_groups
 
     planner = IDOLPlanner.from_config("idol_small", torch.zeros(16, 8, 3))
-    trunk, reward = reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": 2e-3}))
-    assert (trunk["lr"], reward["lr"]) == (2e-4, 2e-3)
+    cfg = {"lr": 2e-4, "reward_lr": 2e-3, "planning_lr": 1e-3}
+    trunk, reward, planning = reward_lr_groups(planner, OmegaConf.create(cfg))
+    assert (trunk["lr"], reward["lr"], planning["lr"]) == (2e-4, 2e-3, 1e-3)
     assert {id(p) for p in reward["params"]} == {id(p) for p in planner.reward.parameters()}
-    assert len(trunk["params"]) + len(reward["params"]) == len(list(planner.parameters()))
-    assert reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": None}))[1]["lr"] == 2e-4
-    with pytest.raises(ValueError, match="reward_lr"):
-        reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": 0.0}))
+    assert {id(p) for p in planning["params"]} == {id(p) for p in planner.planning.parameters()}
+    assert len(trunk["params"]) + len(reward["params"]) + len(planning["params"]) == len(list(planner.parameters()))
+    nulls = reward_lr_groups(planner, OmegaConf.create({"lr": 2e-4, "reward_lr": None, "planning_lr": None}))
+    assert [g["lr"] for g in nulls] == [2e-4, 2e-4, 2e-4]
+    for key in ("reward_lr", "planning_lr"):
+        with pytest.raises(ValueError, match=key):
+            reward_lr_groups(planner, OmegaConf.create({**cfg, key: 0.0}))
