@@ -2,7 +2,7 @@
 
 * LiDAR: ``<log>/MergedPointCloud/<token>.pcd``, binary PCD with the six float32 fields of
   OpenScene's merged clouds (x, y, z, intensity, ring, lidar_info; NAVSIM's LidarIndex);
-  the last three are 0 for points that have none.
+  the last three are 0 for points that have none. Read by :func:`idol_rl.sensors.files.read_pcd`.
 * Cameras: ``<log>/<CAM>/<token>.jpg``. Every frame's ``cams`` lists NAVSIM's eight cameras
   (its ``Cameras.from_camera_dict`` reads all eight keys); those a renderer does not provide
   carry placeholder calibration (identity rotation and intrinsics, zero translation, no
@@ -48,19 +48,6 @@ def write_pcd(path: Path, points: np.ndarray) -> None:
               f"SIZE {' '.join(['4'] * n)}\nTYPE {' '.join(['F'] * n)}\nCOUNT {' '.join(['1'] * n)}\n"
               f"WIDTH {len(data)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(data)}\nDATA binary\n")
     atomic_write(path, lambda f: (f.write(header.encode("ascii")), f.write(data.tobytes())))
-
-
-def read_pcd(path: Path) -> np.ndarray:
-    """The fields [N, F] (float32) of a binary PCD written by :func:`write_pcd`."""
-    raw = Path(path).read_bytes()
-    end = raw.index(b"DATA binary\n") + len(b"DATA binary\n")
-    header = dict(line.split(" ", 1) for line in raw[:end].decode("ascii").splitlines() if line and not line.startswith("#"))
-    fields = header["FIELDS"].split()
-    n = int(header["POINTS"])
-    body = np.frombuffer(raw[end:], np.float32)
-    if body.size != n * len(fields):
-        raise ValueError(f"PCD '{path}': {body.size} values for {n} points x {len(fields)} fields (truncated?)")
-    return body.reshape(n, len(fields))
 
 
 def write_frame_blobs(renderer, scene, blobs: Path, lidar_rel: str, camera_rel: dict[str, str]) -> None:

@@ -14,22 +14,22 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from idol_rl.sensors.files import LIDAR, SENSORS, SensorFileError
 from idol_rl.worlds.navsim.layout import NUM_HISTORY_FRAMES
 
 #: the cameras TransFuser reads (with the LiDAR), of the current frame
-CHECKED_CAMERAS = ("CAM_L0", "CAM_F0", "CAM_R0")
+CHECKED_CAMERAS = tuple(s for s in SENSORS if s != LIDAR)
 
-
-class SensorFileError(FileNotFoundError):
-    """A scene's frame names a sensor file that is missing or empty; the message names it."""
+__all__ = ["CHECKED_CAMERAS", "SensorFileError", "check_sensor_files", "sensor_files"]
 
 
 def sensor_files(frames: list[dict]) -> list[tuple[str, str, str]]:
     """(frame token, sensor, relative path) of the current frame's LiDAR and
-    :data:`CHECKED_CAMERAS` files; a sensor the frame does not name counts, with path ''."""
+    :data:`CHECKED_CAMERAS` files (the order of :data:`idol_rl.sensors.files.SENSORS`); a
+    sensor the frame does not name counts, with path ''."""
     frame = frames[NUM_HISTORY_FRAMES - 1]
     cams = frame.get("cams") or {}
-    out = [(str(frame["token"]), "lidar", str(frame.get("lidar_path") or ""))]
+    out = [(str(frame["token"]), LIDAR, str(frame.get("lidar_path") or ""))]
     for cam in CHECKED_CAMERAS:
         entry = cams.get(cam)
         out.append((str(frame["token"]), cam, str(entry.get("data_path") or "") if isinstance(entry, dict) else ""))

@@ -165,8 +165,8 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
     import numpy as np
 
     from idol_rl.sensors.camera import render_camera
+    from idol_rl.sensors.files import read_pcd
     from idol_rl.sensors.lidar import simulate_lidar
-    from idol_rl.worlds.navsim.blobs import read_pcd
 
     data = tmp_path / "one"
     save_scenes(highway_scenes[:1], data, {"world": "highway", "split": "test"})
@@ -177,9 +177,10 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
     blobs = root / "sensor_blobs" / "test"
     scene = highway_scenes[0]
     for k in (3,):  # the current frame
-        points = read_pcd(blobs / frames[k]["lidar_path"])
+        cloud = read_pcd(blobs / frames[k]["lidar_path"])
         expected = simulate_lidar(scene, None, 5 * k).returns().numpy()
-        assert points.shape == (len(expected), 6) and np.array_equal(points[:, :3], expected)
+        assert cloud.names == ("x", "y", "z", "intensity", "ring", "lidar_info") and cloud.values.shape == (len(expected), 6)
+        assert np.array_equal(cloud.xyz(), expected)
         image = render_camera(scene, None, 5 * k).permute(1, 2, 0).numpy()
         left = cv2.imread(str(blobs / frames[k]["cams"]["CAM_L0"]["data_path"]))[..., ::-1]
         front = cv2.imread(str(blobs / frames[k]["cams"]["CAM_F0"]["data_path"]))[..., ::-1]
