@@ -159,13 +159,14 @@ def test_anchors_cache_features_and_validate_run_on_navsim_scenes(export_root, t
 
 def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_path, capsys):
     """sensor_blobs=true: the current frame's LiDAR sweep (PCD, the simulated returns) and
-    three front views (JPEG, the stitched render cut in three) exist, and a read with
+    three front views (JPEG, the stitched render cut in three, each inside the border TransFuser
+    crops away) exist, and a read with
     world.sensors=require accepts them."""
     import cv2
     import numpy as np
 
     from idol_rl.sensors.camera import render_camera
-    from idol_rl.sensors.files import read_pcd
+    from idol_rl.sensors.files import CROP_ROWS, CROP_SIDE, read_pcd
     from idol_rl.sensors.lidar import simulate_lidar
 
     data = tmp_path / "one"
@@ -184,10 +185,14 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
         image = render_camera(scene, None, 5 * k).permute(1, 2, 0).numpy()
         left = cv2.imread(str(blobs / frames[k]["cams"]["CAM_L0"]["data_path"]))[..., ::-1]
         front = cv2.imread(str(blobs / frames[k]["cams"]["CAM_F0"]["data_path"]))[..., ::-1]
-        assert left.shape[:2] == (256, 341) and front.shape[:2] == (256, 342)
-        assert np.abs(front.astype(int) - image[:, 341:683].astype(int)).mean() < 3  # JPEG quality 95
+        # each view inside TransFuser's crop border: 28 rows top and bottom, 416 columns each side of L0 / R0
+        assert left.shape[:2] == (256 + 2 * CROP_ROWS, 341 + 2 * CROP_SIDE) and front.shape[:2] == (256 + 2 * CROP_ROWS, 342)
+        inner = front[CROP_ROWS:-CROP_ROWS]
+        assert np.abs(inner.astype(int) - image[:, 341:683].astype(int)).mean() < 3  # JPEG quality 95
         intrinsic = frames[k]["cams"]["CAM_F0"]["cam_intrinsic"]
-        assert abs(intrinsic[0, 2] - 171) < 1e-9 and abs(intrinsic[0, 0] - 171 / np.tan(np.radians(25))) < 1e-9
+        assert abs(intrinsic[0, 2] - 171) < 1e-9 and abs(intrinsic[1, 2] - (CROP_ROWS + 128)) < 1e-9
+        assert abs(intrinsic[0, 0] - 171 / np.tan(np.radians(25))) < 1e-9
+        assert abs(frames[k]["cams"]["CAM_L0"]["cam_intrinsic"][0, 2] - (CROP_SIDE + 341 / 2)) < 1e-9
     assert not (blobs / frames[2]["lidar_path"]).exists()  # other frames: none (TransFuser reads the current one)
     assert not (blobs / frames[3]["cams"]["CAM_B0"]["data_path"]).exists()  # nor the five cameras not rendered
     assert main(["generate", "world=navsim", f"world.data_root={root}", f"world.maps_root={root / 'maps'}", "split=test",
