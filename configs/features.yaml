@@ -4,6 +4,9 @@
 #   idol-rl features dataset=runs/datasets/highway_train
 # Sizes are the paper's (NAVSIM TransFuser); for model/idol_small use
 #   camera.size=[32,128] lidar.pixels_per_m=1.0 bev.resolution_m=1.0
+# NAVSIM scenes (`idol-rl generate world=navsim`): camera and LiDAR from their JPEG / PCD files
+# (TransFuser's crop, stitch and histogram: README "The NAVSIM world"); partial downloads:
+#   source.missing=synthetic
 dataset: ???          # dataset folder written by `idol-rl generate`
 overwrite: false      # replace an existing DATASET/features
 progress: true        # tqdm progress bar
@@ -43,3 +46,7 @@ bev:
   centerline_width_m: 0.5
   future_steps: 4                 # U, as model world_model.steps
   object_classes: [5, 6, 5, 4, 4, 4, 4]   # BEV class of vehicle, pedestrian, bicycle, cone, barrier, czone sign, generic
+
+source:
+  camera_lidar: auto              # synthetic (rendered from the scene) | files (the NAVSIM JPEG / PCD files the scenes name) | auto (files for world=navsim datasets, else synthetic)
+  missing: error                  # with files, a scene whose files are missing or unreadable: error (naming them) | synthetic (rendered, listed in the manifest)

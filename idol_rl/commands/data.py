@@ -193,7 +193,7 @@ def features(cfg: DictConfig) -> int:
     from idol_rl.commands.schema import Features, check_config
     from idol_rl.sensors.features import build_feature_cache, sensor_config
 
-    check_config(cfg, Features, groups=("lidar", "camera", "bev"))
+    check_config(cfg, Features, groups=("lidar", "camera", "bev", "source"))
     sensors = sensor_config(cfg)
     out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
                                         workers=int(cfg.workers))
@@ -201,5 +201,8 @@ def features(cfg: DictConfig) -> int:
     rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
     print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "
           f"renders per second per process: {rates})")
+    fell = manifest["synthetic_fallback"]["count"]
+    print(f"camera and LiDAR: {manifest['camera_lidar_source']}"
+          + (f" ({fell} scenes synthetic, source.missing=synthetic: listed in the manifest)" if fell else ""))
     print(f"wrote {out}")
     return 0

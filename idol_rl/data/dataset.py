@@ -266,9 +266,10 @@ def staged_dataset(out: Path, *, overwrite: bool):
                          derived=DERIVED)
 
 
-def write_dataset_manifest(folder: Path, manifest: dict[str, Any]) -> dict[str, Any]:
-    """The manifest of the dataset being built in ``folder``, with the format and the file table."""
-    return write_manifest(folder, {**manifest, "format_version": FORMAT_VERSION}, [SCENES])
+def write_dataset_manifest(folder: Path, manifest: dict[str, Any], extra: Iterable[str] = ()) -> dict[str, Any]:
+    """The manifest of the dataset being built in ``folder``, with the format and the file
+    table (of the scenes and the files ``extra`` written beside them)."""
+    return write_manifest(folder, {**manifest, "format_version": FORMAT_VERSION}, [SCENES, *extra])
 
 
 def load_manifest(path: str | os.PathLike) -> dict[str, Any]:

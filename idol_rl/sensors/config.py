@@ -168,6 +168,36 @@ class BEVConfig:
                 int(round((self.y_range_m[1] - self.y_range_m[0]) / self.resolution_m)))
 
 
+#: where ("obs", "camera") and ("obs", "lidar") come from (SourceConfig.camera_lidar)
+SOURCES = ("auto", "synthetic", "files")
+#: what a scene whose sensor files are missing or unreadable gets (SourceConfig.missing)
+ON_MISSING = ("error", "synthetic")
+
+
+@dataclass(frozen=True)
+class SourceConfig:
+    """Where the feature cache takes the camera and the LiDAR from; the BEV targets are always
+    drawn from the scene's map and objects (NAVSIM's ``compute_targets`` draws them from the
+    map and the annotations, which a scene read from NAVSIM carries).
+
+    ``camera_lidar``: ``synthetic`` renders them from the scene tensors (the ``camera`` and
+    ``lidar`` blocks); ``files`` reads the JPEG / PCD files the scenes' NAVSIM frames name
+    (datasets of ``idol-rl generate world=navsim``: :mod:`idol_rl.sensors.files`; only
+    ``camera.size`` and the histogram fields of ``lidar`` apply); ``auto`` is ``files`` for a
+    dataset of world ``navsim`` and ``synthetic`` otherwise, and reads an existing cache of
+    either source. ``missing``: with files, a scene whose files are missing or unreadable is
+    an ``error`` naming them, or gets ``synthetic`` features (the cache's manifest lists it).
+    """
+
+    camera_lidar: str = "auto"  #: auto | synthetic | files
+    missing: str = "error"  #: error | synthetic
+
+    def validate(self) -> SourceConfig:
+        _require(self.camera_lidar in SOURCES, f"source.camera_lidar must be one of {list(SOURCES)}, got {self.camera_lidar!r}")
+        _require(self.missing in ON_MISSING, f"source.missing must be one of {list(ON_MISSING)}, got {self.missing!r}")
+        return self
+
+
 @dataclass(frozen=True)
 class SensorConfig:
     """Everything the feature cache renders."""
@@ -175,9 +205,11 @@ class SensorConfig:
     lidar: LidarConfig = field(default_factory=LidarConfig)
     camera: CameraConfig = field(default_factory=CameraConfig)
     bev: BEVConfig = field(default_factory=BEVConfig)
+    source: SourceConfig = field(default_factory=SourceConfig)
 
     def validate(self) -> SensorConfig:
         self.lidar.validate()
         self.camera.validate()
         self.bev.validate()
+        self.source.validate()
         return self

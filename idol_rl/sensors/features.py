@@ -11,6 +11,10 @@ Entries: ("obs", "camera") [N, 3, H_cam, W_cam] uint8, ("obs", "lidar") [N, 1, H
 ("target", "bev_semantic") [N, H_bev, W_bev], ("target", "bev_semantic_future")
 [N, U, H_bev, W_bev] (expert ego box) and ("target", "bev_scene_future") [N, U, H_bev, W_bev]
 (the same scene layers without the ego, for :func:`idol_rl.sensors.bev.stamp_ego`), int64.
+Camera and LiDAR are rendered from the scene tensors or read from the NAVSIM sensor files
+the scenes name (``source`` block: :class:`idol_rl.sensors.config.SourceConfig`,
+:mod:`idol_rl.sensors.files`); the manifest records which (``camera_lidar_source``) and the
+scenes that fell back to synthetic ones (``synthetic_fallback``).
 The folder is written under a temporary name and renamed into place; the manifest records
 the size and SHA-256 of every file of ``tensors/`` (checked as for datasets:
 :mod:`idol_rl.data.dataset`).
@@ -43,8 +47,9 @@ from idol_rl.data.validate import validate
 from idol_rl.data.workers import ordered_map
 from idol_rl.sensors.bev import bev_targets
 from idol_rl.sensors.camera import render_camera
-from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
+from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError, SourceConfig
 from idol_rl.sensors.ego_status import ego_status
+from idol_rl.sensors.files import SceneFiles, SensorFileError, load_sensor_files, read_scene_features
 from idol_rl.sensors.grid import check_single_scene
 from idol_rl.sensors.lidar import render_lidar
 
@@ -53,23 +58,32 @@ MANIFEST = "manifest.json"
 TENSORS = "tensors"
 FORMAT_VERSION = 2  # 2: the manifest records every file's size and SHA-256
 SENSORS = ("camera", "lidar", "bev")
+BLOCKS = ("lidar", "camera", "bev", "source")  #: the blocks of configs/features.yaml that make a SensorConfig
+FALLBACK_REASONS = 20  #: reasons the manifest keeps of the scenes that fell back to synthetic features
 
 
-def render_features(scene: TensorDictBase, cfg: SensorConfig | None = None, timings: dict[str, float] | None = None) -> TensorDict:
-    """Render every sensor entry of one scene (batch size []); ``timings`` (if given)
-    accumulates the seconds spent per sensor ("camera", "lidar", "bev")."""
+def render_features(scene: TensorDictBase, cfg: SensorConfig | None = None, timings: dict[str, float] | None = None,
+                    files: SceneFiles | None = None) -> TensorDict:
+    """Render every sensor entry of one scene (batch size []); with ``files`` the camera and
+    LiDAR are read from them (:func:`idol_rl.sensors.files.read_scene_features`), the BEV
+    targets still drawn from the scene. ``timings`` (if given) accumulates the seconds spent
+    per sensor ("camera", "lidar", "bev")."""
     cfg = (cfg or SensorConfig()).validate()
     check_single_scene(scene, "render_features")
     clock = {} if timings is None else timings
-    t0 = time.perf_counter()
-    camera = render_camera(scene, cfg.camera)
-    t1 = time.perf_counter()
-    lidar = render_lidar(scene, cfg.lidar)
+    if files is not None:
+        camera, lidar = read_scene_features(files, cfg.camera, cfg.lidar, clock)
+    else:
+        t0 = time.perf_counter()
+        camera = render_camera(scene, cfg.camera)
+        t1 = time.perf_counter()
+        lidar = render_lidar(scene, cfg.lidar)
+        t2 = time.perf_counter()
+        for name, dt in (("camera", t1 - t0), ("lidar", t2 - t1)):
+            clock[name] = clock.get(name, 0.0) + dt
     t2 = time.perf_counter()
     bev = bev_targets(scene, cfg.bev)
-    t3 = time.perf_counter()
-    for name, dt in zip(SENSORS, (t1 - t0, t2 - t1, t3 - t2), strict=True):
-        clock[name] = clock.get(name, 0.0) + dt
+    clock["bev"] = clock.get("bev", 0.0) + time.perf_counter() - t2
     return TensorDict({
         "obs": {"camera": camera, "lidar": lidar},
         "target": {"bev_semantic": bev["bev_semantic"], "bev_semantic_future": bev["bev_semantic_future"],
@@ -90,18 +104,65 @@ def features_path(dataset: str | os.PathLike) -> Path:
     return Path(dataset) / FEATURES
 
 
-def _render_chunk(task: tuple[str, str, SensorConfig, list[int]]) -> tuple[int, dict[str, float]]:
-    """Worker: render scenes ``indices`` of a dataset straight into the shared memory-mapped storage."""
+def camera_lidar_source(cfg: SensorConfig, dataset_manifest: dict[str, Any]) -> str:
+    """``files`` or ``synthetic``: what ``cfg.source.camera_lidar`` means for a dataset
+    (``auto``: files for world ``navsim``)."""
+    chosen = cfg.source.camera_lidar
+    if chosen == "auto":
+        return "files" if dataset_manifest.get("world") == "navsim" else "synthetic"
+    return chosen
+
+
+def scene_files(dataset: Path, cfg: SensorConfig, dataset_manifest: dict[str, Any],
+                n: int) -> tuple[str, list[SceneFiles | None], dict[int, str]]:
+    """The source of a cache of ``dataset``, each scene's files (None: synthetic) and the
+    scenes that fall back (index -> why). With files, scenes whose files are missing or empty
+    are an error naming the first and the count, or (``source.missing=synthetic``) fall back."""
+    source = camera_lidar_source(cfg, dataset_manifest)
+    if source == "synthetic":
+        return source, [None] * n, {}
+    files = load_sensor_files(dataset, n)
+    missing = {i: f.missing() for i, f in enumerate(files)}
+    missing = {i: m for i, m in missing.items() if m}
+    if missing and cfg.source.missing == "error":
+        i, [(sensor, path), *_] = next(iter(missing.items()))
+        count = sum(len(m) for m in missing.values())
+        raise SensorFileError(f"{count} sensor file(s) of {len(missing)} of the {n} scenes of '{dataset}' are missing or empty, "
+                              f"first: scene {files[i].token} {sensor} '{path}' (source.missing=synthetic renders those scenes' "
+                              "camera and LiDAR from the scene tensors; source.camera_lidar=synthetic renders every scene's)")
+    why = {i: "missing or empty: " + ", ".join(f"{sensor} '{path}'" for sensor, path in m) for i, m in missing.items()}
+    return source, [None if i in missing else f for i, f in enumerate(files)], why
+
+
+def _features_of(scene: TensorDictBase, cfg: SensorConfig, files: SceneFiles | None, timings: dict[str, float]) -> tuple[TensorDict, str | None]:
+    """One scene's features and, when its files could not be read and ``source.missing`` is
+    ``synthetic``, why it fell back (else None)."""
+    if files is not None:
+        try:
+            return render_features(scene, cfg, timings, files), None
+        except SensorFileError as err:
+            if cfg.source.missing == "error":
+                raise
+            return render_features(scene, cfg, timings), str(err)
+    return render_features(scene, cfg, timings), None
+
+
+def _render_chunk(task: tuple[str, str, SensorConfig, list[int], list[SceneFiles | None]]) -> tuple[int, dict[str, float], dict[int, str]]:
+    """Worker: render scenes ``indices`` of a dataset straight into the shared memory-mapped
+    storage; returns the count, the timings and the scenes whose files fell back (index -> why)."""
     import torch
 
-    dataset, tensors, cfg, indices = task
+    dataset, tensors, cfg, indices, files = task
     torch.set_num_threads(1)
     scenes = load_scenes(dataset, check=False)
     storage = TensorDict.load_memmap(tensors)  # writable: each worker fills its own rows
     timings: dict[str, float] = {}
-    for i in indices:
-        storage[i] = render_features(scenes[i], cfg, timings)
-    return len(indices), timings
+    fallback = {}
+    for i, f in zip(indices, files, strict=True):
+        storage[i], why = _features_of(scenes[i], cfg, f, timings)
+        if why is not None:
+            fallback[i] = why
+    return len(indices), timings, fallback
 
 
 def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *, overwrite: bool = False,
@@ -112,35 +173,47 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
     With ``workers > 1`` the scenes are rendered by that many spawned processes, each
     writing its rows of the memory-mapped storage; the result does not depend on it.
     Returns the folder and its manifest, which holds the sensor configuration, the source
-    dataset's world, split, seed and scene count, and renders per second per sensor (summed
-    over processes: per-process rates).
+    dataset's world, split, seed and scene count, where camera and LiDAR came from
+    (``camera_lidar_source``: files or synthetic, ``cfg.source``) and the scenes that fell
+    back to synthetic ones (``synthetic_fallback``), and renders per second per sensor
+    (summed over processes: per-process rates).
+
+    Raises:
+        SensorFileError: with files, naming the first missing or unreadable file, its scene's
+            token and the count (unless ``source.missing=synthetic``); nothing is written.
     """
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     cfg = (cfg or SensorConfig()).validate()
     dataset = Path(dataset)
-    source = load_manifest(dataset)
+    dataset_manifest = load_manifest(dataset)
     scenes = load_scenes(dataset)
     out = features_path(dataset)
     n = int(scenes.shape[0])
+    source, files, fallback = scene_files(dataset, cfg, dataset_manifest, n)
     timings: dict[str, float] = {}
     with staged_folder(out, overwrite=overwrite, what="feature cache", payload=(TENSORS,)) as tmp:
         start = time.perf_counter()
-        first = render_features(scenes[0], cfg, timings)  # its shapes lay out the storage
+        first, why = _features_of(scenes[0], cfg, files[0], timings)  # its shapes lay out the storage
+        if why is not None:
+            fallback[0] = why
         storage = first.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
         storage[0] = first
         bar = tqdm(total=n, initial=1, disable=not progress, desc="features")
         if workers == 1 or n == 1:
             for i in range(1, n):
-                storage[i] = render_features(scenes[i], cfg, timings)
+                storage[i], why = _features_of(scenes[i], cfg, files[i], timings)
+                if why is not None:
+                    fallback[i] = why
                 bar.update()
         else:
             step = max(1, min(8, -(-(n - 1) // workers)))  # at most 8 scenes per task: progress without much overhead
             chunks = [list(range(a, min(a + step, n))) for a in range(1, n, step)]
-            tasks = [(str(dataset), str(tmp / TENSORS), cfg, c) for c in chunks]
-            for done, t in ordered_map(_render_chunk, tasks, workers):
+            tasks = [(str(dataset), str(tmp / TENSORS), cfg, c, [files[i] for i in c]) for c in chunks]
+            for done, t, fell in ordered_map(_render_chunk, tasks, workers):
                 for k, v in t.items():
                     timings[k] = timings.get(k, 0.0) + v
+                fallback.update(fell)
                 bar.update(done)
         bar.close()
         elapsed = time.perf_counter() - start
@@ -149,8 +222,11 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
         manifest = write_manifest(tmp, {
             "format_version": FORMAT_VERSION,
             "num_scenes": n,
-            "source": {k: source.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
+            "source": {k: dataset_manifest.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
             "sensors": sensor_config_dict(cfg),
+            "camera_lidar_source": source,
+            "synthetic_fallback": {"count": len(fallback), "scenes": sorted(fallback),
+                                   "reasons": {str(i): fallback[i] for i in sorted(fallback)[:FALLBACK_REASONS]}},
             "keys": keys,
             "workers": int(workers),
             "seconds": {**{k: round(v, 4) for k, v in timings.items()}, "total": round(elapsed, 4)},
@@ -181,6 +257,11 @@ def load_features(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *
         raise DatasetError(f"'{file}' holds {manifest['num_scenes']} scenes, the dataset '{dataset}' has {expected}")
     if cfg is not None:
         recorded, wanted = _recorded_sensors(manifest["sensors"]), sensor_config_dict(cfg)
+        recorded.pop("source", None), wanted.pop("source")  # compared as the source it resolved to, below
+        chosen, made = cfg.source.camera_lidar, manifest.get("camera_lidar_source", "synthetic")
+        if chosen != "auto" and chosen != made:
+            raise DatasetError(f"'{file}' holds {made} camera and LiDAR features, source.camera_lidar={chosen} was requested; "
+                               "rebuild it with overwrite=true")
         if recorded != wanted:
             diff = sorted(f"{block}.{k}" for block in wanted for k in wanted[block]
                           if recorded.get(block, {}).get(k, object()) != wanted[block][k])
@@ -219,25 +300,26 @@ def _block(cls, given: dict, name: str):
 
 
 def configured_sensors(overrides: list[str] | tuple[str, ...] = ()) -> SensorConfig:
-    """The sensor settings of ``configs/features.yaml`` (the ``lidar``, ``camera`` and ``bev``
-    blocks) with dotted ``key=value`` overrides, e.g. a model's sizes
+    """The sensor settings of ``configs/features.yaml`` (the ``lidar``, ``camera``, ``bev`` and
+    ``source`` blocks) with dotted ``key=value`` overrides, e.g. a model's sizes
     (:func:`idol_rl.trainers.common.sensor_overrides`); an unknown key is an error. What
     ``idol-rl features`` renders with the same overrides."""
     from idol_rl.paths import config_dir
 
     file = OmegaConf.load(config_dir() / "features.yaml")
-    blocks = OmegaConf.create({k: file[k] for k in SENSORS})
+    blocks = OmegaConf.create({k: file[k] for k in BLOCKS})
     OmegaConf.set_struct(blocks, True)
     blocks.merge_with_dotlist(list(overrides))
     return sensor_config(blocks)
 
 
 def sensor_config(cfg: DictConfig | dict) -> SensorConfig:
-    """A SensorConfig from a mapping with ``lidar``, ``camera`` and ``bev`` blocks (every
-    field must be given: configs/features.yaml)."""
+    """A SensorConfig from a mapping with ``lidar``, ``camera``, ``bev`` and ``source`` blocks
+    (every field must be given: configs/features.yaml)."""
     given = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else dict(cfg)
     return SensorConfig(
         lidar=_block(LidarConfig, given["lidar"], "lidar"),
         camera=_block(CameraConfig, given["camera"], "camera"),
         bev=_block(BEVConfig, given["bev"], "bev"),
+        source=_block(SourceConfig, given["source"], "source"),
     ).validate()

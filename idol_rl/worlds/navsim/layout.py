@@ -4,7 +4,7 @@ Layout (OpenScene logs and nuPlan maps, as NAVSIM's dataloader and nuplan-devkit
 GPKGMapsDB find them)::
 
     <data_root>/navsim_logs/<split>/<log_name>.pkl     a list of frame dicts at 2 Hz
-    <data_root>/sensor_blobs/<split>/<log_name>/...     cameras and LiDAR (not read yet)
+    <data_root>/sensor_blobs/<split>/<log_name>/...     cameras and LiDAR (read by the feature cache)
     <maps_root>/nuplan-maps-v1.0.json                  {location: {"version": ..., ...}}
     <maps_root>/<location>/<version>/map.gpkg          the vector map of one city
 
@@ -25,8 +25,9 @@ Frame dict fields read here (units and frames):
   ``gt_velocity_3d`` [N, 3] (m/s, ego frame), ``instance_tokens`` [N] (unique per frame),
   ``track_tokens`` [N] (one per object across frames);
 * ``lidar_path``, ``cams`` (paths into sensor_blobs, relative, and the cameras'
-  calibration; the reader checks the files exist with ``world.sensors=require`` and reads
-  nothing from them yet).
+  calibration; the reader records the current frame's LiDAR and front-camera paths in the
+  dataset's ``sensor_files.json``, checks the files exist with ``world.sensors=require``,
+  and the feature cache reads them: :mod:`idol_rl.sensors.files`).
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ dataset, in log-name then frame order).
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 import time
 from collections.abc import Iterator
@@ -29,11 +30,12 @@ from idol_rl.data import dataset as D
 from idol_rl.data import keys as K
 from idol_rl.data.keys import SCENE_KEYS, DrivingCommand, Split
 from idol_rl.data.validate import validate
+from idol_rl.sensors.files import SENSOR_FILES, sensor_files_record
 from idol_rl.worlds.navsim import layout as L
 from idol_rl.worlds.navsim.logs import LogError, SceneFilter, SceneRef, cut_scenes, load_log, log_files
 from idol_rl.worlds.navsim.map_file import MapFileError
 from idol_rl.worlds.navsim.map_reader import MapDataError, NavsimMap, Sizes, find_map
-from idol_rl.worlds.navsim.sensors import SensorFileError, check_sensor_files
+from idol_rl.worlds.navsim.sensors import SensorFileError, check_sensor_files, sensor_files
 from idol_rl.worlds.navsim.tracks import CURRENT_FRAME, ego_log, object_tracks
 
 WORLD_VERSION = "navsim-1"
@@ -174,7 +176,9 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
     validated scenes, memory-mapped, a manifest with the file table, renamed into place once
     complete). The manifest lists the tokens read and every skipped log / scene with why.
     Scenes stream to disk in chunks of :data:`CHUNK_SCENES` (memory stays flat), then into
-    the dataset's memory-mapped storage."""
+    the dataset's memory-mapped storage. ``sensor_files.json`` (in the file table) names each
+    scene's current-frame LiDAR and front-camera files under the split's sensor_blobs folder,
+    for the feature cache (:mod:`idol_rl.sensors.files`); the scene tensors hold no strings."""
     if data_root in (None, "") or maps_root in (None, ""):
         raise ValueError("world.data_root and world.maps_root must be set (or the environment variables "
                          "OPENSCENE_DATA_ROOT and NUPLAN_MAPS_ROOT)")
@@ -183,7 +187,7 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
     report = ReadReport()
     out = Path(out)
     with D.staged_dataset(out, overwrite=overwrite) as tmp:
-        chunks, pending, tokens, logs = [], [], [], []
+        chunks, pending, tokens, logs, files = [], [], [], [], []
 
         def spill() -> None:  # the pending scenes to a memory-mapped chunk on disk
             chunks.append(validate(torch.stack(pending)).memmap(tmp / CHUNKS / f"{len(chunks):06d}"))
@@ -195,6 +199,7 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
             pending.append(td)
             tokens.append(ref.token)
             logs.append(ref.log_file.stem)
+            files.append((ref.token, [rel for _, _, rel in sensor_files(ref.frames)]))
             if len(pending) == CHUNK_SCENES:
                 spill()
         if pending:
@@ -210,11 +215,12 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
         del storage
         chunks.clear()
         shutil.rmtree(tmp / CHUNKS)
+        D.atomic_write_text(tmp / SENSOR_FILES, json.dumps(sensor_files_record(L.sensors_dir(data_root, log_folder), files)) + "\n")
         manifest = D.write_dataset_manifest(tmp, {
             "world": "navsim", "world_version": WORLD_VERSION, "split": split.name.lower(), "num_scenes": len(tokens),
             "data_root": str(data_root), "maps_root": str(maps_root), "log_folder": log_folder, "tokens": tokens,
             "log_names": logs, "sensors": sensors, "skipped": [{"file": f, "token": t, "reason": r} for f, t, r in report.skipped],
             "scene_filter": {k: v for k, v in asdict(scene_filter).items() if k not in ("tokens", "log_names")},
             "config": asdict(sizes), "keys": [s.name for s in SCENE_KEYS], "generation_seconds": time.perf_counter() - start,
-        })
+        }, extra=(SENSOR_FILES,))
     return out, manifest

@@ -4,10 +4,11 @@ NAVSIM's loader opens ``<sensor_blobs>/<split>/<cams[CAM].data_path>`` and
 ``<sensor_blobs>/<split>/<lidar_path>`` for the frames and sensors its agent's SensorConfig
 asks for; TransFuser (navsim/agents/transfuser/transfuser_agent.py) asks for CAM_L0, CAM_F0,
 CAM_R0 and the LiDAR of the current frame (history index 3) only. Partial downloads leave
-many of them missing; the reader does not read the blobs yet, but with
-``world.sensors=require`` it checks that those four files of every scene exist and are not
-empty, so a dataset built for TransFuser's features holds only scenes whose features can be
-made (the others are named, or skipped and listed with ``on_error=skip``).
+many of them missing. The reader records those four files of every scene in the dataset's
+``sensor_files.json`` (the feature cache reads them: :mod:`idol_rl.sensors.files`); with
+``world.sensors=require`` it also checks that they exist and are not empty, so a dataset
+built for TransFuser's features holds only scenes whose features can be made (the others
+are named, or skipped and listed with ``on_error=skip``).
 """
 
 from __future__ import annotations

@@ -144,14 +144,19 @@ def test_world_blocks_become_sizes_and_scene_filters(exported):
 
 def test_anchors_cache_features_and_validate_run_on_navsim_scenes(export_root, tmp_path, capsys):
     """The rest of the pipeline reads NAVSIM scenes unchanged: a train split read from the
-    export -> anchors -> metric cache (v2) -> feature cache -> validate."""
+    export -> anchors -> metric cache (v2) -> feature cache -> validate. This export has no
+    sensor blobs: the feature cache of a NAVSIM dataset reads its files by default, so it
+    names the missing files; source.camera_lidar=synthetic renders them from the scenes."""
     data = tmp_path / "navsim_train"
     assert main(["generate", "world=navsim", f"world.data_root={export_root}", f"world.maps_root={export_root / 'maps'}",
                  "split=train", "world.log_folder=mini", "num_scenes=null", f"out={data}", "progress=false"]) == 0
     assert main(["anchors", f"dataset={data}", "k=3"]) == 0
     assert main(["cache", f"dataset={data}", f"anchors={data / 'anchors_k3_seed0.pt'}", "batch_size=3", "progress=false"]) == 0
     assert "| epdms |" in capsys.readouterr().out
-    assert main(["features", f"dataset={data}", "progress=false"]) == 0
+    assert main(["features", f"dataset={data}", "progress=false"]) == 1
+    err = capsys.readouterr().err
+    assert "12 sensor file(s) of 3 of the 3 scenes" in err and f"lidar '{export_root / 'sensor_blobs' / 'mini'}" in err
+    assert main(["features", f"dataset={data}", "progress=false", "source.camera_lidar=synthetic"]) == 0
     assert main(["validate", f"dataset={data}"]) == 0
     out = capsys.readouterr().out
     assert "| dataset |" in out and "| metric cache |" in out and "| feature cache |" in out and "FAILED" not in out
@@ -202,8 +207,14 @@ def test_export_sensor_blobs_render_lidar_and_front_cameras(highway_scenes, tmp_
 def test_pretrain_runs_on_navsim_scenes_and_finetune_refuses_to_generate_more(export_root, tmp_path, capsys):
     """`idol-rl pretrain data.train_dataset=... data.test_dataset=...` on scenes read by the NAVSIM
     world, end to end (anchors, metric cache, features, training, evaluation, report); a count
-    that is not the dataset's is refused naming both; fine-tuning that would generate scenes of
+    that is not the dataset's is refused naming both; without sensor blobs the features are
+    refused naming the missing files until a cache is built with source.missing=synthetic; fine-tuning that would generate scenes of
     the pretraining world (more train scenes, val scenes) is refused before any work."""
+    from omegaconf import OmegaConf
+
+    from idol_rl.paths import config_dir
+    from idol_rl.trainers.common import sensor_overrides
+
     train, test = tmp_path / "navsim_train", tmp_path / "navsim_test"
     for split, out in (("train", train), ("test", test)):
         assert main(["generate", "world=navsim", f"world.data_root={export_root}", f"world.maps_root={export_root / 'maps'}",
@@ -216,6 +227,11 @@ def test_pretrain_runs_on_navsim_scenes_and_finetune_refuses_to_generate_more(ex
     capsys.readouterr()
     assert main([*args[:-1], "data.test_scenes=4"]) == 1
     assert f"data.test_dataset='{test}' holds 3 scenes but data.test_scenes=4: set data.test_scenes=3" in capsys.readouterr().err
+    assert main(args) == 1  # NAVSIM scenes: features from their sensor files, which this export lacks
+    assert "sensor file(s) of 3 of the 3 scenes" in capsys.readouterr().err
+    small = sensor_overrides(OmegaConf.load(config_dir() / "model" / "idol_small.yaml"))
+    for data in (train, test):  # a partial download's way: the scenes without files get synthetic features
+        assert main(["features", f"dataset={data}", "source.missing=synthetic", "progress=false", *small]) == 0
     assert main(args) == 0
     assert "| idol (ours) |" in (run / "report.md").read_text()
     assert not (tmp_path / "unused").exists() or not any((tmp_path / "unused").glob("highway_*"))  # nothing generated

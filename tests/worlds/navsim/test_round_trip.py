@@ -232,7 +232,8 @@ def test_map_has_the_nuplan_layers(exported):
 
 def test_import_streams_in_chunks_to_the_same_dataset(exported, read_back, tmp_path, monkeypatch):
     """import_dataset spills every CHUNK_SCENES scenes to disk: with chunks of 2 the three
-    scenes land in the dataset as read, and no chunk folder is left behind."""
+    scenes land in the dataset as read (with the sidecar naming their sensor files), and no
+    chunk folder is left behind."""
     from idol_rl.data import load_scenes
     from idol_rl.data.keys import Split
     from idol_rl.worlds.navsim import SceneFilter, import_dataset, reader
@@ -242,7 +243,7 @@ def test_import_streams_in_chunks_to_the_same_dataset(exported, read_back, tmp_p
     out, manifest = import_dataset(tmp_path / "ds", root, root / "maps", split=Split.TEST, log_folder="test",
                                    scene_filter=SceneFilter())
     scenes = load_scenes(out, verify=True)
-    assert manifest["num_scenes"] == 3 and sorted(p.name for p in out.iterdir()) == ["manifest.json", "scenes"]
+    assert manifest["num_scenes"] == 3 and sorted(p.name for p in out.iterdir()) == ["manifest.json", "scenes", "sensor_files.json"]
     for key in read_back.keys(include_nested=True, leaves_only=True):
         assert torch.equal(scenes[key], read_back[key]), key
 
