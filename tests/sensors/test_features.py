@@ -43,6 +43,7 @@ def test_round_trip(dataset, scene, known_scene):
     assert manifest["source"]["split"] == "train" and manifest["source"]["seed"] == 5
     assert set(manifest["renders_per_second"]) == {"camera", "lidar", "bev"}
     assert json.loads((out / "manifest.json").read_text())["sensors"]["camera"]["size"] == [32, 128]
+    assert manifest["camera_lidar_source"] == "synthetic" and manifest["synthetic_fallback"]["count"] == 0  # source auto: a highway dataset
     feats = load_features(dataset, SMALL)
     assert feats.batch_size == (2,)
     assert feats["obs", "camera"].shape == (2, 3, 32, 128) and feats["obs", "camera"].dtype == torch.uint8
@@ -147,3 +148,14 @@ def test_a_manifest_from_before_a_sensor_field_existed_reads_as_its_default(data
     shifted = replace(SMALL, lidar=replace(SMALL.lidar, center_x_m=8.0))
     with pytest.raises(DatasetError, match=r"\(lidar.center_x_m\)"):
         load_features(dataset, shifted)
+
+
+def test_files_source_needs_a_dataset_that_names_its_sensor_files(dataset):
+    """source.camera_lidar=files on a dataset not read by `generate world=navsim` (no
+    sensor_files.json) is refused naming the file, before anything is written."""
+    from idol_rl.sensors.config import SourceConfig
+    from idol_rl.sensors.files import SensorFileError
+
+    with pytest.raises(SensorFileError, match=rf"'{dataset / 'sensor_files.json'}' is missing: the dataset names no sensor files"):
+        build_feature_cache(dataset, replace(SMALL, source=SourceConfig(camera_lidar="files")))
+    assert not (dataset / "features").exists()
