@@ -49,4 +49,5 @@ bev:
 
 source:
   camera_lidar: auto              # synthetic (rendered from the scene) | files (the NAVSIM JPEG / PCD files the scenes name) | auto (files for world=navsim datasets, else synthetic)
+  blobs_root: null                # the sensor_blobs/<split> folder, if the data moved since `generate world=navsim` recorded it
   missing: error                  # with files, a scene whose files are missing or unreadable: error (naming them) | synthetic (rendered, listed in the manifest)

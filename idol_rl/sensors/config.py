@@ -187,10 +187,13 @@ class SourceConfig:
     dataset of world ``navsim`` and ``synthetic`` otherwise, and reads an existing cache of
     either source. ``missing``: with files, a scene whose files are missing or unreadable is
     an ``error`` naming them, or gets ``synthetic`` features (the cache's manifest lists it).
+    ``blobs_root``: the folder the files' relative paths start from, in place of the one
+    ``generate world=navsim`` recorded (for data moved since).
     """
 
     camera_lidar: str = "auto"  #: auto | synthetic | files
     missing: str = "error"  #: error | synthetic
+    blobs_root: str | None = None  #: null: the sensor_blobs/<split> folder recorded in the dataset's sensor_files.json
 
     def validate(self) -> SourceConfig:
         _require(self.camera_lidar in SOURCES, f"source.camera_lidar must be one of {list(SOURCES)}, got {self.camera_lidar!r}")

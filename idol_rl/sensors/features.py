@@ -121,7 +121,7 @@ def scene_files(dataset: Path, cfg: SensorConfig, dataset_manifest: dict[str, An
     source = camera_lidar_source(cfg, dataset_manifest)
     if source == "synthetic":
         return source, [None] * n, {}
-    files = load_sensor_files(dataset, n)
+    files = load_sensor_files(dataset, n, cfg.source.blobs_root)
     missing = {i: f.missing() for i, f in enumerate(files)}
     missing = {i: m for i, m in missing.items() if m}
     if missing and cfg.source.missing == "error":

@@ -262,10 +262,12 @@ def sensor_files_record(blobs: str | Path, scenes: list[tuple[str, list[str]]]) 
             "scenes": [{"token": t, "files": list(rels)} for t, rels in scenes]}
 
 
-def load_sensor_files(dataset: str | Path, num_scenes: int) -> list[SceneFiles]:
+def load_sensor_files(dataset: str | Path, num_scenes: int, blobs_root: str | Path | None = None) -> list[SceneFiles]:
     """Each scene's :class:`SceneFiles`, from ``dataset/sensor_files.json``; a dataset without
     it (not read by ``generate world=navsim``, or read before the sidecar existed) or one that
-    does not match the scene count is a SensorFileError naming the file."""
+    does not match the scene count is a SensorFileError naming the file. ``blobs_root``
+    replaces the blobs folder the sidecar records (the data moved since it was read); a
+    recorded folder that does not exist is a SensorFileError naming it and that key."""
     file = Path(dataset) / SENSOR_FILES
     if not file.is_file():
         raise SensorFileError(f"'{file}' is missing: the dataset names no sensor files (datasets read by `idol-rl generate "
@@ -276,6 +278,10 @@ def load_sensor_files(dataset: str | Path, num_scenes: int) -> list[SceneFiles]:
                               f"expected {SENSOR_FILES_VERSION} / {list(SENSORS)}; generate the dataset again")
     if len(record["scenes"]) != num_scenes:
         raise SensorFileError(f"'{file}' names the files of {len(record['scenes'])} scenes, the dataset has {num_scenes}")
-    blobs = Path(record["blobs"])
+    blobs = Path(record["blobs"] if blobs_root is None else blobs_root)
+    if not blobs.is_dir():
+        given = "source.blobs_root" if blobs_root is not None else f"'{file}'"
+        raise SensorFileError(f"the sensor blobs folder '{blobs}' (from {given}) does not exist; if the NAVSIM data moved, "
+                              "set source.blobs_root=<its sensor_blobs/<split> folder>")
     return [SceneFiles(s["token"], {name: blobs / rel for name, rel in zip(SENSORS, s["files"], strict=True)})
             for s in record["scenes"]]

@@ -149,11 +149,13 @@ def test_missing_or_truncated_files_are_named_or_fall_back_by_config(navsim_data
 
 
 def test_features_command_reads_the_source_block(navsim_dataset, tmp_path, capsys):
-    """`idol-rl features`: source.camera_lidar and source.missing are read (and checked)."""
+    """`idol-rl features`: source.camera_lidar, source.missing and source.blobs_root are read (and checked)."""
     ds, _, _ = broken_copy(navsim_dataset, tmp_path, "CAM_L0", lambda p: p.unlink())
     small = ["camera.size=[32,128]", "lidar.pixels_per_m=1.0", "bev.resolution_m=1.0", "progress=false"]
     assert main(["features", f"dataset={ds}", *small]) == 1
     assert "are missing or empty, first: scene" in capsys.readouterr().err
+    assert main(["features", f"dataset={ds}", f"source.blobs_root={tmp_path / 'nowhere'}", *small]) == 1
+    assert f"the sensor blobs folder '{tmp_path / 'nowhere'}' (from source.blobs_root) does not exist" in capsys.readouterr().err
     assert main(["features", f"dataset={ds}", "source.missing=maybe", *small]) == 1
     assert "source.missing must be one of ['error', 'synthetic'], got 'maybe'" in capsys.readouterr().err
     assert main(["features", f"dataset={ds}", "source.missing=synthetic", *small]) == 0
