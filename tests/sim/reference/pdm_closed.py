@@ -17,7 +17,7 @@ not clamped.
 
 Where idol-rl's world differs (documented, not NAVSIM's): the path is the scene's route
 centreline (and its parallels at -1 / +1 m, NAVSIM's ``parallel_discrete_path``), with a
-vertex heading along its outgoing edge. Not covered: red lights.
+vertex heading along its outgoing edge.
 
 The objects, as NAVSIM's PDM-Closed observes them (``PDMObservation.update``,
 observation/pdm_observation.py, fed by metric_cache_processor.py ``_get_planner_inputs`` with
@@ -34,6 +34,17 @@ distance to the ego's centre); those whose box at t = 0 intersects the ego's foo
 t = 0, projected on the ego's heading (``_get_leading_agent_velocity`` reads
 ``unique_objects``, the objects of t = 0). With ``logged_future`` (idol-rl's privileged
 option): each step's logged box, speed and heading instead, no caps, nothing skipped.
+
+Red lights, as NAVSIM's PDM-Closed observes them (``PDMObservation._get_traffic_light_geometries``
+and ``update``): each red light of t = 0 (the planner is given ``get_traffic_light_status_at_
+iteration(0)``, metric_cache_processor.py ``_get_planner_inputs``) on an on-route lane connector
+is that connector's polygon, appended after the objects to every sample of the observation
+(held over the horizon); a light whose polygon holds the ego's footprint at t = 0 (shapely
+``within``) joins ``collided_track_ids``, one the footprint only touches does not. The lead
+search treats a light like an object (the corridor ``intersects`` it, its centroid projects
+ahead of the ego's progress, the gap is the ego box's ``distance`` to the polygon, 0 inside),
+except that the lead row's velocity is not written for it. With ``logged_future``: the lights
+of each step (the 2 Hz state of step // 5), the same rules.
 """
 
 from __future__ import annotations
@@ -44,7 +55,7 @@ from shapely.ops import substring
 
 from idol_rl.data import keys
 
-from .geometry import box_corners, scene_arrays
+from .geometry import _prefix_polygon, box_corners, scene_arrays
 
 SPEED_LIMIT_FRACTIONS = (0.2, 0.4, 0.6, 0.8, 1.0)
 LATERAL_OFFSETS = (-1.0, 1.0)  # after the centreline
@@ -178,13 +189,31 @@ def _forecast_objects(arrays: dict, ego_centre: np.ndarray) -> list[dict[int, tu
     return [samples[step // OBSERVATION_SAMPLE_RES] for step in range(PROPOSAL_POSES + 1)]
 
 
+RED_LIGHT = "red_light"  # NAVSIM's token prefix; a lead whose key holds it has no velocity
+
+
+def _red_lights(arrays: dict, logged_future: bool) -> list[dict[tuple[str, int], Polygon]]:
+    """``_get_traffic_light_geometries`` at every step 0 .. 40: (RED_LIGHT, light index) ->
+    the polygon of each valid on-route light red in the 2 Hz state the step reads (t = 0's
+    by default, NAVSIM's planner input; each step's with ``logged_future``)."""
+    li = arrays["world"]["lights"]
+    polygons = {}
+    for c in np.flatnonzero(li["valid"] & li["on_route"]):
+        poly = _prefix_polygon(li["polygon"][c], li["vertex_valid"][c])
+        if poly is not None:
+            polygons[int(c)] = poly
+    out = []
+    for step in range(PROPOSAL_POSES + 1):
+        state = step // 5 if logged_future else 0
+        out.append({(RED_LIGHT, c): poly for c, poly in polygons.items() if li["red"][c, state]})
+    return out
+
+
 def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.ndarray:
     """The 15 PDM-Closed proposals of one scene, [15, 41, 3] rear-axle poses at t = 0 .. 4.0 s
     (centreline, -1 m, +1 m; within a path the targets 0.2 .. 1.0 of the speed limit); the
     objects forecast from t = 0 as NAVSIM's, or with ``logged_future`` their logged future."""
     arrays = scene_arrays(scene)
-    if arrays["world"]["lights"]["red"].any():
-        raise ValueError("pdm_closed_proposals_reference does not cover red lights")
     centreline = _route_path(arrays)
     paths = [centreline] + [_parallel(centreline, o) for o in LATERAL_OFFSETS]
     ego = arrays["world"]["ego"]
@@ -197,16 +226,22 @@ def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.nda
     limit = limit if limit > 0 else FALLBACK_TARGET_VELOCITY
     targets = np.array(SPEED_LIMIT_FRACTIONS) * limit
     n_long = len(targets)
-    collided: set[int] = set()
+    h0 = rear_axle[2]
+    ego_centre = rear_axle[:2] + keys.EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(h0), np.sin(h0)])
+    footprint = Polygon(box_corners(*ego_centre, h0, keys.EGO_LENGTH, keys.EGO_WIDTH))  # ego_state.car_footprint.geometry
+    collided: set = set()
     if logged_future:
         observation = [_logged_objects_at(arrays, t) for t in range(PROPOSAL_POSES + 1)]
     else:
-        h0 = rear_axle[2]
-        ego_centre = rear_axle[:2] + keys.EGO_REAR_AXLE_TO_CENTER * np.array([np.cos(h0), np.sin(h0)])
         observation = _forecast_objects(arrays, ego_centre)
-        # PDMObservation.update: the boxes of t = 0 that ego_state.car_footprint.geometry intersects
-        footprint = Polygon(box_corners(*ego_centre, h0, keys.EGO_LENGTH, keys.EGO_WIDTH))
+        # PDMObservation.update: the boxes of t = 0 that the ego's footprint intersects
         collided = {i for i, o in observation[0].items() if footprint.intersects(o[0])}
+    # The red lights join each step's occupancy map after the objects; a light enters
+    # collided_track_ids only when the footprint at t = 0 lies within its polygon.
+    lights = _red_lights(arrays, logged_future)
+    collided |= {key for key, poly in lights[0].items() if footprint.within(poly)}
+    observation = [{**objects, **{key: (poly, 0.0, 0.0, False) for key, poly in lights[t].items()}}
+                   for t, objects in enumerate(observation)]
 
     out = np.zeros((len(paths) * n_long, PROPOSAL_POSES + 1, 3))
     for lateral, path in enumerate(paths):
@@ -238,7 +273,8 @@ def pdm_closed_proposals_reference(scene, logged_future: bool = False) -> np.nda
                         nearest_obj = ahead[int(np.argmin(distances))]
                         row[PROGRESS] = ego_progress + min(distances)
                         _, speed, heading, is_agent = objects[nearest_obj]
-                        row[VELOCITY] = speed * np.cos(_normalize(heading - ego_state[2])) if is_agent else 0.0
+                        if not (isinstance(nearest_obj, tuple) and nearest_obj[0] == RED_LIGHT):
+                            row[VELOCITY] = speed * np.cos(_normalize(heading - ego_state[2])) if is_agent else 0.0
                     else:
                         row[PROGRESS] = path.length
                         row[LENGTH_REAR] = keys.EGO_LENGTH / 2
