@@ -28,6 +28,16 @@ Of the objects of t = 0, PDM-Closed's observation holds only the nearest of each
 (:func:`_nearest_per_type`: 50 vehicles, 25 pedestrians, 10 bicycles, 50 static objects) and
 ignores those whose box touches the ego's at t = 0 (:func:`_overlapping_ego`), as NAVSIM's
 ``PDMObjectManager`` and ``PDMObservation.update`` do (``SCORER_RULES`` 6).
+
+A red light is the polygon of its lane connector, an obstacle like an object box
+(pdm_observation.py ``_get_traffic_light_geometries``: the red lights of t = 0 on on-route
+connectors, appended to every observation sample): it leads when the polygon meets the
+driving corridor and its centroid projects ahead of the ego's progress, at the distance
+between the ego's box and the polygon, 0 once they overlap (so an ego whose front is already
+over the connector stops hard); the lead row gets no velocity from it; a light whose polygon
+holds the ego's whole box at t = 0 is ignored (``SCORER_RULES`` 8; before, a light led only
+while its entry along the path was ahead of the ego's front, at the distance from the front to
+that entry, in any lateral position).
 """
 
 from __future__ import annotations
@@ -39,7 +49,6 @@ from tensordict import TensorDictBase
 
 from idol_rl.data.keys import (
     CURRENT_INDEX,
-    EGO_FRONT_LENGTH,
     EGO_LENGTH,
     EGO_REAR_AXLE_TO_CENTER,
     EGO_WIDTH,
@@ -48,7 +57,14 @@ from idol_rl.data.keys import (
     ObjectClass,
 )
 from idol_rl.sim.driver_model import idm_acceleration
-from idol_rl.sim.geometry import boxes_intersect, boxes_intersect_u, segment_intersects_box
+from idol_rl.sim.geometry import (
+    box_intersects_polygon,
+    boxes_intersect,
+    boxes_intersect_u,
+    points_in_polygons,
+    polygon_edges,
+    segment_intersects_box,
+)
 from idol_rl.sim.map_index import MERGE_BLOCK, MERGE_TOLERANCE, simplify_polylines
 from idol_rl.sim.metrics import route_arclength
 from idol_rl.sim.tracker import box_centre
@@ -199,9 +215,7 @@ def _overlapping_ego(scenes: TensorDictBase, ego_pose: torch.Tensor, dtype) -> t
     them: the IDM's lead search (pdm_generator.py:263) and the scoring of PDM-Closed's
     proposals, NC (pdm_scorer.py:369-383) and TTC (:498-551); so dropping them is the same.
     A red light's polygon joins the list only when the ego's box lies within it
-    (pdm_observation.py:212-215);
-    ours needs no rule for that: a light leads only while its entry is ahead of the ego's
-    front (:func:`pdm_closed_proposals`), never when it holds the ego. The scoring of the
+    (pdm_observation.py:212-215; :func:`pdm_closed_proposals` applies that rule). The scoring of the
     candidates is not touched: NAVSIM's scoring observation has no ``collided_track_ids``
     (metric_cache_processor.py ``_build_pdm_observation``, pdm_observation.py:349)."""
     obj = scenes["world", "objects"]
@@ -384,6 +398,106 @@ def _box_distance(c1: torch.Tensor, u1: torch.Tensor, l1, w1, c2: torch.Tensor, 
     return torch.where(boxes_intersect_u(c1, u1, l1, w1, c2, u2, l2, w2), torch.zeros_like(apart), apart)
 
 
+def _segment_distance(p0: torch.Tensor, p1: torch.Tensor, q0: torch.Tensor, q1: torch.Tensor) -> torch.Tensor:
+    """Distance (m) between segments p0-p1 and q0-q1 ([..., 2]), 0 where they cross or touch
+    (apart, or touching, the nearest points include an end of one of them)."""
+    def side(o, a, b):
+        return (a[..., 0] - o[..., 0]) * (b[..., 1] - o[..., 1]) - (a[..., 1] - o[..., 1]) * (b[..., 0] - o[..., 0])
+
+    crosses = (side(p0, p1, q0) * side(p0, p1, q1) < 0) & (side(q0, q1, p0) * side(q0, q1, p1) < 0)
+    ends = torch.minimum(torch.minimum(_point_segment_distance(p0, q0, q1), _point_segment_distance(p1, q0, q1)),
+                         torch.minimum(_point_segment_distance(q0, p0, p1), _point_segment_distance(q1, p0, p1)))
+    return torch.where(crosses, torch.zeros_like(ends), ends)
+
+
+def _box_polygon_distance(centre: torch.Tensor, u: torch.Tensor, length, width, vertices: torch.Tensor,
+                          vertex_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Oriented boxes (centre [..., 2], unit heading [..., 2], length, width) against simple
+    polygons (vertices [..., V, 2], valid prefix [..., V]): shapely's ``box.distance(polygon)``
+    (m, 0 where they meet) and ``box.within(polygon)``, both [...]. Their boundaries apart, the
+    box lies inside the polygon when its centre does, the polygon inside the box when its
+    first vertex does."""
+    corners = _box_corners_u(centre, u, length, width)  # [..., 4, 2]
+    start, end, valid = polygon_edges(vertices, vertex_valid)  # [..., V, 2]
+    apart = _segment_distance(corners[..., :, None, :], corners.roll(-1, -2)[..., :, None, :], start[..., None, :, :], end[..., None, :, :])
+    apart = torch.where(valid[..., None, :], apart, torch.full_like(apart, float("inf"))).amin(-1).amin(-1)  # boundaries
+    box_inside = points_in_polygons(centre, vertices, vertex_valid)
+    polygon_inside = _point_box_distance(vertices[..., 0, :], centre, u, length, width) == 0
+    distance = torch.where(box_inside | polygon_inside, torch.zeros_like(apart), apart)
+    return distance, box_inside & (apart > 0)
+
+
+def _polygon_centroid(vertices: torch.Tensor, vertex_valid: torch.Tensor) -> torch.Tensor:
+    """[..., 2] area centroid of simple polygons (vertices [..., V, 2], valid prefix [..., V]),
+    shapely's ``centroid``; taken about the first vertex, for precision."""
+    start, end, valid = polygon_edges(vertices, vertex_valid)
+    origin = vertices[..., :1, :]
+    a, b = start - origin, end - origin
+    cross = torch.where(valid, a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0], torch.zeros_like(a[..., 0]))
+    return origin[..., 0, :] + ((a + b) * cross[..., None]).sum(-2) / (3 * cross.sum(-1))[..., None]
+
+
+def _polygons_meet_corridor(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, vertices: torch.Tensor,
+                            vertex_valid: torch.Tensor) -> torch.Tensor:
+    """[O, N] whether each of N simple polygons (vertices [N, V, 2], valid prefix [N, V]) meets
+    the driving corridor of each of the O paths of one scene (as
+    :func:`_project_and_meet_corridor`: the polyline cut to [``lo``, ``hi``] buffered by half
+    the ego's width, square caps): within w / 2 of a cut edge, holding the polyline, or over a
+    cap."""
+    half = EGO_WIDTH / 2
+    pa, pb, live = _corridor_pieces(xy, arc, lo, hi)  # [O, E, 2]
+    start, end, valid = polygon_edges(vertices, vertex_valid)  # [N, V, 2]
+    # Exact distances only for the edges whose bounding box comes within w / 2 of the polygon's.
+    big = torch.finfo(vertices.dtype).max
+    p_lo = torch.where(vertex_valid[..., None], vertices, torch.full_like(vertices, big)).amin(1) - half  # [N, 2]
+    p_hi = torch.where(vertex_valid[..., None], vertices, torch.full_like(vertices, -big)).amax(1) + half
+    near = (torch.minimum(pa, pb)[:, None] <= p_hi[None, :, None]).all(-1) & (torch.maximum(pa, pb)[:, None] >= p_lo[None, :, None]).all(-1)
+    oi, ni, ei = (live[:, None] & near).nonzero(as_tuple=True)  # [K]
+    d = _segment_distance(pa[oi, ei][:, None], pb[oi, ei][:, None], start[ni], end[ni])  # [K, V]
+    d = torch.where(valid[ni], d, torch.full_like(d, float("inf"))).amin(-1)
+    meets = torch.zeros(xy.shape[0], vertices.shape[0], dtype=torch.bool, device=xy.device)
+    meets[oi[d <= half], ni[d <= half]] = True
+    # A polyline wholly inside a polygon (no edge near its boundary): its first live point is.
+    first = pa[torch.arange(xy.shape[0], device=xy.device), live.to(torch.uint8).argmax(1)]  # [O, 2]
+    meets |= points_in_polygons(first[:, None], vertices[None], vertex_valid[None]) & live.any(1)[:, None]
+    cap_c, cap_u = _corridor_caps(xy, arc, lo, hi)  # [O, 2, 2]
+    cap_h = torch.atan2(cap_u[..., 1], cap_u[..., 0])
+    for k in range(2):
+        meets |= box_intersects_polygon(cap_c[:, None, k], cap_h[:, None, k], half, EGO_WIDTH, vertices[None], vertex_valid[None])
+    return meets
+
+
+def _corridor_pieces(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The driving corridor's polyline, the O paths of one scene (states' xy [O, R, 2], arc
+    length [O, R]) cut to arc lengths [``lo``, ``hi``] [O]: each edge's cut ends (start,
+    end [O, E, 2]) and whether any of it lies in the range (live [O, E])."""
+    a0, a1 = arc[:, :-1], arc[:, 1:]  # [O, E]
+    p0, p1 = xy[:, :-1], xy[:, 1:]
+    span = (a1 - a0).clamp_min(1e-12)
+    pa = p0 + ((lo[:, None] - a0) / span).clamp(0, 1)[..., None] * (p1 - p0)
+    pb = p0 + ((hi[:, None] - a0) / span).clamp(0, 1)[..., None] * (p1 - p0)
+    live = (a0 < hi[:, None]) & (a1 > lo[:, None]) & ((p1 - p0) ** 2).sum(-1).gt(0)
+    return pa, pb, live
+
+
+def _corridor_caps(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The square caps of the corridor of :func:`_corridor_pieces` (shapely's
+    ``cap_style=square``): boxes w / 2 long and w wide beyond either end of the cut polyline,
+    along its end edge; centres and unit headings [O, 2, 2] (start cap, end cap)."""
+    half = EGO_WIDTH / 2
+    n_r = arc.shape[1]
+    centres, units = [], []
+    for at, right, sign in ((lo, True, -1.0), (hi, False, 1.0)):
+        k = (torch.searchsorted(arc.contiguous(), at[:, None].contiguous(), right=right)[:, 0] - 1).clamp(0, n_r - 2)  # [O]
+        q0, q1 = xy[torch.arange(len(k)), k], xy[torch.arange(len(k)), k + 1]
+        k0, k1 = arc.gather(1, k[:, None])[:, 0], arc.gather(1, k[:, None] + 1)[:, 0]
+        tip = q0 + ((at - k0) / (k1 - k0).clamp_min(1e-12)).clamp(0, 1)[:, None] * (q1 - q0)
+        d = (q1 - q0) / torch.linalg.vector_norm(q1 - q0, dim=-1, keepdim=True).clamp_min(1e-12)
+        centres.append(tip + sign * half / 2 * d)
+        units.append(d)
+    return torch.stack(centres, 1), torch.stack(units, 1)
+
+
 def _project_and_meet_corridor(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, centre: torch.Tensor,
                                u: torch.Tensor, length: torch.Tensor, width: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Q boxes (centre [Q, 2], unit heading [Q, 2], length, width [Q]) against the O paths of
@@ -406,30 +520,19 @@ def _project_and_meet_corridor(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Te
     s = (a0.expand_as(t).gather(-1, nearest) + t.gather(-1, nearest) * (a1 - a0).expand_as(t).gather(-1, nearest))[..., 0]
     # The corridor's edges, cut to [lo, hi]: exact tests only where an edge is within the box's
     # half-diagonal plus w / 2 of its centre.
-    live = (a0 < hi[:, None, None]) & (a1 > lo[:, None, None]) & (seg_len2 > 0)
+    pa_all, pb_all, live = _corridor_pieces(xy, arc, lo, hi)
     reach = torch.hypot(length, width)[None, :, None] / 2 + half
-    oi, qi, ei = (live & (dist <= reach)).nonzero(as_tuple=True)
-    e0, e1 = a0[oi, 0, ei], a1[oi, 0, ei]
-    span = (e1 - e0).clamp_min(1e-12)
-    p0, p1 = xy[oi, ei], xy[oi, ei + 1]
-    pa = p0 + ((lo[oi] - e0) / span).clamp(0, 1)[:, None] * (p1 - p0)
-    pb = p0 + ((hi[oi] - e0) / span).clamp(0, 1)[:, None] * (p1 - p0)
+    oi, qi, ei = (live[:, None] & (dist <= reach)).nonzero(as_tuple=True)
+    pa, pb = pa_all[oi, ei], pb_all[oi, ei]
     c, uu, ln, wd = centre[qi], u[qi], length[qi], width[qi]
     cross = segment_intersects_box(pa, pb, c, torch.atan2(uu[:, 1], uu[:, 0]), ln, wd)
     near = _point_segment_distance(_box_corners_u(c, uu, ln, wd), pa[:, None], pb[:, None]).amin(-1)
     near = torch.minimum(near, torch.minimum(_point_box_distance(pa, c, uu, ln, wd), _point_box_distance(pb, c, uu, ln, wd)))
     meets = torch.zeros(xy.shape[0], centre.shape[0], dtype=torch.bool, device=xy.device)
     meets[oi[cross | (near <= half)], qi[cross | (near <= half)]] = True
-    # The square caps: w / 2 beyond either end of the polyline, along its end edge.
-    n_r = arc.shape[1]
-    for at, right, sign in ((lo, True, -1.0), (hi, False, 1.0)):
-        k = (torch.searchsorted(arc.contiguous(), at[:, None].contiguous(), right=right)[:, 0] - 1).clamp(0, n_r - 2)  # [O]
-        q0, q1 = xy[torch.arange(len(k)), k], xy[torch.arange(len(k)), k + 1]
-        k0, k1 = arc.gather(1, k[:, None])[:, 0], arc.gather(1, k[:, None] + 1)[:, 0]
-        tip = q0 + ((at - k0) / (k1 - k0).clamp_min(1e-12)).clamp(0, 1)[:, None] * (q1 - q0)
-        d = (q1 - q0) / torch.linalg.vector_norm(q1 - q0, dim=-1, keepdim=True).clamp_min(1e-12)
-        cap = tip + sign * half / 2 * d  # [O, 2]
-        meets |= boxes_intersect_u(cap[:, None], d[:, None], half, EGO_WIDTH, centre[None], u[None], length[None], width[None])
+    cap_c, cap_u = _corridor_caps(xy, arc, lo, hi)  # [O, 2, 2]
+    for k in range(2):
+        meets |= boxes_intersect_u(cap_c[:, None, k], cap_u[:, None, k], half, EGO_WIDTH, centre[None], u[None], length[None], width[None])
     return s, meets
 
 
@@ -448,7 +551,13 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
     centre projects ahead of the ego's progress on the path (pdm_generator.py:262-278); its
     gap is the distance between its box and the ego's box at the previous state (:281-295),
     its speed the speed along its heading projected on the ego's heading (:298-302,
-    :313-331); with nothing ahead the lead is the end of this path (:304-309)."""
+    :313-331); with nothing ahead the lead is the end of this path (:304-309). A red light
+    is a lead on the same terms, its connector's polygon in place of a box (the polygon meets
+    the corridor, its centroid projects ahead, the gap is the ego box's distance to the
+    polygon), with no velocity of its own (:297-302: the lead row keeps the one the path's
+    previous proposal left); the lights of t = 0 hold over the horizon (each step's 2 Hz
+    state with ``cfg.leads_from_logged_future``), and one whose polygon holds the ego's box
+    at t = 0 is ignored (pdm_observation.py:206-216, ``collided_track_ids``)."""
     cfg = cfg or IDMConfig()
     quirks = cfg.navsim_lead_quirks
     route = scenes["world", "route", "centerline"].to(dtype)
@@ -521,39 +630,49 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
                 s_obj[i][:, sel], in_corridor[i][:, sel] = _project_and_meet_corridor(
                     paths.states[i, ..., :2], paths.arc[i], corridor_lo[i], corridor_hi[i], u_xy[i][sel], u_dir[i][sel], length[i][sel], width[i][sel])
         u_speed = o_speed[:, :, lead_steps]
+    # Red lights (NAVSIM's PDMObservation): each valid on-route light red in the 2 Hz state a
+    # step reads (t = 0's held over the horizon, NAVSIM's planner input; each step's with
+    # leads_from_logged_future) is its connector's polygon; N such lights over the batch.
     lights = scenes["world", "lights"]
-    c = lights["polygon"].shape[1]
-    if c:
-        # 2 Hz log samples: each step's (privileged), or the lights of t = 0 held (NAVSIM's).
-        light_idx = torch.arange(steps + 1, device=device) // 5 if cfg.leads_from_logged_future else torch.zeros(steps + 1, dtype=torch.long, device=device)
-        red = lights["red"][:, :, light_idx]  # [B, C, T]
-        # A red light's entry: its polygon's first arc length along each path (only the lights
-        # that can lead are projected).
-        leads = lights["valid"] & lights["on_route"] & red.any(-1)  # [B, C]
-        s_l = torch.full((b, n_o, c), float("inf"), dtype=dtype, device=device)
-        bi, ci = leads.nonzero(as_tuple=True)
-        if bi.numel():
-            verts = lights["polygon"].to(dtype)[bi, ci]  # [N, V, 2]
-            row = (bi[:, None] * n_o + torch.arange(n_o, device=device)).reshape(-1)  # [N * O]
-            at = route_arclength(verts.repeat_interleave(n_o, 0), paths.proj[row], paths.proj_valid[row]).reshape(-1, n_o, verts.shape[1])
-            at = torch.where(lights["vertex_valid"][bi, ci][:, None], at, torch.full_like(at, float("inf"))).amin(-1)  # [N, O]
-            s_l[bi, :, ci] = at
-        active = leads[:, None] & (s_l <= corridor_hi[..., None] + EGO_WIDTH / 2)
-        red = red[:, None] & active[..., None]  # [B, O, C, T]
+    light_idx = torch.arange(steps + 1, device=device) // 5 if cfg.leads_from_logged_future else torch.zeros(steps + 1, dtype=torch.long, device=device)
+    usable = lights["valid"] & lights["on_route"] & (lights["vertex_valid"].long().sum(-1) >= 3)  # [B, C]
+    red = lights["red"][:, :, light_idx] & usable[..., None]  # [B, C, T]
+    li_b, li_c = red.any(-1).nonzero(as_tuple=True)  # [N]
+    n_l = li_b.numel()
+    if n_l:
+        l_verts = lights["polygon"].to(dtype)[li_b, li_c]  # [N, V, 2]
+        l_vv = lights["vertex_valid"][li_b, li_c]
+        l_red = red[li_b, li_c]  # [N, T]
+        # collided_track_ids (pdm_observation.py update): the ego's footprint at t = 0 within
+        # the polygon (touching it is not enough) hides the light for the whole horizon.
+        u0 = torch.stack([torch.cos(pose0[:, 2]), torch.sin(pose0[:, 2])], -1)
+        _, l_holds_ego = _box_polygon_distance(box_centre(pose0)[li_b], u0[li_b], EGO_LENGTH, EGO_WIDTH, l_verts, l_vv)
+        # The centroid's progress along each path, and whether the polygon meets its corridor.
+        row = (li_b[:, None] * n_o + torch.arange(n_o, device=device)).reshape(-1)  # [N * O]
+        centroid = _polygon_centroid(l_verts, l_vv)  # [N, 2]
+        l_prog = route_arclength(centroid.repeat_interleave(n_o, 0)[:, None], paths.proj[row], paths.proj_valid[row]).reshape(n_l, n_o)
+        l_meets = torch.zeros(n_l, n_o, dtype=torch.bool, device=device)
+        for i in li_b.unique().tolist():
+            sel = li_b == i
+            l_meets[sel] = _polygons_meet_corridor(paths.states[i, ..., :2], paths.arc[i], corridor_lo[i], corridor_hi[i], l_verts[sel], l_vv[sel]).T
+        l_lead = l_meets & ~l_holds_ego[:, None]  # [N, O]
+        # Only the lights that can lead on some path are measured at every lead step.
+        keep = l_lead.any(1)
+        li_b, l_verts, l_vv, l_red, l_prog, l_lead = (x[keep] for x in (li_b, l_verts, l_vv, l_red, l_prog, l_lead))
+        n_l = li_b.numel()
 
     def leading_agents(ti: int, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """NAVSIM's lead row at step ``ti`` for egos at progress ``s`` [B, O, F] (step ti - 1):
         (progress, velocity, rear length), each [B, O, F]."""
-        front = s + EGO_FRONT_LENGTH
         dist = torch.full_like(s, float("inf"))  # ego box -> nearest obstacle ahead
         v_lead = torch.zeros_like(s)
         light = torch.zeros_like(s, dtype=torch.bool)
         ego_pose = paths.interpolate(s)  # [B, O, F, 3] the state at ti - 1
         ego_dir = torch.stack([torch.cos(ego_pose[..., 2]), torch.sin(ego_pose[..., 2])], -1)
+        centre = ego_pose[..., :2] + EGO_REAR_AXLE_TO_CENTER * ego_dir
         if m:
             k = lead_steps.index(ti)
             ahead = in_corridor[..., k, None] & (s_obj[..., k, None] > s[:, :, None])  # centre ahead [B, O, M, F]
-            centre = ego_pose[..., :2] + EGO_REAR_AXLE_TO_CENTER * ego_dir
             gap = _box_distance(centre[:, :, None], ego_dir[:, :, None], EGO_LENGTH, EGO_WIDTH,
                                 u_xy[:, None, :, k, None], u_dir[:, None, :, k, None],
                                 o_size[:, None, :, 0, None], o_size[:, None, :, 1, None])  # [B, O, M, F]
@@ -562,11 +681,15 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
             cos = (u_dir[:, None, :, k, None] * ego_dir[:, :, None]).sum(-1)  # [B, O, M, F]
             v_along = u_speed[:, None, :, k, None] * cos
             v_lead = torch.gather(v_along, 2, arg[:, :, None])[:, :, 0]
-        if c:
-            stop = torch.where(red[..., ti], s_l, torch.full_like(s_l, float("inf")))[..., None]  # [B, O, C, 1]
-            stop = torch.where(stop > front[:, :, None], stop - front[:, :, None], torch.full_like(stop.expand(-1, -1, -1, n_f), float("inf")))
-            stop_d = stop.amin(2)
-            light = stop_d < dist
+        if n_l:
+            # A red light leads as an object does (pdm_generator.py:262-295): its polygon meets
+            # the corridor, its centroid projects ahead of the ego's progress, the gap is the
+            # ego box's distance to the polygon (0 once they overlap); it has no velocity.
+            d_l, _ = _box_polygon_distance(centre[li_b], ego_dir[li_b], EGO_LENGTH, EGO_WIDTH, l_verts[:, None, None], l_vv[:, None, None])
+            ahead = (l_lead & l_red[:, ti, None])[..., None] & (l_prog[..., None] > s[li_b])  # [N, O, F]
+            d_l = torch.where(ahead, d_l, torch.full_like(d_l, float("inf")))
+            stop_d = torch.full_like(s, float("inf")).scatter_reduce_(0, li_b[:, None, None].expand_as(d_l), d_l, "amin")  # nearest light per scene
+            light = stop_d < dist  # ties go to the objects, which come first in NAVSIM's occupancy map
             dist = torch.where(light, stop_d, dist)
         found = torch.isfinite(dist)
         if not quirks:

@@ -71,7 +71,12 @@ TRAFFIC = ("log", "reactive")
 #: on the ego's heading, the driving corridor is the buffered polyline
 #: (:func:`idol_rl.sim.pdm_closed.pdm_closed_proposals`). Rules 6's path-coordinate geometry
 #: (along the centreline, exact on straight roads only) is not kept.
-SCORER_RULES = 7
+#: 8: PDM-Closed's red lights are NAVSIM's obstacles (pdm_observation.py, pdm_generator.py): the
+#: connector's polygon leads when it meets the driving corridor and its centroid projects ahead
+#: of the ego, at the ego box's distance to it (0 once they overlap), and is ignored when it
+#: holds the ego's box at t = 0; rules 7's light led only while its entry along the path was
+#: ahead of the ego's front, at the front's distance to that entry.
+SCORER_RULES = 8
 METRIC_KEYS = {
     "v1": ("nc", "dac", "ep", "ttc", "comfort"),
     "v2": ("nc", "dac", "ddc", "tlc", "ep", "ttc", "lk", "hc", "ec"),

@@ -27,7 +27,7 @@ from idol_rl.data.keys import (
     ObjectClass,
 )
 from idol_rl.sim import IDMConfig, PDMScorer, pdm_closed_proposals
-from tests.sim.builders import LOG_T, constant_plan, curve_point, curved_road, stack_scenes, straight_road
+from tests.sim.builders import LANE_WIDTH, LOG_T, constant_plan, curve_point, curved_road, stack_scenes, straight_road
 from tests.sim.reference import score_reference
 from tests.sim.reference.pdm_closed import pdm_closed_proposals_reference
 
@@ -231,6 +231,31 @@ def _overlap_then_cap_scene():
     return bd
 
 
+RED = np.ones(11, dtype=bool)
+RED_THEN_GREEN = np.arange(11) < 4  # red at t = 0 .. 1.5 s, green from 2.0 s
+
+
+def _rect(x_a: float, x_b: float, y_lo: float = -LANE_WIDTH / 2, y_hi: float = LANE_WIDTH / 2) -> list:
+    """A straight connector's polygon: x in [x_a, x_b], y in [y_lo, y_hi]."""
+    return [[x_a, y_lo], [x_b, y_lo], [x_b, y_hi], [x_a, y_hi]]
+
+
+def _right_turn(x_a: float, radius: float = 12.0) -> list:
+    """A connector turning right from the ego's lane at x = ``x_a``: a quarter ring about
+    (x_a, -radius), one lane wide (a curved, non-convex polygon)."""
+    a = np.linspace(0.0, math.pi / 2, 17)
+    outer = np.stack([x_a + (radius + LANE_WIDTH / 2) * np.sin(a), -radius + (radius + LANE_WIDTH / 2) * np.cos(a)], -1)
+    inner = np.stack([x_a + (radius - LANE_WIDTH / 2) * np.sin(a), -radius + (radius - LANE_WIDTH / 2) * np.cos(a)], -1)
+    return np.concatenate([inner, outer[::-1]]).tolist()
+
+
+def _light_road(polygon, red=RED, *, speed: float = 10.0, on_route: bool = True):
+    """A straight one-lane road (300 m) with one light over ``polygon``."""
+    bd = straight_road(speed, lanes=1, x1=300.0)
+    bd.add_light(polygon, red, on_route=on_route)
+    return bd
+
+
 def _agreement_scenes() -> dict:
     out = {"free road": straight_road(10.0, lanes=2, x1=300.0), "short road": straight_road(10.0, lanes=2, x1=40.0)}
     bd = straight_road(10.0, lanes=2)
@@ -257,6 +282,7 @@ def _agreement_scenes() -> dict:
     out["overlap at t = 0"] = _front_car(-0.3)
     out["overlap, then the cap"] = _overlap_then_cap_scene()
     out.update(_curve_scenes())
+    out.update(_light_scenes())
     return out
 
 
@@ -281,6 +307,28 @@ def _curve_scenes() -> dict:
     return out
 
 
+def _light_scenes() -> dict:
+    """Red connectors (SCORER_RULES 8): ahead, under the ego's front, holding the ego, beside
+    the route, curved, on a curve, red for 1.5 s only, and behind a car whose velocity the
+    lead row carries over to the light."""
+    out = {"red connector ahead": _light_road(_rect(40.0, 52.0)),
+           "red connector under the front": _light_road(_rect(3.0, 15.0), speed=5.0),
+           "red connector holding the ego": _light_road(_rect(-3.0, 20.0)),
+           "red connector almost holding the ego": _light_road(_rect(-1.0, 20.0)),
+           "red connector of the next lane": _light_road(_rect(40.0, 52.0, 2.0, 5.5)),
+           "red connector turning right": _light_road(_right_turn(30.0)),
+           "red for 1.5 s": _light_road(_rect(25.0, 37.0), RED_THEN_GREEN)}
+    bd = curved_road(10.0, radius=RADIUS)
+    inner = [curve_point(RADIUS, a, lateral=-LANE_WIDTH / 2)[:2] for a in np.linspace(0.6, 1.0, 9)]
+    outer = [curve_point(RADIUS, a, lateral=LANE_WIDTH / 2)[:2] for a in np.linspace(1.0, 0.6, 9)]
+    bd.add_light(inner + outer, RED)
+    out["curve, red connector"] = bd
+    bd = _carry_over_scene()
+    bd.add_light(_rect(60.0, 72.0), RED)
+    out["carry-over to a red connector"] = bd
+    return out
+
+
 @pytest.mark.parametrize("logged_future", [False, True], ids=["forecast", "logged"])
 @pytest.mark.parametrize("name", list(_agreement_scenes()))
 def test_proposals_agree_with_navsims_generator_transcribed(name, logged_future):
@@ -290,6 +338,93 @@ def test_proposals_agree_with_navsims_generator_transcribed(name, logged_future)
     ref = pdm_closed_proposals_reference(stack_scenes([bd])[0], logged_future=logged_future)
     cfg = IDMConfig(leads_from_logged_future=logged_future)
     np.testing.assert_allclose(proposals(bd, cfg).numpy(), ref, rtol=0, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------
+# Red lights (SCORER_RULES 8): a red on-route connector is an obstacle polygon, as NAVSIM's
+# PDMObservation puts it in the occupancy map and PDMGenerator finds it as a lead
+# --------------------------------------------------------------------------------------
+def _empty_road(speed: float = 10.0) -> torch.Tensor:
+    return proposals(straight_road(speed, lanes=1, x1=300.0))
+
+
+def test_a_red_connector_on_the_route_stops_the_ego_before_it():
+    """A red connector 40 m ahead: every proposal stops with its front short of the polygon
+    (the gap is the ego box's distance to it), as NAVSIM's generator transcribed does."""
+    bd = _light_road(_rect(40.0, 52.0))
+    props = proposals(bd)
+    front = props[..., 0] + EGO_FRONT_LENGTH * torch.cos(props[..., 2])
+    assert front.max().item() < 40.0
+    assert props[4::5, -1, 0].min().item() > 25.0  # it drives up to the light, not stops at once
+    np.testing.assert_allclose(props.numpy(), pdm_closed_proposals_reference(stack_scenes([bd])[0]), rtol=0, atol=1e-6)
+
+
+def test_a_red_connector_under_the_ego_front_stops_it_hard():
+    """The ego's front already 1 m over a red connector whose centroid is ahead: the polygon
+    stays a lead at distance 0 (NAVSIM's ``ego_polygon.distance``), so PDM-Closed brakes at
+    ``decel_max`` from 5 m/s and stands within 5 m, short of the centroid (9 m); rules 7 (a
+    light led only while its entry was ahead of the ego's front) drove on as on the empty
+    road."""
+    props, empty = proposals(_light_road(_rect(3.0, 15.0), speed=5.0)), _empty_road(5.0)
+    assert props[:, -1, 0].max().item() < 5.0
+    assert empty[4::5, -1, 0].min().item() > 15.0
+    step = torch.diff(props[..., 0], dim=-1)  # [15, 40] m per 0.1 s
+    torch.testing.assert_close(step[:, 2] - step[:, 1], torch.full((15,), -DECEL_MAX * DT * DT, dtype=step.dtype))
+
+
+def test_a_red_connector_holding_the_ego_is_ignored_one_it_only_overlaps_is_not():
+    """NAVSIM puts a red light on ``collided_track_ids`` only when the ego's box at t = 0 lies
+    within its polygon (pdm_observation.py:206-216, shapely ``within``): a connector holding
+    the whole box is ignored (the empty road's proposals); with the rear bumper 0.13 m outside
+    it, the polygon is a lead at distance 0 and the ego, at 5 m/s, stands within 5 m."""
+    held, overlapped = proposals(_light_road(_rect(-3.0, 20.0), speed=5.0)), proposals(_light_road(_rect(-1.0, 20.0), speed=5.0))
+    empty = _empty_road(5.0)
+    torch.testing.assert_close(held, empty, rtol=0, atol=0)
+    assert overlapped[:, -1, 0].max().item() < 5.0 < empty[4::5, -1, 0].min().item()
+
+
+def test_a_red_connector_leads_by_its_centroid():
+    """Under the ego, the light leads only while its polygon's centroid projects ahead of the
+    ego's rear axle (pdm_generator.py:264-278): a connector 2 m wide (it cannot hold the ego)
+    from 30 m behind to 8 m ahead is ignored, one from 2 m behind to 30 m ahead stops the ego
+    (at 5 m/s: within 5 m). At 10 m/s it would brake only until its rear axle passes the
+    centroid (14 m), then drive on."""
+    empty = _empty_road(5.0)
+    behind = proposals(_light_road(_rect(-30.0, 8.0, -1.0, 1.0), speed=5.0))
+    ahead = proposals(_light_road(_rect(-2.0, 30.0, -1.0, 1.0), speed=5.0))
+    torch.testing.assert_close(behind, empty, rtol=0, atol=0)
+    assert ahead[:, -1, 0].max().item() < 5.0
+
+
+def test_red_connectors_off_the_route_green_or_beside_the_corridor_are_ignored():
+    """Only red lights on on-route connectors are obstacles (pdm_observation.py:385-395), and
+    only where the polygon meets a path's driving corridor (pdm_generator.py:333-342): a red
+    connector off the route, a green one, and an on-route red one in the next lane (y from
+    2.5 m: beyond the +1 m path's corridor, which reaches y = 2.15 m) leave the proposals
+    those of the empty road; moved to y from 2.0 m it reaches into the +1 m path's corridor
+    only, which stops for it. Rules 7 stopped every path for the next lane's light."""
+    empty = _empty_road()
+    for bd in (_light_road(_rect(40.0, 52.0), on_route=False), _light_road(_rect(40.0, 52.0), np.zeros(11, dtype=bool)),
+               _light_road(_rect(40.0, 52.0, 2.5, 6.0))):
+        torch.testing.assert_close(proposals(bd), empty, rtol=0, atol=0)
+    edge = proposals(_light_road(_rect(40.0, 52.0, 2.0, 5.5)))
+    torch.testing.assert_close(edge[:10], empty[:10], rtol=0, atol=0)  # centreline, -1 m
+    assert (edge[14, -1, 0] < empty[14, -1, 0] - 5.0).item()  # +1 m, fastest
+
+
+def test_the_red_state_is_read_at_the_right_time():
+    """A light red for t = 0 .. 1.5 s and green from 2.0 s: NAVSIM's PDM-Closed holds the red
+    of t = 0 (the proposals of a light red throughout); reading each step's 2 Hz state
+    (``leads_from_logged_future``), the lead row of step 20 (t = 2.0 s, state 4) is the first
+    to see green, so the poses agree with the always-red ones through step 20 and part at
+    step 21."""
+    polygon = _rect(25.0, 37.0)
+    changing, always = _light_road(polygon, RED_THEN_GREEN), _light_road(polygon)
+    torch.testing.assert_close(proposals(changing), proposals(always), rtol=0, atol=0)
+    a, b = proposals(always, LOGGED), proposals(changing, LOGGED)
+    torch.testing.assert_close(b[:, :21], a[:, :21], rtol=0, atol=0)
+    assert (b[:, 21, 0] > a[:, 21, 0] + 1e-6).any()
+    assert (b[4::5, -1, 0] > 25.0).all()  # it drives into the connector once it is green
 
 
 # --------------------------------------------------------------------------------------
