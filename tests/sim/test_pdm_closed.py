@@ -340,6 +340,24 @@ def test_proposals_agree_with_navsims_generator_transcribed(name, logged_future)
     np.testing.assert_allclose(proposals(bd, cfg).numpy(), ref, rtol=0, atol=1e-6)
 
 
+@pytest.mark.slow
+def test_proposals_agree_at_the_highway_worlds_red_lights():
+    """16 intersection scenes of the embedded world (seed 7; 14 with an on-route light red at
+    some 2 Hz state): every proposal as NAVSIM's generator transcribed, red lights included
+    (rules 7 missed the red-light scenes of the test split by up to 19.9 m)."""
+    from idol_rl.data.keys import Family
+    from idol_rl.worlds.highway import generate_scenes
+
+    scenes, _ = generate_scenes(16, seed=7, families=[Family.INTERSECTION])
+    lights = scenes["world", "lights"]
+    red = (lights["valid"] & lights["on_route"] & lights["red"].any(-1)).any(-1)
+    assert int(red.sum()) >= 10
+    scenes = scenes[red]
+    fast = pdm_closed_proposals(scenes).numpy()
+    for i in range(scenes.batch_size[0]):
+        np.testing.assert_allclose(fast[i], pdm_closed_proposals_reference(scenes[i]), rtol=0, atol=1e-6, err_msg=f"scene {i}")
+
+
 # --------------------------------------------------------------------------------------
 # Red lights (SCORER_RULES 8): a red on-route connector is an obstacle polygon, as NAVSIM's
 # PDMObservation puts it in the occupancy map and PDMGenerator finds it as a lead
