@@ -643,10 +643,12 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
         l_verts = lights["polygon"].to(dtype)[li_b, li_c]  # [N, V, 2]
         l_vv = lights["vertex_valid"][li_b, li_c]
         l_red = red[li_b, li_c]  # [N, T]
-        # collided_track_ids (pdm_observation.py update): the ego's footprint at t = 0 within
-        # the polygon (touching it is not enough) hides the light for the whole horizon.
+        # collided_track_ids (pdm_observation.py update): a light red at t = 0 whose polygon
+        # holds the ego's footprint at t = 0 (touching it is not enough) is hidden for the
+        # whole horizon.
         u0 = torch.stack([torch.cos(pose0[:, 2]), torch.sin(pose0[:, 2])], -1)
         _, l_holds_ego = _box_polygon_distance(box_centre(pose0)[li_b], u0[li_b], EGO_LENGTH, EGO_WIDTH, l_verts, l_vv)
+        l_holds_ego &= l_red[:, 0]
         # The centroid's progress along each path, and whether the polygon meets its corridor.
         row = (li_b[:, None] * n_o + torch.arange(n_o, device=device)).reshape(-1)  # [N * O]
         centroid = _polygon_centroid(l_verts, l_vv)  # [N, 2]

@@ -309,15 +309,17 @@ def _curve_scenes() -> dict:
 
 def _light_scenes() -> dict:
     """Red connectors (SCORER_RULES 8): ahead, under the ego's front, holding the ego, beside
-    the route, curved, on a curve, red for 1.5 s only, and behind a car whose velocity the
-    lead row carries over to the light."""
+    the route, curved, on a curve, red for 1.5 s only, red from 0.5 s while it holds the ego
+    (with the logged lights it is no collided track: NAVSIM's come from the observation of
+    t = 0), and behind a car whose velocity the lead row carries over to the light."""
     out = {"red connector ahead": _light_road(_rect(40.0, 52.0)),
            "red connector under the front": _light_road(_rect(3.0, 15.0), speed=5.0),
            "red connector holding the ego": _light_road(_rect(-3.0, 20.0)),
            "red connector almost holding the ego": _light_road(_rect(-1.0, 20.0)),
            "red connector of the next lane": _light_road(_rect(40.0, 52.0, 2.0, 5.5)),
            "red connector turning right": _light_road(_right_turn(30.0)),
-           "red for 1.5 s": _light_road(_rect(25.0, 37.0), RED_THEN_GREEN)}
+           "red for 1.5 s": _light_road(_rect(25.0, 37.0), RED_THEN_GREEN),
+           "red from 0.5 s, holding the ego": _light_road(_rect(-3.0, 20.0), ~(np.arange(11) < 1), speed=3.0)}
     bd = curved_road(10.0, radius=RADIUS)
     inner = [curve_point(RADIUS, a, lateral=-LANE_WIDTH / 2)[:2] for a in np.linspace(0.6, 1.0, 9)]
     outer = [curve_point(RADIUS, a, lateral=LANE_WIDTH / 2)[:2] for a in np.linspace(1.0, 0.6, 9)]
