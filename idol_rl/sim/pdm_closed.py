@@ -414,17 +414,20 @@ def _box_polygon_distance(centre: torch.Tensor, u: torch.Tensor, length, width, 
                           vertex_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Oriented boxes (centre [..., 2], unit heading [..., 2], length, width) against simple
     polygons (vertices [..., V, 2], valid prefix [..., V]): shapely's ``box.distance(polygon)``
-    (m, 0 where they meet) and ``box.within(polygon)``, both [...]. Their boundaries apart, the
-    box lies inside the polygon when its centre does, the polygon inside the box when its
-    first vertex does."""
+    (m, 0 where they meet) and ``box.within(polygon)``, both [...]. They meet where a polygon
+    edge meets the box or the box's centre is inside the polygon (the box within it); apart,
+    the nearest points are a vertex of one and an edge of the other."""
     corners = _box_corners_u(centre, u, length, width)  # [..., 4, 2]
     start, end, valid = polygon_edges(vertices, vertex_valid)  # [..., V, 2]
-    apart = _segment_distance(corners[..., :, None, :], corners.roll(-1, -2)[..., :, None, :], start[..., None, :, :], end[..., None, :, :])
-    apart = torch.where(valid[..., None, :], apart, torch.full_like(apart, float("inf"))).amin(-1).amin(-1)  # boundaries
-    box_inside = points_in_polygons(centre, vertices, vertex_valid)
-    polygon_inside = _point_box_distance(vertices[..., 0, :], centre, u, length, width) == 0
-    distance = torch.where(box_inside | polygon_inside, torch.zeros_like(apart), apart)
-    return distance, box_inside & (apart > 0)
+    inf = torch.full_like(start[..., 0], float("inf"))
+    to_edges = torch.where(valid[..., None, :], _point_segment_distance(corners[..., :, None, :], start[..., None, :, :], end[..., None, :, :]),
+                           inf[..., None, :]).amin(-1).amin(-1)
+    to_box = torch.where(vertex_valid, _point_box_distance(vertices, centre[..., None, :], u[..., None, :], length, width), inf).amin(-1)
+    heading = torch.atan2(u[..., 1], u[..., 0])
+    edge_meets = (segment_intersects_box(start, end, centre[..., None, :], heading[..., None], length, width) & valid).any(-1)
+    inside = points_in_polygons(centre, vertices, vertex_valid)
+    distance = torch.where(edge_meets | inside, torch.zeros_like(to_box), torch.minimum(to_edges, to_box))
+    return distance, inside & ~edge_meets
 
 
 def _polygon_centroid(vertices: torch.Tensor, vertex_valid: torch.Tensor) -> torch.Tensor:
@@ -687,9 +690,10 @@ def pdm_closed_proposals(scenes: TensorDictBase, cfg: IDMConfig | None = None, d
             # A red light leads as an object does (pdm_generator.py:262-295): its polygon meets
             # the corridor, its centroid projects ahead of the ego's progress, the gap is the
             # ego box's distance to the polygon (0 once they overlap); it has no velocity.
-            d_l, _ = _box_polygon_distance(centre[li_b], ego_dir[li_b], EGO_LENGTH, EGO_WIDTH, l_verts[:, None, None], l_vv[:, None, None])
             ahead = (l_lead & l_red[:, ti, None])[..., None] & (l_prog[..., None] > s[li_b])  # [N, O, F]
-            d_l = torch.where(ahead, d_l, torch.full_like(d_l, float("inf")))
+            ni, oi, fi = ahead.nonzero(as_tuple=True)
+            d_l = torch.full(ahead.shape, float("inf"), dtype=dtype, device=device)
+            d_l[ni, oi, fi] = _box_polygon_distance(centre[li_b[ni], oi, fi], ego_dir[li_b[ni], oi, fi], EGO_LENGTH, EGO_WIDTH, l_verts[ni], l_vv[ni])[0]
             stop_d = torch.full_like(s, float("inf")).scatter_reduce_(0, li_b[:, None, None].expand_as(d_l), d_l, "amin")  # nearest light per scene
             light = stop_d < dist  # ties go to the objects, which come first in NAVSIM's occupancy map
             dist = torch.where(light, stop_d, dist)
