@@ -27,7 +27,7 @@ scorer_traffic: log              # what NC / TTC are measured against: log (repl
 data:
   root: runs/pretrain_data       # datasets, anchors, caches: reused by later runs with the same sizes
   seed: 0                        # world seed (scene i of a split is a pure function of it)
-  train_scenes: 160
+  train_scenes: 400              # why 400 (160 before): README "Training"
   test_scenes: 200              # one scene is 0.5 PDMS points
   train_dataset: null            # an existing dataset folder as the train split (e.g. NAVSIM scenes read by `idol-rl generate
                                  #   world=navsim`); its scene count must equal train_scenes; anchors and caches are built inside it.
