@@ -11,7 +11,7 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	# torch and torchvision first, pinned together: pip takes this pair from local disk here.
 	$(BIN)/pip install --quiet "torch==2.14.1" "torchvision==0.29.1"
-	$(BIN)/pip install --quiet -e ".[dev,navsim]"
+	$(BIN)/pip install --quiet -e ".[dev,navsim,ray]"
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -43,3 +43,20 @@ def small_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("datasets") / "train"
     path, manifest = generate_dataset(out, 24, seed=3, workers=1, progress=False)
     return path, manifest
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """A local Ray of 2 CPUs for one test module (skipped without Ray), shut down after it. Its
+    workers import this checkout (idol_rl and tests/) whatever the installed copy."""
+    from pathlib import Path
+
+    ray = pytest.importorskip("ray")
+    root = str(Path(__file__).resolve().parents[1])
+    path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=200 * 2**20,
+             runtime_env={"env_vars": {"PYTHONPATH": path}})
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
