@@ -159,6 +159,7 @@ def anchors(cfg: DictConfig) -> int:
 def cache(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
     from idol_rl.commands.schema import Cache, check_config
+    from idol_rl.data.distributed import Backend
     from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
 
     check_config(cfg, Cache)
@@ -175,12 +176,14 @@ def cache(cfg: DictConfig) -> int:
         out=cfg.out,
         overwrite=bool(cfg.overwrite),
         progress=bool(cfg.progress),
+        backend=Backend.from_config(cfg),
+        threads=int(cfg.threads),
     )
     meta = json.loads((out / META).read_text())
     td = load_metric_cache(out, traffic=str(cfg.traffic))
     elapsed = time.perf_counter() - start
     total = meta["num_scenes"] * meta["num_anchors"]
-    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {meta['traffic']} traffic, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
+    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {meta['traffic']} traffic, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s; backend={cfg.backend} workers={cfg.workers})")
     print("| metric | mean |\n|---|---:|")
     for m in meta["metrics"]:
         key = "score" if m in ("pdms", "epdms") else m

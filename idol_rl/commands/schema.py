@@ -20,6 +20,8 @@ from typing import Any
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from idol_rl.data.distributed import BACKENDS
+
 #: the ``logger=`` choices (:func:`idol_rl.trainers.common.make_logger` builds them)
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
 
@@ -177,6 +179,23 @@ class Finetune(Run):
 
 
 @dataclass
+class RayOptions:
+    """``ray.*`` of a stage command (:class:`idol_rl.data.distributed.Backend`)."""
+
+    address: str | None = MISSING
+    max_retries: int = _int(ge=0)
+
+
+@dataclass
+class StageBackend:
+    """The keys every sharded data stage shares: where its shards run."""
+
+    workers: int = _int(ge=1)
+    backend: str = _choice(*BACKENDS)
+    ray: RayOptions = field(default_factory=RayOptions)
+
+
+@dataclass
 class Generate:
     split: str = _choice("train", "val", "test", "hard")
     num_scenes: int | None = field(default=MISSING, metadata={"ge": 1})  # null: every scene (world=navsim only)
@@ -201,7 +220,7 @@ class Eval:
 
 
 @dataclass
-class Cache:
+class Cache(StageBackend):
     dataset: str = MISSING
     anchors: str = MISSING
     version: str = _choice("v1", "v2")

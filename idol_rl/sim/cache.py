@@ -5,13 +5,17 @@ Layout next to the dataset (``DATASET/metric_cache_<anchors>_<version>/`` by def
 
     meta.json      version, traffic, metric names, K, anchor-file digest, dataset scene count
     labels.npy     [N, K, M] float32, memory-mapped: the sub-metrics, the aggregate, progress
-    done.npy       [N] uint8: 1 once a scene's row is on disk
+    done.npy       [N] uint8: 1 for every scene (kept for readers of the first layout)
 
 The cache is built in a ``.partial`` sibling folder and renamed into place when every scene
-is done, so a reader never sees half of one. Rows are written batch by batch: labels first,
-flushed, then the batch's ``done`` flags, flushed. An interrupted run leaves the partial
-folder behind; the next run with the same dataset, anchors and version continues with the
-scenes not done yet (a done row is never written again), anything else is refused. The
+is done, so a reader never sees half of one. The scenes are cut into shards of
+``batch_size`` scenes (one scoring call each), scored on the chosen backend (this process, a
+local process pool or Ray: :mod:`idol_rl.data.distributed`) into ``.partial/shards/``, each
+shard written atomically with its size and SHA-256; the finished shards are then copied in
+scene order into ``labels.npy``. An interrupted run leaves the partial folder behind; the
+next run with the same dataset, anchors and version scores only the shards not finished yet
+(a finished shard is never scored again), anything else is refused. The labels do not
+depend on the backend or the number of workers: each shard is the same scoring call. The
 finished cache's ``meta.json`` records the size and SHA-256 of both arrays: a load checks the
 sizes (``verify=True`` the checksums too) and maps the labels copy-on-write. A lock on the
 cache folder makes two builds of one cache run one after the other.
@@ -34,6 +38,7 @@ from tensordict import TensorDict
 
 from idol_rl.data.dataset import (
     FILES,
+    DatasetError,
     atomic_write_text,
     check_files,
     check_replaceable,
@@ -43,11 +48,12 @@ from idol_rl.data.dataset import (
     read_manifest,
     write_manifest,
 )
+from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
 from idol_rl.data.keys import PLAN_STEPS
 from idol_rl.sim.scorer import SCORER_RULES, TRAFFIC, PDMScorer
 
 CACHE_FORMAT_VERSION = 2  # 2: meta.json records the arrays' sizes and SHA-256
-META, LABELS, DONE = "meta.json", "labels.npy", "done.npy"
+META, LABELS, DONE, SHARDS = "meta.json", "labels.npy", "done.npy", "shards"
 
 
 class MetricCacheError(RuntimeError, ValueError):
@@ -96,6 +102,8 @@ def build_metric_cache(
     overwrite: bool = False,
     progress: bool = False,
     scorer: PDMScorer | None = None,
+    backend: Backend | None = None,
+    threads: int = 0,
 ) -> Path:
     """Score the anchors on every scene of ``dataset``; returns the cache folder.
 
@@ -104,10 +112,13 @@ def build_metric_cache(
         anchors: anchor file ([K, 8, 3]).
         version, human_filter, traffic: scorer options (``PDMScorer``; human_filter None: its
             default, NAVSIM's: on for v2; traffic "log" or "reactive", v2 only).
-        batch_size: scenes per scoring call.
+        batch_size: scenes per scoring call, and per shard.
         out: cache folder (default :func:`default_cache_dir`).
         overwrite: replace a finished cache with the same name.
-        scorer: a ready scorer (tests); overrides version, human_filter and traffic.
+        scorer: a ready scorer (tests); overrides version, human_filter and traffic. It is
+            pickled to the workers unless the shards run in this process (local, 1 worker).
+        backend: where the shards are scored (default: in this process).
+        threads: torch threads of each worker that is not this process; 0 keeps torch's default.
     """
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
@@ -137,15 +148,45 @@ def build_metric_cache(
     }
     meta = json.loads(json.dumps(meta))  # as meta.json reads back (tuples become lists), so an interrupted build compares equal
     final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version, scorer.traffic)
+    work = ScoreShard(str(Path(dataset)), anchor_tensor, scorer, names, batch_size, threads)
     with folder_lock(final):
-        _build(final, meta, scenes, anchor_tensor, scorer, names, batch_size=batch_size, overwrite=overwrite, progress=progress)
+        _build(final, meta, work, n, backend=backend or Backend(), overwrite=overwrite, progress=progress)
     return final
 
 
-def _build(final: Path, meta: dict[str, Any], scenes, anchor_tensor: torch.Tensor, scorer: PDMScorer, names: list[str], *,
-           batch_size: int, overwrite: bool, progress: bool) -> None:
+@dataclasses.dataclass
+class ScoreShard:
+    """The labels of one shard of scenes (a worker's task): the scenes are read from the
+    memory-mapped dataset ``dataset`` by the worker itself, scored in calls of ``batch_size``
+    scenes against the ``anchors`` [K, 8, 3], written to ``FOLDER/labels.npy`` [b, K, M]."""
+
+    dataset: str
+    anchors: torch.Tensor
+    scorer: PDMScorer
+    names: list[str]
+    batch_size: int
+    threads: int = 0
+
+    def __call__(self, shard: Shard, folder: Path) -> None:
+        if self.threads > 0:
+            torch.set_num_threads(self.threads)
+        scenes = load_scenes(self.dataset)  # memory-mapped, read-only: only the shard's scenes are read
+        k = int(self.anchors.shape[0])
+        blocks = []
+        for a in range(shard.start, shard.stop, self.batch_size):
+            idx = torch.arange(a, min(a + self.batch_size, shard.stop))
+            trajs = self.anchors[None].expand(len(idx), k, PLAN_STEPS, 3)
+            result = self.scorer(scenes[idx], trajs)
+            block = torch.stack([result[m].float() for m in self.names], -1).numpy()  # [b, K, M]
+            if not np.isfinite(block).all():
+                raise MetricCacheError(f"non-finite labels for scenes {idx.tolist()}: refusing to cache them")
+            blocks.append(block)
+        np.save(folder / LABELS, np.concatenate(blocks))
+
+
+def _build(final: Path, meta: dict[str, Any], work: ScoreShard, n: int, *, backend: Backend, overwrite: bool,
+           progress: bool) -> None:
     """Build (or continue) the partial cache of ``final`` and publish it; the caller holds the lock."""
-    n, k = int(scenes.shape[0]), int(anchor_tensor.shape[0])
     if final.exists():
         if not overwrite:
             raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
@@ -156,43 +197,52 @@ def _build(final: Path, meta: dict[str, Any], scenes, anchor_tensor: torch.Tenso
             old = json.loads((partial / META).read_text())
         except (OSError, json.JSONDecodeError):
             old = None
-        if isinstance(old, dict):  # killed between writing the file table and publishing: the same inputs
-            old.pop(FILES, None)
+        table = old.pop(FILES, None) if isinstance(old, dict) else None
         if old != meta:
             raise MetricCacheError(
                 f"'{partial}' is an interrupted cache of other inputs (dataset, anchors or scorer differ); "
                 "delete it to start over"
             )
-        labels = np.load(partial / LABELS, mmap_mode="r+")
-        done = np.load(partial / DONE, mmap_mode="r+")
+        if table is not None and _assembled(partial, {**meta, FILES: table}):  # killed between assembling and publishing
+            _publish(partial, final)
+            return
     else:
         partial.mkdir(parents=True)
-        labels = np.lib.format.open_memmap(partial / LABELS, mode="w+", dtype=np.float32, shape=(n, k, len(names)))
-        done = np.lib.format.open_memmap(partial / DONE, mode="w+", dtype=np.uint8, shape=(n,))
-        labels.flush()
-        done.flush()
         atomic_write_text(partial / META, json.dumps(meta, indent=2, sort_keys=True) + "\n")
 
-    todo = np.flatnonzero(done == 0)
-    start = time.perf_counter()
-    for i in range(0, len(todo), batch_size):
-        idx = torch.as_tensor(todo[i : i + batch_size])
-        batch = scenes[idx]
-        trajs = anchor_tensor[None].expand(len(idx), k, PLAN_STEPS, 3)
-        result = scorer(batch, trajs)
-        block = torch.stack([result[m].float() for m in names], -1).numpy()  # [b, K, M]
-        if not np.isfinite(block).all():
-            raise MetricCacheError(f"non-finite labels for scenes {idx.tolist()}: refusing to cache them")
-        labels[idx.numpy()] = block
-        labels.flush()
-        done[idx.numpy()] = 1
-        done.flush()
+    start, k, scored = time.perf_counter(), int(meta["num_anchors"]), 0
+
+    def report(shard: Shard, finished: int, total: int) -> None:  # in completion order, across workers
+        nonlocal scored
+        scored += shard.size
         if progress:
-            count = i + len(idx)
-            rate = count * k / max(time.perf_counter() - start, 1e-9)
-            print(f"metric cache: {n - len(todo) + count}/{n} scenes ({rate:.0f} proposals/s)", flush=True)
+            rate = scored * k / max(time.perf_counter() - start, 1e-9)
+            print(f"metric cache: {finished}/{total} scenes, {shard} ({rate:.0f} proposals/s)", flush=True)
+
+    shards = make_shards(n, work.batch_size)
+    folders = run_shards(work, shards, partial / SHARDS, meta, backend, on_done=report)
+    labels = np.lib.format.open_memmap(partial / LABELS, mode="w+", dtype=np.float32, shape=(n, k, len(work.names)))
+    for shard, folder in zip(shards, folders, strict=True):
+        labels[shard.start : shard.stop] = np.load(folder / LABELS, mmap_mode="r")
+    labels.flush()
+    done = np.lib.format.open_memmap(partial / DONE, mode="w+", dtype=np.uint8, shape=(n,))
+    done[:] = 1
+    done.flush()
     del labels, done
     write_manifest(partial, meta, [LABELS, DONE], name=META)  # the finished arrays' sizes and checksums
+    _publish(partial, final)
+
+
+def _assembled(partial: Path, meta: dict[str, Any]) -> bool:
+    try:
+        check_files(partial, meta, partial / META, checksums=True)
+    except DatasetError:
+        return False
+    return True
+
+
+def _publish(partial: Path, final: Path) -> None:
+    shutil.rmtree(partial / SHARDS, ignore_errors=True)
     if final.exists():
         shutil.rmtree(final)
     os.replace(partial, final)
