@@ -9,6 +9,11 @@ split: train          # train | val | test | hard (seeds are disjoint across spl
 num_scenes: 200
 seed: 0               # base seed; scene i of a split is a pure function of (seed, split, i)
 out: runs/datasets/${world.name}_${split}
-workers: 2            # parallel simulation processes
+workers: 2            # local: parallel simulation processes; ray with ray.address=null: the CPUs of the local Ray
+shard_size: 8         # scenes per shard (the unit of work, retry and resumption); results do not depend on it
+backend: local        # local (this machine's processes) | ray (one Ray task per shard; pip install 'idol-rl[ray]')
+ray:
+  address: null       # null: start a local Ray with `workers` CPUs; auto: join the running cluster (`ray start`); or ray://HOST:10001
+  max_retries: 3      # reruns of a shard whose worker died (killed, out of memory); an error in the simulation is not retried
 overwrite: false      # replace an existing dataset folder
 progress: true        # tqdm progress bar

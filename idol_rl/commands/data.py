@@ -51,6 +51,7 @@ def format_table(manifest: dict, class_counts: dict[str, int], elapsed: float) -
 def generate(cfg: DictConfig) -> int:
     from idol_rl.commands.schema import Generate, check_config
     from idol_rl.data import load_scenes
+    from idol_rl.data.distributed import Backend
 
     check_config(cfg, Generate, groups=("world",))
 
@@ -58,6 +59,9 @@ def generate(cfg: DictConfig) -> int:
     if world.name == "navsim":
         from idol_rl.commands.navsim import generate_navsim
 
+        if str(cfg.backend) != "local":
+            raise ValueError(f"backend={cfg.backend}: world=navsim reads its logs in this process (backend=local); "
+                             "sharded NAVSIM import is not implemented yet")
         return generate_navsim(cfg)
     if world.name != "highway":
         raise ValueError(f"world={world.name!r}: the worlds are 'highway' (embedded) and 'navsim' (OpenScene logs)")
@@ -69,7 +73,7 @@ def generate(cfg: DictConfig) -> int:
     out, manifest = generate_dataset(
         Path(cfg.out), int(cfg.num_scenes), split=_split(cfg.split), seed=int(cfg.seed), workers=int(cfg.workers),
         families=families(world.families), config=scene_config(world), overwrite=bool(cfg.overwrite),
-        progress=bool(cfg.progress))
+        progress=bool(cfg.progress), backend=Backend.from_config(cfg), shard_size=int(cfg.shard_size))
     elapsed = time.perf_counter() - start
     scenes = load_scenes(out)
     print(format_table(manifest, object_class_counts(scenes), elapsed))

@@ -196,12 +196,12 @@ class StageBackend:
 
 
 @dataclass
-class Generate:
+class Generate(StageBackend):
     split: str = _choice("train", "val", "test", "hard")
     num_scenes: int | None = field(default=MISSING, metadata={"ge": 1})  # null: every scene (world=navsim only)
     seed: int = _int(ge=0)
     out: str = MISSING
-    workers: int = _int(ge=1)
+    shard_size: int = _int(ge=1)
     overwrite: bool = MISSING
     progress: bool = MISSING
 

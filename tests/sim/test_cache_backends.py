@@ -141,6 +141,7 @@ def test_backend_keys_are_read_from_the_config():
     assert Backend.from_config(compose("cache")) == Backend("local", 1, None, 3)
     cfg = compose("cache", ["backend=ray", "workers=4", "ray.address=auto", "ray.max_retries=0"])
     assert Backend.from_config(cfg) == Backend("ray", 4, "auto", 0)
+    assert Backend.from_config(compose("generate", ["ray.address=ray://head:10001"])).address == "ray://head:10001"
 
 
 def test_ray_address_reaches_ray_init(monkeypatch):

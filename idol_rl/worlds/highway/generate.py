@@ -1,11 +1,14 @@
-"""Datasets of the embedded highway world: seeds per split, families, parallel workers, and
-an atomic, streaming write to a memory-mapped TensorDict."""
+"""Datasets of the embedded highway world: seeds per split, families, shards of scenes
+simulated on a local pool or Ray (:mod:`idol_rl.data.distributed`), and an atomic write to a
+memory-mapped TensorDict."""
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import time
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from idol_rl.data import dataset as D
+from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
 from idol_rl.data.keys import SCENE_KEYS, Family, Split
 from idol_rl.data.validate import validate
 from idol_rl.data.workers import ordered_map
@@ -134,45 +138,84 @@ def summarize(infos: list[dict]) -> dict:
     return rows
 
 
+#: a shard's per-scene generation info, beside its scenes
+INFOS = "infos.json"
+
+
+@dataclass(frozen=True)
+class SimulateShard:
+    """Simulate the scenes of one shard (a worker's task) into ``FOLDER/scenes`` (a memory-mapped
+    TensorDict [b]) and their generation info into ``FOLDER/infos.json``."""
+
+    seed: int
+    split: Split
+    families: list[Family] | None
+    config: SceneConfig
+
+    def __call__(self, shard: Shard, folder: Path) -> None:
+        scenes, infos = [], []
+        for index in range(shard.start, shard.stop):
+            _, arrays, info = _scene_task((index, self.seed, self.split, self.families, self.config))
+            scenes.append(validate(to_tensordict(arrays)))
+            infos.append(info)
+        torch.stack(scenes).memmap(folder / D.SCENES)
+        (folder / INFOS).write_text(json.dumps(infos))
+
+
 def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Split.TRAIN, seed: int = 0,
                      workers: int = 1, families: list[Family] | None = None, config: SceneConfig = DEFAULT_CONFIG,
-                     overwrite: bool = False, progress: bool = True) -> tuple[Path, dict]:
+                     overwrite: bool = False, progress: bool = True, backend: Backend | None = None,
+                     shard_size: int = 8) -> tuple[Path, dict]:
     """Generate ``num_scenes`` scenes of ``split`` into the dataset folder ``out``.
 
-    Scenes stream into a memory-mapped TensorDict in a temporary sibling folder, which is
-    renamed to ``out`` once complete (never half a dataset under the final name). Returns the
+    The scenes are simulated in shards of ``shard_size`` on ``backend`` (default: local with
+    ``workers`` processes) into the shard store ``.OUT.shards`` beside ``out``, which a rerun
+    continues (finished shards are not simulated again) and a finished dataset removes. They
+    are then copied in scene order into a memory-mapped TensorDict in a temporary sibling
+    folder, which is renamed to ``out`` once complete (never half a dataset under the final
+    name). The scenes do not depend on the backend, the workers or the shard size. Returns the
     folder and the manifest written with it.
     """
     if num_scenes <= 0:
         raise ValueError(f"num_scenes must be positive, got {num_scenes}")
     split = Split(split)
     out = Path(out)
+    backend = backend or Backend(workers=max(int(workers), 1))
     start = time.perf_counter()
-    infos: list[dict] = [None] * num_scenes  # type: ignore[list-item]
-    with D.staged_dataset(out, overwrite=overwrite) as tmp:
-        storage = None
-        it = _iter_scenes(range(num_scenes), seed, split, families, config, workers)
-        for index, arrays, info in tqdm(it, total=num_scenes, disable=not progress, desc=f"generate {split.name.lower()}"):
-            td = validate(to_tensordict(arrays))
-            if storage is None:
-                storage = td.unsqueeze(0).expand(num_scenes).memmap_like(tmp / D.SCENES)
-            storage[index] = td
-            infos[index] = info
-        elapsed = time.perf_counter() - start
-        summary = summarize(infos)
-        del storage
-        manifest = D.write_dataset_manifest(tmp, {
-            "world": "highway",
-            "world_version": WORLD_VERSION,
-            "split": split.name.lower(),
-            "seed": int(seed),
-            "num_scenes": num_scenes,
-            "scene_seeds": [scene_seed(seed, split, i, infos[i]["attempts"] - 1) for i in range(num_scenes)],
-            "families": {k: v["scenes"] for k, v in summary.items() if k != "all"},
-            "quality": summary,
-            "config": asdict(config),
-            "keys": [s.name for s in SCENE_KEYS],
-            "generation_seconds": elapsed,
-            "workers": workers,
-        })
+    work = SimulateShard(int(seed), split, None if families is None else list(families), config)
+    inputs = {"world": "highway", "world_version": WORLD_VERSION, "seed": int(seed), "split": int(split),
+              "families": None if families is None else [int(f) for f in families], "config": asdict(config)}
+    store = out.with_name(f".{out.name}.shards")
+    with D.folder_lock(out):  # the shard store too is written under the dataset's lock
+        with D.staged_dataset(out, overwrite=overwrite) as tmp:
+            bar = tqdm(total=num_scenes, disable=not progress, desc=f"generate {split.name.lower()}")
+            with bar:
+                folders = run_shards(work, make_shards(num_scenes, shard_size), store, inputs, backend,
+                                     on_done=lambda shard, finished, total: bar.update(shard.size))
+            infos: list[dict] = []
+            storage = None
+            for folder in folders:
+                shard_scenes = TensorDict.load_memmap(folder / D.SCENES, mode="r")
+                if storage is None:
+                    storage = shard_scenes[0].unsqueeze(0).expand(num_scenes).memmap_like(tmp / D.SCENES)
+                storage[len(infos) : len(infos) + shard_scenes.shape[0]] = shard_scenes
+                infos += json.loads((folder / INFOS).read_text())
+            elapsed = time.perf_counter() - start
+            summary = summarize(infos)
+            del storage
+            manifest = D.write_dataset_manifest(tmp, {
+                "world": "highway",
+                "world_version": WORLD_VERSION,
+                "split": split.name.lower(),
+                "seed": int(seed),
+                "num_scenes": num_scenes,
+                "scene_seeds": [scene_seed(seed, split, i, infos[i]["attempts"] - 1) for i in range(num_scenes)],
+                "families": {k: v["scenes"] for k, v in summary.items() if k != "all"},
+                "quality": summary,
+                "config": asdict(config),
+                "keys": [s.name for s in SCENE_KEYS],
+                "generation_seconds": elapsed,
+                "workers": backend.workers,
+            })
+        shutil.rmtree(store, ignore_errors=True)
     return out, manifest
