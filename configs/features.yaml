@@ -7,7 +7,12 @@
 dataset: ???          # dataset folder written by `idol-rl generate`
 overwrite: false      # replace an existing DATASET/features
 progress: true        # tqdm progress bar
-workers: 1            # rendering processes (each writes its rows of the memory-mapped cache)
+workers: 1            # local: rendering processes (1: this process); ray with ray.address=null: the CPUs of the local Ray
+shard_size: 8         # scenes per shard (the unit of work, retry and resumption); results do not depend on it
+backend: local        # local (this machine's processes) | ray (one Ray task per shard; pip install 'idol-rl[ray]')
+ray:
+  address: null       # null: start a local Ray with `workers` CPUs; auto: join the running cluster (`ray start`); or ray://HOST:10001
+  max_retries: 3      # reruns of a shard whose worker died (killed, out of memory); an error in the rendering is not retried
 
 lidar:
   position: [1.461, 0.0, 1.9]     # roof, above the ego box centre (rear-axle frame, m)

@@ -198,12 +198,13 @@ def cache(cfg: DictConfig) -> int:
 def features(cfg: DictConfig) -> int:
     """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
     from idol_rl.commands.schema import Features, check_config
+    from idol_rl.data.distributed import Backend
     from idol_rl.sensors.features import build_feature_cache, sensor_config
 
     check_config(cfg, Features, groups=("lidar", "camera", "bev"))
     sensors = sensor_config(cfg)
     out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
-                                        workers=int(cfg.workers))
+                                        backend=Backend.from_config(cfg), shard_size=int(cfg.shard_size))
     n, total = manifest["num_scenes"], manifest["seconds"]["total"]
     rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
     print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "

@@ -247,13 +247,13 @@ class Anchors:
 
 
 @dataclass
-class Features:
+class Features(StageBackend):
     """The top-level keys; the sensor blocks are typed by :class:`idol_rl.sensors.SensorConfig`."""
 
     dataset: str = MISSING
     overwrite: bool = MISSING
     progress: bool = MISSING
-    workers: int = _int(ge=1)
+    shard_size: int = _int(ge=1)
 
 
 @dataclass

@@ -43,10 +43,10 @@ SCENES = "scenes"
 FORMAT_VERSION = 2  # 2: the manifest records every file's size and SHA-256
 FILES = "files"  # manifest key of the file table
 #: entries of a dataset folder that idol-rl writes next to the scenes (derived from them):
-#: feature cache, metric caches (finished or interrupted), anchors, PDM-Closed references,
+#: feature cache (finished or its shards), metric caches (finished or interrupted), anchors, PDM-Closed references,
 #: the temporary files and locks of their writers
-DERIVED = ("features", "metric_cache_*", ".metric_cache_*.partial", "anchors_*.pt", "pdm_closed_*.pt", ".*.tmp", ".*.lock",
-           ".*.old")
+DERIVED = ("features", ".features.shards", "metric_cache_*", ".metric_cache_*.partial", "anchors_*.pt", "pdm_closed_*.pt", ".*.tmp",
+           ".*.lock", ".*.old")
 
 
 class DatasetError(FileNotFoundError):

@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from idol_rl.data.dataset import (
+    FILES,
     DatasetError,
     check_files,
     load_manifest,
@@ -38,9 +40,9 @@ from idol_rl.data.dataset import (
     staged_folder,
     write_manifest,
 )
+from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
 from idol_rl.data.keys import SENSOR_KEYS
 from idol_rl.data.validate import validate
-from idol_rl.data.workers import ordered_map
 from idol_rl.sensors.bev import bev_targets
 from idol_rl.sensors.camera import render_camera
 from idol_rl.sensors.config import BEVConfig, CameraConfig, LidarConfig, SensorConfig, SensorConfigError
@@ -90,59 +92,75 @@ def features_path(dataset: str | os.PathLike) -> Path:
     return Path(dataset) / FEATURES
 
 
-def _render_chunk(task: tuple[str, str, SensorConfig, list[int]]) -> tuple[int, dict[str, float]]:
-    """Worker: render scenes ``indices`` of a dataset straight into the shared memory-mapped storage."""
-    import torch
+#: a shard's render seconds per sensor, beside its tensors
+TIMINGS = "timings.json"
+#: the shard store of a feature cache being built, inside the dataset folder
+SHARD_STORE = ".features.shards"
 
-    dataset, tensors, cfg, indices = task
-    torch.set_num_threads(1)
-    scenes = load_scenes(dataset, check=False)
-    storage = TensorDict.load_memmap(tensors)  # writable: each worker fills its own rows
-    timings: dict[str, float] = {}
-    for i in indices:
-        storage[i] = render_features(scenes[i], cfg, timings)
-    return len(indices), timings
+
+@dataclass(frozen=True)
+class RenderShard:
+    """Render the features of one shard of scenes (a worker's task) into ``FOLDER/tensors`` (a
+    memory-mapped TensorDict [b]) and their render seconds into ``FOLDER/timings.json``; the
+    worker reads the scenes from the memory-mapped dataset ``dataset`` itself."""
+
+    dataset: str
+    cfg: SensorConfig
+    threads: int = 0  # torch threads of the worker; 0 keeps its default
+
+    def __call__(self, shard: Shard, folder: Path) -> None:
+        import torch
+
+        if self.threads > 0:
+            torch.set_num_threads(self.threads)
+        scenes = load_scenes(self.dataset, check=False)
+        timings: dict[str, float] = {}
+        rows = [render_features(scenes[i], self.cfg, timings) for i in range(shard.start, shard.stop)]
+        torch.stack(rows).memmap(folder / TENSORS)
+        (folder / TIMINGS).write_text(json.dumps(timings))
 
 
 def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = None, *, overwrite: bool = False,
-                        progress: bool = False, workers: int = 1) -> tuple[Path, dict[str, Any]]:
+                        progress: bool = False, workers: int = 1, backend: Backend | None = None,
+                        shard_size: int = 8) -> tuple[Path, dict[str, Any]]:
     """Render the features of every scene of the dataset folder ``dataset`` into
     ``dataset/features``, atomically (a temporary sibling folder, then a rename).
 
-    With ``workers > 1`` the scenes are rendered by that many spawned processes, each
-    writing its rows of the memory-mapped storage; the result does not depend on it.
-    Returns the folder and its manifest, which holds the sensor configuration, the source
-    dataset's world, split, seed and scene count, and renders per second per sensor (summed
-    over processes: per-process rates).
+    The scenes are rendered in shards of ``shard_size`` on ``backend`` (default: local with
+    ``workers`` processes) into ``dataset/.features.shards``, which an interrupted run
+    continues and a finished cache removes, then copied in scene order into the cache; the
+    result does not depend on the backend, the workers or the shard size. Returns the folder
+    and its manifest, which holds the sensor configuration, the source dataset's world,
+    split, seed and scene count, and renders per second per sensor (summed over processes:
+    per-process rates).
     """
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
+    backend = backend or Backend(workers=workers)
     cfg = (cfg or SensorConfig()).validate()
     dataset = Path(dataset)
     source = load_manifest(dataset)
-    scenes = load_scenes(dataset)
+    n = int(load_scenes(dataset).shape[0])
     out = features_path(dataset)
-    n = int(scenes.shape[0])
     timings: dict[str, float] = {}
-    with staged_folder(out, overwrite=overwrite, what="feature cache", payload=(TENSORS,)) as tmp:
+    inputs = {"dataset": source.get(FILES), "sensors": sensor_config_dict(cfg)}  # the scenes' checksums and the sensors
+    store = dataset / SHARD_STORE
+    in_process = backend.name == "local" and backend.workers == 1
+    # in a worker process one thread: the workers share the cores
+    work = RenderShard(str(dataset), cfg, threads=0 if in_process else 1)
+    with staged_folder(out, overwrite=overwrite, what="feature cache", payload=(TENSORS,)) as tmp:  # holds the lock of out
         start = time.perf_counter()
-        first = render_features(scenes[0], cfg, timings)  # its shapes lay out the storage
-        storage = first.unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
-        storage[0] = first
-        bar = tqdm(total=n, initial=1, disable=not progress, desc="features")
-        if workers == 1 or n == 1:
-            for i in range(1, n):
-                storage[i] = render_features(scenes[i], cfg, timings)
-                bar.update()
-        else:
-            step = max(1, min(8, -(-(n - 1) // workers)))  # at most 8 scenes per task: progress without much overhead
-            chunks = [list(range(a, min(a + step, n))) for a in range(1, n, step)]
-            tasks = [(str(dataset), str(tmp / TENSORS), cfg, c) for c in chunks]
-            for done, t in ordered_map(_render_chunk, tasks, workers):
-                for k, v in t.items():
-                    timings[k] = timings.get(k, 0.0) + v
-                bar.update(done)
-        bar.close()
+        bar = tqdm(total=n, disable=not progress, desc="features")
+        with bar:
+            folders = run_shards(work, make_shards(n, shard_size), store, inputs, backend,
+                                 on_done=lambda shard, finished, total: bar.update(shard.size))
+        storage, row = None, 0
+        for folder in folders:
+            rows = TensorDict.load_memmap(folder / TENSORS, mode="r")
+            if storage is None:
+                storage = rows[0].unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
+            storage[row : row + rows.shape[0]] = rows
+            row += rows.shape[0]
+            for k, v in json.loads((folder / TIMINGS).read_text()).items():
+                timings[k] = timings.get(k, 0.0) + v
         elapsed = time.perf_counter() - start
         keys = [".".join(k) for k in storage.keys(include_nested=True, leaves_only=True)]
         del storage
@@ -152,10 +170,11 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
             "source": {k: source.get(k) for k in ("world", "world_version", "split", "seed", "num_scenes")},
             "sensors": sensor_config_dict(cfg),
             "keys": keys,
-            "workers": int(workers),
+            "workers": backend.workers,
             "seconds": {**{k: round(v, 4) for k, v in timings.items()}, "total": round(elapsed, 4)},
             "renders_per_second": {k: round(n / max(v, 1e-9), 3) for k, v in timings.items()},
         }, [TENSORS])
+        shutil.rmtree(store, ignore_errors=True)
     return out, manifest
 
 
