@@ -201,14 +201,17 @@ def run_shards(work: Callable[[Shard, Path], Any], shards: Sequence[Shard], stor
     if todo and len(todo) < len(shards):
         print(f"'{store}': {len(shards) - len(todo)} of {len(shards)} shards already finished, {len(todo)} to do",
               file=sys.stderr, flush=True)
-    run = functools.partial(_attempt, work, store)
+    results = (_ray_map if backend.name == "ray" else _local_map)(functools.partial(_attempt, work, store), todo, backend)
     try:
-        for shard in (_ray_map if backend.name == "ray" else _local_map)(run, todo, backend):
+        for shard in results:
             finished += shard.size
             if on_done is not None:
                 on_done(shard, finished, total)
     except BaseException:
-        if not any((store / s.name).is_dir() for s in shards):  # nothing to continue from: leave nothing behind
+        getattr(results, "close", lambda: None)()  # the workers stopped (the pool terminated, Ray's tasks cancelled) first
+        if any((store / s.name).is_dir() for s in shards):
+            _remove_attempts(store)  # the finished shards are kept for the next run, the half ones not
+        else:  # nothing to continue from: leave nothing behind
             shutil.rmtree(store, ignore_errors=True)
         raise
     _remove_attempts(store)  # of the workers that died on the way

@@ -243,4 +243,8 @@ def test_sigterm_to_generate_stops_its_workers_and_leaves_no_temporary_folder(tm
     time.sleep(1.0)
     alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "zombie" not in open(f"/proc/{w}/status").read().lower()]
     assert alive == [], f"workers {alive} outlived generate"
-    assert [p.name for p in tmp_path.iterdir()] == [".ds.lock"]
+    # the shards finished by then are kept for a rerun (idol_rl.data.distributed), nothing half written is
+    left = sorted(p.name for p in tmp_path.iterdir())
+    assert left in ([".ds.lock"], [".ds.lock", ".ds.shards"]), left
+    if ".ds.shards" in left:
+        assert all(p.name == "inputs.json" or p.name.startswith("shard_") for p in (tmp_path / ".ds.shards").iterdir())
