@@ -242,7 +242,11 @@ def ray_session(backend: Backend) -> Iterator[Any]:
         if backend.address is None:
             ray.init(address="local", num_cpus=backend.workers, include_dashboard=False, log_to_driver=False)
         else:
-            ray.init(address=backend.address, include_dashboard=False, log_to_driver=False)
+            try:
+                ray.init(address=backend.address, include_dashboard=False, log_to_driver=False)
+            except (ConnectionError, ValueError) as err:
+                raise ShardError(f"ray.address={backend.address!r}: {str(err).splitlines()[0]} (start the cluster with "
+                                 "`ray start --head`, or ray.address=null for a local Ray)") from None
     try:
         yield ray
     finally:

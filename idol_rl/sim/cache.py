@@ -192,6 +192,7 @@ def _build(final: Path, meta: dict[str, Any], work: ScoreShard, n: int, *, backe
             raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
         check_replaceable(final, META, (LABELS, DONE), "metric cache")
     partial = final.with_name(f".{final.name}.partial")
+    created = not partial.exists()
     if partial.exists():
         try:
             old = json.loads((partial / META).read_text())
@@ -220,7 +221,12 @@ def _build(final: Path, meta: dict[str, Any], work: ScoreShard, n: int, *, backe
             print(f"metric cache: {finished}/{total} scenes, {shard} ({rate:.0f} proposals/s)", flush=True)
 
     shards = make_shards(n, work.batch_size)
-    folders = run_shards(work, shards, partial / SHARDS, meta, backend, on_done=report)
+    try:
+        folders = run_shards(work, shards, partial / SHARDS, meta, backend, on_done=report)
+    except BaseException:
+        if created and not (partial / SHARDS).exists():  # no shard finished: nothing to continue from
+            shutil.rmtree(partial, ignore_errors=True)
+        raise
     labels = np.lib.format.open_memmap(partial / LABELS, mode="w+", dtype=np.float32, shape=(n, k, len(work.names)))
     for shard, folder in zip(shards, folders, strict=True):
         labels[shard.start : shard.stop] = np.load(folder / LABELS, mmap_mode="r")

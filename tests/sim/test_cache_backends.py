@@ -14,7 +14,7 @@ import torch
 
 from idol_rl.cli import compose, main
 from idol_rl.data.dataset import save_scenes
-from idol_rl.data.distributed import Backend
+from idol_rl.data.distributed import Backend, ShardError
 from idol_rl.sim import PDMScorer
 from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
 from tests.sim.builders import random_plans, random_scene, stack_scenes
@@ -161,6 +161,14 @@ def test_ray_address_reaches_ray_init(monkeypatch):
     assert calls[0]["address"] == "local" and calls[0]["num_cpus"] == 3 and calls[1] == "shutdown"
     assert calls[2]["address"] == "auto" and "num_cpus" not in calls[2] and calls[3] == "shutdown"
 
+    def no_cluster(**kw):
+        raise ConnectionError("Could not find any running Ray instance.\nmore")
+
+    monkeypatch.setattr(ray, "init", no_cluster)
+    with pytest.raises(ShardError, match=r"ray.address='auto': Could not find any running Ray instance. \(start the cluster"):
+        with ray_session(Backend("ray", address="auto")):
+            pass
+
 
 @pytest.mark.parametrize(("args", "named"), [
     (["backend=spark"], "key 'backend' must be one of ['local', 'ray'], got 'spark'"),
@@ -173,3 +181,18 @@ def test_cli_cache_refuses_bad_backend_keys(dataset, tmp_path, capsys, args, nam
     assert main(["cache", f"dataset={ds}", f"anchors={anchors}", f"out={tmp_path / 'c'}", *args]) == 1
     assert named in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
+
+
+def test_cli_cache_without_the_cluster_it_names_writes_nothing(dataset, tmp_path, capsys, monkeypatch):
+    ray = pytest.importorskip("ray")
+
+    def no_cluster(**kw):
+        raise ConnectionError("Could not find any running Ray instance.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    ds, anchors, _ = dataset
+    assert main(["cache", f"dataset={ds}", f"anchors={anchors}", f"out={tmp_path / 'c'}", "backend=ray", "ray.address=auto",
+                 "progress=false"]) == 1
+    assert "ray.address='auto': Could not find any running Ray instance." in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == [".c.lock"]  # no partial cache left to trip the next run
