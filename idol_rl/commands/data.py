@@ -51,6 +51,7 @@ def format_table(manifest: dict, class_counts: dict[str, int], elapsed: float) -
 def generate(cfg: DictConfig) -> int:
     from idol_rl.commands.schema import Generate, check_config
     from idol_rl.data import load_scenes
+    from idol_rl.data.distributed import Backend
 
     check_config(cfg, Generate, groups=("world",))
 
@@ -58,6 +59,9 @@ def generate(cfg: DictConfig) -> int:
     if world.name == "navsim":
         from idol_rl.commands.navsim import generate_navsim
 
+        if str(cfg.backend) != "local":
+            raise ValueError(f"backend={cfg.backend}: world=navsim reads its logs in this process (backend=local); "
+                             "sharded NAVSIM import is not implemented yet")
         return generate_navsim(cfg)
     if world.name != "highway":
         raise ValueError(f"world={world.name!r}: the worlds are 'highway' (embedded) and 'navsim' (OpenScene logs)")
@@ -69,7 +73,7 @@ def generate(cfg: DictConfig) -> int:
     out, manifest = generate_dataset(
         Path(cfg.out), int(cfg.num_scenes), split=_split(cfg.split), seed=int(cfg.seed), workers=int(cfg.workers),
         families=families(world.families), config=scene_config(world), overwrite=bool(cfg.overwrite),
-        progress=bool(cfg.progress))
+        progress=bool(cfg.progress), backend=Backend.from_config(cfg), shard_size=int(cfg.shard_size))
     elapsed = time.perf_counter() - start
     scenes = load_scenes(out)
     print(format_table(manifest, object_class_counts(scenes), elapsed))
@@ -159,6 +163,7 @@ def anchors(cfg: DictConfig) -> int:
 def cache(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
     from idol_rl.commands.schema import Cache, check_config
+    from idol_rl.data.distributed import Backend
     from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
 
     check_config(cfg, Cache)
@@ -175,12 +180,14 @@ def cache(cfg: DictConfig) -> int:
         out=cfg.out,
         overwrite=bool(cfg.overwrite),
         progress=bool(cfg.progress),
+        backend=Backend.from_config(cfg),
+        threads=int(cfg.threads),
     )
     meta = json.loads((out / META).read_text())
     td = load_metric_cache(out, traffic=str(cfg.traffic))
     elapsed = time.perf_counter() - start
     total = meta["num_scenes"] * meta["num_anchors"]
-    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {meta['traffic']} traffic, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s)")
+    print(f"metric cache '{out}': {meta['num_scenes']} scenes x {meta['num_anchors']} anchors, version {meta['version']}, {meta['traffic']} traffic, {elapsed:.1f} s ({total / max(elapsed, 1e-9):.0f} proposals/s; backend={cfg.backend} workers={cfg.workers})")
     print("| metric | mean |\n|---|---:|")
     for m in meta["metrics"]:
         key = "score" if m in ("pdms", "epdms") else m
@@ -191,12 +198,13 @@ def cache(cfg: DictConfig) -> int:
 def features(cfg: DictConfig) -> int:
     """``idol-rl features dataset=DIR``: build DIR/features and print the render rates."""
     from idol_rl.commands.schema import Features, check_config
+    from idol_rl.data.distributed import Backend
     from idol_rl.sensors.features import build_feature_cache, sensor_config
 
     check_config(cfg, Features, groups=("lidar", "camera", "bev", "source"))
     sensors = sensor_config(cfg)
     out, manifest = build_feature_cache(Path(cfg.dataset), sensors, overwrite=bool(cfg.overwrite), progress=bool(cfg.progress),
-                                        workers=int(cfg.workers))
+                                        backend=Backend.from_config(cfg), shard_size=int(cfg.shard_size))
     n, total = manifest["num_scenes"], manifest["seconds"]["total"]
     rates = ", ".join(f"{k} {v:.2f}/s" for k, v in manifest["renders_per_second"].items())
     print(f"rendered {n} scenes in {total:.1f} s ({n / max(total, 1e-9):.2f} scenes/s with {manifest['workers']} workers; "
