@@ -129,9 +129,12 @@ def scene_files(dataset: Path, cfg: SensorConfig, dataset_manifest: dict[str, An
     if missing and cfg.source.missing == "error":
         i, [(sensor, path), *_] = next(iter(missing.items()))
         count = sum(len(m) for m in missing.values())
+        root = files[i].root
+        moved = (f"; the blobs folder '{root}' does not exist (if the data moved: source.blobs_root=<its new place>)"
+                 if root is not None and not root.is_dir() else "")
         raise SensorFileError(f"{count} sensor file(s) of {len(missing)} of the {n} scenes of '{dataset}' are missing or empty, "
                               f"first: scene {files[i].token} {sensor} '{path}' (source.missing=synthetic renders those scenes' "
-                              "camera and LiDAR from the scene tensors; source.camera_lidar=synthetic renders every scene's)")
+                              f"camera and LiDAR from the scene tensors; source.camera_lidar=synthetic renders every scene's){moved}")
     why = {i: "missing or empty: " + ", ".join(f"{sensor} '{path}'" for sensor, path in m) for i, m in missing.items()}
     return source, [None if i in missing else f for i, f in enumerate(files)], why
 

@@ -220,11 +220,12 @@ def lidar_feature(points: np.ndarray, cfg: LidarConfig) -> torch.Tensor:
 
 @dataclass(frozen=True)
 class SceneFiles:
-    """The current frame's sensor files of one scene: its token and sensor -> absolute path
-    (:data:`SENSORS`)."""
+    """The current frame's sensor files of one scene: its token, sensor -> absolute path
+    (:data:`SENSORS`) and the blobs folder the paths start from."""
 
     token: str
     paths: dict[str, Path]
+    root: Path | None = None
 
     def missing(self) -> list[tuple[str, Path]]:
         """(sensor, path) of the files that are absent or empty."""
@@ -266,8 +267,7 @@ def load_sensor_files(dataset: str | Path, num_scenes: int, blobs_root: str | Pa
     """Each scene's :class:`SceneFiles`, from ``dataset/sensor_files.json``; a dataset without
     it (not read by ``generate world=navsim``, or read before the sidecar existed) or one that
     does not match the scene count is a SensorFileError naming the file. ``blobs_root``
-    replaces the blobs folder the sidecar records (the data moved since it was read); a
-    recorded folder that does not exist is a SensorFileError naming it and that key."""
+    replaces the blobs folder the sidecar records (the data moved since it was read)."""
     file = Path(dataset) / SENSOR_FILES
     if not file.is_file():
         raise SensorFileError(f"'{file}' is missing: the dataset names no sensor files (datasets read by `idol-rl generate "
@@ -279,9 +279,5 @@ def load_sensor_files(dataset: str | Path, num_scenes: int, blobs_root: str | Pa
     if len(record["scenes"]) != num_scenes:
         raise SensorFileError(f"'{file}' names the files of {len(record['scenes'])} scenes, the dataset has {num_scenes}")
     blobs = Path(record["blobs"] if blobs_root is None else blobs_root)
-    if not blobs.is_dir():
-        given = "source.blobs_root" if blobs_root is not None else f"'{file}'"
-        raise SensorFileError(f"the sensor blobs folder '{blobs}' (from {given}) does not exist; if the NAVSIM data moved, "
-                              "set source.blobs_root=<its sensor_blobs/<split> folder>")
-    return [SceneFiles(s["token"], {name: blobs / rel for name, rel in zip(SENSORS, s["files"], strict=True)})
+    return [SceneFiles(s["token"], {name: blobs / rel for name, rel in zip(SENSORS, s["files"], strict=True)}, blobs)
             for s in record["scenes"]]

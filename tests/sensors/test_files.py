@@ -219,14 +219,8 @@ def test_sidecar_names_each_scenes_files_and_refuses_a_mismatch(tmp_path):
         load_sensor_files(tmp_path, 1)
     record = sensor_files_record(tmp_path / "blobs", [("tok0", ["log/lidar.pcd", "log/l0.jpg", "log/f0.jpg", "log/r0.jpg"])])
     (tmp_path / SENSOR_FILES).write_text(json.dumps(record))
-    with pytest.raises(SensorFileError, match=rf"blobs folder '{tmp_path / 'blobs'}' \(from '.*sensor_files.json'\) does not exist.*source.blobs_root"):
-        load_sensor_files(tmp_path, 1)
-    (tmp_path / "moved").mkdir()
     [moved] = load_sensor_files(tmp_path, 1, blobs_root=tmp_path / "moved")  # the data moved: the override is read
-    assert moved.paths["lidar"] == tmp_path / "moved" / "log" / "lidar.pcd"
-    with pytest.raises(SensorFileError, match=r"from source.blobs_root\) does not exist"):
-        load_sensor_files(tmp_path, 1, blobs_root=tmp_path / "nowhere")
-    (tmp_path / "blobs").mkdir()
+    assert moved.paths["lidar"] == tmp_path / "moved" / "log" / "lidar.pcd" and moved.root == tmp_path / "moved"
     [files] = load_sensor_files(tmp_path, 1)
     assert files.token == "tok0" and files.paths["CAM_F0"] == (tmp_path / "blobs" / "log" / "f0.jpg").resolve()
     assert [s for s, _ in files.missing()] == ["lidar", "CAM_L0", "CAM_F0", "CAM_R0"]

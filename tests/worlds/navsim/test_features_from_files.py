@@ -155,7 +155,7 @@ def test_features_command_reads_the_source_block(navsim_dataset, tmp_path, capsy
     assert main(["features", f"dataset={ds}", *small]) == 1
     assert "are missing or empty, first: scene" in capsys.readouterr().err
     assert main(["features", f"dataset={ds}", f"source.blobs_root={tmp_path / 'nowhere'}", *small]) == 1
-    assert f"the sensor blobs folder '{tmp_path / 'nowhere'}' (from source.blobs_root) does not exist" in capsys.readouterr().err
+    assert f"the blobs folder '{tmp_path / 'nowhere'}' does not exist (if the data moved: source.blobs_root=" in capsys.readouterr().err
     assert main(["features", f"dataset={ds}", "source.missing=maybe", *small]) == 1
     assert "source.missing must be one of ['error', 'synthetic'], got 'maybe'" in capsys.readouterr().err
     assert main(["features", f"dataset={ds}", "source.missing=synthetic", *small]) == 0
