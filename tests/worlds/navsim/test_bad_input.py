@@ -78,17 +78,18 @@ def test_truncated_log_is_named_or_skipped_and_reported(root, tmp_path):
 
 
 class _Payload:
-    """Stands for what a hostile pickle could name: any importable callable."""
+    """Stands for what a hostile pickle could name: any importable callable. (exec, not print:
+    a process where Ray was started has builtins.print replaced by Ray's safe_print.)"""
 
     def __reduce__(self):
-        return (print, ("a log pickle ran code",))
+        return (exec, ("print('a log pickle ran code')",))
 
 
 def test_a_log_naming_other_globals_is_refused_unrun(root, capsys):
     """Logs are read with a restricted unpickler: numpy arrays and containers, nothing that a
     pickle could call (the exporter's own logs read back, as the round-trip tests show)."""
     edit_log(root, lambda fr: fr[0].__setitem__("extra", _Payload()))
-    with pytest.raises(LogError, match=rf"log '{log_path(root)}' is not a NAVSIM log pickle: it names builtins.print"):
+    with pytest.raises(LogError, match=rf"log '{log_path(root)}' is not a NAVSIM log pickle: it names builtins.exec"):
         read(root)
     assert "ran code" not in capsys.readouterr().out
     # numpy arrays in any pickle protocol are log data
