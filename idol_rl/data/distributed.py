@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tensordict import TensorDict
+
 from idol_rl.data.dataset import FILES, DatasetError, atomic_write_text, check_files, file_table
 from idol_rl.data.workers import process_map
 
@@ -219,6 +221,20 @@ def run_shards(work: Callable[[Shard, Path], Any], shards: Sequence[Shard], stor
     if missing:
         raise ShardError(f"'{store}': {len(missing)} shards did not finish, the first {missing[0]}")
     return [store / s.name for s in shards]
+
+
+def concat_shards(folders: Sequence[Path], name: str, num_scenes: int, out: Path) -> TensorDict:
+    """The memory-mapped TensorDicts ``FOLDER/name`` [b] of the shard ``folders`` (as
+    :func:`run_shards` returns them, in shard order) copied in that order into one new
+    memory-mapped TensorDict [num_scenes] at ``out``, laid out from the first shard's first row."""
+    storage, row = None, 0
+    for folder in folders:
+        rows = TensorDict.load_memmap(folder / name, mode="r")
+        if storage is None:
+            storage = rows[0].unsqueeze(0).expand(num_scenes).memmap_like(out)
+        storage[row : row + rows.shape[0]] = rows
+        row += rows.shape[0]
+    return storage
 
 
 def _local_map(run: Callable[[Shard], Shard], shards: Sequence[Shard], backend: Backend) -> Iterator[Shard]:

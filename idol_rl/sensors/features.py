@@ -44,7 +44,7 @@ from idol_rl.data.dataset import (
     staged_folder,
     write_manifest,
 )
-from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
+from idol_rl.data.distributed import Backend, Shard, concat_shards, make_shards, run_shards
 from idol_rl.data.keys import SENSOR_KEYS
 from idol_rl.data.validate import validate
 from idol_rl.sensors.bev import bev_targets
@@ -230,13 +230,8 @@ def build_feature_cache(dataset: str | os.PathLike, cfg: SensorConfig | None = N
         with bar:
             folders = run_shards(work, make_shards(n, shard_size), store, inputs, backend,
                                  on_done=lambda shard, finished, total: bar.update(shard.size))
-        storage, row = None, 0
+        storage = concat_shards(folders, TENSORS, n, tmp / TENSORS)
         for folder in folders:
-            rows = TensorDict.load_memmap(folder / TENSORS, mode="r")
-            if storage is None:
-                storage = rows[0].unsqueeze(0).expand(n).memmap_like(tmp / TENSORS)
-            storage[row : row + rows.shape[0]] = rows
-            row += rows.shape[0]
             for k, v in json.loads((folder / TIMINGS).read_text()).items():
                 timings[k] = timings.get(k, 0.0) + v
             fallback.update({int(i): why for i, why in json.loads((folder / FALLBACKS).read_text()).items()})

@@ -17,7 +17,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from idol_rl.data import dataset as D
-from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
+from idol_rl.data.distributed import Backend, Shard, concat_shards, make_shards, run_shards
 from idol_rl.data.keys import SCENE_KEYS, Family, Split
 from idol_rl.data.validate import validate
 from idol_rl.data.workers import ordered_map
@@ -192,14 +192,8 @@ def generate_dataset(out: str | os.PathLike, num_scenes: int, split: Split = Spl
             with bar:
                 folders = run_shards(work, make_shards(num_scenes, shard_size), store, inputs, backend,
                                      on_done=lambda shard, finished, total: bar.update(shard.size))
-            infos: list[dict] = []
-            storage = None
-            for folder in folders:
-                shard_scenes = TensorDict.load_memmap(folder / D.SCENES, mode="r")
-                if storage is None:
-                    storage = shard_scenes[0].unsqueeze(0).expand(num_scenes).memmap_like(tmp / D.SCENES)
-                storage[len(infos) : len(infos) + shard_scenes.shape[0]] = shard_scenes
-                infos += json.loads((folder / INFOS).read_text())
+            storage = concat_shards(folders, D.SCENES, num_scenes, tmp / D.SCENES)
+            infos: list[dict] = [info for folder in folders for info in json.loads((folder / INFOS).read_text())]
             elapsed = time.perf_counter() - start
             summary = summarize(infos)
             del storage
