@@ -160,11 +160,18 @@ def check_replaceable(out: Path, manifest_name: str, payload: Iterable[str], wha
                               "move them out or choose another folder")
 
 
+def temporary_names(name_regex: str) -> re.Pattern:
+    """The names ``tempfile.mkdtemp(prefix=f".{name}.", suffix=".tmp")`` gives (as
+    :func:`staged_folder` and the shard writers of :mod:`idol_rl.data.distributed` call it)
+    for a ``name`` that matches ``name_regex``; to match with ``fullmatch``."""
+    return re.compile(rf"\.{name_regex}\.[a-z0-9_]{{8}}\.tmp")
+
+
 def remove_stale_temporaries(out: Path) -> list[Path]:
     """Remove the temporary folders an earlier writer of ``out`` left when it was killed
     (``.NAME.XXXXXXXX.tmp`` beside it, as :func:`staged_folder` names them). Only called with
     the lock of ``out`` held: no live writer of ``out`` then has one."""
-    pattern = re.compile(rf"\.{re.escape(out.name)}\.[a-z0-9_]{{8}}\.tmp")
+    pattern = temporary_names(re.escape(out.name))
     stale = [p for p in out.parent.iterdir() if p.is_dir() and pattern.fullmatch(p.name)] if out.parent.is_dir() else []
     for path in stale:
         print(f"removing '{path}', left by a killed writer of '{out}'", file=sys.stderr, flush=True)

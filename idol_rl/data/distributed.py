@@ -29,7 +29,6 @@ import contextlib
 import functools
 import json
 import os
-import re
 import shutil
 import sys
 import tempfile
@@ -40,7 +39,7 @@ from typing import Any
 
 from tensordict import TensorDict
 
-from idol_rl.data.dataset import FILES, DatasetError, atomic_write_text, check_files, file_table
+from idol_rl.data.dataset import FILES, DatasetError, atomic_write_text, check_files, file_table, temporary_names
 from idol_rl.data.workers import process_map
 
 #: the ``backend=`` choices
@@ -172,7 +171,7 @@ def _open_store(store: Path, inputs: dict[str, Any]) -> None:
 def _remove_attempts(store: Path) -> None:
     """Remove the temporary folders of attempts that died (none is running: the caller holds the
     stage's lock and runs no task)."""
-    stale = re.compile(r"\.shard_\d+\.[a-z0-9_]{8}\.tmp")
+    stale = temporary_names(r"shard_\d+")
     for path in store.iterdir():
         if path.is_dir() and stale.fullmatch(path.name):
             shutil.rmtree(path, ignore_errors=True)
