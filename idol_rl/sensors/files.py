@@ -218,6 +218,12 @@ def lidar_feature(points: np.ndarray, cfg: LidarConfig) -> torch.Tensor:
     return lidar_histogram(torch.from_numpy(np.ascontiguousarray(xyz)), cfg)
 
 
+def missing_or_empty(path: Path) -> bool:
+    """Whether a sensor file cannot be read: not a file (absent, or a folder) or empty (a
+    partial download's placeholder)."""
+    return not path.is_file() or path.stat().st_size == 0
+
+
 @dataclass(frozen=True)
 class SceneFiles:
     """The current frame's sensor files of one scene: its token, sensor -> absolute path
@@ -229,7 +235,7 @@ class SceneFiles:
 
     def missing(self) -> list[tuple[str, Path]]:
         """(sensor, path) of the files that are absent or empty."""
-        return [(s, p) for s, p in self.paths.items() if not p.is_file() or p.stat().st_size == 0]
+        return [(s, p) for s, p in self.paths.items() if missing_or_empty(p)]
 
 
 def read_scene_features(files: SceneFiles, camera: CameraConfig, lidar: LidarConfig,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from idol_rl.sensors.files import LIDAR, SENSORS, SensorFileError
+from idol_rl.sensors.files import LIDAR, SENSORS, SensorFileError, missing_or_empty
 from idol_rl.worlds.navsim.layout import NUM_HISTORY_FRAMES
 
 #: the cameras TransFuser reads (with the LiDAR), of the current frame
@@ -42,8 +42,8 @@ def check_sensor_files(frames: list[dict], blobs: Path, where: str) -> None:
     how many of the scene's files are missing."""
     missing = []
     for token, sensor, rel in sensor_files(frames):
-        path = blobs / rel
-        if not rel or not path.is_file() or path.stat().st_size == 0:
+        path = blobs / rel  # a sensor the frame does not name ('') is the blobs folder: not a file
+        if missing_or_empty(path):
             missing.append((token, sensor, path))
     if missing:
         token, sensor, path = missing[0]
