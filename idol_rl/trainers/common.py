@@ -257,6 +257,16 @@ def gather(scenes: TensorDictBase, features: TensorDictBase, rows: TensorDictBas
     return batch
 
 
+def split_parameters(model: torch.nn.Module, parts: dict[str, torch.nn.Module | None]
+                     ) -> tuple[list[torch.nn.Parameter], dict[str, list[torch.nn.Parameter]]]:
+    """The parameters of ``model`` cut into the optimiser groups the trainers give their own lr:
+    (the rest, {name: the parameters of ``parts[name]``}) for the parts that exist (not None),
+    in ``parts``' order; every parameter is in exactly one of them."""
+    owned = {name: list(m.parameters()) for name, m in parts.items() if m is not None}
+    taken = {id(p) for params in owned.values() for p in params}
+    return [p for p in model.parameters() if id(p) not in taken], owned
+
+
 def freeze_batchnorm(module: torch.nn.Module) -> int:
     """Put every BatchNorm of ``module`` in eval mode: it normalises with its running statistics
     and no longer updates them (its affine weights still train). Call after each ``train()``.

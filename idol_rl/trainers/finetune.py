@@ -109,6 +109,7 @@ from idol_rl.trainers.common import (
     scorer_traffic,
     seed_everything,
     set_rng_state,
+    split_parameters,
     write_report_html,
 )
 from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, cache_rows, label_priors, prepare_data
@@ -158,11 +159,9 @@ def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
     ``train.offset_lr``, the rest at ``train.lr``. A group at lr 0 is frozen (no gradient is
     computed for it). The new heads need a larger lr than the trunk: AdamW moves a weight by
     about lr per step, and the selection logit starts at zero."""
-    heads = {"selection": planner.selection, "offset": planner.planning.offset_head}
     rates = {"selection": float(cfg.selection_lr), "offset": float(cfg.offset_lr)}
-    owned = {id(p) for m in heads.values() if m is not None for p in m.parameters()}
-    groups = [("trunk", float(cfg.lr), [p for p in planner.parameters() if id(p) not in owned])]
-    groups += [(name, rates[name], list(m.parameters())) for name, m in heads.items() if m is not None]
+    rest, heads = split_parameters(planner, {"selection": planner.selection, "offset": planner.planning.offset_head})
+    groups = [("trunk", float(cfg.lr), rest), *((name, rates[name], params) for name, params in heads.items())]
     out = []
     for name, lr, params in groups:
         if lr < 0:

@@ -68,6 +68,7 @@ from idol_rl.trainers.common import (
     seed_everything,
     sensor_overrides,
     set_rng_state,
+    split_parameters,
     write_report_html,
 )
 from idol_rl.trainers.reward_stage import train_reward_stage
@@ -297,18 +298,15 @@ def reward_lr_groups(planner: IDOLPlanner, train: DictConfig) -> list[dict]:
     budget they cannot reach while the perception trunk would be disturbed by a larger lr.
     The offset head starts at zero (``init.zero_offsets``) and has to reach offsets of metres."""
     lr = float(train.lr)
-    groups = []
-    taken: set[int] = set()
-    for name, module in (("reward_lr", planner.reward), ("planning_lr", planner.planning)):
+    rest, parts = split_parameters(planner, {"reward_lr": planner.reward, "planning_lr": planner.planning})
+    groups = [{"params": rest, "lr": lr}]
+    for name, params in parts.items():
         value = train.get(name)
         group_lr = lr if value is None else float(value)
         if group_lr <= 0:
             raise ValueError(f"train.{name} must be positive (or null for train.lr), got {value}")
-        params = list(module.parameters())
-        taken |= {id(p) for p in params}
         groups.append({"params": params, "lr": group_lr})
-    rest = [p for p in planner.parameters() if id(p) not in taken]
-    return [{"params": rest, "lr": lr}, *groups]
+    return groups
 
 
 def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baselines: bool = True) -> Evaluation:
