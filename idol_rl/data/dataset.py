@@ -238,6 +238,19 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write(path, lambda f: f.write(text.encode()))
 
 
+def concat_memmap(parts: Iterable[TensorDictBase], num_scenes: int, out: Path) -> TensorDictBase:
+    """The TensorDicts ``parts`` ([b_i] each, in order) copied into one new memory-mapped
+    TensorDict [num_scenes] at ``out``, laid out from the first part's first row: how the
+    builders that write scenes in pieces (shards, chunks) assemble them."""
+    storage, row = None, 0
+    for part in parts:
+        if storage is None:
+            storage = part[0].unsqueeze(0).expand(num_scenes).memmap_like(out)
+        storage[row : row + part.shape[0]] = part
+        row += part.shape[0]
+    return storage
+
+
 def publish_folder(tmp: Path, out: Path) -> None:
     """Move a completed temporary folder to ``out``, replacing what is there, by renames only."""
     if out.exists():

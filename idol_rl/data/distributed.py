@@ -39,7 +39,15 @@ from typing import Any
 
 from tensordict import TensorDict
 
-from idol_rl.data.dataset import FILES, DatasetError, atomic_write_text, check_files, file_table, temporary_names
+from idol_rl.data.dataset import (
+    FILES,
+    DatasetError,
+    atomic_write_text,
+    check_files,
+    concat_memmap,
+    file_table,
+    temporary_names,
+)
 from idol_rl.data.workers import process_map
 
 #: the ``backend=`` choices
@@ -226,14 +234,7 @@ def concat_shards(folders: Sequence[Path], name: str, num_scenes: int, out: Path
     """The memory-mapped TensorDicts ``FOLDER/name`` [b] of the shard ``folders`` (as
     :func:`run_shards` returns them, in shard order) copied in that order into one new
     memory-mapped TensorDict [num_scenes] at ``out``, laid out from the first shard's first row."""
-    storage, row = None, 0
-    for folder in folders:
-        rows = TensorDict.load_memmap(folder / name, mode="r")
-        if storage is None:
-            storage = rows[0].unsqueeze(0).expand(num_scenes).memmap_like(out)
-        storage[row : row + rows.shape[0]] = rows
-        row += rows.shape[0]
-    return storage
+    return concat_memmap((TensorDict.load_memmap(folder / name, mode="r") for folder in folders), num_scenes, out)
 
 
 def _local_map(run: Callable[[Shard], Shard], shards: Sequence[Shard], backend: Backend) -> Iterator[Shard]:

@@ -207,12 +207,7 @@ def import_dataset(out: str | Path, data_root: str | Path, maps_root: str | Path
         if not chunks:
             raise LogError(f"no scene read from '{L.logs_dir(data_root, log_folder)}' ({report.logs} logs read, "
                            f"{len(report.skipped)} skipped{': ' + report.skipped[0][2] if report.skipped else ''})")
-        storage = chunks[0][0].unsqueeze(0).expand(len(tokens)).memmap_like(tmp / D.SCENES)
-        at = 0
-        for chunk in chunks:
-            storage[at: at + chunk.shape[0]] = chunk
-            at += chunk.shape[0]
-        del storage
+        D.concat_memmap(chunks, len(tokens), tmp / D.SCENES)  # the storage is dropped at once: its files are complete
         chunks.clear()
         shutil.rmtree(tmp / CHUNKS)
         D.atomic_write_text(tmp / SENSOR_FILES, json.dumps(sensor_files_record(L.sensors_dir(data_root, log_folder), files)) + "\n")
