@@ -5,7 +5,7 @@ For a pretrained checkpoint and a dataset split, the planner picks among its K c
 trained; then its DAC head is replaced, in the fused score, by a verdict read along each
 candidate's tracked path (the path the reward heads read, ``model.reward.path_tracking``) from
 the scene's BEV *target* (the true map, one-hot) rendered at several extents and resolutions:
-``p_DAC = clip(1 - off-road evidence, 0.02, 0.98)``, with the evidence of
+``p_DAC = clip(1 - off-road evidence, 0.02, 0.98)`` (as the DAC logit the fusion reads), with the evidence of
 ``SemanticPathNet.evidence`` (largest off-road probability under the ego box's corners and
 centre over the 41 tracked states). The other heads and the fusion weights stay as trained.
 Rows: the planner as trained; the true DAC label in the head's place; the planner's own
@@ -36,7 +36,7 @@ from idol_rl.data import load_scenes  # noqa: E402
 from idol_rl.data.keys import NUM_BEV_CLASSES  # noqa: E402
 from idol_rl.evaluation.agents import chosen_candidate, scene_batches  # noqa: E402
 from idol_rl.modules.encoders import EGO_STATUS_KEY  # noqa: E402
-from idol_rl.modules.reward import metric_key  # noqa: E402
+from idol_rl.modules.reward import IMITATION_KEY, metric_key  # noqa: E402
 from idol_rl.sensors.bev import bev_targets  # noqa: E402
 from idol_rl.sensors.config import BEVConfig  # noqa: E402
 from idol_rl.sensors.features import configured_sensors  # noqa: E402
@@ -67,7 +67,7 @@ def main() -> None:
     sensors = configured_sensors(sensor_overrides(OmegaConf.to_container(cfg.model)))
     scenes = load_scenes(Path(args.dataset))
     feats = prepare_features(Path(args.dataset), sensors, 1, False)
-    w = float(planner.config.reward.score.log["dac"])
+    fusion = planner.score_fusion
     rows: dict[str, list[torch.Tensor]] = {k: [] for k in ("oracle", "planner as trained", "true DAC label", "own predicted map",
                                                            *GEOMETRIES)}
     own = (net.x_range, net.y_range)
@@ -78,10 +78,14 @@ def main() -> None:
             scores = scorer(batch, traj, pdm_closed=scorer.pdm_closed_states(batch))
             pdms = scores["pdms"].float()  # [B, K]
             b = torch.arange(traj.shape[0])
-            base = out["plan", "score"].float() - w * torch.nn.functional.logsigmoid(out[metric_key("dac")].float())
+            imitation = out[IMITATION_KEY].float()
+            logits = {m: out[metric_key(m)].float() for m in planner.metrics}
+            rest = out["plan", "score"].float() - fusion.fuse(imitation, logits)  # the selection head's term (0 unless fine-tuned)
 
-            def pick(p_dac: torch.Tensor, pdms=pdms, b=b, base=base) -> torch.Tensor:
-                return pdms[b, (base + w * torch.log(p_dac.clamp(0.02, 0.98))).argmax(-1)]
+            def pick(p_dac: torch.Tensor, pdms=pdms, b=b, imitation=imitation, logits=logits, rest=rest) -> torch.Tensor:
+                """The PDMS of the candidate the fused score picks with the DAC head's logit replaced by logit(p_dac)."""
+                score = fusion.fuse(imitation, {**logits, "dac": torch.logit(p_dac.clamp(0.02, 0.98))}) + rest
+                return pdms[b, score.argmax(-1)]
 
             rows["oracle"].append(pdms.max(-1).values)
             rows["planner as trained"].append(pdms[b, chosen_candidate(out)])
