@@ -34,6 +34,14 @@ __all__ = [
     "atomic_write", "atomic_write_text", "describe", "load_manifest", "load_scenes", "save_scenes", "validate",
 ]
 
-from idol_rl.data.anchors import AnchorError, anchor_coverage, build_anchors, kmeans, load_anchors, save_anchors  # noqa: E402
+from idol_rl.data.anchors import (  # noqa: E402
+    AnchorError,
+    anchor_coverage,
+    anchor_tensor,
+    build_anchors,
+    kmeans,
+    load_anchors,
+    save_anchors,
+)
 
-__all__ += ["AnchorError", "anchor_coverage", "build_anchors", "kmeans", "load_anchors", "save_anchors"]
+__all__ += ["AnchorError", "anchor_coverage", "anchor_tensor", "build_anchors", "kmeans", "load_anchors", "save_anchors"]

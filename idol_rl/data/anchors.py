@@ -209,15 +209,20 @@ def save_anchors(path: str | os.PathLike, anchors: torch.Tensor, manifest: dict[
     return atomic_write(path, lambda f: torch.save(payload, f))
 
 
-def load_anchor_file(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, Any]]:
-    """The vocabulary [K, 8, 3] float32 and the manifest of an anchor file, checked."""
-    path = Path(path)
+def _read(path: Path) -> Any:
+    """What ``path`` holds (tensors and plain data only: ``weights_only``)."""
     if not path.is_file():
         raise AnchorError(f"anchor file '{path}' does not exist (build it with `idol-rl anchors dataset=DIR out={path}`)")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001  (any unpickling failure means the same thing)
         raise AnchorError(f"'{path}' is not an anchor file: {type(err).__name__}: {err}") from err
+
+
+def load_anchor_file(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, Any]]:
+    """The vocabulary [K, 8, 3] float32 and the manifest of an anchor file, checked."""
+    path = Path(path)
+    data = _read(path)
     if not isinstance(data, dict) or set(data) != {"anchors", "manifest"}:
         raise AnchorError(f"'{path}' is not an anchor file: expected the entries 'anchors' and 'manifest'")
     anchors, manifest = data["anchors"], data["manifest"]
@@ -247,6 +252,31 @@ def load_anchors(path: str | os.PathLike, k: int | None = None) -> torch.Tensor:
     if k is not None and anchors.shape[0] != k:
         raise AnchorError(f"'{path}' holds K={anchors.shape[0]} anchors, {k} were asked for (e.g. the model's num_anchors)")
     return anchors
+
+
+def anchor_tensor(anchors: torch.Tensor | str | os.PathLike, k: int | None = None) -> torch.Tensor:
+    """A [K, 8, 3] float32 vocabulary (K >= 1) from a tensor, from an ``idol-rl anchors``
+    file (read by :func:`load_anchors`, its manifest checked) or from a bare ``torch.save``d
+    tensor (a vocabulary built elsewhere). With ``k`` it must hold exactly that many anchors.
+
+    Raises:
+        AnchorError: naming the file or the value, when it is missing, malformed or holds another K.
+    """
+    name = "anchors"
+    if isinstance(anchors, str | os.PathLike):
+        path = Path(anchors)
+        data = _read(path)
+        if isinstance(data, dict):
+            return load_anchors(path, k)
+        anchors, name = data, f"'{path}'"
+    if not isinstance(anchors, torch.Tensor) or anchors.ndim != 3 or tuple(anchors.shape[1:]) != (PLAN_STEPS, 3) or not len(anchors):
+        seen = list(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
+        raise AnchorError(f"{name}: expected a [K, {PLAN_STEPS}, 3] tensor (x, y, heading; K >= 1) or an anchor file, got {seen}")
+    if not torch.isfinite(anchors).all():
+        raise AnchorError(f"{name}: {int((~torch.isfinite(anchors)).sum())} non-finite values")
+    if k is not None and anchors.shape[0] != k:
+        raise AnchorError(f"{name} holds K={anchors.shape[0]} anchors, {k} were asked for (e.g. the model's num_anchors)")
+    return anchors.detach().float().clone()
 
 
 def format_coverage(coverage: dict[str, Any]) -> str:

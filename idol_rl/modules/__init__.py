@@ -17,7 +17,6 @@ from idol_rl.modules.planner import (
     REFINEMENT_ATTENTION_KEY,
     IDOLPlanner,
     PlannerInputError,
-    load_anchors,
 )
 from idol_rl.modules.planning import PlanningDecoder
 from idol_rl.modules.refinement import ClosedLoopRefinement, GlobalFusion, ReAnchor
@@ -30,5 +29,5 @@ __all__ = [
     "IDOLPlanner", "InverseDynamicsModel", "LATENT_BEV_CHANGE_KEY", "LatentWorldModel", "ModelConfig", "ModelConfigError",
     "ModulatedLayerNorm", "PlannerInputError", "PlanningDecoder", "REFINEMENT_ATTENTION_KEY", "ReAnchor", "RewardModel",
     "ScoreFusion", "TransFuserBackbone", "bilinear_splat_weights", "future_pose_indices", "future_times_s",
-    "load_anchors", "load_model_config", "load_resnet_weights", "metric_key", "model_config_dir",
+    "load_model_config", "load_resnet_weights", "metric_key", "model_config_dir",
 ]

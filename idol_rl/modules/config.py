@@ -95,7 +95,7 @@ class WorldModelConfig:
 
 
 @dataclass
-class IDMConfig:
+class InverseDynamicsConfig:
     enabled: bool = MISSING  #: false = the no-IDM baseline (then refinement.iterations must be 0)
     frames: int = MISSING  #: imagined states per transition window: 2 (pairs, paper) or 4
     transition: str = MISSING  #: idm | latent_difference | future_state_only
@@ -176,7 +176,7 @@ class ModelConfig:
     anchor_encoder: AnchorEncoderConfig = field(default_factory=AnchorEncoderConfig)
     ego_query: EgoQueryConfig = field(default_factory=EgoQueryConfig)
     world_model: WorldModelConfig = field(default_factory=WorldModelConfig)
-    idm: IDMConfig = field(default_factory=IDMConfig)
+    idm: InverseDynamicsConfig = field(default_factory=InverseDynamicsConfig)
     refinement: RefinementConfig = field(default_factory=RefinementConfig)
     planning: PlanningConfig = field(default_factory=PlanningConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)

@@ -70,6 +70,7 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from idol_rl.data.anchors import anchor_tensor
 from idol_rl.data.keys import EGO_STATUS_DIM, PLAN_STEPS
 from idol_rl.modules.backbone import CAMERA_KEY, LIDAR_KEY, TransFuserBackbone
 from idol_rl.modules.bev_decoder import BEV_LOGITS_KEY, BEVSemanticDecoder
@@ -112,22 +113,6 @@ def _fmt(shape) -> str:
     return "[" + ", ".join(str(s) for s in shape) + "]"
 
 
-def load_anchors(anchors: torch.Tensor | str | Path) -> torch.Tensor:
-    """A [K, 8, 3] anchor tensor, or a file holding one saved with ``torch.save``."""
-    if isinstance(anchors, str | Path):
-        path = Path(anchors)
-        if not path.is_file():
-            raise FileNotFoundError(f"anchor file '{path}' not found")
-        anchors = torch.load(path, map_location="cpu", weights_only=True)
-        if not isinstance(anchors, torch.Tensor):
-            raise ValueError(f"anchor file '{path}' holds a {type(anchors).__name__}, expected a [K, 8, 3] tensor")
-    if anchors.ndim != 3 or tuple(anchors.shape[1:]) != (PLAN_STEPS, 3):
-        raise ValueError(f"anchors: expected shape [K, {PLAN_STEPS}, 3], got {_fmt(anchors.shape)}")
-    if not torch.isfinite(anchors).all():
-        raise ValueError("anchors hold NaN or inf")
-    return anchors.detach().float().clone()
-
-
 class IDOLPlanner(TensorDictModuleBase):
     """The IDOL planner (module docstring: every key read and written).
 
@@ -146,7 +131,7 @@ class IDOLPlanner(TensorDictModuleBase):
         for name, value in (("reward_candidates", reward_candidates), ("eval_reward_candidates", eval_reward_candidates)):
             if value is not None and value not in REWARD_CANDIDATES:
                 raise ValueError(f"{name} must be one of {REWARD_CANDIDATES}, got '{value}'")
-        anchors = load_anchors(anchors)
+        anchors = anchor_tensor(anchors)
         if anchors.shape[0] != config.num_anchors:
             raise ValueError(f"anchors: config num_anchors={config.num_anchors} but the vocabulary has K={anchors.shape[0]} "
                              f"(shape {_fmt(anchors.shape)})")

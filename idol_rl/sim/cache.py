@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from idol_rl.data.anchors import anchor_tensor
 from idol_rl.data.dataset import (
     FILES,
     DatasetError,
@@ -59,23 +60,6 @@ META, LABELS, DONE, SHARDS = "meta.json", "labels.npy", "done.npy", "shards"
 class MetricCacheError(RuntimeError, ValueError):
     """A metric cache is missing, incomplete, corrupted or belongs to other inputs; the message
     says which. A ValueError too: bad input, which ``idol-rl`` reports in one line."""
-
-
-def read_anchor_tensor(path: str | os.PathLike) -> torch.Tensor:
-    """[K, 8, 3] float32 anchors from an ``idol-rl anchors`` file or a bare ``torch.save``d
-    tensor."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"anchor file '{path}' does not exist")
-    data = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(data, dict) and "anchors" in data:
-        data = data["anchors"]
-    if not isinstance(data, torch.Tensor) or data.ndim != 3 or tuple(data.shape[1:]) != (PLAN_STEPS, 3) or data.shape[0] == 0:
-        shape = list(data.shape) if isinstance(data, torch.Tensor) else type(data).__name__
-        raise ValueError(f"'{path}': expected anchors of shape [K, {PLAN_STEPS}, 3] with K >= 1, got {shape}")
-    if not torch.isfinite(data).all():
-        raise ValueError(f"'{path}': anchors hold non-finite values")
-    return data.float()
 
 
 def _digest(anchors: torch.Tensor) -> str:
@@ -123,10 +107,10 @@ def build_metric_cache(
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     scorer = scorer or PDMScorer(version, human_filter=human_filter, traffic=traffic)
-    anchor_tensor = read_anchor_tensor(anchors)
+    vocabulary = anchor_tensor(anchors)  # [K, 8, 3]
     manifest = load_manifest(dataset)
     scenes = load_scenes(dataset)
-    n, k = int(scenes.shape[0]), int(anchor_tensor.shape[0])
+    n, k = int(scenes.shape[0]), int(vocabulary.shape[0])
     names = list(scorer.metric_keys) + [scorer.aggregate_key, "progress"]
     meta: dict[str, Any] = {
         "format_version": CACHE_FORMAT_VERSION,
@@ -140,7 +124,7 @@ def build_metric_cache(
         "metrics": names,
         "num_scenes": n,
         "num_anchors": k,
-        "anchors_sha256": _digest(anchor_tensor),
+        "anchors_sha256": _digest(vocabulary),
         "anchors_file": str(Path(anchors)),
         "dataset": str(Path(dataset)),
         "dataset_world": manifest.get("world"),
@@ -148,7 +132,7 @@ def build_metric_cache(
     }
     meta = json.loads(json.dumps(meta))  # as meta.json reads back (tuples become lists), so an interrupted build compares equal
     final = Path(out) if out is not None else default_cache_dir(dataset, anchors, scorer.version, scorer.traffic)
-    work = ScoreShard(str(Path(dataset)), anchor_tensor, scorer, names, batch_size, threads)
+    work = ScoreShard(str(Path(dataset)), vocabulary, scorer, names, batch_size, threads)
     with folder_lock(final):
         _build(final, meta, work, n, backend=backend or Backend(), overwrite=overwrite, progress=progress)
     return final

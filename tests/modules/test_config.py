@@ -203,6 +203,6 @@ def test_from_config_accepts_mapping_and_anchor_file(tmp_path):
     assert torch.equal(planner.anchors, arc_anchors(16))
     with pytest.raises(ValueError, match="K=8"):
         IDOLPlanner.from_config(data, anchors=arc_anchors(8))
-    torch.save({"anchors": arc_anchors(16)}, path)
-    with pytest.raises(ValueError, match="expected a"):
+    torch.save({"anchors": arc_anchors(16)}, path)  # a dict is read as an `idol-rl anchors` file: its manifest is checked
+    with pytest.raises(ValueError, match="anchors.pt' is not an anchor file: expected the entries 'anchors' and 'manifest'"):
         IDOLPlanner.from_config(data, anchors=path)

@@ -9,6 +9,7 @@ import torch
 from tensordict import TensorDict
 
 from idol_rl.data import PLAN_KEYS, validate
+from idol_rl.data.anchors import ANCHOR_FORMAT_VERSION
 from idol_rl.data.keys import METRICS_V1, METRICS_V2
 from idol_rl.modules import (
     FUTURE_INDEX_KEY,
@@ -304,6 +305,28 @@ def test_checkpoint_round_trip_strict(tmp_path):
     different = build("idol_small", ["refinement.iterations=3"])
     with pytest.raises(RuntimeError, match="reanchor.1"):
         different.load_state_dict(torch.load(path, weights_only=True), strict=True)
+
+
+def test_anchors_from_the_anchor_file_format(tmp_path):
+    """The planner reads its vocabulary as the metric cache does (idol_rl.data.anchor_tensor): a tensor,
+    the file ``idol-rl anchors`` writes (manifest checked) or a bare tensor file."""
+    from idol_rl.data import AnchorError, save_anchors
+
+    config = load_model_config("idol_small")
+    anchors = arc_anchors(config.num_anchors)
+    manifest = {"format_version": ANCHOR_FORMAT_VERSION, "source": "test", "k": config.num_anchors, "seed": 0, "inertia": 0.0}
+    path = save_anchors(tmp_path / "anchors.pt", anchors, manifest)
+    for given in (path, str(path)):
+        assert torch.equal(IDOLPlanner(config, given, reward_candidates="anchor").anchors, anchors)
+    torch.save(anchors, tmp_path / "bare.pt")  # a vocabulary built elsewhere: a bare tensor file
+    assert torch.equal(IDOLPlanner(config, tmp_path / "bare.pt", reward_candidates="anchor").anchors, anchors)
+    torch.save(anchors[..., :2], tmp_path / "bad.pt")
+    with pytest.raises(AnchorError, match=r"bad.pt': expected a \[K, 8, 3\] tensor .* got \[16, 8, 2\]"):
+        IDOLPlanner(config, tmp_path / "bad.pt", reward_candidates="anchor")
+    with pytest.raises(AnchorError, match=r"anchors: expected a \[K, 8, 3\] tensor .* got list"):
+        IDOLPlanner(config, anchors.tolist(), reward_candidates="anchor")
+    with pytest.raises(AnchorError, match="anchor file '.*missing.pt' does not exist"):
+        IDOLPlanner(config, tmp_path / "missing.pt", reward_candidates="anchor")
 
 
 def test_bad_inputs_name_the_key_and_shapes(small):
