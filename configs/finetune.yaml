@@ -6,7 +6,8 @@
 # split (report.md, report.json in run_dir), weight_change.json. Every key is read; an
 # unknown key is an error. The default trains the selection head alone with the simulator's
 # scores (group_selection, KL to the pretrained selection); README "Reward fine-tuning" has
-# the measured figures and the other recipes (group-relative offsets, supervised terms).
+# the current figures and the other recipes (group-relative offsets, supervised terms), and
+# docs/experiments.md the earlier measurements.
 #   idol-rl finetune checkpoint=runs/pretrain/default
 defaults:
   - loss: idol
@@ -25,16 +26,17 @@ logger: wandb                    # wandb (offline unless WANDB_MODE=online) | cs
 # What the reward heads score: anchor (as pretrained: the closed-loop rollout of anchor k; the
 # label of k is the online score of candidate k = anchor k + offset k, the trajectory selecting k
 # executes) | candidate (re-encode anchor + offset and roll out again: features the pretrained
-# heads never saw; measured: PDMS 74.9 -> 58.3 before any update, 72.0 after 40 steps).
+# heads never saw; it lowered PDMS before any update and after 40 steps: docs/experiments.md,
+# "Figures from configs/finetune.yaml comments").
 reward_candidates: anchor
 
 data:
   train_scenes: 400              # scenes the collector drives: N = the first N of the pretraining world's train split (a superset of the
                                  #   pretraining scenes when N >= theirs; generated with its features if missing; no metric cache needed);
-                                 #   null = the pretraining run's train split. 400 measured twice (README): +2.1 and +3.7 PDMS over 3 seeds
+                                 #   null = the pretraining run's train split. Why 400: README "Reward fine-tuning" and docs/experiments.md
 
 collector:
-  workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (measured on 2 cores: see README)
+  workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (1 is faster on 2 cores: docs/experiments.md)
   batch_size: 8                  # scenes per collection (x K candidates scored)
   collect_every: 2               # training steps per collected batch
   update_every: 5                # training steps between weight pushes to the collector
@@ -76,11 +78,11 @@ loss:
     im: 0.0
     sim: 0.0
     map: 0.0
-    policy: 0.0                  # selection-policy term off: at weight 0.1 (lr 2e-4, 40 steps) it cost 2.9 PDMS (71.0 vs 73.9); it pushes the metric logits away from calibrated probabilities
+    policy: 0.0                  # selection-policy term off: it lowered PDMS (docs/experiments.md); it pushes the metric logits away from calibrated probabilities
     group_offset: 0.0            # group-relative offsets (needs collector.exploration.samples >= 1 and train.offset_lr > 0)
     group_selection: 1.0         # the selection logit, group-relative over each scene's candidates
     ref: 1.0                     # KL to the pretrained selection (and BC of the offsets when they train); 0.1 let seed 1 collapse onto the
-                                 #   stopping anchor (README: 3 seeds each, val and test)
+                                 #   stopping anchor (docs/experiments.md, "Fine-tuning: a stronger KL": 3 seeds each, val and test)
   "off":
     winner: best_score           # L_off pulls the best-scoring candidate towards the expert
   im:
@@ -91,8 +93,9 @@ loss:
     candidates: candidate        # online labels of anchor + offset
     match_atol: null             # labels lag the learner by <= update_every steps (see idol_rl/trainers/finetune.py)
   group_selection:
-    temperature: 0.1             # pi = softmax(score / 0.1): near the arg-max the planner executes. At 1.0 (the loss default) pi puts a median
-                                 #   0.32 on its top candidate and fine-tuning lowered the chosen PDMS even on its own train scenes (README)
+    temperature: 0.1             # pi = softmax(score / 0.1): near the arg-max the planner executes. At 1.0 (the loss default) pi spreads over
+                                 #   mid-ranked candidates and fine-tuning lowered the chosen PDMS even on its own train scenes
+                                 #   (docs/experiments.md, "The selection policy's temperature")
   group_offset:                  # the exploration Gaussian of the collector
     sigma: ${collector.exploration.sigma}
     degree: ${collector.exploration.degree}

@@ -49,7 +49,8 @@ train:
   checkpoint_every: 100          # steps between atomic checkpoints
 
 reward_stage:                    # after the end-to-end steps: the reward model alone on the frozen trunk's outputs (trainers/reward_stage.py)
-  steps: 0                       # AdamW steps on the metric cache's labels with L_sim; 0: off. Measured at 1200 (lr 1e-3): better calibrated heads, not better picks (README)
+  steps: 0                       # AdamW steps on the metric cache's labels with L_sim; 0: off. It gave better calibrated heads, not better picks
+                                 #   (docs/experiments.md, "The reward stage")
   lr: 1.0e-3
   batch_size: 16                 # train scenes per step
 

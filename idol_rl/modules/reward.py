@@ -155,7 +155,8 @@ class SemanticPathNet(nn.Module):
     world's highways are driven at 20-30 m/s, so 4 s of plan end 80-120 m ahead of a 32 m map,
     and without it a lane change that leaves the road out there reads nothing; on the val
     split's candidates, reading at 30 m raised the within-scene AUC of the predicted off-road
-    evidence for DAC on highways from 0.90-0.92 to 0.995-0.999 (README, issue 11).
+    evidence for DAC on highways from 0.90-0.92 to 0.995-0.999 (docs/experiments.md, "The far
+    read: tried, not kept"; issue 11).
     """
 
     def __init__(self, d_model: int, hidden: int, num_classes: int, x_range_m, y_range_m, scale_m: float, *,

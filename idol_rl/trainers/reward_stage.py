@@ -17,7 +17,7 @@ about 90-120 s): the heads fit better (DAC Brier 0.099 -> 0.067-0.082, comfort 0
 off-road picks of a long straight anchor that leaves the road only in simulation or beyond
 the 32 m BEV view) and roundabouts fall (94-96 -> 88-90: slower picks). On 40 held-out train scenes (stage on the other 120) the chosen PDMS did not
 rise either (77.3 before, 69.6-77.3 over 300-2,400 steps). So it is off by default
-(``reward_stage.steps`` 0); the README has the table.
+(``reward_stage.steps`` 0); docs/experiments.md ("The reward stage") has the table.
 """
 
 from __future__ import annotations
