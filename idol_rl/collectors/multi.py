@@ -97,15 +97,16 @@ class MultiCandidateCollector(BaseCollector):
         self._weight_updater = None
         self._weight_sync_schemes = None
         self._ready: deque[TensorDictBase] = deque()  # collected, not yet yielded (restored from a checkpoint)
-        self._inflight: deque[int] = deque()  # worker of each batch sent, oldest first
+        self._inflight: deque = deque()  # the ticket of each batch sent (its worker here), oldest first
         self._pipes: list = []
         self._procs: list = []
         self._shutdown = False
 
-    # -- workers ------------------------------------------------------------------------------
-    def _start(self) -> None:
-        if self._procs:
-            return
+    # -- workers (the transport; a subclass replaces these five methods) ----------------------
+    def _running(self) -> bool:
+        return bool(self._procs)
+
+    def _start_workers(self) -> None:
         ctx = mp.get_context("spawn")
         for w in range(self.num_workers):
             parent, child = ctx.Pipe()
@@ -117,9 +118,42 @@ class MultiCandidateCollector(BaseCollector):
             self._procs.append(proc)
         for w in range(self.num_workers):
             self._receive(w, "ready", timeout=self.start_timeout)
+
+    def _submit(self, w: int, draw: int, idx: torch.Tensor):
+        """Ask worker ``w`` for batch ``draw`` (rows ``idx``); returns the ticket :meth:`_result` redeems."""
+        self._pipes[w].send(("collect", (draw, idx)))
+        return w
+
+    def _result(self, ticket) -> TensorDictBase:
+        return self._receive(ticket, "data")
+
+    def _push_weights(self, state: dict) -> None:
+        """Every worker applies ``state`` before the next batch it is asked for."""
+        for pipe in self._pipes:
+            pipe.send(("weights", state))
+
+    def _stop_workers(self, timeout: float | None) -> None:
+        for pipe in self._pipes:
+            try:
+                pipe.send(("close", None))
+            except (BrokenPipeError, OSError):
+                pass
+        for proc in self._procs:
+            proc.join(timeout if timeout is not None else 10.0)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(5.0)
+        for pipe in self._pipes:
+            pipe.close()
+        self._pipes, self._procs = [], []
+
+    def _start(self) -> None:
+        if self._running():
+            return
+        self._start_workers()
         # a policy whose weights changed since construction (update_policy_weights_ or a
         # resumed checkpoint) reaches the fresh workers before their first batch
-        self._broadcast(self.reference.policy_weights())
+        self._push_weights(self.reference.policy_weights())
 
     def _receive(self, w: int, expected: str, timeout: float | None = None):
         pipe = self._pipes[w]
@@ -135,10 +169,6 @@ class MultiCandidateCollector(BaseCollector):
             raise RuntimeError(f"MultiCandidateCollector: worker {w} sent {kind!r}, expected {expected!r}")
         return payload
 
-    def _broadcast(self, state: dict) -> None:
-        for pipe in self._pipes:
-            pipe.send(("weights", state))
-
     def _remaining(self) -> int | None:
         ref = self.reference
         return None if ref.total_frames < 0 else ref.total_frames - ref._collected
@@ -152,11 +182,9 @@ class MultiCandidateCollector(BaseCollector):
         idx = ref._next_indices()
         if left is not None:
             idx = idx[:left]
-        w = ref._batches % self.num_workers
-        self._pipes[w].send(("collect", (ref._batches, idx)))
+        self._inflight.append(self._submit(ref._batches % self.num_workers, ref._batches, idx))
         ref._collected += idx.numel()
         ref._batches += 1
-        self._inflight.append(w)
         return True
 
     def _fill(self) -> None:
@@ -166,19 +194,19 @@ class MultiCandidateCollector(BaseCollector):
     def _drain(self) -> None:
         """Wait for every batch in flight and keep it (in order) for the next yields."""
         while self._inflight:
-            self._ready.append(self._receive(self._inflight.popleft(), "data"))
+            self._ready.append(self._result(self._inflight.popleft()))
 
     # -- BaseCollector interface --------------------------------------------------------------
     def iterator(self) -> Iterator[TensorDictBase]:
         if self._shutdown:
-            raise RuntimeError("MultiCandidateCollector was shut down")
+            raise RuntimeError(f"{type(self).__name__} was shut down")
         self._start()
         while True:
             self._fill()
             if self._ready:
                 out = self._ready.popleft()
             elif self._inflight:
-                out = self._receive(self._inflight.popleft(), "data")
+                out = self._result(self._inflight.popleft())
             else:
                 return
             self._fill()  # the workers go on while the caller uses this batch
@@ -193,12 +221,12 @@ class MultiCandidateCollector(BaseCollector):
             raise RuntimeError("update_policy_weights_: give the trained policy or its weights")
         state = {k: v.detach().cpu().clone() for k, v in weights_state_dict(policy_or_weights).items()}
         self.reference._maybe_fallback_update(state)
-        if self._procs:
-            self._broadcast(state)
+        if self._running():
+            self._push_weights(state)
 
     def set_seed(self, seed: int, static_seed: bool = False) -> int:
-        if self._procs:
-            raise RuntimeError("MultiCandidateCollector.set_seed: call it before the first batch")
+        if self._running():
+            raise RuntimeError(f"{type(self).__name__}.set_seed: call it before the first batch")
         return self.reference.set_seed(seed, static_seed)
 
     def state_dict(self) -> OrderedDict:
@@ -212,32 +240,20 @@ class MultiCandidateCollector(BaseCollector):
 
     def load_state_dict(self, state_dict: OrderedDict) -> None:
         if self._inflight:
-            raise RuntimeError("MultiCandidateCollector.load_state_dict: batches are in flight; load before collecting")
+            raise RuntimeError(f"{type(self).__name__}.load_state_dict: batches are in flight; load before collecting")
         state = OrderedDict(state_dict)
         pending = state.pop("pending", [])
         self.reference.load_state_dict(state)
         self._ready = deque(p if isinstance(p, TensorDictBase) else TensorDict(p["data"], batch_size=p["batch_size"]) for p in pending)
-        if self._procs:
-            self._broadcast(self.reference.policy_weights())
+        if self._running():
+            self._push_weights(self.reference.policy_weights())
 
     def shutdown(self, timeout: float | None = None, close_env: bool = True, raise_on_error: bool = True) -> None:
         """Stop and join the workers (terminated if they do not exit within ``timeout`` s)."""
         if self._shutdown:
             return
         self._shutdown = True
-        for pipe in self._pipes:
-            try:
-                pipe.send(("close", None))
-            except (BrokenPipeError, OSError):
-                pass
-        for proc in self._procs:
-            proc.join(timeout if timeout is not None else 10.0)
-            if proc.is_alive():
-                proc.terminate()
-                proc.join(5.0)
-        for pipe in self._pipes:
-            pipe.close()
-        self._pipes, self._procs = [], []
+        self._stop_workers(timeout)
         self._inflight.clear()
         self.reference.shutdown()
 
@@ -248,4 +264,4 @@ class MultiCandidateCollector(BaseCollector):
             pass
 
     def __repr__(self) -> str:
-        return f"MultiCandidateCollector(num_workers={self.num_workers}, reference={self.reference!r})"
+        return f"{type(self).__name__}(num_workers={self.num_workers}, reference={self.reference!r})"
