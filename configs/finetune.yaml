@@ -37,6 +37,11 @@ data:
 
 collector:
   workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (1 is faster on 2 cores: docs/experiments.md)
+  backend: local                 # local (worker processes of this machine) | ray (the workers are Ray actors, 1 CPU each: RayCandidateCollector,
+                                 #   the same batches bit for bit; needs workers >= 1 and pip install 'idol-rl[ray]')
+  ray:
+    address: null                # null: start a local Ray with `workers` CPUs; auto: join the running cluster (`ray start --head`); or ray://HOST:10001
+    max_retries: 3               # restarts of a collector actor that died (killed, out of memory), its batches redone; 0: an error naming the worker
   batch_size: 8                  # scenes per collection (x K candidates scored)
   collect_every: 2               # training steps per collected batch
   update_every: 5                # training steps between weight pushes to the collector

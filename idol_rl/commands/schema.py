@@ -135,8 +135,18 @@ class Exploration:
 
 
 @dataclass
+class RayOptions:
+    """``ray.*`` of a stage command (:class:`idol_rl.data.distributed.Backend`) and of the fine-tuning collector."""
+
+    address: str | None = MISSING
+    max_retries: int = _int(ge=0)
+
+
+@dataclass
 class Collector:
     workers: int = _int(ge=0)
+    backend: str = _choice(*BACKENDS)
+    ray: RayOptions = field(default_factory=RayOptions)
     batch_size: int = _int(ge=1)
     collect_every: int = _int(ge=1)
     update_every: int = _int(ge=1)
@@ -176,14 +186,6 @@ class Finetune(Run):
     train: FinetuneTrain = field(default_factory=FinetuneTrain)
     eval: FinetuneEval = field(default_factory=FinetuneEval)
     report: Report = field(default_factory=Report)
-
-
-@dataclass
-class RayOptions:
-    """``ray.*`` of a stage command (:class:`idol_rl.data.distributed.Backend`)."""
-
-    address: str | None = MISSING
-    max_retries: int = _int(ge=0)
 
 
 @dataclass

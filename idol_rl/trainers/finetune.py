@@ -1,8 +1,9 @@
 """``idol-rl finetune checkpoint=RUN``: reward fine-tuning of a pretrained planner.
 
 The collector (in the training process, or ``collector.workers`` processes: a
-:class:`MultiCandidateCollector`) runs a copy of the current planner over the train split
-(its own candidates anchor + offset, optionally perturbed, and with
+:class:`MultiCandidateCollector`; with ``collector.backend=ray`` Ray actors, locally or on a
+cluster: a :class:`RayCandidateCollector`, the same batches) runs a copy of the current
+planner over the train split (its own candidates anchor + offset, optionally perturbed, and with
 ``collector.exploration.samples`` = G also G samples around each candidate from the
 exploration Gaussian), scores them online with :class:`PDMScorer` against the PDM-Closed
 trajectory of each scene (computed once, kept next to the dataset), and writes the scored
@@ -74,10 +75,12 @@ from idol_rl.collectors import (
     CandidateCollector,
     MultiCandidateCollector,
     PlannerCandidatePolicy,
+    RayCandidateCollector,
     make_replay_buffer,
     reward_head_error,
 )
 from idol_rl.data import load_scenes
+from idol_rl.data.distributed import Backend, ShardError
 from idol_rl.data.keys import Split
 from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
 from idol_rl.modules import IDOLPlanner
@@ -152,6 +155,18 @@ def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch
     policy = PlannerCandidatePolicy(copy.deepcopy(planner), noise_std=noise_std, seed=seed, **explore)
     return CandidateCollector(load_scenes(train), policy, PDMScorer(version, traffic=traffic), features=load_features(train, sensors),
                               batch_size=batch_size, total_scenes=-1, shuffle=True, seed=seed, pdm_closed=pdm_closed)
+
+
+def worker_collector(create, cfg: DictConfig) -> MultiCandidateCollector:
+    """``collector.workers`` worker processes (``collector.backend`` local) or Ray actors (ray, on
+    ``collector.ray.address`` with ``collector.ray.max_retries`` restarts), each running ``create()``."""
+    backend = Backend.from_config(cfg)
+    if backend.name == "local":
+        return MultiCandidateCollector(create, num_workers=backend.workers)
+    try:
+        return RayCandidateCollector(create, num_workers=backend.workers, address=backend.address, max_retries=backend.max_retries)
+    except ShardError as err:  # "backend=ray needs Ray ...", "ray.address=...: ...": here the keys are collector.*
+        raise ShardError(f"collector.{err}") from None
 
 
 def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
@@ -310,6 +325,8 @@ def finetune(cfg: DictConfig) -> int:
     wall = time.perf_counter()
     if str(cfg.eval.keep) == "best_val" and int(cfg.eval.val_scenes) == 0:
         raise ValueError("eval.keep=best_val needs validation scenes: set eval.val_scenes >= 1")
+    if str(cfg.collector.backend) == "ray" and int(cfg.collector.workers) < 1:
+        raise ValueError(f"collector.backend=ray runs the collector in Ray actors: set collector.workers >= 1, got {cfg.collector.workers}")
     if int(cfg.threads) > 0:
         torch.set_num_threads(int(cfg.threads))
     source = load_checkpoint(cfg.checkpoint)
@@ -368,7 +385,7 @@ def finetune(cfg: DictConfig) -> int:
     workers = int(cfg.collector.workers)
     if workers < 0:
         raise ValueError(f"collector.workers must be >= 0, got {workers}")
-    collector = MultiCandidateCollector(create, num_workers=workers) if workers > 0 else create()
+    collector = worker_collector(create, cfg.collector) if workers > 0 else create()
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     val = Validation(load_scenes(data["val"]) if "val" in data else None, data.get("val_features"), scorer,
                      every=int(cfg.eval.val_every), keep=str(cfg.eval.keep), batch_size=int(cfg.eval.batch_size))
