@@ -157,3 +157,54 @@ def test_finetune_weight_average_is_what_the_checks_score_and_the_run_keeps_and_
     for part in ("model", "last_model"):
         assert all(torch.equal(ema[part][k], cut[part][k]) for k in ema[part]), part
     assert json.loads((tmp_path / "cut" / "val.json").read_text())["checks"] == checks
+
+
+def test_finetune_collector_keys_reach_the_ray_collector_and_bad_ones_are_named(monkeypatch, capsys, tmp_path):
+    """collector.backend / collector.ray.{address,max_retries} reach RayCandidateCollector; Ray's
+    errors name the collector.* keys; a bad backend, or ray with no workers, is refused up front."""
+    import idol_rl.trainers.finetune as F
+    from idol_rl.cli import compose
+    from idol_rl.data.distributed import ShardError
+
+    calls = []
+    monkeypatch.setattr(F, "RayCandidateCollector", lambda create, **kw: calls.append((create, kw)) or "ray")
+    monkeypatch.setattr(F, "MultiCandidateCollector", lambda create, **kw: calls.append((create, kw)) or "local")
+    cfg = compose("finetune", ["checkpoint=x", "collector.workers=2", "collector.backend=ray", "collector.ray.address=auto",
+                               "collector.ray.max_retries=0"])
+    assert F.worker_collector("create", cfg.collector) == "ray"
+    assert calls.pop() == ("create", {"num_workers": 2, "address": "auto", "max_retries": 0})
+    assert F.worker_collector("create", compose("finetune", ["checkpoint=x"]).collector) == "local"
+    assert calls.pop() == ("create", {"num_workers": 1})
+
+    def no_cluster(create, **kw):
+        raise ShardError("ray.address='auto': Could not find any running Ray instance. (start the cluster with `ray start --head`)")
+
+    monkeypatch.setattr(F, "RayCandidateCollector", no_cluster)
+    with pytest.raises(ShardError, match=r"^collector\.ray\.address='auto': Could not find"):
+        F.worker_collector("create", cfg.collector)
+    for override, message in [("collector.backend=foo", "key 'collector.backend' must be one of ['local', 'ray'], got 'foo'"),
+                              ("collector.ray.max_retries=-1", "key 'collector.ray.max_retries' must be >= 0, got -1"),
+                              ("collector.workers=0", "collector.backend=ray runs the collector in Ray actors: set collector.workers >= 1")]:
+        capsys.readouterr()
+        assert main(["finetune", "checkpoint=x", f"run_dir={tmp_path / 'bad'}", "collector.backend=ray", override]) == 1
+        assert message in capsys.readouterr().err, override
+    assert not (tmp_path / "bad").exists()
+
+
+def test_finetune_with_the_collector_on_ray_gives_the_local_workers_losses(pretrained, tmp_path, local_ray, monkeypatch):
+    """collector.backend=ray (1 Ray actor) trains exactly as collector.workers=1 local: the same
+    batches in the buffer, so the same losses at every step (weights pushed at steps 2 and 4)
+    and the same fine-tuned weights. Last in the module: Ray stays up until its end."""
+    from idol_rl.collectors import RayCandidateCollector
+
+    started, real = [], RayCandidateCollector._start_workers
+    monkeypatch.setattr(RayCandidateCollector, "_start_workers", lambda self: started.append(self.num_workers) or real(self))
+    args = ["finetune", f"checkpoint={pretrained}", "collector.workers=1", *FINETUNE]
+    assert main([*args, f"run_dir={tmp_path / 'local'}"]) == 0
+    assert started == []
+    assert main([*args, f"run_dir={tmp_path / 'ray'}", "collector.backend=ray"]) == 0
+    assert started == [1]  # the ray run's collector was a Ray actor
+    local, ray = (json.loads((tmp_path / run / "losses.json").read_text()) for run in ("local", "ray"))
+    assert len(local) == 4 and len({json.dumps(r, sort_keys=True) for r in local}) == 4 and local == ray
+    a, b = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["model"] for run in ("local", "ray"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
