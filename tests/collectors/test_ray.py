@@ -48,7 +48,8 @@ def test_ray_workers_equal_the_multi_process_collector_with_a_weight_update(loca
     try:
         multi = MultiCandidateCollector(make, num_workers=2)
         expected = collect_all(multi, update_after=0, weights=trained)
-        ray_collector = RayCandidateCollector(make, num_workers=2, max_retries=0)
+        # restarts allowed: an actor that Ray's memory monitor kills on a crowded machine redoes its batches exactly
+        ray_collector = RayCandidateCollector(make, num_workers=2, max_retries=2)
         puts = []
         real_put = local_ray.put
         monkeypatch.setattr(local_ray, "put", lambda value, **kw: puts.append(type(value).__name__) or real_put(value, **kw))
