@@ -406,8 +406,10 @@ def config_differences(stored: Mapping[str, Any], wanted: Mapping[str, Any] | Di
 
 #: keys a resume may change: how the run is watched and where it runs, not what it computes
 #: (the evaluation after training reads ``eval.*`` afresh)
+#: keys a resume may change freely: they do not change what is trained (the collector's transport
+#: gives the same batches on either backend, tests/collectors/test_ray.py)
 RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "data.workers", "train.log_every",
-               "train.checkpoint_every", "eval.", "report.")
+               "train.checkpoint_every", "eval.", "report.", "collector.backend", "collector.ray.")
 
 
 def check_resume(saved: Mapping[str, Any] | None, cfg: DictConfig, run_dir: Path, step: int, *, record: bool = True) -> list[str]:

@@ -47,3 +47,23 @@ def test_a_damaged_checkpoint_is_one_clear_error_naming_the_file(tmp_path, damag
     path.write_bytes(damaged)
     with pytest.raises(ValueError, match=rf"checkpoint '{path}' is not a readable torch checkpoint: truncated or corrupted"):
         load_checkpoint(tmp_path)
+
+
+def test_a_resume_may_switch_the_collector_backend_but_not_its_workers(tmp_path):
+    """The collector's transport (local processes or Ray actors) gives the same batches, so a
+    resume may change it unasked; the worker count shards the batches and may not."""
+    from omegaconf import OmegaConf
+
+    from idol_rl.trainers.common import check_resume
+
+    saved = {"resume": False, "resume_changes": False, "train": {"lr": 0.0},
+             "collector": {"workers": 1, "backend": "local", "ray": {"address": None, "max_retries": 3}}}
+    wanted = OmegaConf.create(saved)
+    wanted.resume = True
+    wanted.collector.backend = "ray"
+    wanted.collector.ray.address = "auto"
+    assert check_resume(saved, wanted, tmp_path, 5) == []
+    wanted.collector.workers = 2
+    with pytest.raises(ValueError, match=r"collector.workers: 1 -> 2"):
+        check_resume(saved, wanted, tmp_path, 5)
+    assert not (tmp_path / "resumes.json").exists()
