@@ -96,6 +96,7 @@ class RayCandidateCollector(MultiCandidateCollector):
         self._session = contextlib.ExitStack()
         self._actors: list = []
         self._weights = None  # (version, [ObjectRef]) of the weights the next batch is collected with
+        self._create_ref = None  # the ObjectRef of create_collector_fn the actors were built from
         super().__init__(create_collector_fn, num_workers=num_workers, num_threads=num_threads, start_timeout=start_timeout)
         self._ray = self._session.enter_context(ray_session(self.backend))
 
@@ -107,8 +108,11 @@ class RayCandidateCollector(MultiCandidateCollector):
         ray = self._ray
         retries = self.backend.max_retries
         actor = ray.remote(num_cpus=1, max_restarts=retries, max_task_retries=retries)(_CollectorActor)
-        create = ray.put(self.create_collector_fn)  # once in the object store, not once per actor
-        self._actors = [actor.remote(create, self.num_threads) for _ in range(self.num_workers)]
+        # once in the object store, not once per actor; held until the actors stop: Ray re-reads an
+        # actor's constructor arguments when it restarts it, and a freed one fails the restart
+        # (ReferenceCountingAssertionError in the restarted actor's __init__)
+        self._create_ref = ray.put(self.create_collector_fn)
+        self._actors = [actor.remote(self._create_ref, self.num_threads) for _ in range(self.num_workers)]
         ready = [a.ready.remote() for a in self._actors]
         for w, ref in enumerate(ready):
             self._get(w, ref, timeout=self.start_timeout)
@@ -127,7 +131,7 @@ class RayCandidateCollector(MultiCandidateCollector):
         for actor in self._actors:
             with contextlib.suppress(Exception):  # already dead, or Ray already shut down
                 self._ray.kill(actor, no_restart=True)
-        self._actors, self._weights = [], None
+        self._actors, self._weights, self._create_ref = [], None, None
         self._session.close()  # ray.shutdown() when the Ray was started here
 
     def _get(self, w: int, ref, timeout: float | None = None):
