@@ -474,13 +474,22 @@ def traffic_light_compliance(scenes: TensorDictBase, geo: EgoGeometry) -> torch.
     big = torch.finfo(gdtype).max
     lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
     hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
-    # Screen (proposal, step, light) triples by the ego's circumscribed circle against
-    # the light polygon's bounding box, then test the few candidates exactly.
-    gap = (torch.maximum(lo[:, None, None] - centre[:, :, :, None], torch.zeros_like(lo[:, None, None]))
-           + torch.maximum(centre[:, :, :, None] - hi[:, None, None], torch.zeros_like(lo[:, None, None])))
-    near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
-    near &= red.transpose(1, 2)[:, None]
-    ib, ip, it, ic = near.nonzero(as_tuple=True)
+    # Screen (proposal, step, light) triples by the ego's circumscribed circle against the
+    # light polygon's bounding box, then test the few candidates exactly. The screen runs in
+    # two stages: (proposal, light) pairs whose centre track's bounding box comes within reach
+    # of a light that is red at some step, then those pairs' steps. The first stage is a
+    # superset of the second (the track's box holds every centre, and rounding is monotone),
+    # so the triples are those of one dense [B, P, T, C] test, at a fraction of its cost.
+    reach2 = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6
+    track_lo, track_hi = centre.amin(2), centre.amax(2)  # [B, P, 2]
+    gap = (lo[:, None] - track_hi[:, :, None]).clamp_min(0) + (track_lo[:, :, None] - hi[:, None]).clamp_min(0)  # [B, P, C, 2]
+    pb, pp, pc = (((gap**2).sum(-1) <= reach2) & red.any(-1)[:, None]).nonzero(as_tuple=True)
+    c_track = centre[pb, pp]  # [N, T, 2]
+    zero = torch.zeros_like(lo[pb, pc][:, None])
+    gap = torch.maximum(lo[pb, pc][:, None] - c_track, zero) + torch.maximum(c_track - hi[pb, pc][:, None], zero)  # [N, T, 2]
+    near = ((gap**2).sum(-1) <= reach2) & red[pb, pc]  # [N, T]
+    i, it = near.nonzero(as_tuple=True)
+    ib, ip, ic = pb[i], pp[i], pc[i]
     # The ego box against the polygon's bounding box (separating axes), then exactly.
     box_c, box_size = (lo + hi) / 2, hi - lo  # [B, C, 2]
     axis_x = torch.zeros_like(box_c[ib, ic])
