@@ -362,20 +362,35 @@ class MapIndex:
         table[row, rank] = seg
         return row_of, table
 
-    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        origin = self.origin.index_select(0, scene)  # per-point copies of per-scene values
+    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cells [Q] and integer cell coordinates [Q, 2] of points [Q, 2] of scenes ``scene``
+        [Q], or of points [B, N, 2] grouped by scene (``scene`` None; Q = B x N): per-scene
+        values broadcast then instead of being copied per point."""
+        if scene is None:
+            origin, dims, offset = self.origin[:, None], self.dims[:, None], self.cell_offset[:, None]
+        else:
+            origin, dims, offset = (x.index_select(0, scene) for x in (self.origin, self.dims, self.cell_offset))
         rel = (points - origin) / self.cell
         idx = torch.floor(rel)
-        dims = self.dims.index_select(0, scene)
         inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
-        idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
-        cell = self.cell_offset.index_select(0, scene) + idx[:, 1] * dims[:, 0] + idx[:, 0]
-        centre = origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
-        return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
+        idx = torch.where(inside[..., None], idx, torch.zeros_like(idx)).long()
+        cell = offset + idx[..., 1] * dims[..., 0] + idx[..., 0]
+        cell = torch.where(inside, cell, torch.full_like(cell, self.num_cells))
+        return cell.reshape(-1), idx.reshape(-1, 2)
+
+    def _cell_reference(self, idx: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Polygon reference points [Q, 2] of the cells at integer coordinates ``idx`` [Q, 2]
+        of scenes ``scene`` [Q] (see ``REF_POINT``)."""
+        origin = self.origin.index_select(0, scene)
+        return origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
 
     # ------------------------------------------------------------------------------
-    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, route: bool = False, corridors: bool = True) -> PointQuery:
-        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q].
+    def query(
+        self, points: torch.Tensor, scene: torch.Tensor | None, *, lanes: bool = False, route: bool = False, corridors: bool = True
+    ) -> PointQuery:
+        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q], or
+        for points [B, N, 2] grouped by scene (``scene`` None: answers for the Q = B x N
+        points in that order).
 
         ``drivable`` and ``intersection`` are always answered; ``lanes`` adds the per-lane
         membership and ``route`` the route relations (``on_route``, ``near_route``; False
@@ -384,15 +399,22 @@ class MapIndex:
         its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
-            lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
+            if scene is None:
+                lo, hi = self.region[0][:, None], self.region[1][:, None]
+            else:
+                lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
             outside = ~((points >= lo) & (points <= hi)).all(-1)
             if bool(outside.any()):
-                first = int(outside.nonzero()[0, 0])
+                first = tuple(int(i) for i in outside.nonzero()[0])
+                where = int(scene[first[0]]) if scene is not None else first[0]
+                lo, hi = lo.expand_as(points), hi.expand_as(points)
                 raise ValueError(
-                    f"MapIndex.query: {int(outside.sum())} of {points.shape[0]} points lie outside the index region, "
-                    f"first {points[first].tolist()} of scene {int(scene[first])} (region {lo[first].tolist()} .. {hi[first].tolist()})"
+                    f"MapIndex.query: {int(outside.sum())} of {outside.numel()} points lie outside the index region, "
+                    f"first {points[first].tolist()} of scene {where} (region {lo[first].tolist()} .. {hi[first].tolist()})"
                 )
-        cell, cell_ref = self._cell_of(points, scene)  # [Q], [Q, 2]
+        per_scene = None if scene is not None else points.shape[1]
+        cell, cell_idx = self._cell_of(points, scene)  # [Q], [Q, 2]
+        points = points.reshape(-1, 2)
         # corridors
         q = points.shape[0]
         drivable = torch.zeros(q, dtype=torch.bool, device=self.device)
@@ -407,20 +429,23 @@ class MapIndex:
         if lanes:
             lane = self.lane_layer.covered_lanes(points, cell, self.num_lanes)
         # polygons: a cell no polygon edge crosses is inside a polygon wholly or not at all
-        intersection = self.cell_in_intersection[cell]
+        intersection = self.cell_in_intersection.index_select(0, cell)
         if self.num_polygons:
-            in_area = self.cell_in_area[cell]
-            prow = self.pcell_row[cell]
+            in_area = self.cell_in_area.index_select(0, cell)
+            prow = self.pcell_row.index_select(0, cell)
             edgy = (prow != self.pedge_cells.shape[0] - 1).nonzero()[:, 0]  # points whose cell an edge crosses
             if edgy.numel():
-                pe = self.pedge_cells[prow[edgy]]  # [q', W2]
+                scene_e = edgy // per_scene if scene is None else scene.index_select(0, edgy)
+                cell_ref = self._cell_reference(cell_idx.index_select(0, edgy), scene_e)  # [q', 2]
+                points_e = points.index_select(0, edgy)
+                pe = self.pedge_cells.index_select(0, prow.index_select(0, edgy))  # [q', W2]
                 s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [q', W2, 2]
-                flip = _crosses(cell_ref[edgy, None, :], points[edgy, None, :], s0, s1) & self.pedge_real[pe]
+                flip = _crosses(cell_ref[:, None, :], points_e[:, None, :], s0, s1) & self.pedge_real[pe]
                 parity = torch.zeros(edgy.numel(), self.num_polygons, dtype=torch.long, device=self.device)
                 parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-                in_poly = (self.cell_in_poly[cell[edgy]] ^ (parity % 2 == 1)) & self.poly_valid[scene[edgy]]  # [q', G]
+                in_poly = (self.cell_in_poly[cell.index_select(0, edgy)] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
                 in_area[edgy] = in_poly.any(-1)
-                intersection[edgy] = (in_poly & self.poly_intersection[scene[edgy]]).any(-1)
+                intersection[edgy] = (in_poly & self.poly_intersection[scene_e]).any(-1)
             drivable = drivable | in_area
         return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
 

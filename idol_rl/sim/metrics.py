@@ -201,10 +201,9 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
     b, p, t_len, _ = states.shape
     states = states.float()
     centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
-    flat_scene = torch.arange(b, device=states.device)[:, None, None].expand(b, p, t_len).reshape(-1)
     # DAC needs every corner's drivability; the lane and intersection flags matter only at
     # the steps where NC or TTC meets an object, so they are looked up there (area_flags).
-    qc = index.query(corners.reshape(-1, 2), flat_scene.repeat_interleave(4))
+    qc = index.query(corners.reshape(b, -1, 2), None)  # points grouped by scene
     geo = EgoGeometry(
         centre=centre,
         heading=heading,
@@ -215,7 +214,7 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
         non_drivable=qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4,
     )
     if version == "v2":  # DDC and LK need the centre's route relations
-        qp = index.query(centre.reshape(-1, 2), flat_scene, route=True)
+        qp = index.query(centre.reshape(b, -1, 2), None, route=True)
         geo.on_route = qp.on_route.reshape(b, p, t_len)
         geo.near_route = qp.near_route.reshape(b, p, t_len)
         geo.centre_in_intersection = qp.intersection.reshape(b, p, t_len)
