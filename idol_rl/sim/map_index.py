@@ -370,9 +370,11 @@ class MapIndex:
             origin, dims, offset = self.origin[:, None], self.dims[:, None], self.cell_offset[:, None]
         else:
             origin, dims, offset = (x.index_select(0, scene) for x in (self.origin, self.dims, self.cell_offset))
-        rel = (points - origin) / self.cell
-        idx = torch.floor(rel)
-        inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
+        idx = torch.floor((points - origin) / self.cell)
+        # x and y apart (reductions over a dimension of 2 cost more than the tests); a point
+        # with a NaN or infinite coordinate fails one of the range tests.
+        grid = dims.to(idx.dtype)
+        inside = (idx[..., 0] >= 0) & (idx[..., 1] >= 0) & (idx[..., 0] < grid[..., 0]) & (idx[..., 1] < grid[..., 1])
         idx = torch.where(inside[..., None], idx, torch.zeros_like(idx)).long()
         cell = offset + idx[..., 1] * dims[..., 0] + idx[..., 0]
         cell = torch.where(inside, cell, torch.full_like(cell, self.num_cells))
@@ -399,12 +401,14 @@ class MapIndex:
         its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
-            if scene is None:
+            if scene is None:  # per scene, the points' bounding box (a NaN propagates into it and fails)
                 lo, hi = self.region[0][:, None], self.region[1][:, None]
+                fits = bool(((points.amin(1, keepdim=True) >= lo) & (points.amax(1, keepdim=True) <= hi)).all())
             else:
                 lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
-            outside = ~((points >= lo) & (points <= hi)).all(-1)
-            if bool(outside.any()):
+                fits = bool(((points >= lo) & (points <= hi)).all())
+            if not fits:
+                outside = ~((points >= lo) & (points <= hi)).all(-1)
                 first = tuple(int(i) for i in outside.nonzero()[0])
                 where = int(scene[first[0]]) if scene is not None else first[0]
                 lo, hi = lo.expand_as(points), hi.expand_as(points)
