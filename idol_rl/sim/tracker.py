@@ -313,24 +313,26 @@ def _propagate(s: torch.Tensor, accel_cmd: torch.Tensor, rate_cmd: torch.Tensor,
     ideal_steer = dt * rate_cmd + steer
     lagged_steer = dt / (dt + cfg.steering_time_constant) * (ideal_steer - steer) + steer
     new_rate = (lagged_steer - steer) / dt
-    out = torch.empty_like(s)
-    out[:, StateIndex.X] = s[:, StateIndex.X] + v * torch.cos(heading) * dt
-    out[:, StateIndex.Y] = s[:, StateIndex.Y] + v * torch.sin(heading) * dt
     # Heading integrates the old speed and steering; the new state's yaw rate is that of
     # its own speed and steering (NAVSIM's BatchKinematicBicycleModel).
-    out[:, StateIndex.HEADING] = wrap_angle(heading + v * torch.tan(steer) / cfg.wheelbase * dt)
     new_v = v + new_accel * dt
     new_steer = torch.clamp(steer + new_rate * dt, -cfg.max_steering, cfg.max_steering)
     yaw_rate = new_v * torch.tan(new_steer) / cfg.wheelbase
-    out[:, StateIndex.VELOCITY_X] = new_v
-    out[:, StateIndex.VELOCITY_Y] = 0.0
-    out[:, StateIndex.ACCELERATION_X] = new_accel
-    out[:, StateIndex.ACCELERATION_Y] = 0.0
-    out[:, StateIndex.STEERING_ANGLE] = new_steer
-    out[:, StateIndex.STEERING_RATE] = new_rate
-    out[:, StateIndex.YAW_RATE] = yaw_rate
-    out[:, StateIndex.YAW_ACCELERATION] = (yaw_rate - s[:, StateIndex.YAW_RATE]) / dt
-    return out
+    zero = torch.zeros_like(v)  # lateral velocity and acceleration
+    fields = {
+        StateIndex.X: s[:, StateIndex.X] + v * torch.cos(heading) * dt,
+        StateIndex.Y: s[:, StateIndex.Y] + v * torch.sin(heading) * dt,
+        StateIndex.HEADING: wrap_angle(heading + v * torch.tan(steer) / cfg.wheelbase * dt),
+        StateIndex.VELOCITY_X: new_v,
+        StateIndex.VELOCITY_Y: zero,
+        StateIndex.ACCELERATION_X: new_accel,
+        StateIndex.ACCELERATION_Y: zero,
+        StateIndex.STEERING_ANGLE: new_steer,
+        StateIndex.STEERING_RATE: new_rate,
+        StateIndex.YAW_RATE: yaw_rate,
+        StateIndex.YAW_ACCELERATION: (yaw_rate - s[:, StateIndex.YAW_RATE]) / dt,
+    }
+    return torch.stack([fields[i] for i in StateIndex], dim=1)  # one copy, not one per field
 
 
 def box_centre(states: torch.Tensor) -> torch.Tensor:
