@@ -225,7 +225,7 @@ def area_flags(index: MapIndex, geo: EgoGeometry, steps: torch.Tensor, scene: to
     """multiple_lanes and rear axle in an intersection at flat ego steps ``steps`` [N] (of
     scenes ``scene`` [N])."""
     c = geo.corners.reshape(-1, 4, 2).index_select(0, steps)  # [N, 4, 2]
-    q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True)
+    q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True, corridors=False)  # lane membership only
     per_lane = q_lane.lane.reshape(steps.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
     multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
     rear_in = index.query(geo.rear.reshape(-1, 2).index_select(0, steps), scene, corridors=False).intersection
@@ -468,8 +468,11 @@ def traffic_light_compliance(scenes: TensorDictBase, geo: EgoGeometry) -> torch.
     red = lights["red"][:, :, torch.arange(t_len, device=device) // 5] & active[..., None]  # [B, C, T]
     if not bool(red.any()):
         return tlc
-    verts = lights["polygon"].to(gdtype)  # [B, C, V, 2]
-    vval = lights["vertex_valid"]
+    # The padding past the last valid vertex of any polygon takes no part in any test.
+    used = lights["vertex_valid"].flatten(0, 1).any(0).nonzero()  # vertex slots valid somewhere
+    v_max = int(used[-1, 0]) + 1 if used.numel() else 1
+    verts = lights["polygon"][:, :, :v_max].to(gdtype)  # [B, C, V', 2]
+    vval = lights["vertex_valid"][:, :, :v_max]
     big = torch.finfo(gdtype).max
     lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
     hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
