@@ -225,7 +225,8 @@ class MapIndex:
         lane_of_edge = pad(self_lane, num_lanes)
         # One layer per question, each listing only the edges that can answer it: the
         # corners' drivability never tests the route corridor, and so on.
-        layer = lambda flag: _Layer(self.num_cells, e_feat, lane_of_edge, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
+        edges = _EdgeTable(e_feat, lane_of_edge)
+        layer = lambda flag: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
         self.drivable_layer = layer(fl_lane)  # LANE corridors (connectors alone are not drivable)
         self.lane_layer = layer(fl_lanepoly)  # every lane polygon, for the multiple-lanes test
         self.on_route_layer = layer(fl_onroute)
@@ -461,10 +462,10 @@ class _Layer:
     cells list dozens, so cells are grouped by how many edges they list (tiers of width 2,
     4, 8, ...) and a point is tested against its cell's row in its tier only."""
 
-    def __init__(self, num_cells: int, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
-        device = e_feat.device
+    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
+        device = edges.lane.device
         cell, edge = cell[use], edge[use]  # sorted by (cell, edge)
-        pad_edge = e_feat.shape[0] - 1
+        pad_edge = edges.lane.shape[0] - 1
         self.tier = torch.full((num_cells + 1,), -1, dtype=torch.long, device=device)  # the sentinel cell stays empty
         self.pos = torch.zeros(num_cells + 1, dtype=torch.long, device=device)
         self.blocks: list[_Block | None] = []
@@ -476,16 +477,17 @@ class _Layer:
             widths.append(widths[-1] * 2)
         tier_occ = torch.bucketize(per_cell, torch.tensor(widths, device=device))  # smallest width >= count
         self.tier[occupied] = tier_occ
+        pair_tier = tier_occ[pair_occ]
         for j, w in enumerate(widths):
             cells_j = occupied[tier_occ == j]
             if not cells_j.numel():
                 self.blocks.append(None)
                 continue
             self.pos[cells_j] = torch.arange(cells_j.numel(), device=device)
-            mine = tier_occ[pair_occ] == j
+            mine = pair_tier == j
             table = torch.full((cells_j.numel(), w), pad_edge, dtype=torch.long, device=device)
             table[self.pos[cell[mine]], rank[mine]] = edge[mine]
-            self.blocks.append(_Block(e_feat, lane_of_edge, table))
+            self.blocks.append(_Block(edges, table))
 
     def _visit(self, points: torch.Tensor, cell: torch.Tensor):
         tier, pos = self.tier.index_select(0, cell), self.pos.index_select(0, cell)
@@ -515,23 +517,30 @@ class _Layer:
         return out
 
 
+class _EdgeTable:
+    """The corridor edges' features as :meth:`_Block.covered` reads them, one contiguous plane
+    per feature [9, E + 1] and flag [3, E + 1] (last column: the padding edge, a zero edge that
+    covers nothing), computed once for every layer and tier."""
+
+    def __init__(self, e_feat: torch.Tensor, lane_of_edge: torch.Tensor):
+        f = e_feat.T  # [11, E + 1]
+        # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
+        rect_r = torch.where(f[_LEN] > 0, f[_R], torch.full_like(f[_R], -1.0))
+        self.planes = torch.stack([f[_AX], f[_AY], f[_UX], f[_UY], f[_LEN], rect_r, f[_R] ** 2, f[_PX], f[_PY]], 0)  # [9, E + 1]
+        self.flags = torch.stack([f[_DISC_A] > 0, f[_DISC_B] > 0, f[_WEDGE] > 0], 0)  # [3, E + 1]
+        self.lane = lane_of_edge  # [E + 1] dense lane index (L: not a lane polygon)
+
+
 class _Block:
     """Edge features gathered per row of a cell table ([rows, W]; padding: a zero edge,
     which covers nothing)."""
 
-    def __init__(self, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, table: torch.Tensor):
-        f = e_feat[table]  # [rows, W, 11]
-        # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
-        rect_r = torch.where(f[..., _LEN] > 0, f[..., _R], torch.full_like(f[..., _R], -1.0))
-        self.feat = torch.stack(
-            [f[..., _AX], f[..., _AY], f[..., _UX], f[..., _UY], f[..., _LEN], rect_r, f[..., _R] ** 2, f[..., _PX], f[..., _PY]], 0
-        ).contiguous()  # [9, rows, W]: one contiguous [Q, W] plane per feature after a gather
-        self.disc_a = f[..., _DISC_A] > 0
-        self.disc_b = f[..., _DISC_B] > 0
-        self.wedge = f[..., _WEDGE] > 0
+    def __init__(self, edges: _EdgeTable, table: torch.Tensor):
+        self.feat = edges.planes[:, table]  # [9, rows, W]: one contiguous [Q, W] plane per feature after a gather
+        self.disc_a, self.disc_b, self.wedge = edges.flags[:, table]  # [rows, W] each
         self.any_start_round = bool((self.disc_a | self.wedge).any())  # lanes: joins; route: discs
         self.any_end_disc = bool(self.disc_b.any())  # the route's last edge only
-        self.lane = lane_of_edge[table]  # [rows, W] dense lane index (L: not a lane polygon)
+        self.lane = edges.lane[table]  # [rows, W] dense lane index (L: not a lane polygon)
 
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round
