@@ -225,7 +225,8 @@ class MapIndex:
         lane_of_edge = pad(self_lane, num_lanes)
         # One layer per question, each listing only the edges that can answer it: the
         # corners' drivability never tests the route corridor, and so on.
-        layer = lambda flag: _Layer(self.num_cells, e_feat, lane_of_edge, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
+        edges = _EdgeTable(e_feat, lane_of_edge)
+        layer = lambda flag: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
         self.drivable_layer = layer(fl_lane)  # LANE corridors (connectors alone are not drivable)
         self.lane_layer = layer(fl_lanepoly)  # every lane polygon, for the multiple-lanes test
         self.on_route_layer = layer(fl_onroute)
@@ -362,20 +363,37 @@ class MapIndex:
         table[row, rank] = seg
         return row_of, table
 
-    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        origin = self.origin.index_select(0, scene)  # per-point copies of per-scene values
-        rel = (points - origin) / self.cell
-        idx = torch.floor(rel)
-        dims = self.dims.index_select(0, scene)
-        inside = (idx >= 0).all(-1) & (idx < dims.to(idx.dtype)).all(-1) & torch.isfinite(rel).all(-1)
-        idx = torch.where(inside[:, None], idx, torch.zeros_like(idx)).long()
-        cell = self.cell_offset.index_select(0, scene) + idx[:, 1] * dims[:, 0] + idx[:, 0]
-        centre = origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
-        return torch.where(inside, cell, torch.full_like(cell, self.num_cells)), centre
+    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cells [Q] and integer cell coordinates [Q, 2] of points [Q, 2] of scenes ``scene``
+        [Q], or of points [B, N, 2] grouped by scene (``scene`` None; Q = B x N): per-scene
+        values broadcast then instead of being copied per point."""
+        if scene is None:
+            origin, dims, offset = self.origin[:, None], self.dims[:, None], self.cell_offset[:, None]
+        else:
+            origin, dims, offset = (x.index_select(0, scene) for x in (self.origin, self.dims, self.cell_offset))
+        idx = torch.floor((points - origin) / self.cell)
+        # x and y apart (reductions over a dimension of 2 cost more than the tests); a point
+        # with a NaN or infinite coordinate fails one of the range tests.
+        grid = dims.to(idx.dtype)
+        inside = (idx[..., 0] >= 0) & (idx[..., 1] >= 0) & (idx[..., 0] < grid[..., 0]) & (idx[..., 1] < grid[..., 1])
+        idx = torch.where(inside[..., None], idx, torch.zeros_like(idx)).long()
+        cell = offset + idx[..., 1] * dims[..., 0] + idx[..., 0]
+        cell = torch.where(inside, cell, torch.full_like(cell, self.num_cells))
+        return cell.reshape(-1), idx.reshape(-1, 2)
+
+    def _cell_reference(self, idx: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Polygon reference points [Q, 2] of the cells at integer coordinates ``idx`` [Q, 2]
+        of scenes ``scene`` [Q] (see ``REF_POINT``)."""
+        origin = self.origin.index_select(0, scene)
+        return origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
 
     # ------------------------------------------------------------------------------
-    def query(self, points: torch.Tensor, scene: torch.Tensor, *, lanes: bool = False, route: bool = False, corridors: bool = True) -> PointQuery:
-        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q].
+    def query(
+        self, points: torch.Tensor, scene: torch.Tensor | None, *, lanes: bool = False, route: bool = False, corridors: bool = True
+    ) -> PointQuery:
+        """Map answers for points [Q, 2] (current rear-axle frame) of scenes ``scene`` [Q], or
+        for points [B, N, 2] grouped by scene (``scene`` None: answers for the Q = B x N
+        points in that order).
 
         ``drivable`` and ``intersection`` are always answered; ``lanes`` adds the per-lane
         membership and ``route`` the route relations (``on_route``, ``near_route``; False
@@ -384,15 +402,24 @@ class MapIndex:
         its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
-            lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
-            outside = ~((points >= lo) & (points <= hi)).all(-1)
-            if bool(outside.any()):
-                first = int(outside.nonzero()[0, 0])
+            if scene is None:  # per scene, the points' bounding box (a NaN propagates into it and fails)
+                lo, hi = self.region[0][:, None], self.region[1][:, None]
+                fits = bool(((points.amin(1, keepdim=True) >= lo) & (points.amax(1, keepdim=True) <= hi)).all())
+            else:
+                lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
+                fits = bool(((points >= lo) & (points <= hi)).all())
+            if not fits:
+                outside = ~((points >= lo) & (points <= hi)).all(-1)
+                first = tuple(int(i) for i in outside.nonzero()[0])
+                where = int(scene[first[0]]) if scene is not None else first[0]
+                lo, hi = lo.expand_as(points), hi.expand_as(points)
                 raise ValueError(
-                    f"MapIndex.query: {int(outside.sum())} of {points.shape[0]} points lie outside the index region, "
-                    f"first {points[first].tolist()} of scene {int(scene[first])} (region {lo[first].tolist()} .. {hi[first].tolist()})"
+                    f"MapIndex.query: {int(outside.sum())} of {outside.numel()} points lie outside the index region, "
+                    f"first {points[first].tolist()} of scene {where} (region {lo[first].tolist()} .. {hi[first].tolist()})"
                 )
-        cell, cell_ref = self._cell_of(points, scene)  # [Q], [Q, 2]
+        per_scene = None if scene is not None else points.shape[1]
+        cell, cell_idx = self._cell_of(points, scene)  # [Q], [Q, 2]
+        points = points.reshape(-1, 2)
         # corridors
         q = points.shape[0]
         drivable = torch.zeros(q, dtype=torch.bool, device=self.device)
@@ -407,20 +434,23 @@ class MapIndex:
         if lanes:
             lane = self.lane_layer.covered_lanes(points, cell, self.num_lanes)
         # polygons: a cell no polygon edge crosses is inside a polygon wholly or not at all
-        intersection = self.cell_in_intersection[cell]
+        intersection = self.cell_in_intersection.index_select(0, cell)
         if self.num_polygons:
-            in_area = self.cell_in_area[cell]
-            prow = self.pcell_row[cell]
+            in_area = self.cell_in_area.index_select(0, cell)
+            prow = self.pcell_row.index_select(0, cell)
             edgy = (prow != self.pedge_cells.shape[0] - 1).nonzero()[:, 0]  # points whose cell an edge crosses
             if edgy.numel():
-                pe = self.pedge_cells[prow[edgy]]  # [q', W2]
+                scene_e = edgy // per_scene if scene is None else scene.index_select(0, edgy)
+                cell_ref = self._cell_reference(cell_idx.index_select(0, edgy), scene_e)  # [q', 2]
+                points_e = points.index_select(0, edgy)
+                pe = self.pedge_cells.index_select(0, prow.index_select(0, edgy))  # [q', W2]
                 s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [q', W2, 2]
-                flip = _crosses(cell_ref[edgy, None, :], points[edgy, None, :], s0, s1) & self.pedge_real[pe]
+                flip = _crosses(cell_ref[:, None, :], points_e[:, None, :], s0, s1) & self.pedge_real[pe]
                 parity = torch.zeros(edgy.numel(), self.num_polygons, dtype=torch.long, device=self.device)
                 parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-                in_poly = (self.cell_in_poly[cell[edgy]] ^ (parity % 2 == 1)) & self.poly_valid[scene[edgy]]  # [q', G]
+                in_poly = (self.cell_in_poly[cell.index_select(0, edgy)] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
                 in_area[edgy] = in_poly.any(-1)
-                intersection[edgy] = (in_poly & self.poly_intersection[scene[edgy]]).any(-1)
+                intersection[edgy] = (in_poly & self.poly_intersection[scene_e]).any(-1)
             drivable = drivable | in_area
         return PointQuery(lane=lane, drivable=drivable, on_route=on_route, near_route=near_route, intersection=intersection)
 
@@ -432,10 +462,10 @@ class _Layer:
     cells list dozens, so cells are grouped by how many edges they list (tiers of width 2,
     4, 8, ...) and a point is tested against its cell's row in its tier only."""
 
-    def __init__(self, num_cells: int, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
-        device = e_feat.device
+    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
+        device = edges.lane.device
         cell, edge = cell[use], edge[use]  # sorted by (cell, edge)
-        pad_edge = e_feat.shape[0] - 1
+        pad_edge = edges.lane.shape[0] - 1
         self.tier = torch.full((num_cells + 1,), -1, dtype=torch.long, device=device)  # the sentinel cell stays empty
         self.pos = torch.zeros(num_cells + 1, dtype=torch.long, device=device)
         self.blocks: list[_Block | None] = []
@@ -447,16 +477,17 @@ class _Layer:
             widths.append(widths[-1] * 2)
         tier_occ = torch.bucketize(per_cell, torch.tensor(widths, device=device))  # smallest width >= count
         self.tier[occupied] = tier_occ
+        pair_tier = tier_occ[pair_occ]
         for j, w in enumerate(widths):
             cells_j = occupied[tier_occ == j]
             if not cells_j.numel():
                 self.blocks.append(None)
                 continue
             self.pos[cells_j] = torch.arange(cells_j.numel(), device=device)
-            mine = tier_occ[pair_occ] == j
+            mine = pair_tier == j
             table = torch.full((cells_j.numel(), w), pad_edge, dtype=torch.long, device=device)
             table[self.pos[cell[mine]], rank[mine]] = edge[mine]
-            self.blocks.append(_Block(e_feat, lane_of_edge, table))
+            self.blocks.append(_Block(edges, table))
 
     def _visit(self, points: torch.Tensor, cell: torch.Tensor):
         tier, pos = self.tier.index_select(0, cell), self.pos.index_select(0, cell)
@@ -486,23 +517,30 @@ class _Layer:
         return out
 
 
+class _EdgeTable:
+    """The corridor edges' features as :meth:`_Block.covered` reads them, one contiguous plane
+    per feature [9, E + 1] and flag [3, E + 1] (last column: the padding edge, a zero edge that
+    covers nothing), computed once for every layer and tier."""
+
+    def __init__(self, e_feat: torch.Tensor, lane_of_edge: torch.Tensor):
+        f = e_feat.T  # [11, E + 1]
+        # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
+        rect_r = torch.where(f[_LEN] > 0, f[_R], torch.full_like(f[_R], -1.0))
+        self.planes = torch.stack([f[_AX], f[_AY], f[_UX], f[_UY], f[_LEN], rect_r, f[_R] ** 2, f[_PX], f[_PY]], 0)  # [9, E + 1]
+        self.flags = torch.stack([f[_DISC_A] > 0, f[_DISC_B] > 0, f[_WEDGE] > 0], 0)  # [3, E + 1]
+        self.lane = lane_of_edge  # [E + 1] dense lane index (L: not a lane polygon)
+
+
 class _Block:
     """Edge features gathered per row of a cell table ([rows, W]; padding: a zero edge,
     which covers nothing)."""
 
-    def __init__(self, e_feat: torch.Tensor, lane_of_edge: torch.Tensor, table: torch.Tensor):
-        f = e_feat[table]  # [rows, W, 11]
-        # Rectangle radius -1 for degenerate (zero-length) edges, so that only their discs count.
-        rect_r = torch.where(f[..., _LEN] > 0, f[..., _R], torch.full_like(f[..., _R], -1.0))
-        self.feat = torch.stack(
-            [f[..., _AX], f[..., _AY], f[..., _UX], f[..., _UY], f[..., _LEN], rect_r, f[..., _R] ** 2, f[..., _PX], f[..., _PY]], 0
-        ).contiguous()  # [9, rows, W]: one contiguous [Q, W] plane per feature after a gather
-        self.disc_a = f[..., _DISC_A] > 0
-        self.disc_b = f[..., _DISC_B] > 0
-        self.wedge = f[..., _WEDGE] > 0
+    def __init__(self, edges: _EdgeTable, table: torch.Tensor):
+        self.feat = edges.planes[:, table]  # [9, rows, W]: one contiguous [Q, W] plane per feature after a gather
+        self.disc_a, self.disc_b, self.wedge = edges.flags[:, table]  # [rows, W] each
         self.any_start_round = bool((self.disc_a | self.wedge).any())  # lanes: joins; route: discs
         self.any_end_disc = bool(self.disc_b.any())  # the route's last edge only
-        self.lane = lane_of_edge[table]  # [rows, W] dense lane index (L: not a lane polygon)
+        self.lane = edges.lane[table]  # [rows, W] dense lane index (L: not a lane polygon)
 
     def covered(self, points: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
         """[Q, W]: point covered by the corridor part of each listed edge (rectangle, round

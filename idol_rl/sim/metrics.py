@@ -201,10 +201,9 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
     b, p, t_len, _ = states.shape
     states = states.float()
     centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
-    flat_scene = torch.arange(b, device=states.device)[:, None, None].expand(b, p, t_len).reshape(-1)
     # DAC needs every corner's drivability; the lane and intersection flags matter only at
     # the steps where NC or TTC meets an object, so they are looked up there (area_flags).
-    qc = index.query(corners.reshape(-1, 2), flat_scene.repeat_interleave(4))
+    qc = index.query(corners.reshape(b, -1, 2), None)  # points grouped by scene
     geo = EgoGeometry(
         centre=centre,
         heading=heading,
@@ -215,7 +214,7 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
         non_drivable=qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4,
     )
     if version == "v2":  # DDC and LK need the centre's route relations
-        qp = index.query(centre.reshape(-1, 2), flat_scene, route=True)
+        qp = index.query(centre.reshape(b, -1, 2), None, route=True)
         geo.on_route = qp.on_route.reshape(b, p, t_len)
         geo.near_route = qp.near_route.reshape(b, p, t_len)
         geo.centre_in_intersection = qp.intersection.reshape(b, p, t_len)
@@ -226,7 +225,7 @@ def area_flags(index: MapIndex, geo: EgoGeometry, steps: torch.Tensor, scene: to
     """multiple_lanes and rear axle in an intersection at flat ego steps ``steps`` [N] (of
     scenes ``scene`` [N])."""
     c = geo.corners.reshape(-1, 4, 2).index_select(0, steps)  # [N, 4, 2]
-    q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True)
+    q_lane = index.query(c.reshape(-1, 2), scene.repeat_interleave(4), lanes=True, corridors=False)  # lane membership only
     per_lane = q_lane.lane.reshape(steps.numel(), 4, -1)[..., :-1].sum(-2)  # corners inside each lane [N, L]
     multiple = ((per_lane > 0).sum(-1) > 1) & ~(per_lane == 4).any(-1)
     rear_in = index.query(geo.rear.reshape(-1, 2).index_select(0, steps), scene, corridors=False).intersection
@@ -469,18 +468,30 @@ def traffic_light_compliance(scenes: TensorDictBase, geo: EgoGeometry) -> torch.
     red = lights["red"][:, :, torch.arange(t_len, device=device) // 5] & active[..., None]  # [B, C, T]
     if not bool(red.any()):
         return tlc
-    verts = lights["polygon"].to(gdtype)  # [B, C, V, 2]
-    vval = lights["vertex_valid"]
+    # The padding past the last valid vertex of any polygon takes no part in any test.
+    used = lights["vertex_valid"].flatten(0, 1).any(0).nonzero()  # vertex slots valid somewhere
+    v_max = int(used[-1, 0]) + 1 if used.numel() else 1
+    verts = lights["polygon"][:, :, :v_max].to(gdtype)  # [B, C, V', 2]
+    vval = lights["vertex_valid"][:, :, :v_max]
     big = torch.finfo(gdtype).max
     lo = torch.where(vval[..., None], verts, torch.full_like(verts, big)).amin(2)  # [B, C, 2]
     hi = torch.where(vval[..., None], verts, torch.full_like(verts, -big)).amax(2)
-    # Screen (proposal, step, light) triples by the ego's circumscribed circle against
-    # the light polygon's bounding box, then test the few candidates exactly.
-    gap = (torch.maximum(lo[:, None, None] - centre[:, :, :, None], torch.zeros_like(lo[:, None, None]))
-           + torch.maximum(centre[:, :, :, None] - hi[:, None, None], torch.zeros_like(lo[:, None, None])))
-    near = (gap**2).sum(-1) <= math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6  # [B, P, T, C]
-    near &= red.transpose(1, 2)[:, None]
-    ib, ip, it, ic = near.nonzero(as_tuple=True)
+    # Screen (proposal, step, light) triples by the ego's circumscribed circle against the
+    # light polygon's bounding box, then test the few candidates exactly. The screen runs in
+    # two stages: (proposal, light) pairs whose centre track's bounding box comes within reach
+    # of a light that is red at some step, then those pairs' steps. The first stage is a
+    # superset of the second (the track's box holds every centre, and rounding is monotone),
+    # so the triples are those of one dense [B, P, T, C] test, at a fraction of its cost.
+    reach2 = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) ** 2 + 1e-6
+    track_lo, track_hi = centre.amin(2), centre.amax(2)  # [B, P, 2]
+    gap = (lo[:, None] - track_hi[:, :, None]).clamp_min(0) + (track_lo[:, :, None] - hi[:, None]).clamp_min(0)  # [B, P, C, 2]
+    pb, pp, pc = (((gap**2).sum(-1) <= reach2) & red.any(-1)[:, None]).nonzero(as_tuple=True)
+    c_track = centre[pb, pp]  # [N, T, 2]
+    zero = torch.zeros_like(lo[pb, pc][:, None])
+    gap = torch.maximum(lo[pb, pc][:, None] - c_track, zero) + torch.maximum(c_track - hi[pb, pc][:, None], zero)  # [N, T, 2]
+    near = ((gap**2).sum(-1) <= reach2) & red[pb, pc]  # [N, T]
+    i, it = near.nonzero(as_tuple=True)
+    ib, ip, ic = pb[i], pp[i], pc[i]
     # The ego box against the polygon's bounding box (separating axes), then exactly.
     box_c, box_size = (lo + hi) / 2, hi - lo  # [B, C, 2]
     axis_x = torch.zeros_like(box_c[ib, ic])
