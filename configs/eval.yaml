@@ -9,6 +9,8 @@ reward_candidates: null  # anchor | candidate; null: the checkpoint's model.rewa
 batch_size: 16           # test scenes per scoring call
 ego_mlp_steps: 400       # full-batch Adam steps of the ego-status MLP baseline
 threads: 0               # torch CPU threads; 0 keeps torch's default
+device: auto             # where the planner and the scorer run: auto (cuda if torch sees a GPU, else cpu) | cpu | cuda | cuda:N;
+                         #   data and checkpoints stay on the CPU (a GPU run's checkpoint loads anywhere)
 progress: false
 report:                  # report.html in out beside report.md (idol_rl/viz/report.py): tables, curves, sub-metric bars, scene gallery
   html: true             # false: no report.html

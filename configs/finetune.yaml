@@ -20,6 +20,9 @@ resume_changes: false            # resume although training keys differ from the
                                  #   the new values apply from the resumed step on, recorded in run_dir/resumes.json
 seed: 0
 threads: 1                       # torch CPU threads of the learner (and of each collector worker); 0 keeps torch's default
+device: auto                     # where the learner, its batches, the loss and the val / test scoring run (the collector stays on the cpu);
+                                 #   auto (cuda if torch sees a GPU, else cpu) | cpu | cuda | cuda:N;
+                                 #   data and checkpoints stay on the CPU (a GPU run's checkpoint loads anywhere)
 progress: true
 logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 # What the reward heads score: anchor (as pretrained: the closed-loop rollout of anchor k; the

@@ -18,6 +18,9 @@ resume_changes: false            # resume although training keys differ from the
                                  #   the new values apply from the resumed step on, recorded in run_dir/resumes.json
 seed: 0                          # model init and sampling seed
 threads: 1                       # torch CPU threads (1 measured fastest on a shared 2-core machine); 0 keeps torch's default
+device: auto                     # where the model, its batches, the loss and the test scoring run (the metric cache is scored on the cpu);
+                                 #   auto (cuda if torch sees a GPU, else cpu) | cpu | cuda | cuda:N;
+                                 #   data and checkpoints stay on the CPU (a GPU run's checkpoint loads anywhere)
 progress: true                   # tqdm bars with running losses
 logger: wandb                    # wandb (offline unless WANDB_MODE=online) | csv | tensorboard (RUN/tensorboard) | none
 scorer_version: v1               # PDMS (v1) or EPDMS (v2); must equal model.reward.metric_set

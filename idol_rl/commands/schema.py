@@ -21,6 +21,7 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from idol_rl.data.distributed import BACKENDS
+from idol_rl.device import resolve_device
 
 #: the ``logger=`` choices (:func:`idol_rl.trainers.common.make_logger` builds them)
 LOGGERS = ("wandb", "csv", "tensorboard", "none")
@@ -110,6 +111,7 @@ class Run:
     resume_changes: bool = MISSING
     seed: int = _int(ge=0)
     threads: int = _int(ge=0)
+    device: str = MISSING  # auto | cpu | cuda | cuda:N, checked by idol_rl.device.resolve_device
     progress: bool = MISSING
     logger: str = _choice(*LOGGERS)
 
@@ -215,6 +217,7 @@ class Eval:
     batch_size: int = _int(ge=1)
     ego_mlp_steps: int = _int(ge=0)
     threads: int = _int(ge=0)
+    device: str = MISSING  # auto | cpu | cuda | cuda:N, checked by idol_rl.device.resolve_device
     progress: bool = MISSING
     report: Report = field(default_factory=Report)
 
@@ -357,6 +360,7 @@ def check_pretrain(cfg: DictConfig) -> None:
     from idol_rl.worlds.config import scene_config
 
     check_config(cfg, Pretrain, groups=("world", "model", "loss", "buffer"))
+    resolve_device(cfg.device)
     if str(cfg.scorer_traffic) == "reactive" and str(cfg.scorer_version) != "v2":
         raise ValueError(f"scorer_traffic=reactive needs scorer_version=v2, got {cfg.scorer_version} "
                          "(NAVSIM v1 has no reactive traffic)")
@@ -370,4 +374,5 @@ def check_finetune(cfg: DictConfig) -> None:
     from idol_rl.objectives import IDOLLoss
 
     check_config(cfg, Finetune, groups=("loss", "buffer"))
+    resolve_device(cfg.device)
     IDOLLoss.from_config(cfg.loss)

@@ -19,6 +19,7 @@ from torch import nn
 
 from idol_rl.data.dataset import atomic_write_text
 from idol_rl.data.keys import PLAN_DT, PLAN_STEPS
+from idol_rl.device import module_device, to_device
 from idol_rl.sim import PDMScorer, plan_poses
 
 Agent = Callable[[TensorDictBase], torch.Tensor]
@@ -28,8 +29,8 @@ PLAN_TIMES = PLAN_DT * torch.arange(1, PLAN_STEPS + 1, dtype=torch.float32)  # [
 def constant_velocity(batch: TensorDictBase) -> torch.Tensor:
     """NAVSIM's constant-velocity agent: the current speed held straight ahead, [B, 8, 3]."""
     v = batch.get(("obs", "ego_status"))[:, 4:6].norm(dim=-1)  # [B] m/s
-    out = torch.zeros(v.shape[0], PLAN_STEPS, 3)
-    out[..., 0] = v[:, None] * PLAN_TIMES
+    out = torch.zeros(v.shape[0], PLAN_STEPS, 3, device=v.device)
+    out[..., 0] = v[:, None] * PLAN_TIMES.to(v.device)
     return out
 
 
@@ -68,18 +69,25 @@ class PlannerAgent:
     """A planner as an agent: calling it gives the selected trajectory ("plan", "selected")
     [B, 8, 3] in eval mode; :meth:`plan` gives the planner's whole output (its K candidates
     ("plan", "trajectory") [B, K, 8, 3], ("plan", "score") [B, K], the head logits), which
-    :func:`score_scenes` scores candidate by candidate."""
+    :func:`score_scenes` scores candidate by candidate. The batch is moved to the planner's
+    device; :meth:`plan`'s output stays there, the selected trajectory comes back on the
+    batch's device."""
 
     def __init__(self, planner: nn.Module):
         self.planner = planner
 
+    @property
+    def device(self) -> torch.device:
+        return module_device(self.planner)
+
     def plan(self, batch: TensorDictBase) -> TensorDictBase:
         self.planner.eval()
         with torch.no_grad():
-            return self.planner(batch.select(*self.planner.in_keys).clone())
+            return self.planner(to_device(batch.select(*self.planner.in_keys).clone(), self.device))
 
     def __call__(self, batch: TensorDictBase) -> torch.Tensor:
-        return self.plan(batch).get(("plan", "selected")).float()
+        selected = self.plan(batch).get(("plan", "selected")).float()
+        return selected if batch.device is None else selected.to(batch.device)
 
 
 def planner_agent(planner: nn.Module) -> PlannerAgent:
@@ -104,8 +112,12 @@ PLAN_OUTPUT_KEYS = (("plan", "score"), ("plan", "imitation_logit"))
 
 
 def score_scenes(scenes: TensorDictBase, features: TensorDictBase | None, agents: Mapping[str, Agent], scorer: PDMScorer,
-                 *, batch_size: int = 16, candidates: bool = False) -> dict[str, TensorDict]:
+                 *, batch_size: int = 16, candidates: bool = False, device: torch.device | str | None = None) -> dict[str, TensorDict]:
     """Per-scene sub-metrics and aggregate of each agent's plan: agent -> TensorDict [N].
+
+    The scorer runs on ``device`` (None: the device of the first :class:`PlannerAgent`'s
+    planner, else the CPU): each batch is moved there, every other agent plans on the CPU batch
+    and its trajectory is moved there; the TensorDicts returned are on the CPU.
 
     Each TensorDict [N] holds one float entry [N] per ``scorer.metric_keys`` and
     ``scorer.aggregate_key`` (values in [0, 1]). The scorer's PDM-Closed reference (for EP:
@@ -122,17 +134,21 @@ def score_scenes(scenes: TensorDictBase, features: TensorDictBase | None, agents
     if int(scenes.shape[0]) == 0:
         raise ValueError("score_scenes: no scenes to score")
     keys = (*scorer.metric_keys, scorer.aggregate_key)
+    if device is None:
+        device = next((a.device for a in agents.values() if isinstance(a, PlannerAgent)), torch.device("cpu"))
+    device = torch.device(device)
     parts: dict[str, list[TensorDict]] = {name: [] for name in agents}
     for batch in scene_batches(scenes, features, batch_size):
-        pdm = scorer.pdm_closed_states(batch)  # [B, 41, 3]: NAVSIM's EP normaliser
+        on_device = to_device(batch, device)
+        pdm = scorer.pdm_closed_states(on_device)  # [B, 41, 3]: NAVSIM's EP normaliser
         for name, agent in agents.items():
             if candidates and isinstance(agent, PlannerAgent):
-                parts[name].append(_score_candidates(agent.plan(batch), batch, scorer, pdm, keys))
+                parts[name].append(_score_candidates(to_device(agent.plan(batch), device), on_device, scorer, pdm, keys))
                 continue
-            traj = plan_poses(pdm) if agent is PDM_CLOSED else agent(batch)
-            result = scorer(batch, traj[:, None], pdm_closed=pdm)  # [B, 1]
+            traj = plan_poses(pdm) if agent is PDM_CLOSED else agent(batch).to(device)
+            result = scorer(on_device, traj[:, None], pdm_closed=pdm)  # [B, 1]
             parts[name].append(TensorDict({m: result[m][:, 0].float() for m in keys}, batch_size=[traj.shape[0]]))
-    return {name: torch.cat(rows) for name, rows in parts.items()}
+    return {name: to_device(torch.cat(rows), torch.device("cpu")) for name, rows in parts.items()}
 
 
 def _score_candidates(out: TensorDictBase, batch: TensorDictBase, scorer: PDMScorer, pdm: torch.Tensor, keys) -> TensorDict:
@@ -141,7 +157,7 @@ def _score_candidates(out: TensorDictBase, batch: TensorDictBase, scorer: PDMSco
     result = scorer(batch, traj, pdm_closed=pdm)  # [B, K]
     b = traj.shape[0]
     chosen = chosen_candidate(out)  # [B]
-    rows = torch.arange(b)
+    rows = torch.arange(b, device=chosen.device)
     td = TensorDict({m: result[m][rows, chosen].float() for m in keys}, batch_size=[b])
     td.set("chosen", chosen)
     for m in keys:

@@ -20,6 +20,7 @@ from tensordict import TensorDict, TensorDictBase
 from idol_rl.collectors import INDEX_KEY
 from idol_rl.data.dataset import atomic_write, folder_lock, load_manifest
 from idol_rl.data.keys import Split
+from idol_rl.device import cpu_state
 
 CHECKPOINT = "checkpoint.pt"
 
@@ -28,16 +29,22 @@ class Distributed:
     """torch.distributed data parallelism when launched by ``torchrun`` (WORLD_SIZE > 1):
     gloo on CPU, nccl on GPU. Rank 0 prepares data, writes logs and checkpoints; every
     rank samples its own shard of the buffer (its own sampling seed) and the gradients are
-    averaged over ranks before each optimiser step (DDP's all-reduce), so replicas stay equal."""
+    averaged over ranks before each optimiser step (DDP's all-reduce), so replicas stay equal.
+    ``device``: the run's (:func:`idol_rl.device.resolve_device`, which gives rank r
+    of a CUDA launch cuda:LOCAL_RANK); nccl when it is a GPU, which becomes the rank's current
+    device, gloo on the CPU (None: the CPU)."""
 
-    def __init__(self):
+    def __init__(self, device: torch.device | None = None):
         self.world = int(os.environ.get("WORLD_SIZE", "1"))
         self.rank = int(os.environ.get("RANK", "0"))
+        self.device = torch.device("cpu") if device is None else torch.device(device)
         if self.world > 1:
             import torch.distributed as dist
 
+            if self.device.type == "cuda":
+                torch.cuda.set_device(self.device)  # nccl's collectives run on the rank's current device
             if not dist.is_initialized():
-                dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+                dist.init_process_group("nccl" if self.device.type == "cuda" else "gloo")
             self.dist = dist
 
     @property
@@ -66,7 +73,7 @@ class Distributed:
         if self.world == 1:
             return True
         flat = torch.cat([p.detach().double().flatten() for p in model.parameters()])
-        digest = torch.stack([flat.sum(), (flat * torch.arange(flat.numel(), dtype=torch.float64)).sum()])
+        digest = torch.stack([flat.sum(), (flat * torch.arange(flat.numel(), dtype=torch.float64, device=flat.device)).sum()])
         got = [torch.zeros_like(digest) for _ in range(self.world)]
         self.dist.all_gather(got, digest)
         return all(torch.equal(g, got[0]) for g in got)
@@ -406,7 +413,7 @@ def config_differences(stored: Mapping[str, Any], wanted: Mapping[str, Any] | Di
 
 #: keys a resume may change: how the run is watched and where it runs, not what it computes
 #: (the evaluation after training reads ``eval.*`` afresh)
-RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "data.workers", "train.log_every",
+RESUME_FREE = ("resume", "resume_changes", "progress", "logger", "threads", "device", "data.workers", "train.log_every",
                "train.checkpoint_every", "eval.", "report.")
 
 
@@ -449,7 +456,10 @@ def reapply_hyperparameters(opt: torch.optim.Optimizer, sched: torch.optim.lr_sc
 
 
 def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
-    """Write run_dir/checkpoint.pt atomically (a killed run leaves the previous one whole)."""
+    """Write run_dir/checkpoint.pt atomically (a killed run leaves the previous one whole), every
+    tensor on the CPU (:func:`idol_rl.device.cpu_state`): a GPU run's checkpoint loads
+    on a machine without one."""
+    state = cpu_state(state)
     return atomic_write(run_dir / CHECKPOINT, lambda f: torch.save(state, f))
 
 
@@ -473,13 +483,17 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def rng_state() -> dict[str, Any]:
-    """Every RNG's state as tensors and plain data (a checkpoint must load with weights_only=True)."""
+    """Every RNG's state as tensors and plain data (a checkpoint must load with weights_only=True);
+    the CUDA generators' too once CUDA is in use (a GPU run's dropout draws from them)."""
     name, keys, pos, has_gauss, cached = np.random.get_state()
     version, internal, gauss = random.getstate()
-    return {"torch": torch.get_rng_state(),
-            "numpy": {"name": str(name), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
-                      "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
-            "python": {"version": int(version), "internal": list(internal), "gauss": gauss}}
+    state = {"torch": torch.get_rng_state(),
+             "numpy": {"name": str(name), "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+                       "has_gauss": int(has_gauss), "cached_gaussian": float(cached)},
+             "python": {"version": int(version), "internal": list(internal), "gauss": gauss}}
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
 
 
 def set_rng_state(state: dict[str, Any]) -> None:
@@ -488,6 +502,8 @@ def set_rng_state(state: dict[str, Any]) -> None:
     np.random.set_state((n["name"], n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
     p = state["python"]
     random.setstate((p["version"], tuple(p["internal"]), p["gauss"]))
+    if "cuda" in state and torch.cuda.is_available() and len(state["cuda"]) == torch.cuda.device_count():
+        torch.cuda.set_rng_state_all(state["cuda"])  # a GPU run resumed on as many GPUs (a CPU resume has no CUDA draws)
 
 
 class Throughput:

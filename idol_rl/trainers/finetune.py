@@ -79,6 +79,7 @@ from idol_rl.collectors import (
 )
 from idol_rl.data import load_scenes
 from idol_rl.data.keys import Split
+from idol_rl.device import on_cpu, resolve_device, to_device
 from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
 from idol_rl.modules import IDOLPlanner
 from idol_rl.modules.exploration import TrajectoryGaussian
@@ -316,6 +317,8 @@ def finetune(cfg: DictConfig) -> int:
     pre_cfg = OmegaConf.create(source["config"])
     check_sim_metrics(cfg.loss, str(source["model_config"]["reward"]["metric_set"]))
     check_generated_splits(cfg, pre_cfg)
+    device = resolve_device(cfg.device)
+    cfg.device = str(device)  # config.json records the resolved device
     run_dir = Path(cfg.run_dir)
     ckpt_path = run_dir / CHECKPOINT
     # a resume is checked against the checkpoint's configuration before any work
@@ -336,11 +339,11 @@ def finetune(cfg: DictConfig) -> int:
     test = load_scenes(data["test"])
 
     mode = str(cfg.reward_candidates)
-    planner = planner_from_checkpoint(source, mode)
+    planner = planner_from_checkpoint(source, mode).to(device)
     agents = {PRETRAINED_AGENT: planner_agent(planner)}
     pretrained_mode = source["model_config"]["reward"]["eval_candidates"] or source["model_config"]["reward"]["candidates"]
     if mode != pretrained_mode:  # the switch alone changes what is selected: show both
-        agents = {PRETRAINED_AGENT: planner_agent(planner_from_checkpoint(source, pretrained_mode)),
+        agents = {PRETRAINED_AGENT: planner_agent(planner_from_checkpoint(source, pretrained_mode).to(device)),
                   f"idol (pretrained, reward heads on {mode}s)": planner_agent(planner)}
     before = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
     train_scenes = load_scenes(data["train"])
@@ -348,7 +351,7 @@ def finetune(cfg: DictConfig) -> int:
     if int(cfg.eval.train_scenes) > 0:
         on_train["before"] = chosen_scores(planner, train_scenes, data["train_features"], scorer, int(cfg.eval.train_scenes),
                                                 int(cfg.eval.batch_size))
-    loss_fn = IDOLLoss.from_config(cfg.loss)
+    loss_fn = IDOLLoss.from_config(cfg.loss).to(device)
     needs_samples = "group_offset" in loss_fn.enabled_terms or (
         "group_selection" in loss_fn.enabled_terms and loss_fn.terms["group_selection"].reward != "candidate")
     if needs_samples and int(cfg.collector.exploration.samples) < 1:
@@ -362,7 +365,7 @@ def finetune(cfg: DictConfig) -> int:
         reference = reference_outputs(planner_from_checkpoint(source, mode), train_scenes, data["train_features"],
                                       int(cfg.eval.batch_size))
     # the collector's copy of the planner (in each worker), refreshed by update_policy_weights_
-    create = partial(make_collector, data["train"], data["sensors"], planner, prepare_pdm_closed(data["train"], version),
+    create = partial(make_collector, data["train"], data["sensors"], on_cpu(planner), prepare_pdm_closed(data["train"], version),
                      version=version, traffic=scorer_traffic(pre_cfg), noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
                      seed=int(cfg.seed), exploration=OmegaConf.to_container(cfg.collector.exploration, resolve=True))
     workers = int(cfg.collector.workers)
@@ -434,6 +437,7 @@ def finetune(cfg: DictConfig) -> int:
             batch = gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS)
             if reference is not None:
                 batch.set("reference", reference[batch.get(INDEX_KEY)])
+            batch = to_device(batch, device)
             planner.train()
             if bool(cfg.train.freeze_batchnorm):
                 freeze_batchnorm(planner)
@@ -449,7 +453,7 @@ def finetune(cfg: DictConfig) -> int:
             if ema is not None:
                 ema.update_parameters(planner)
             if prioritized:
-                sample.set("td_error", reward_head_error(out, metrics))
+                sample.set("td_error", reward_head_error(out, metrics).cpu())  # the buffer's priorities live on the CPU
                 rb.update_tensordict_priority(sample)
             timing["model_s"] += time.perf_counter() - t
             step += 1
@@ -519,12 +523,12 @@ def finetune(cfg: DictConfig) -> int:
     evaluation.write(run_dir, title)
     # the gallery draws the pretrained planner's choice (as the "before" agent scored it) beside the fine-tuned one
     html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="finetune",
-                             scenes=test, features=data["test_features"], scorer=scorer, planner=planner, agent=FINETUNED_AGENT,
+                             scenes=test, features=data["test_features"], scorer=scorer, planner=on_cpu(planner), agent=FINETUNED_AGENT,
                              before_planner=planner_from_checkpoint(source, pretrained_mode), before_agent=PRETRAINED_AGENT,
                              batch_size=int(cfg.eval.batch_size))
     timing["report_html_s"] = 0.0 if html is None else html.seconds
     total_s = time.perf_counter() - wall
-    dump_json(run_dir / "timing.json", {**timing, "total_s": total_s, "steps": steps})
+    dump_json(run_dir / "timing.json", {**timing, "total_s": total_s, "steps": steps, "device": str(device)})
     close_logger(logger)
     print(evaluation.markdown(title))
     print(f"wall time {total_s:.0f} s (collecting + scoring {timing['collect_s']:.0f} s, model {timing['model_s']:.0f} s, "

@@ -24,6 +24,7 @@ from idol_rl.data import load_scenes
 from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
 from idol_rl.data.dataset import folder_lock
 from idol_rl.data.keys import NUM_BEV_CLASSES, Split
+from idol_rl.device import on_cpu, resolve_device, to_device
 from idol_rl.evaluation import (
     PDM_CLOSED,
     Evaluation,
@@ -337,7 +338,9 @@ def pretrain(cfg: DictConfig) -> int:
     if str(cfg.model.reward.metric_set) != str(cfg.scorer_version):
         raise ValueError(f"scorer_version={cfg.scorer_version} but model.reward.metric_set={cfg.model.reward.metric_set}: they must agree")
     check_sim_metrics(cfg.loss, str(cfg.model.reward.metric_set))
-    ddp = Distributed()
+    device = resolve_device(cfg.device)
+    cfg.device = str(device)  # the resolved device (cuda:LOCAL_RANK under torchrun) is what config.json records
+    ddp = Distributed(device)
     try:
         return _pretrain(cfg, run_dir, ckpt_path, ddp, wall)
     finally:
@@ -373,7 +376,9 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
     # the same on every rank (same rows)
     init_heads(planner, rows, cfg, data["train_features"], ego_status=train_scenes["obs", "ego_status"].as_subclass(torch.Tensor))
-    loss_fn = IDOLLoss.from_config(cfg.loss)
+    device = torch.device(cfg.device)
+    planner.to(device)  # initialised on the CPU (the same weights on every device), trained on the run's device
+    loss_fn = IDOLLoss.from_config(cfg.loss).to(device)
     steps = int(cfg.train.steps)
     opt, sched = make_optimizer(reward_lr_groups(planner, cfg.train), cfg.train, steps)
     buffer_cfg = OmegaConf.to_container(cfg.buffer, resolve=True)
@@ -420,7 +425,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     bar = tqdm(total=steps, initial=step, disable=not (bool(cfg.progress) and ddp.main), desc="pretrain")
     while step < steps:
         sample = rb.sample()
-        batch = gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS)
+        batch = to_device(gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS), device)
         out = planner(batch)
         losses = loss_fn(out)
         total = total_loss(losses)
@@ -473,12 +478,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     evaluation.write(run_dir, title)
     html = write_report_html(cfg.report, run_dir, evaluation, title, logger=logger, step=step, run_dir=run_dir, experiment="pretrain",
                              scenes=load_scenes(data["test"]), features=data["test_features"], scorer=run_scorer(cfg),
-                             planner=planner, agent=PLANNER_AGENT, batch_size=int(cfg.eval.batch_size))
+                             planner=on_cpu(planner), agent=PLANNER_AGENT, batch_size=int(cfg.eval.batch_size))
     report_s = 0.0 if html is None else html.seconds
     total_s = time.perf_counter() - wall
     dump_json(run_dir / "timing.json", {"data_s": prep_s, "train_s": train_s, "reward_stage_s": stage_s, "eval_s": eval_s,
                                         "report_html_s": report_s, "total_s": total_s, "steps": steps,
-                                        "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world,
+                                        "batch_size": int(cfg.buffer.batch_size), "world_size": ddp.world, "device": str(device),
                                         "replicas_equal": replicas_equal})
     close_logger(logger)
     print(evaluation.markdown(title))

@@ -28,6 +28,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm import tqdm
 
 from idol_rl.collectors import INDEX_KEY
+from idol_rl.device import module_device, to_device
 from idol_rl.evaluation.agents import scene_batches
 from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss
@@ -50,7 +51,7 @@ def reward_inputs(planner: IDOLPlanner, scenes: TensorDictBase, features: Tensor
     try:
         for batch in scene_batches(scenes, features, batch_size):
             sizes.append(int(batch.batch_size[0]))
-            planner(batch.select(*planner.in_keys).clone())
+            planner(to_device(batch.select(*planner.in_keys).clone(), module_device(planner)))
     finally:
         hook.remove()
         planner.train(was_training)
@@ -102,7 +103,7 @@ def train_reward_stage(planner: IDOLPlanner, scenes: TensorDictBase, features: T
         for _ in bar:
             idx = torch.randint(0, inputs.shape[0], (batch,), generator=gen)
             out = reward(inputs[idx].clone())
-            td = TensorDict({"candidates": labels[idx].get("candidates").to_tensordict()}, batch_size=[])
+            td = to_device(TensorDict({"candidates": labels[idx].get("candidates").to_tensordict()}, batch_size=[]), anchors.device)
             td.set(ANCHOR_KEY, anchors)
             for m in reward.metrics:
                 td.set(("plan", "metric_logit", m), out.get(("plan", "metric_logit", m)))
