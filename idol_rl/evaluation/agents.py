@@ -100,7 +100,7 @@ def scene_batches(scenes: TensorDictBase, features: TensorDictBase | None, batch
     joined with their features, in memory."""
     n = int(scenes.shape[0])
     for start in range(0, n, batch_size):
-        idx = torch.arange(start, min(start + batch_size, n))
+        idx = torch.arange(start, min(start + batch_size, n), device="cpu")  # rows of the (CPU, memory-mapped) split
         batch = scenes[idx].to_tensordict()
         if features is not None:
             batch.update(features[idx].to_tensordict())

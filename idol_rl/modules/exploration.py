@@ -69,8 +69,10 @@ class TrajectoryGaussian:
         return torch.einsum("...tc,dt->...cd", deviation, self.projection.to(deviation)) / self.scale.to(deviation)[:, None]
 
     def sample(self, mean: torch.Tensor, samples: int, *, generator: torch.Generator | None = None) -> torch.Tensor:
-        """``samples`` draws around each mean [..., 8, 3] -> [..., samples, 8, 3]."""
-        z = torch.randn((*mean.shape[:-2], samples, POSE_DIM, self.degree), generator=generator).to(mean)  # [..., G, 3, degree]
+        """``samples`` draws around each mean [..., 8, 3] -> [..., samples, 8, 3]. The draws are made
+        on the generator's device (the CPU without one), so a mean on a GPU gets the same samples."""
+        where = generator.device if generator is not None else torch.device("cpu")
+        z = torch.randn((*mean.shape[:-2], samples, POSE_DIM, self.degree), generator=generator, device=where).to(mean)  # [..., G, 3, degree]
         eps = torch.einsum("...cd,td->...tc", z * self.scale.to(mean)[:, None], self.powers.to(mean))  # [..., G, 8, 3]
         return mean[..., None, :, :] + eps
 

@@ -41,8 +41,8 @@ def boxes_intersect_u(c1: torch.Tensor, u1: torch.Tensor, l1, w1, c2: torch.Tens
     """:func:`boxes_intersect` with unit heading vectors u1, u2 [..., 2] instead of angles."""
     dx, dy = c2[..., 0] - c1[..., 0], c2[..., 1] - c1[..., 1]
     ax, ay, bx, by = u1[..., 0], u1[..., 1], u2[..., 0], u2[..., 1]
-    a1, b1 = torch.as_tensor(l1, dtype=dx.dtype) / 2, torch.as_tensor(w1, dtype=dx.dtype) / 2
-    a2, b2 = torch.as_tensor(l2, dtype=dx.dtype) / 2, torch.as_tensor(w2, dtype=dx.dtype) / 2
+    a1, b1 = (torch.as_tensor(v, dtype=dx.dtype, device=dx.device) / 2 for v in (l1, w1))
+    a2, b2 = (torch.as_tensor(v, dtype=dx.dtype, device=dx.device) / 2 for v in (l2, w2))
     # |u1.u2|, |u1.v2|, with v = u rotated by +90 deg; |v1.u2| = |u1.v2|, |v1.v2| = |u1.u2|.
     cuu = (ax * bx + ay * by).abs()
     cuv = (ay * bx - ax * by).abs()
@@ -59,8 +59,8 @@ def segment_intersects_box(p: torch.Tensor, q: torch.Tensor, centre: torch.Tenso
     half = (q - p) / 2
     u = torch.stack([torch.cos(heading), torch.sin(heading)], dim=-1)
     v = torch.stack([-u[..., 1], u[..., 0]], dim=-1)
-    a = torch.as_tensor(length, dtype=m.dtype) / 2
-    b = torch.as_tensor(width, dtype=m.dtype) / 2
+    a = torch.as_tensor(length, dtype=m.dtype, device=m.device) / 2
+    b = torch.as_tensor(width, dtype=m.dtype, device=m.device) / 2
     sep = (m * u).sum(-1).abs() > a + (half * u).sum(-1).abs()
     sep |= (m * v).sum(-1).abs() > b + (half * v).sum(-1).abs()
     n = torch.stack([-half[..., 1], half[..., 0]], dim=-1)

@@ -492,7 +492,7 @@ def _corridor_caps(xy: torch.Tensor, arc: torch.Tensor, lo: torch.Tensor, hi: to
     centres, units = [], []
     for at, right, sign in ((lo, True, -1.0), (hi, False, 1.0)):
         k = (torch.searchsorted(arc.contiguous(), at[:, None].contiguous(), right=right)[:, 0] - 1).clamp(0, n_r - 2)  # [O]
-        q0, q1 = xy[torch.arange(len(k)), k], xy[torch.arange(len(k)), k + 1]
+        q0, q1 = xy[torch.arange(len(k), device=k.device), k], xy[torch.arange(len(k), device=k.device), k + 1]
         k0, k1 = arc.gather(1, k[:, None])[:, 0], arc.gather(1, k[:, None] + 1)[:, 0]
         tip = q0 + ((at - k0) / (k1 - k0).clamp_min(1e-12)).clamp(0, 1)[:, None] * (q1 - q0)
         d = (q1 - q0) / torch.linalg.vector_norm(q1 - q0, dim=-1, keepdim=True).clamp_min(1e-12)

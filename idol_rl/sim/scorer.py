@@ -263,7 +263,7 @@ class PDMScorer:
         metrics = self._finish(raw, group, torch.ones_like(group))
         score = aggregate(metrics, self.version, with_ec=False)  # [B, 15]
         best = score.argmax(1)  # first best, proposals in NAVSIM's order
-        return proposals[torch.arange(proposals.shape[0]), best].float()
+        return proposals[torch.arange(proposals.shape[0], device=best.device), best].float()
 
     def pdm_closed(self, scenes: TensorDictBase) -> torch.Tensor:
         """PDM-Closed's plan [B, 8, 3]: the poses at 0.5 .. 4.0 s of

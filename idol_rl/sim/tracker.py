@@ -114,11 +114,11 @@ def true_banded_difference(rows: int, dtype=torch.float64, device="cpu") -> torc
 @functools.lru_cache(maxsize=8)
 def _velocity_operator(m: int, dt: float, jerk_penalty: float, true_difference: bool, dtype: torch.dtype, device: str) -> torch.Tensor:
     """[M, M] map from projected displacements to [v0, accelerations] (regularised LSQ)."""
-    idx = torch.arange(m, dtype=torch.float64)
+    idx = torch.arange(m, dtype=torch.float64, device="cpu")  # built once on the CPU in float64, moved to `device` at the end
     base = ((idx[None, :] >= 1) & (idx[None, :] <= idx[:, None])).double() * dt * dt  # [M, M]
     base[:, 0] = dt
     band = (true_banded_difference if true_difference else navsim_banded_difference)(m - 2)
-    reg = torch.cat([torch.zeros(m - 2, 1, dtype=torch.float64), band], dim=1)
+    reg = torch.cat([torch.zeros(m - 2, 1, dtype=torch.float64, device="cpu"), band], dim=1)
     normal = base.T @ base + jerk_penalty * (reg.T @ reg)
     return torch.linalg.solve(normal, base.T).to(dtype=dtype, device=device)
 
