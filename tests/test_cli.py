@@ -100,6 +100,9 @@ def test_each_command_has_help_listing_its_keys(capsys):
     ("finetune", ["checkpoint=nowhere", "collector.batch_size=0"], "key 'collector.batch_size' must be >= 1"),
     ("generate", ["num_scenes=0"], "key 'num_scenes' must be >= 1"),
     ("generate", ["split=dev"], "key 'split' must be one of"),
+    ("pretrain", ["device=foo"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'foo'"),
+    ("finetune", ["checkpoint=nowhere", "device=gpu"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'gpu'"),
+    ("eval", ["checkpoint=nowhere", "device=cuda:x"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'cuda:x'"),
 ])
 def test_bad_values_are_refused_before_any_work_naming_the_key(tmp_path, capsys, command, args, named):
     """Issue 13 defect 7: train.steps=-5 was accepted, train.steps=abc failed after the data
