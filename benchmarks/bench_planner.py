@@ -1,9 +1,11 @@
 """Planner speed and size: parameters per step for idol_paper and idol_small, CPU latency
 (batch 1) and throughput (batch 8) of idol_small, one training step (forward + backward,
 batch 8) of idol_small, and the same for idol_paper on a GPU when CUDA is available
-(``--paper-cpu`` also times one idol_paper forward on the CPU).
+(``--paper-cpu`` also times one idol_paper forward on the CPU). ``--device cuda`` (or
+``cuda:N``) gives the GPU figures only and fails, naming the flag, without CUDA;
+``--device cpu`` the CPU ones only.
 
-    .venv/bin/python benchmarks/bench_planner.py [--threads 2] [--repeats 10] [--paper-cpu]
+    .venv/bin/python benchmarks/bench_planner.py [--threads 2] [--repeats 10] [--paper-cpu] [--device cuda]
 
 The last line printed is one JSON object with every figure.
 """
@@ -25,6 +27,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from idol_rl.device import resolve_device  # noqa: E402
 from idol_rl.modules import IDOLPlanner, load_model_config  # noqa: E402
 from tests.modules.helpers import arc_anchors, loss_outputs, make_obs  # noqa: E402
 
@@ -90,8 +93,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--no-gpu", action="store_true", help="skip the GPU figures even when CUDA is available")
     parser.add_argument("--paper-cpu", action="store_true", help="also time one idol_paper batch-1 forward on the CPU")
+    parser.add_argument("--device", default=None, help="cpu: the CPU figures only; cuda / cuda:N: the GPU figures only, on that "
+                                                       "GPU (default: the CPU figures, then the GPU ones when CUDA is available)")
+    parser.add_argument("--train-batch", type=int, default=4, help="batch of the idol_paper GPU training step")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
+    try:
+        only = None if args.device is None else resolve_device(args.device, key="--device")
+    except ValueError as err:
+        parser.error(str(err))  # exit status 2, the message naming the flag
     result: dict = {"threads": args.threads, "torch": torch.__version__}
 
     for name in ("idol_paper", "idol_small"):
@@ -105,6 +115,19 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"idol_paper total {total / 1e6:.2f} M vs paper {PAPER_PARAMETERS / 1e6:.2f} M "
           f"({100 * result['idol_paper_vs_paper_69.36M']:+.1f} %)")
 
+    if only is None or only.type == "cpu":
+        cpu_figures(args, result)
+    gpu = only if only is not None else (torch.device("cuda") if torch.cuda.is_available() and not args.no_gpu else None)
+    if gpu is not None and gpu.type == "cuda":
+        gpu_figures(args, result, str(gpu))
+    else:
+        result["gpu"] = None
+        print("no CUDA device: idol_paper GPU figures skipped")
+    print(json.dumps(result))
+    return result
+
+
+def cpu_figures(args, result: dict) -> None:
     small = build("idol_small", "cpu")
     lat = time_forward(small, 1, "cpu", args.repeats, args.warmup)
     b8 = time_forward(small, 8, "cpu", args.repeats, args.warmup)
@@ -129,28 +152,29 @@ def main(argv: list[str] | None = None) -> dict:
         print(f"idol_paper CPU ({args.threads} threads): batch-1 forward {lat:.2f} s")
         del paper
 
-    if torch.cuda.is_available() and not args.no_gpu:
-        device = "cuda"
-        result["gpu"] = torch.cuda.get_device_name(0)
-        paper = build("idol_paper", device)
-        lat = time_forward(paper, 1, device, args.repeats, args.warmup)
-        lat_bf16 = time_forward(paper, 1, device, args.repeats, args.warmup, amp=True)
-        b8 = time_forward(paper, 8, device, args.repeats, args.warmup)
-        torch.cuda.reset_peak_memory_stats()
-        step, _ = time_train_step(paper, 4, device, args.repeats, args.warmup)
-        peak = torch.cuda.max_memory_allocated() / 2**30
-        result.update(idol_paper_gpu_latency_b1_ms=round(1e3 * lat, 2), idol_paper_gpu_fps_b1=round(1 / lat, 2),
-                      idol_paper_gpu_latency_b1_bf16_ms=round(1e3 * lat_bf16, 2),
-                      idol_paper_gpu_throughput_b8_scenes_per_s=round(8 / b8, 1), idol_paper_gpu_train_step_b4_s=round(step, 3),
-                      idol_paper_gpu_train_peak_memory_gib=round(peak, 2), paper_fps_b1_rtx3090=PAPER_FPS_RTX3090)
-        print(f"idol_paper on {result['gpu']}: batch-1 latency {1e3 * lat:.1f} ms ({1 / lat:.2f} FPS; paper "
-              f"{PAPER_FPS_RTX3090} FPS on an RTX 3090), bf16 autocast {1e3 * lat_bf16:.1f} ms, batch-8 throughput "
-              f"{8 / b8:.1f} scenes/s, training step (batch 4) {step:.3f} s, peak memory {peak:.2f} GiB")
-    else:
-        result["gpu"] = None
-        print("no CUDA device: idol_paper GPU figures skipped")
-    print(json.dumps(result))
-    return result
+
+def gpu_figures(args, result: dict, device: str) -> None:
+    """idol_paper on ``device``: batch-1 latency (FPS, float32 and bf16 autocast), batch-8
+    throughput, one training step at ``--train-batch`` (samples per second) and its peak memory."""
+    result["gpu"] = torch.cuda.get_device_name(torch.device(device))
+    result["gpu_device"] = device
+    paper = build("idol_paper", device)
+    lat = time_forward(paper, 1, device, args.repeats, args.warmup)
+    lat_bf16 = time_forward(paper, 1, device, args.repeats, args.warmup, amp=True)
+    b8 = time_forward(paper, 8, device, args.repeats, args.warmup)
+    torch.cuda.reset_peak_memory_stats(device)
+    tb = int(args.train_batch)
+    step, _ = time_train_step(paper, tb, device, args.repeats, args.warmup)
+    peak = torch.cuda.max_memory_allocated(device) / 2**30
+    result.update(idol_paper_gpu_latency_b1_ms=round(1e3 * lat, 2), idol_paper_gpu_fps_b1=round(1 / lat, 2),
+                  idol_paper_gpu_latency_b1_bf16_ms=round(1e3 * lat_bf16, 2), idol_paper_gpu_fps_b1_bf16=round(1 / lat_bf16, 2),
+                  idol_paper_gpu_throughput_b8_scenes_per_s=round(8 / b8, 1), idol_paper_gpu_train_batch=tb,
+                  idol_paper_gpu_train_step_s=round(step, 3), idol_paper_gpu_train_samples_per_s=round(tb / step, 2),
+                  idol_paper_gpu_train_peak_memory_gib=round(peak, 2), paper_fps_b1_rtx3090=PAPER_FPS_RTX3090)
+    print(f"idol_paper on {result['gpu']}: batch-1 latency {1e3 * lat:.1f} ms ({1 / lat:.2f} FPS; paper "
+          f"{PAPER_FPS_RTX3090} FPS on an RTX 3090), bf16 autocast {1e3 * lat_bf16:.1f} ms ({1 / lat_bf16:.2f} FPS), batch-8 "
+          f"throughput {8 / b8:.1f} scenes/s, training step (batch {tb}) {step:.3f} s = {tb / step:.2f} samples/s, "
+          f"peak memory {peak:.2f} GiB")
 
 
 if __name__ == "__main__":

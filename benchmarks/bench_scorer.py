@@ -28,6 +28,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from idol_rl.device import resolve_device  # noqa: E402
 from idol_rl.sim import PDMScorer  # noqa: E402
 from tests.sim.builders import random_plans, random_scene, stack_scenes  # noqa: E402
 
@@ -50,9 +51,9 @@ def main(argv=None) -> dict:
     p.add_argument("--anchors", type=int, default=256)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--reactive-repeats", type=int, default=2, help="v2: timed calls with traffic='reactive' (0: skip)")
-    p.add_argument("--reference", type=int, default=48, help="proposals scored by the reference")
+    p.add_argument("--reference", type=int, default=48, help="proposals scored by the reference (0: skip it)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
-    p.add_argument("--device", default="cpu")
+    p.add_argument("--device", default="cpu", help="auto | cpu | cuda | cuda:N (idol_rl.device.resolve_device)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
     if args.threads:
@@ -62,7 +63,10 @@ def main(argv=None) -> dict:
     anchors = random_plans(rng, args.anchors, 8.0)  # one vocabulary for every scene
     plans = anchors[None].expand(args.scenes, -1, -1, -1).contiguous()
     scorer = PDMScorer(args.version)
-    device = torch.device(args.device)
+    try:
+        device = resolve_device(args.device, key="--device")
+    except ValueError as err:
+        p.error(str(err))  # exit status 2, the message naming the flag
     scenes_d, plans_d = scenes.to(device), plans.to(device)
     objects = int(scenes["world", "objects", "valid"][:, :, 15].sum(1).max())
 
@@ -106,7 +110,7 @@ def main(argv=None) -> dict:
     else:
         ref_out = [score_reference(scenes_cpu[b], plans[b, k], pdm_cpu[b], args.version) for b, k in pairs]
     ref_s = time.perf_counter() - t0
-    ref_rate = len(pairs) / ref_s
+    ref_rate = len(pairs) / ref_s if pairs else float("nan")
     agg = scorer.aggregate_key
     same = sum(abs(float(r[agg]) - float(out[agg][b, k])) < 1e-3 for r, (b, k) in zip(ref_out, pairs, strict=True))
 
@@ -120,7 +124,9 @@ def main(argv=None) -> dict:
               f"{min(reactive_times):.3f} s for {n}; runs {[round(t, 3) for t in reactive_times]})")
     print(f"reference      : {ref_rate:10.1f} proposals/s  ({len(pairs)} proposals in {ref_s:.2f} s; {same}/{len(pairs)} agree on {agg})")
     print(f"ratio          : {rate / ref_rate:10.1f} x")
-    result = {"proposals_per_s": round(rate, 1), "reference_per_s": round(ref_rate, 2), "ratio": round(rate / ref_rate, 1)}
+    result = {"proposals_per_s": round(rate, 1), "reference_per_s": round(ref_rate, 2), "ratio": round(rate / ref_rate, 1),
+              "proposals_per_s_with_pdm_closed": round(end_to_end, 1), "device": str(device), "threads": torch.get_num_threads(),
+              "scenes": args.scenes, "anchors": args.anchors}
     if reactive_times:
         result["reactive_per_s"] = round(n / min(reactive_times), 1)
     print(json.dumps(result))

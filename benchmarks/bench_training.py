@@ -51,15 +51,17 @@ def peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def throughput(dataset: str, steps: int, batch: int, workers: int) -> dict:
+def throughput(dataset: str, steps: int, batch: int, workers: int, device: torch.device | None = None) -> dict:
     """The fine-tuning loop of idol_rl/trainers/finetune.py (collect a batch, one learner
-    step, push the weights) timed phase by phase, with ``workers`` collector processes."""
+    step, push the weights) timed phase by phase, with ``workers`` collector processes; the
+    learner on ``device`` (None: the CPU), the collector on the CPU as in ``idol-rl finetune``."""
     from functools import partial
 
     from omegaconf import OmegaConf
 
     from idol_rl.collectors import MultiCandidateCollector
     from idol_rl.data import load_scenes
+    from idol_rl.device import on_cpu, to_device
     from idol_rl.modules import IDOLPlanner
     from idol_rl.objectives import IDOLLoss, total_loss
     from idol_rl.sensors import load_features
@@ -75,12 +77,14 @@ def throughput(dataset: str, steps: int, batch: int, workers: int) -> dict:
     learner = IDOLPlanner.from_config(cfg, anchors=anchors)
     loss_cfg = OmegaConf.to_container(OmegaConf.load(root / "configs/loss/idol.yaml"))
     loss_cfg["sim"].update(candidates="candidate", match_atol=None)
-    loss = IDOLLoss.from_config(loss_cfg)
+    device = torch.device("cpu") if device is None else device
+    learner.to(device)
+    loss = IDOLLoss.from_config(loss_cfg).to(device)
     opt = torch.optim.AdamW(learner.parameters(), lr=2e-4, weight_decay=1e-4)
     t = time.perf_counter()
     pdm = prepare_pdm_closed(Path(dataset), "v1")  # once per scene (cached next to the dataset after the first run)
     pdm_s = time.perf_counter() - t
-    create = partial(make_collector, Path(dataset), None, learner, pdm, version="v1", noise_std=0.0, batch_size=batch, seed=0)
+    create = partial(make_collector, Path(dataset), None, on_cpu(learner), pdm, version="v1", noise_std=0.0, batch_size=batch, seed=0)
     timed = {"collect": 0.0, "score": 0.0, "model": 0.0}
     if workers == 0:
         col = create()
@@ -105,11 +109,13 @@ def throughput(dataset: str, steps: int, batch: int, workers: int) -> dict:
         rows = next(it)
         timed["collect"] += time.perf_counter() - t
         t = time.perf_counter()
-        out = learner(gather(scenes, features, rows, FEATURE_KEYS, SCENE_KEYS))
+        out = learner(to_device(gather(scenes, features, rows, FEATURE_KEYS, SCENE_KEYS), device))
         total = total_loss(loss(out))
         opt.zero_grad()
         total.backward()
         opt.step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
         timed["model"] += time.perf_counter() - t
         col.update_policy_weights_(learner)
     wall = time.perf_counter() - start
@@ -118,6 +124,7 @@ def throughput(dataset: str, steps: int, batch: int, workers: int) -> dict:
         "workers": workers, "steps": steps, "batch": batch, "step_s": wall / steps, "scenes_per_s": steps * batch / wall,
         "learner_scenes_per_s": steps * batch / timed["model"], "pdm_closed_s": pdm_s,
         "fraction_model": timed["model"] / wall, "peak_rss_mib": peak_mib(), "threads": torch.get_num_threads(),
+        "device": str(device),
     }
     if workers == 0:
         res.update(fraction_scoring=timed["score"] / wall, fraction_collecting_policy=(timed["collect"] - timed["score"]) / wall)
@@ -179,7 +186,14 @@ def main(argv=None) -> dict:
     p.add_argument("--dry-scenes", type=int, default=100_000)
     p.add_argument("--dry-anchors", type=int, default=256)
     p.add_argument("--dry-rows", type=int, default=4096)
+    p.add_argument("--device", default="cpu", help="where the learner runs (part 1): auto | cpu | cuda | cuda:N")
     args = p.parse_args(argv)
+    from idol_rl.device import resolve_device
+
+    try:
+        device = resolve_device(args.device, key="--device")
+    except ValueError as err:
+        p.error(str(err))  # exit status 2, the message naming the flag
     torch.set_num_threads(args.threads)
     out: dict = {}
     if args.dry_scenes > 0:
@@ -191,11 +205,12 @@ def main(argv=None) -> dict:
     if args.dataset:
         runs = []
         for w in args.workers:
-            r = throughput(args.dataset, args.steps, args.batch, w)
+            r = throughput(args.dataset, args.steps, args.batch, w, device)
             runs.append(r)
             where = (f"scoring {100 * r['fraction_scoring']:.0f} %, collector policy {100 * r['fraction_collecting_policy']:.0f} %"
                      if w == 0 else f"waiting for the {w} collector workers {100 * r['fraction_waiting_for_collector']:.0f} %")
-            print(f"idol_small fine-tuning step (B={r['batch']}, {r['threads']} threads, collector workers {w}): {r['step_s']:.2f} s, "
+            print(f"idol_small fine-tuning step (B={r['batch']}, learner on {r['device']}, {r['threads']} threads, collector workers {w}): "
+                  f"{r['step_s']:.2f} s, "
                   f"{r['scenes_per_s']:.2f} scenes/s end to end ({r['learner_scenes_per_s']:.2f} in the learner); "
                   f"{where}, model {100 * r['fraction_model']:.0f} %; peak RSS {r['peak_rss_mib']:.0f} MiB")
         out["throughput"] = runs
