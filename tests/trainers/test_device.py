@@ -11,15 +11,21 @@ import torch
 
 from idol_rl.cli import main
 from tests.cuda import CUDA
-from tests.trainers.test_pretrain import FINETUNE, tiny
+from tests.trainers.test_pretrain import FINETUNE
+from tests.trainers.test_pretrain import tiny as tiny_on_cpu
 
 EVAL = ["baselines=false", "batch_size=2", "ego_mlp_steps=5", "threads=1", "report.html=false"]
 
 
+def tiny(*args) -> list[str]:
+    """test_pretrain's tiny run without its ``device=cpu`` (each test here names the device)."""
+    return [a for a in tiny_on_cpu(*args) if not a.startswith("device=")]
+
+
 def test_the_resolved_device_is_recorded(pretrained):
-    """The shared 2-step run was launched with the default ``device: auto``: on this machine it
-    records the device it ran on, in config.json, the checkpoint's config and timing.json."""
-    want = "cuda:0" if torch.cuda.is_available() else "cpu"
+    """The shared 2-step run (``device=cpu``, as every bit-for-bit test) records the device it
+    ran on in config.json, the checkpoint's config and timing.json."""
+    want = "cpu"
     assert json.loads((pretrained / "config.json").read_text())["device"] == want
     assert json.loads((pretrained / "timing.json").read_text())["device"] == want
     assert torch.load(pretrained / "checkpoint.pt", weights_only=True)["config"]["device"] == want
@@ -53,7 +59,8 @@ def test_pretrain_finetune_and_eval_on_a_device_and_their_checkpoints_load_on_th
                                    "resume_changes=true")]) == 0
     assert len(json.loads((pre / "losses.json").read_text())) == 4
     # fine-tuned there (EMA weights, prioritized buffer: the learner's outputs meet CPU-side state), evaluated on both
-    assert main(["finetune", f"checkpoint={pre}", f"run_dir={ft}", "collector.workers=0", f"device={device}", *FINETUNE,
+    assert main(["finetune", f"checkpoint={pre}", f"run_dir={ft}", "collector.workers=0", f"device={device}",
+                 *(a for a in FINETUNE if not a.startswith("device=")),
                  "train.ema_decay=0.5", "buffer.sampler=prioritized"]) == 0
     assert json.loads((ft / "timing.json").read_text())["device"] == want
     for where in ("cpu", device):

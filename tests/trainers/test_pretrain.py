@@ -15,7 +15,8 @@ from idol_rl.data import DatasetError
 from idol_rl.sim.scorer import SCORER_RULES
 from idol_rl.trainers.common import pdm_closed_path, prepare_pdm_closed
 
-TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1",
+# device=cpu: the bit-for-bit checks (resume, determinism) hold on the CPU; on a GPU machine auto would pick CUDA
+TINY = ["data.test_scenes=2", "data.seed=3", "data.workers=1", "progress=false", "logger=csv", "threads=1", "device=cpu",
         "buffer.batch_size=4", "eval.batch_size=2", "eval.ego_mlp_steps=5", "train.warmup_steps=1", "train.log_every=2",
         "reward_stage.steps=3", "report.html=false"]
 
@@ -108,7 +109,7 @@ def test_pretrain_logs_scalars_and_the_report_pictures_to_tensorboard(pretrained
 
 
 FINETUNE = ["train.steps=4", "collector.batch_size=2", "collector.collect_every=1", "buffer.batch_size=2", "collector.update_every=2", "logger=csv",
-            "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null", "report.html=false"]
+            "progress=false", "threads=1", "eval.batch_size=2", "data.train_scenes=null", "report.html=false", "device=cpu"]
 
 
 def finetune_spying_pushes(monkeypatch, cls, target_planner, args, *, report: bool = False) -> list[bool]:
