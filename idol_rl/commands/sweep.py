@@ -341,9 +341,14 @@ def check_reusable(stage: str, cfg: DictConfig) -> None:
     stored = run_dir / "config.json"
     if not stored.is_file():
         return
+    from idol_rl.device import resolve_device
     from idol_rl.trainers.common import config_differences
 
-    changed, unmatched = config_differences(json.loads(stored.read_text()), cfg, NOT_COMPARED)
+    wanted = cfg
+    if "device" in cfg:  # config.json records the device the run resolved (auto -> cpu / cuda:N)
+        wanted = cfg.copy()
+        wanted.device = str(resolve_device(cfg.device))
+    changed, unmatched = config_differences(json.loads(stored.read_text()), wanted, NOT_COMPARED)
     if changed:
         raise ValueError(f"'{run_dir}' holds a {stage} run of another configuration ({'; '.join(changed[:6])}"
                          f"{'; ...' if len(changed) > 6 else ''}); use another run_dir= or remove it")
