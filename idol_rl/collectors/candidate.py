@@ -254,7 +254,7 @@ class CandidateCollector(BaseCollector):
         result = self.scorer(batch, scored, pdm_closed=pdm)  # [B, K (+ M G)]
         names = {m: m for m in self.scorer.metric_keys} | {"score": self.scorer.aggregate_key}
         labels = {name: result[key][:, :k] for name, key in names.items()}
-        labels["label_valid"] = torch.ones(b, k, dtype=torch.bool)
+        labels["label_valid"] = torch.ones(b, k, dtype=torch.bool, device=cand.device)
         labels["trajectory"] = cand
         expert = batch.get(EXPERT_KEY)
         # the future BEV target shows the ego on the expert's poses: decode the nearest anchor's future
