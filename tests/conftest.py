@@ -54,17 +54,13 @@ def local_ray():
     ray = pytest.importorskip("ray")
     root = str(Path(__file__).resolve().parents[1])
     path = os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])
-    # Ray's memory monitor kills workers when the node's memory is nearly full, which on a shared
-    # CI machine is other jobs' doing: off for the tests' Ray (read by the raylet at start)
-    monitor = os.environ.get("RAY_memory_monitor_refresh_ms")
-    os.environ["RAY_memory_monitor_refresh_ms"] = "0"
-    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=200 * 2**20,
-             runtime_env={"env_vars": {"PYTHONPATH": path}})
-    try:
-        yield ray
-    finally:
-        ray.shutdown()
-        if monitor is None:
-            os.environ.pop("RAY_memory_monitor_refresh_ms", None)
-        else:
-            os.environ["RAY_memory_monitor_refresh_ms"] = monitor
+    with pytest.MonkeyPatch.context() as patch:
+        # Ray's memory monitor kills workers when the node's memory is nearly full, which on a shared
+        # CI machine is other jobs' doing: off for the tests' Ray (read by the raylet at start)
+        patch.setenv("RAY_memory_monitor_refresh_ms", "0")
+        ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, object_store_memory=200 * 2**20,
+                 runtime_env={"env_vars": {"PYTHONPATH": path}})
+        try:
+            yield ray
+        finally:
+            ray.shutdown()
