@@ -205,7 +205,8 @@ def test_bad_scenes_and_options_are_rejected(small):
         PDMScorer("v1")(small[0], constant_plan(10.0)[None, None])
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a GPU")
+@pytest.mark.cuda  # selected by `pytest -m cuda` with the other GPU tests (tests/cuda.py)
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (torch sees none)")
 def test_gpu_equals_cpu():
     scenes, plans = _batch(3, b=3, k=8)
     scorer = PDMScorer("v2")
