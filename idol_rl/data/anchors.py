@@ -36,12 +36,19 @@ class AnchorError(ValueError):
     """An anchor file is missing, malformed or does not match what was asked; the message names the file."""
 
 
-def _check_trajectories(x: torch.Tensor, name: str) -> torch.Tensor:
-    if not isinstance(x, torch.Tensor) or x.ndim != 3 or tuple(x.shape[1:]) != (PLAN_STEPS, 3):
-        shape = list(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
-        raise ValueError(f"{name}: expected shape [N, {PLAN_STEPS}, 3] (x, y, heading), got {shape}")
+def _check_trajectories(x: Any, name: str, *, k: int | None = None, rows: str = "N",
+                        error: type[ValueError] = ValueError) -> torch.Tensor:
+    """``x`` itself when it is a [N, 8, 3] tensor (x, y, heading; N >= 1, and N == ``k`` when
+    given) of finite values; otherwise ``error`` with ``name`` and what is wrong. The one check
+    of a vocabulary (built, saved, loaded or passed in) and of a set of expert trajectories."""
+    if not isinstance(x, torch.Tensor) or x.ndim != 3 or tuple(x.shape[1:]) != (PLAN_STEPS, 3) or not len(x):
+        seen = list(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__
+        rows = rows if k is None else f"K={k}"
+        raise error(f"{name}: expected shape [{rows}, {PLAN_STEPS}, 3] (x, y, heading; at least one row), got {seen}")
     if not torch.isfinite(x).all():
-        raise ValueError(f"{name}: {int((~torch.isfinite(x)).sum())} non-finite values")
+        raise error(f"{name}: {int((~torch.isfinite(x)).sum())} non-finite values")
+    if k is not None and x.shape[0] != k:
+        raise error(f"{name} holds K={x.shape[0]} anchors, {k} were asked for (e.g. the model's num_anchors)")
     return x
 
 
@@ -234,10 +241,7 @@ def load_anchor_file(path: str | os.PathLike) -> tuple[torch.Tensor, dict[str, A
             raise AnchorError(f"'{path}': the manifest lacks '{key}'")
     if not isinstance(anchors, torch.Tensor) or anchors.dtype != torch.float32:
         raise AnchorError(f"'{path}': anchors must be a float32 tensor, got {getattr(anchors, 'dtype', type(anchors).__name__)}")
-    if anchors.ndim != 3 or tuple(anchors.shape[1:]) != (PLAN_STEPS, 3) or anchors.shape[0] != manifest["k"]:
-        raise AnchorError(f"'{path}': anchors must have shape [K={manifest['k']}, {PLAN_STEPS}, 3], got {list(anchors.shape)}")
-    if not torch.isfinite(anchors).all():
-        raise AnchorError(f"'{path}': anchors hold non-finite values")
+    _check_trajectories(anchors, f"'{path}': anchors", k=int(manifest["k"]), error=AnchorError)
     return anchors, manifest
 
 
@@ -249,9 +253,7 @@ def load_anchors(path: str | os.PathLike, k: int | None = None) -> torch.Tensor:
         AnchorError: naming the file, when it is missing, malformed or holds another K.
     """
     anchors, _ = load_anchor_file(path)
-    if k is not None and anchors.shape[0] != k:
-        raise AnchorError(f"'{path}' holds K={anchors.shape[0]} anchors, {k} were asked for (e.g. the model's num_anchors)")
-    return anchors
+    return _check_trajectories(anchors, f"'{path}'", k=k, rows="K", error=AnchorError)
 
 
 def anchor_tensor(anchors: torch.Tensor | str | os.PathLike, k: int | None = None) -> torch.Tensor:
@@ -269,13 +271,9 @@ def anchor_tensor(anchors: torch.Tensor | str | os.PathLike, k: int | None = Non
         if isinstance(data, dict):
             return load_anchors(path, k)
         anchors, name = data, f"'{path}'"
-    if not isinstance(anchors, torch.Tensor) or anchors.ndim != 3 or tuple(anchors.shape[1:]) != (PLAN_STEPS, 3) or not len(anchors):
-        seen = list(anchors.shape) if isinstance(anchors, torch.Tensor) else type(anchors).__name__
-        raise AnchorError(f"{name}: expected a [K, {PLAN_STEPS}, 3] tensor (x, y, heading; K >= 1) or an anchor file, got {seen}")
-    if not torch.isfinite(anchors).all():
-        raise AnchorError(f"{name}: {int((~torch.isfinite(anchors)).sum())} non-finite values")
-    if k is not None and anchors.shape[0] != k:
-        raise AnchorError(f"{name} holds K={anchors.shape[0]} anchors, {k} were asked for (e.g. the model's num_anchors)")
+    if not isinstance(anchors, torch.Tensor):
+        raise AnchorError(f"{name}: expected a [K, {PLAN_STEPS}, 3] tensor (x, y, heading) or an anchor file, got {type(anchors).__name__}")
+    _check_trajectories(anchors, name, k=k, rows="K", error=AnchorError)
     return anchors.detach().float().clone()
 
 

@@ -138,7 +138,7 @@ def test_file_round_trip_and_loader_errors(dataset, tmp_path):
     with pytest.raises(AnchorError, match="bad.pt': anchors must be a float32 tensor"):
         load_anchors(bad)
     torch.save({"anchors": anchors[:, :4], "manifest": manifest}, bad)
-    with pytest.raises(AnchorError, match=r"bad.pt': anchors must have shape \[K=6, 8, 3\], got \[6, 4, 3\]"):
+    with pytest.raises(AnchorError, match=r"bad.pt': anchors: expected shape \[K=6, 8, 3\] .*, got \[6, 4, 3\]"):
         load_anchors(bad)
     torch.save({"anchors": anchors, "manifest": {**manifest, "format_version": 99}}, bad)
     with pytest.raises(AnchorError, match="format_version 99"):

@@ -321,7 +321,7 @@ def test_anchors_from_the_anchor_file_format(tmp_path):
     torch.save(anchors, tmp_path / "bare.pt")  # a vocabulary built elsewhere: a bare tensor file
     assert torch.equal(IDOLPlanner(config, tmp_path / "bare.pt", reward_candidates="anchor").anchors, anchors)
     torch.save(anchors[..., :2], tmp_path / "bad.pt")
-    with pytest.raises(AnchorError, match=r"bad.pt': expected a \[K, 8, 3\] tensor .* got \[16, 8, 2\]"):
+    with pytest.raises(AnchorError, match=r"bad.pt': expected shape \[K, 8, 3\] .* got \[16, 8, 2\]"):
         IDOLPlanner(config, tmp_path / "bad.pt", reward_candidates="anchor")
     with pytest.raises(AnchorError, match=r"anchors: expected a \[K, 8, 3\] tensor .* got list"):
         IDOLPlanner(config, anchors.tolist(), reward_candidates="anchor")
