@@ -61,6 +61,9 @@ train:
   offset_lr: 0.0                 # the offset head (planning.offset_head); 0 freezes it
   selection_lr: 3.0e-3           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
   freeze_batchnorm: true         # BatchNorm in eval mode (running statistics frozen) while the rest trains
+  reuse_frozen: true             # when only the selection head trains (lr and offset_lr 0): the planner's outputs upstream of it are
+                                 #   computed once per collector scene and each step runs the selection head alone (FrozenUpstream in
+                                 #   idol_rl/trainers/finetune.py: the same loss up to float rounding, a step ~100x cheaper); false: the whole planner every step
   ema_decay: 0.0                 # > 0: end with (and val-check) the exponential moving average of the weights, w_ema <- d w_ema + (1 - d) w
                                  #   after each step (torch.optim.swa_utils.AveragedModel); the collector drives the live weights; 0: off
   weight_decay: 1.0e-4

@@ -162,6 +162,7 @@ class FinetuneTrain(Schedule):
     offset_lr: float = _float(ge=0.0)
     selection_lr: float = _float(ge=0.0)
     freeze_batchnorm: bool = MISSING
+    reuse_frozen: bool = MISSING
     ema_decay: float = _float(ge=0.0, le=0.9999)
 
 

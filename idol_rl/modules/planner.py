@@ -287,6 +287,19 @@ class IDOLPlanner(TensorDictModuleBase):
         if idm:
             iterations[IDM_SPATIAL_MAP_ITERATIONS_KEY].append(spatial)
 
+    def select(self, work: TensorDictBase) -> TensorDictBase:
+        """The last part of step 7: the selection head's logit on the fused score. Reads the
+        selection head's in-keys and the fused score ("plan", "score"); writes ("plan",
+        "selection_logit"), the score + ``reward.score.selection`` x logit as ("plan", "score")
+        and the arg-max candidate ("plan", "selected"). Called by :meth:`forward`, and by reward
+        fine-tuning on stored outputs of the frozen planner (idol_rl/trainers/finetune.py,
+        :class:`~idol_rl.trainers.finetune.FrozenUpstream`)."""
+        self.selection(work)
+        score = work.get(SCORE_KEY) + self.config.reward.score.selection * work.get(SELECTION_LOGIT_KEY)
+        work.set(SCORE_KEY, score)
+        work.set(SELECTED_KEY, ScoreFusion.select(score, work.get(TRAJECTORY_KEY)))
+        return work
+
     @property
     def active_reward_candidates(self) -> str:
         """What the reward heads see in the current mode (train / eval)."""
@@ -339,11 +352,8 @@ class IDOLPlanner(TensorDictModuleBase):
         for key in self.reward.out_keys:
             work.set(key, scored.get(key))
         self.score_fusion(work)
-        if self.selection is not None:  # score + w * selection logit (zero until fine-tuned)
-            self.selection(work)
-            score = work.get(SCORE_KEY) + self.config.reward.score.selection * work.get(SELECTION_LOGIT_KEY)
-            work.set(SCORE_KEY, score)
-            work.set(SELECTED_KEY, ScoreFusion.select(score, work.get(TRAJECTORY_KEY)))
+        if self.selection is not None:
+            self.select(work)
         # 8: the imagined future BEV semantics of one candidate per scene
         score = work.get(SCORE_KEY)
         if FUTURE_INDEX_KEY in tensordict.keys(include_nested=True):

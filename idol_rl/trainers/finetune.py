@@ -84,8 +84,11 @@ from idol_rl.data.distributed import Backend, ShardError
 from idol_rl.data.keys import Split
 from idol_rl.device import on_cpu, resolve_device, to_device
 from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
-from idol_rl.modules import IDOLPlanner
+from idol_rl.modules import BEV_FUTURE_LOGITS_KEY, DECODED_FUTURE_INDEX_KEY, IDOLPlanner
 from idol_rl.modules.exploration import TrajectoryGaussian
+from idol_rl.modules.planning import TRAJECTORY_KEY
+from idol_rl.modules.reward import SCORE_KEY, SELECTED_KEY
+from idol_rl.modules.selection import SELECTION_LOGIT_KEY
 from idol_rl.objectives import IDOLLoss, total_loss
 from idol_rl.sim import PDMScorer
 from idol_rl.trainers.common import (
@@ -205,6 +208,88 @@ def reference_outputs(planner: IDOLPlanner, scenes, features, batch_size: int) -
         out = planner(batch)
         rows.append(TensorDict({"offset": out.get(("plan", "offset")), "score": out.get(("plan", "score"))}, batch_size=[idx.numel()]))
     return torch.cat(rows)
+
+
+def _stochastic_modules(module: nn.Module) -> list[str]:
+    """Names of the dropout layers (and attention dropout) of ``module`` that are active in train mode."""
+    return [name for name, m in module.named_modules()
+            if (isinstance(m, nn.Dropout) and m.p > 0) or (isinstance(m, nn.MultiheadAttention) and m.dropout > 0)]
+
+
+class FrozenUpstream:
+    """What the planner computes before its selection head, stored once per collector scene.
+
+    When only the selection head trains (``train.lr`` and ``train.offset_lr`` 0, BatchNorm
+    statistics frozen, no active dropout), every planner output upstream of that head is the
+    same for a scene at every step: the candidates, the reward heads' probabilities, the fused
+    score, the BEV prediction. A learner step then needs the selection head alone
+    (:meth:`IDOLPlanner.select` on these stored outputs) instead of the whole planner, which
+    makes a step about as cheap as the head (``train.reuse_frozen``). Same loss, up to float
+    rounding: a stored row is computed in the batches of ``eval.batch_size`` scenes, not in
+    the step's batch. The store holds, per scene, the selection head's inputs and the planner
+    outputs the loss reads (``loss_fn.in_keys``) as the planner has them when its selection
+    head runs (for idol_small about 70 KB a scene, e.g. 56 MB for 800 scenes), in memory.
+    """
+
+    def __init__(self, planner: IDOLPlanner, scenes, features, keys, *, batch_size: int, device: torch.device):
+        self.keys = list(keys)
+        rows = []
+        seen: dict = {}
+        hook = planner.selection.register_forward_pre_hook(
+            lambda module, args: seen.update(work=args[0].select(*self.keys, strict=False).clone()))
+        training = planner.training
+        planner.train()
+        freeze_batchnorm(planner)  # as the learner's steps run it
+        try:
+            with torch.no_grad():
+                for start in range(0, int(scenes.shape[0]), batch_size):
+                    idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
+                    batch = gather(scenes, features, TensorDict({INDEX_KEY: idx}, batch_size=[idx.numel()]), FEATURE_KEYS, SCENE_KEYS)
+                    planner(to_device(batch, device))
+                    work = seen.pop("work")
+                    missing = [k for k in self.keys if k not in work.keys(include_nested=True)]
+                    if missing:
+                        raise ValueError(f"train.reuse_frozen: the planner has not computed {missing} when its selection head runs")
+                    n = idx.numel()  # entries shared by the batch ([1, ...]) are stored per scene
+                    rows.append(TensorDict({k: work.get(k).expand(n, *work.get(k).shape[1:]).cpu() for k in self.keys}, batch_size=[n]))
+        finally:
+            hook.remove()
+            planner.train(training)
+        self.rows = torch.cat(rows)  # [N]
+
+    @staticmethod
+    def keys_for(planner: IDOLPlanner, loss_fn: IDOLLoss) -> list:
+        """What a row stores: the selection head's in-keys and the loss's in-keys that the planner
+        computes (under "plan" / "latent"), with the fused score; the selection's own outputs are
+        recomputed at each step."""
+        wanted = dict.fromkeys([*planner.selection.in_keys, SCORE_KEY, TRAJECTORY_KEY, *loss_fn.in_keys])
+        return [k for k in wanted if isinstance(k, tuple) and k[0] in ("plan", "latent") and k not in (SELECTION_LOGIT_KEY, SELECTED_KEY)]
+
+    @classmethod
+    def refusal(cls, planner: IDOLPlanner, cfg: DictConfig, loss_fn: IDOLLoss) -> str | None:
+        """Why the stored outputs would not be what the planner computes at a step; None when they would."""
+        train = cfg.train
+        if float(train.lr) > 0 or float(train.offset_lr) > 0:
+            return "train.lr or train.offset_lr > 0: the planner upstream of the selection head trains"
+        if planner.selection is None:
+            return "the planner has no selection head (model.reward.score.selection 0)"
+        if not bool(train.freeze_batchnorm) and any(isinstance(m, nn.modules.batchnorm._BatchNorm) for m in planner.modules()):
+            return "train.freeze_batchnorm=false: the BatchNorm statistics move at every step"
+        active = [n for n in _stochastic_modules(planner) if not n.startswith("selection.")]
+        if active:
+            return f"dropout is active upstream of the selection head ({active[0]}, ...)"
+        late = {BEV_FUTURE_LOGITS_KEY, DECODED_FUTURE_INDEX_KEY}  # computed after the selection, from its score
+        used = [k for k in loss_fn.in_keys if k in late]
+        if used:
+            return f"the loss reads {used}, which the planner computes after its selection head"
+        return None
+
+    def step_batch(self, planner: IDOLPlanner, batch: TensorDict) -> TensorDict:
+        """The planner's output for a training batch (buffer rows joined with their scenes):
+        the stored outputs of its scenes, the selection head run on them."""
+        stored = to_device(self.rows[batch.get(INDEX_KEY).cpu()], batch.device)
+        batch.update(stored)
+        return planner.select(batch)
 
 
 def weight_change(before: Mapping[str, torch.Tensor], planner: nn.Module) -> dict[str, float]:
@@ -385,6 +470,7 @@ def finetune(cfg: DictConfig) -> int:
     create = partial(make_collector, data["train"], data["sensors"], on_cpu(planner), prepare_pdm_closed(data["train"], version),
                      version=version, traffic=scorer_traffic(pre_cfg), noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
                      seed=int(cfg.seed), exploration=OmegaConf.to_container(cfg.collector.exploration, resolve=True))
+    timing = {"collect_s": 0.0, "model_s": 0.0}
     workers = int(cfg.collector.workers)
     if workers < 0:
         raise ValueError(f"collector.workers must be >= 0, got {workers}")
@@ -415,10 +501,22 @@ def finetune(cfg: DictConfig) -> int:
         if ema is not None:
             ema.load_state_dict(state["ema"], strict=True)
         print(f"resumed {ckpt_path} at step {step}", flush=True)
+    upstream = None  # train.reuse_frozen: the frozen planner's outputs per scene (built after a resume's weights are loaded)
+    if bool(cfg.train.reuse_frozen):
+        why = FrozenUpstream.refusal(planner, cfg, loss_fn)
+        if why is None:
+            t = time.perf_counter()
+            upstream = FrozenUpstream(planner, train_scenes, data["train_features"], FrozenUpstream.keys_for(planner, loss_fn),
+                                      batch_size=int(cfg.eval.batch_size), device=device)
+            size = sum(v.numel() * v.element_size() for v in upstream.rows.values(True, True)) / 2**20
+            timing["reuse_frozen_s"] = time.perf_counter() - t
+            print(f"train.reuse_frozen: the planner's outputs upstream of the selection head stored for {upstream.rows.shape[0]} "
+                  f"scenes ({size:.0f} MB, {timing['reuse_frozen_s']:.0f} s); each step runs the selection head alone", flush=True)
+        else:
+            print(f"train.reuse_frozen: not used ({why}); each step runs the whole planner", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "finetune")
     collect_iter = iter(collector)
     metrics = planner.metrics
-    timing = {"collect_s": 0.0, "model_s": 0.0}
     meter = Throughput()
     bar = tqdm(total=steps, initial=step, disable=not bool(cfg.progress), desc="finetune")
     running: dict[str, float] = {}
@@ -458,7 +556,7 @@ def finetune(cfg: DictConfig) -> int:
             planner.train()
             if bool(cfg.train.freeze_batchnorm):
                 freeze_batchnorm(planner)
-            out = planner(batch)
+            out = planner(batch) if upstream is None else upstream.step_batch(planner, batch)
             losses = loss_fn(out)
             total = total_loss(losses)
             opt.zero_grad(set_to_none=True)

@@ -9,7 +9,9 @@ import torch
 from omegaconf import OmegaConf
 
 from idol_rl.cli import main
-from idol_rl.trainers.finetune import freeze_batchnorm, parameter_groups
+from idol_rl.objectives import IDOLLoss
+from idol_rl.objectives.idol import TERMS
+from idol_rl.trainers.finetune import FrozenUpstream, freeze_batchnorm, parameter_groups
 from tests.modules.helpers import build, make_obs
 from tests.trainers.test_pretrain import FINETUNE, kill_in_step
 
@@ -208,3 +210,36 @@ def test_finetune_with_the_collector_on_ray_gives_the_local_workers_losses(pretr
     assert len(local) == 4 and len({json.dumps(r, sort_keys=True) for r in local}) == 4 and local == ray
     a, b = (torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["model"] for run in ("local", "ray"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_reuse_frozen_gives_the_whole_planners_losses_and_weights(pretrained, tmp_path, capsys):
+    """train.reuse_frozen: with only the selection head training, the stored outputs of the frozen
+    planner give the losses and the selection weights of running the whole planner every step (up
+    to float rounding: the stored rows were computed in other batches); with the trunk training it
+    is not used, and the run says why."""
+    base = ["finetune", f"checkpoint={pretrained}", "collector.workers=0", *FINETUNE, "train.selection_lr=0.05"]
+    assert main([*base, f"run_dir={tmp_path / 'whole'}", "train.reuse_frozen=false"]) == 0
+    capsys.readouterr()
+    assert main([*base, f"run_dir={tmp_path / 'reuse'}", "train.reuse_frozen=true"]) == 0
+    assert "each step runs the selection head alone" in capsys.readouterr().out
+    whole, reuse = (json.loads((tmp_path / r / "losses.json").read_text()) for r in ("whole", "reuse"))
+    assert len(whole) == len(reuse) > 0 and whole[0].keys() == reuse[0].keys()
+    for a, b in zip(whole, reuse, strict=True):
+        assert {k: pytest.approx(v, rel=1e-4, abs=1e-6) for k, v in a.items()} == b
+    load = lambda run: torch.load(run / "checkpoint.pt", weights_only=True)["model"]  # noqa: E731
+    pre, w, r = load(pretrained), load(tmp_path / "whole"), load(tmp_path / "reuse")
+    assert any(not torch.equal(w[k], pre[k]) for k in w if k.startswith("selection.")), "the selection head trained"
+    for k in w:
+        torch.testing.assert_close(r[k], w[k], rtol=1e-4, atol=1e-6, msg=k)
+    # where the stored outputs would go stale or differ from a step's, they are not used, and the run says why
+    planner = build()
+    loss = lambda **w: IDOLLoss.from_config({"weights": {**dict.fromkeys(TERMS, 0.0), "group_selection": 1.0, **w}})  # noqa: E731
+    train = {"lr": 0.0, "offset_lr": 0.0, "freeze_batchnorm": True}
+
+    def refusal(objective=None, **changes):
+        return FrozenUpstream.refusal(planner, OmegaConf.create({"train": {**train, **changes}}), objective or loss())
+
+    assert refusal() is None and refusal(loss(ref=1.0)) is None
+    assert refusal(loss(map=1.0)).startswith("the loss reads [('plan', 'bev_future_logits')]")
+    assert refusal(lr=1e-4).startswith("train.lr or train.offset_lr > 0")
+    assert refusal(freeze_batchnorm=False).startswith("train.freeze_batchnorm=false")
