@@ -27,6 +27,7 @@ from idol_rl.data.keys import NUM_BEV_CLASSES, Split
 from idol_rl.device import on_cpu, resolve_device, to_device
 from idol_rl.evaluation import (
     PDM_CLOSED,
+    EgoStatusMLP,
     Evaluation,
     constant_velocity,
     diagnose,
@@ -314,18 +315,35 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
     """PDMS (and sub-metrics) on the test split: the planner and, optionally, the baselines;
     with the planner's reward-learning diagnostics (every candidate scored, heads against the
     per-anchor prior of the metric cache) and the per-family and per-scene figures."""
-    scorer = run_scorer(cfg)
+    mlp = fit_ego_mlp(cfg, load_scenes(data["train"])) if with_baselines else None
+    scores = score_scenes(load_scenes(data["test"]), data["test_features"], evaluation_agents(planner, mlp), run_scorer(cfg),
+                          batch_size=int(cfg.eval.batch_size), candidates=True)
+    return evaluation_report(cfg, planner.metrics, data, scores)
+
+
+def fit_ego_mlp(cfg: DictConfig, train_scenes) -> EgoStatusMLP:
+    """The ego-status MLP baseline fitted on the train split (``eval.ego_mlp_steps``, the run's seed)."""
+    return train_ego_mlp(train_scenes["obs", "ego_status"].clone(), train_scenes["expert", "trajectory"].clone(),
+                         steps=int(cfg.eval.ego_mlp_steps), seed=int(cfg.seed))
+
+
+def evaluation_agents(planner: IDOLPlanner, mlp: EgoStatusMLP | None = None) -> dict:
+    """The agents an evaluation scores, in report order: the planner, then (with the fitted
+    ego-status ``mlp``) the baselines."""
     agents = {PLANNER_AGENT: planner_agent(planner)}
-    train_scenes = load_scenes(data["train"])
-    if with_baselines:
-        mlp = train_ego_mlp(train_scenes["obs", "ego_status"].clone(), train_scenes["expert", "trajectory"].clone(), steps=int(cfg.eval.ego_mlp_steps), seed=int(cfg.seed))
+    if mlp is not None:
         agents.update({"constant velocity": constant_velocity, "ego-status MLP": lambda b: mlp(b).detach(),
                        "PDM-Closed (privileged)": PDM_CLOSED, "human log": human_log})
-    test = load_scenes(data["test"])
-    scores = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
-    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
-    priors, _ = label_priors(rows, planner.metrics, tau=float(cfg.loss.im.tau), squared=bool(cfg.loss.im.squared))
-    return diagnose(test, scores, scorer, priors)
+    return agents
+
+
+def evaluation_report(cfg: DictConfig, metrics, data: dict, scores: dict) -> Evaluation:
+    """The evaluation of the test split's per-scene ``scores`` (agent -> TensorDict [N] of
+    :func:`score_scenes`, the planner's with candidates): its heads (``metrics``) against the
+    per-anchor prior of the train split's metric cache."""
+    rows = cache_rows(load_scenes(data["train"]), data["cache"], data["anchors"], metrics)
+    priors, _ = label_priors(rows, metrics, tau=float(cfg.loss.im.tau), squared=bool(cfg.loss.im.squared))
+    return diagnose(load_scenes(data["test"]), scores, run_scorer(cfg), priors)
 
 
 def pretrain(cfg: DictConfig) -> int:
