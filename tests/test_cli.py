@@ -103,6 +103,10 @@ def test_each_command_has_help_listing_its_keys(capsys):
     ("pretrain", ["device=foo"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'foo'"),
     ("finetune", ["checkpoint=nowhere", "device=gpu"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'gpu'"),
     ("eval", ["checkpoint=nowhere", "device=cuda:x"], "key 'device' must be one of auto | cpu | cuda | cuda:N, got 'cuda:x'"),
+    ("eval", ["checkpoint=nowhere", "backend=spark"], "key 'backend' must be one of ['local', 'ray'], got 'spark'"),
+    ("eval", ["checkpoint=nowhere", "workers=0"], "key 'workers' must be >= 1, got 0"),
+    ("eval", ["checkpoint=nowhere", "ray.max_retries=-1"], "key 'ray.max_retries' must be >= 0, got -1"),
+    ("eval", ["checkpoint=nowhere", "shard_size=20"], "key 'shard_size' must be a multiple of batch_size=16 (a shard is whole scoring batches), got 20"),
 ])
 def test_bad_values_are_refused_before_any_work_naming_the_key(tmp_path, capsys, command, args, named):
     """Issue 13 defect 7: train.steps=-5 was accepted, train.steps=abc failed after the data

@@ -211,7 +211,7 @@ class Generate(StageBackend):
 
 
 @dataclass
-class Eval:
+class Eval(StageBackend):
     checkpoint: str = MISSING
     out: str | None = MISSING
     baselines: bool = MISSING
@@ -222,6 +222,7 @@ class Eval:
     device: str = MISSING  # auto | cpu | cuda | cuda:N, checked by idol_rl.device.resolve_device
     progress: bool = MISSING
     report: Report = field(default_factory=Report)
+    shard_size: int = _int(ge=1)  # a multiple of batch_size, checked by idol_rl.trainers.sharded_eval
 
 
 @dataclass

@@ -176,6 +176,15 @@ def _open_store(store: Path, inputs: dict[str, Any]) -> None:
     _remove_attempts(store)
 
 
+def open_store(store: str | os.PathLike, inputs: dict[str, Any]) -> Path:
+    """Create the shard store ``store`` for ``inputs``, or check that it holds shards of the same
+    inputs (else :class:`ShardError`, naming the keys that differ), before a stage puts a file
+    of its own there for its workers (``eval``: the fitted ego-status MLP). The caller holds
+    the stage's lock; :func:`run_shards` checks the store again."""
+    _open_store(Path(store), inputs)
+    return Path(store)
+
+
 def _remove_attempts(store: Path) -> None:
     """Remove the temporary folders of attempts that died (none is running: the caller holds the
     stage's lock and runs no task)."""
