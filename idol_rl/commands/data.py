@@ -59,9 +59,6 @@ def generate(cfg: DictConfig) -> int:
     if world.name == "navsim":
         from idol_rl.commands.navsim import generate_navsim
 
-        if str(cfg.backend) != "local":
-            raise ValueError(f"backend={cfg.backend}: world=navsim reads its logs in this process (backend=local); "
-                             "sharded NAVSIM import is not implemented yet")
         return generate_navsim(cfg)
     if world.name != "highway":
         raise ValueError(f"world={world.name!r}: the worlds are 'highway' (embedded) and 'navsim' (OpenScene logs)")

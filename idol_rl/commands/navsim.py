@@ -37,8 +37,10 @@ def export(cfg: DictConfig) -> int:
 
 
 def generate_navsim(cfg: DictConfig) -> int:
-    """``idol-rl generate world=navsim ...``: read NAVSIM logs and maps into a dataset folder."""
+    """``idol-rl generate world=navsim ...``: read NAVSIM logs and maps into a dataset folder,
+    in this process (``backend=local``) or in shards of ``shard_size`` logs on Ray (``backend=ray``)."""
     from idol_rl.commands.schema import NavsimWorld, check_config
+    from idol_rl.data.distributed import Backend
     from idol_rl.data.keys import Split
     from idol_rl.worlds.config import navsim_scene_filter, navsim_sizes
     from idol_rl.worlds.navsim import import_dataset
@@ -52,7 +54,11 @@ def generate_navsim(cfg: DictConfig) -> int:
     out, manifest = import_dataset(Path(cfg.out), world.data_root, world.maps_root, split=split,
                                    log_folder=str(world.log_folder or cfg.split), scene_filter=scene_filter, sizes=sizes,
                                    on_error=str(world.on_error), sensors=str(world.sensors), overwrite=bool(cfg.overwrite),
-                                   progress=bool(cfg.progress))
+                                   progress=bool(cfg.progress),
+                                   # backend=local reads the logs one after the other here (and stops at num_scenes);
+                                   # ray reads them in shards of shard_size logs, one Ray task each
+                                   backend=Backend.from_config(cfg) if str(cfg.backend) == "ray" else None,
+                                   shard_size=int(cfg.shard_size))
     elapsed = time.perf_counter() - start
     print(f"read {manifest['num_scenes']} NAVSIM scenes from {len(set(manifest['log_names']))} logs of "
           f"'{manifest['data_root']}' in {elapsed:.1f} s ({manifest['num_scenes'] / max(elapsed, 1e-9):.2f} scenes/s)")

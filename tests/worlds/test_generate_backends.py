@@ -79,6 +79,7 @@ def test_generate_backend_keys(tmp_path, capsys):
     assert "key 'shard_size' must be >= 1, got 0" in capsys.readouterr().err
     assert main(["generate", "num_scenes=2", f"out={tmp_path / 'a'}", "backend=dask"]) == 1
     assert "key 'backend' must be one of ['local', 'ray'], got 'dask'" in capsys.readouterr().err
-    assert main(["generate", "world=navsim", "num_scenes=2", f"out={tmp_path / 'a'}", "backend=ray"]) == 1
-    assert "world=navsim reads its logs in this process (backend=local)" in capsys.readouterr().err
+    # world=navsim takes backend=ray too (tests/worlds/navsim/test_import_backends.py); without its data, nothing is started or written
+    assert main(["generate", "world=navsim", "num_scenes=2", f"out={tmp_path / 'a'}", "backend=ray", "world.data_root=null"]) == 1
+    assert "world.data_root and world.maps_root must be set" in capsys.readouterr().err
     assert list(tmp_path.iterdir()) == []
