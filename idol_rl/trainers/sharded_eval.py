@@ -156,6 +156,7 @@ def score_test_shards(work: EvalShard, num_scenes: int, out: Path, *, shard_size
     if shard_size % work.batch_size:
         raise ValueError(f"key 'shard_size' must be a multiple of batch_size={work.batch_size} (a shard is whole scoring "
                          f"batches), got {shard_size}")
+    out = Path(out).resolve()  # the workers' working directory may not be this one (a cluster's nodes)
     store = out / STORE
     digest = None if ego_mlp is None else ego_mlp_digest(ego_mlp)
     if ego_mlp is not None:
