@@ -222,7 +222,7 @@ class Eval(StageBackend):
     device: str = MISSING  # auto | cpu | cuda | cuda:N, checked by idol_rl.device.resolve_device
     progress: bool = MISSING
     report: Report = field(default_factory=Report)
-    shard_size: int = _int(ge=1)  # a multiple of batch_size, checked by idol_rl.trainers.sharded_eval
+    shard_size: int = _int(ge=1)  # a multiple of batch_size, checked by idol_rl.commands.evaluate
 
 
 @dataclass
