@@ -24,7 +24,7 @@ is part of ``state_dict`` (a resumed run continues where it stopped).
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -156,12 +156,16 @@ class CandidateCollector(BaseCollector):
             ``PDMScorer.pdm_closed_states``; an [N, 8, 3] plan is re-interpolated instead),
             computed once per scene and reused by every collection;
             None: the scorer computes it for each batch.
+        extra_labels: scorer outputs kept under ``candidates`` besides the sub-metrics and the
+            score (the metric cache keeps ``"progress"``, the raw route progress in m that EP is
+            normalised from); each must be a key of the scorer's output.
 
     Each yielded TensorDict [B] holds ``scene_index`` (int64 row of the scene: its feature-cache
     row), ``("expert", "trajectory")`` [B, 8, 3], ``("candidates", "trajectory")``
     [B, K, 8, 3], ``("candidates", m)`` [B, K] for every sub-metric of the scorer,
     ``("candidates", "score")`` [B, K] (PDMS / EPDMS), ``("candidates", "label_valid")``
-    [B, K], ``("plan", "future_index")`` [B] (the candidate nearest the expert) and, with
+    [B, K], every ``extra_labels`` entry [B, K], ``("plan", "future_index")`` [B] (the candidate
+    nearest the expert) and, with
     ``keep_predictions``, the policy's ``plan`` entries. An exploring policy's samples come
     scored under ``samples``: ``trajectory`` [B, M, G, 8, 3], ``candidate`` [B, M],
     ``log_prob`` [B, M, G], every sub-metric and ``score`` [B, M, G]. Only numeric entries:
@@ -182,6 +186,7 @@ class CandidateCollector(BaseCollector):
         indices: torch.Tensor | None = None,
         keep_predictions: bool = False,
         pdm_closed: torch.Tensor | None = None,
+        extra_labels: Sequence[str] = (),
     ):
         super().__init__()
         if scenes.batch_dims != 1:
@@ -194,6 +199,9 @@ class CandidateCollector(BaseCollector):
             raise ValueError(f"pdm_closed: expected shape [{scenes.shape[0]}, {NUM_STATES}, 3] (or an [N, {PLAN_STEPS}, 3] plan), "
                              f"got {list(pdm_closed.shape)}")
         self.pdm_closed = pdm_closed
+        self.extra_labels = tuple(str(m) for m in extra_labels)
+        if clash := [m for m in self.extra_labels if m in (*scorer.metric_keys, "score", "label_valid", "trajectory")]:
+            raise ValueError(f"extra_labels: {clash} are written under candidates already")
         self.scenes, self.features, self.policy, self.scorer = scenes, features, policy, scorer
         self.indices = torch.arange(scenes.shape[0]) if indices is None else torch.as_tensor(indices, dtype=torch.long)
         if self.indices.numel() == 0:
@@ -253,7 +261,10 @@ class CandidateCollector(BaseCollector):
         pdm = None if self.pdm_closed is None else self.pdm_closed[idx]  # [B, 41, 3]
         result = self.scorer(batch, scored, pdm_closed=pdm)  # [B, K (+ M G)]
         names = {m: m for m in self.scorer.metric_keys} | {"score": self.scorer.aggregate_key}
+        if missing := [m for m in self.extra_labels if m not in result.keys()]:
+            raise KeyError(f"extra_labels: the scorer's output has no {missing} (it has {sorted(result.keys())})")
         labels = {name: result[key][:, :k] for name, key in names.items()}
+        labels.update({m: result[m][:, :k] for m in self.extra_labels})
         labels["label_valid"] = torch.ones(b, k, dtype=torch.bool, device=cand.device)
         labels["trajectory"] = cand
         expert = batch.get(EXPERT_KEY)

@@ -61,6 +61,25 @@ def test_precomputed_pdm_closed_gives_the_same_labels(scenes, anchors):
         make(pdm)
 
 
+def test_extra_labels_keep_scorer_outputs_and_unknown_ones_are_refused(scenes, anchors):
+    """extra_labels (the metric cache keeps "progress"): the scorer's own output under candidates,
+    nothing else changed; a name the scorer does not output, or one taken, is refused by name."""
+    scorer = PDMScorer("v1")
+    make = lambda **kw: CandidateCollector(scenes, AnchorVocabularyPolicy(anchors), scorer, batch_size=3, total_scenes=3,  # noqa: E731
+                                           shuffle=False, **kw)
+    plain, extra = next(iter(make())), next(iter(make(extra_labels=("progress",))))
+    ref = scorer(scenes[:3].to_tensordict(), anchors[None].expand(3, 6, 8, 3))
+    assert torch.equal(extra["candidates", "progress"], ref["progress"]) and extra["candidates", "progress"].shape == (3, 6)
+    assert "progress" not in plain["candidates"].keys()
+    assert set(extra.keys(True, True)) - set(plain.keys(True, True)) == {("candidates", "progress")}
+    for key in plain.keys(True, True):
+        assert torch.equal(plain[key], extra[key]), key
+    with pytest.raises(KeyError, match=r"extra_labels: the scorer's output has no \['speed'\]"):
+        next(iter(make(extra_labels=("speed",))))
+    with pytest.raises(ValueError, match=r"extra_labels: \['score'\] are written under candidates already"):
+        make(extra_labels=("score",))
+
+
 def test_shuffled_order_is_seeded_and_resumable(scenes, anchors):
     def run(state=None, n=3):
         col = CandidateCollector(scenes, AnchorVocabularyPolicy(anchors[:2]), PDMScorer("v1"), batch_size=2, total_scenes=-1, seed=5)
