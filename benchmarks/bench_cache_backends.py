@@ -29,8 +29,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from idol_rl.collectors.metric_cache import META, build_metric_cache  # noqa: E402
 from idol_rl.data.distributed import Backend  # noqa: E402
-from idol_rl.sim.cache import META, build_metric_cache  # noqa: E402
 from idol_rl.worlds.highway import generate_dataset  # noqa: E402
 from tests.sim.builders import random_plans  # noqa: E402
 

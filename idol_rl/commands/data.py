@@ -87,13 +87,13 @@ def validate_command(cfg: DictConfig) -> int:
     one row per folder; returns 1 if any check failed (each problem named on its own line)."""
     import sys
 
+    from idol_rl.collectors.metric_cache import META, MetricCacheError, load_metric_cache
     from idol_rl.commands.schema import Validate, check_config
     from idol_rl.data import load_scenes, validate
     from idol_rl.data.dataset import FILES, MANIFEST, DatasetError
     from idol_rl.data.keys import SENSOR_KEYS
     from idol_rl.data.validate import SceneValidationError
     from idol_rl.sensors.features import features_path, load_features
-    from idol_rl.sim.cache import META, MetricCacheError, load_metric_cache
 
     check_config(cfg, Validate)
     dataset = Path(cfg.dataset)
@@ -162,9 +162,9 @@ def anchors(cfg: DictConfig) -> int:
 
 def cache(cfg: DictConfig) -> int:
     """Entry point of ``idol-rl cache`` (configs/cache.yaml)."""
+    from idol_rl.collectors.metric_cache import META, build_metric_cache, load_metric_cache
     from idol_rl.commands.schema import Cache, check_config
     from idol_rl.data.distributed import Backend
-    from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
 
     check_config(cfg, Cache)
     if int(cfg.threads) > 0:

@@ -45,7 +45,7 @@ VERSIONS = ("v1", "v2")
 TRAFFIC = ("log", "reactive")
 #: The revision of the rules the scorer follows. Bump it with every change that moves a score
 #: (a rule read anew from NAVSIM's code, a tracker or IDM default): metric caches record it and
-#: one written under other rules is refused (:func:`idol_rl.sim.cache.load_metric_cache`).
+#: one written under other rules is refused (:func:`idol_rl.collectors.metric_cache.load_metric_cache`).
 #: 2 (2026-12-17): TTC's own ignore list, TTC cone 30 deg, stopped track 5e-2 m/s, tracker and
 #: HC start states with steering and yaw rate 0, NAVSIM's speed-fit matrix, the human filter.
 #: 3: PDM-Closed's 41 states at 0.1 s are the EP normaliser's reference (not 8 poses of them),

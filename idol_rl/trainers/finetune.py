@@ -116,7 +116,7 @@ from idol_rl.trainers.common import (
     split_parameters,
     write_report_html,
 )
-from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, cache_rows, label_priors, prepare_data
+from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, label_priors, prepare_data
 
 #: the planner's names in the before / after tables
 PRETRAINED_AGENT, FINETUNED_AGENT = "idol (pretrained)", "idol (fine-tuned)"
@@ -241,8 +241,7 @@ def finetune_split(cfg: DictConfig, pre_cfg: DictConfig, data: dict) -> dict:
     d = pre_cfg.data
     root = Path(d.root)
     split = prepare_split(pre_cfg.world, Split.TRAIN, n, int(d.seed), root, int(d.workers), bool(pre_cfg.progress))
-    return {"train": split, "train_features": prepare_features(split, data["sensors"], int(d.workers), bool(pre_cfg.progress)),
-            "labelled": data["train"]}
+    return {"train": split, "train_features": prepare_features(split, data["sensors"], int(d.workers), bool(pre_cfg.progress))}
 
 
 def check_generated_splits(cfg: DictConfig, pre_cfg: DictConfig) -> None:
@@ -531,8 +530,7 @@ def finetune(cfg: DictConfig) -> int:
               flush=True)
     after = score_scenes(test, data["test_features"], {FINETUNED_AGENT: planner_agent(planner)}, scorer,
                          batch_size=int(cfg.eval.batch_size), candidates=True)
-    labelled = load_scenes(data.get("labelled", data["train"]))  # the split the metric cache labels
-    priors, _ = label_priors(cache_rows(labelled, data["cache"], data["anchors"], metrics), metrics, tau=float(cfg.loss.im.tau),
+    priors, _ = label_priors(data["cache"], metrics, tau=float(cfg.loss.im.tau),
                              squared=bool(cfg.loss.im.squared))
     evaluation = diagnose(test, {**before, **after}, scorer, priors)
     log_scalars(logger, {f"eval/{k}": v for k, v in evaluation.scalars().items()}, step)

@@ -19,7 +19,9 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from idol_rl.collectors import INDEX_KEY, make_replay_buffer, nearest_candidate
+from idol_rl.collectors import make_replay_buffer
+from idol_rl.collectors.metric_cache import META as CACHE_META
+from idol_rl.collectors.metric_cache import build_metric_cache, cache_outdated, default_cache_dir, load_metric_cache
 from idol_rl.data import load_scenes
 from idol_rl.data.anchors import build_anchors, load_anchors, save_anchors
 from idol_rl.data.dataset import folder_lock
@@ -38,9 +40,6 @@ from idol_rl.evaluation import (
 from idol_rl.modules import IDOLPlanner
 from idol_rl.objectives import IDOLLoss, total_loss
 from idol_rl.objectives.common import flat_distance
-from idol_rl.sim.cache import META as CACHE_META
-from idol_rl.sim.cache import build_metric_cache, cache_rules, default_cache_dir, load_metric_cache
-from idol_rl.sim.scorer import SCORER_RULES
 from idol_rl.trainers.common import (
     CHECKPOINT,
     SPLIT_KEYS,
@@ -109,11 +108,10 @@ def prepare_data(cfg: DictConfig, *, build: bool = True) -> dict:
     anchor_file, cache_dir = parts[2], parts[3]
     prepare_anchors(train, anchor_file, k, int(d.seed))
     with folder_lock(cache_dir):  # another run building it finishes first; this one then reuses it
-        rules = cache_rules(cache_dir) if (cache_dir / CACHE_META).is_file() else SCORER_RULES
-        stale = rules != SCORER_RULES
-        if stale:  # labels of older scorer rules (an idol-rl cache: build_metric_cache replaces only its own folders)
-            print(f"metric cache '{cache_dir}' was scored under scorer rules {rules}: rebuilding it under rules {SCORER_RULES}",
-                  flush=True)
+        why = cache_outdated(cache_dir) if (cache_dir / CACHE_META).is_file() else None
+        stale = why is not None
+        if stale:  # older scorer rules or an older layout (an idol-rl cache: build_metric_cache replaces only its own folders)
+            print(f"metric cache '{cache_dir}' {why}: rebuilding it", flush=True)
         if stale or not cache_dir.is_dir():
             build_metric_cache(train, anchor_file, version=version, batch_size=int(d.cache_batch_size), progress=False,
                                overwrite=stale, traffic=scorer_traffic(cfg))
@@ -147,18 +145,6 @@ def _data_parts(cfg: DictConfig) -> list[Path]:
     return [train, test, anchor_file, default_cache_dir(train, anchor_file, str(cfg.scorer_version), scorer_traffic(cfg)),
             features_path(train),
             features_path(test)]
-
-
-def cache_rows(scenes, cache: TensorDict, anchors: torch.Tensor, metrics) -> TensorDict:
-    """Replay-buffer rows [N] of the metric cache: scene index, expert, anchor candidates and
-    their labels, and the anchor nearest the expert (the decoded future)."""
-    n, k = int(scenes.shape[0]), int(anchors.shape[0])
-    expert = scenes["expert", "trajectory"].clone()  # [N, 8, 3]
-    cand = {m: cache["candidates", m].clone() for m in metrics}
-    cand.update(score=cache["candidates", "score"].clone(), label_valid=cache["candidates", "label_valid"].clone(),
-                trajectory=anchors[None].expand(n, k, *anchors.shape[1:]).clone())
-    return TensorDict({INDEX_KEY: torch.arange(n), "expert": {"trajectory": expert}, "candidates": cand,
-                       "plan": {"future_index": nearest_candidate(expert, anchors)}}, batch_size=[n])
 
 
 def build_planner(cfg: DictConfig, anchors: torch.Tensor) -> IDOLPlanner:
@@ -323,8 +309,7 @@ def evaluate(cfg: DictConfig, planner: IDOLPlanner, data: dict, *, with_baseline
                        "PDM-Closed (privileged)": PDM_CLOSED, "human log": human_log})
     test = load_scenes(data["test"])
     scores = score_scenes(test, data["test_features"], agents, scorer, batch_size=int(cfg.eval.batch_size), candidates=True)
-    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
-    priors, _ = label_priors(rows, planner.metrics, tau=float(cfg.loss.im.tau), squared=bool(cfg.loss.im.squared))
+    priors, _ = label_priors(data["cache"], planner.metrics, tau=float(cfg.loss.im.tau), squared=bool(cfg.loss.im.squared))
     return diagnose(test, scores, scorer, priors)
 
 
@@ -373,7 +358,7 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     if planner.selection is not None and not any(float(cfg.loss.weights.get(t, 0.0)) for t in SELECTION_TERMS):
         planner.selection.requires_grad_(False)  # no term trains it: it stays at zero output, which the planner then skips
     train_scenes = load_scenes(data["train"])
-    rows = cache_rows(train_scenes, data["cache"], data["anchors"], planner.metrics)
+    rows = data["cache"]  # the metric cache's rows (the collector's, anchor vocabulary policy): what the buffer holds
     # the same on every rank (same rows)
     init_heads(planner, rows, cfg, data["train_features"], ego_status=train_scenes["obs", "ego_status"].as_subclass(torch.Tensor))
     device = torch.device(cfg.device)

@@ -70,9 +70,9 @@ def train_reward_stage(planner: IDOLPlanner, scenes: TensorDictBase, features: T
                        cfg: DictConfig, *, seed: int, progress: bool = False) -> list[dict[str, float]]:
     """Train ``planner.reward`` alone for ``cfg.reward_stage.steps`` AdamW steps (lr
     ``reward_stage.lr``, ``reward_stage.batch_size`` scenes a step, BatchNorm statistics
-    frozen) on its inputs over the train split, against the metric-cache labels ``rows``
-    (:func:`~idol_rl.trainers.pretrain.cache_rows`) with L_sim as ``cfg.loss.sim``
-    configures it. Deterministic given ``seed``. Returns the per-step losses."""
+    frozen) on its inputs over the train split, against the labels of the metric cache's rows
+    ``rows`` (:func:`~idol_rl.collectors.metric_cache.load_metric_cache`) with L_sim as
+    ``cfg.loss.sim`` configures it. Deterministic given ``seed``. Returns the per-step losses."""
     stage = cfg.reward_stage
     steps, lr, batch = int(stage.steps), float(stage.lr), int(stage.batch_size)
     if steps < 0 or batch < 1 or not lr > 0:

@@ -14,8 +14,8 @@ from idol_rl.collectors import MultiCandidateCollector, RayCandidateCollector
 from idol_rl.data import load_scenes
 from idol_rl.data.distributed import ShardError
 from idol_rl.sim import PDMScorer
+from tests.collectors.test_metric_cache_backends import KillOnceScorer
 from tests.collectors.test_multi import anchor_collector, assert_same, planner_collector
-from tests.sim.test_cache_backends import KillOnceScorer
 
 pytestmark = pytest.mark.timeout(300)
 

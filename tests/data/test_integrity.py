@@ -17,11 +17,14 @@ import numpy as np
 import pytest
 import torch
 
+from idol_rl.collectors.metric_cache import META, ROWS, MetricCacheError, build_metric_cache, load_metric_cache
 from idol_rl.data import DatasetError, load_scenes, save_scenes
 from idol_rl.data.dataset import MANIFEST, SCENES, folder_lock, load_manifest
 from idol_rl.sensors import BEVConfig, CameraConfig, LidarConfig, SensorConfig, build_feature_cache, load_features
-from idol_rl.sim.cache import LABELS, META, MetricCacheError, build_metric_cache, load_metric_cache
 from tests.sim.builders import random_plans, random_scene, stack_scenes
+
+#: one file of a metric cache's storage: the aggregate score of every anchor [N, K]
+LABELS = f"{ROWS}/candidates/score.memmap"
 
 SMALL = SensorConfig(lidar=LidarConfig(azimuth_resolution_deg=2.0, num_beams=8, pixels_per_m=1.0),
                      camera=CameraConfig(size=(16, 64), map_resolution_m=0.5), bev=BEVConfig(resolution_m=2.0))

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 
-import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -33,14 +32,14 @@ def fixed_batch_losses(run) -> tuple[dict, dict]:
     from idol_rl.data import load_scenes
     from idol_rl.objectives import IDOLLoss
     from idol_rl.trainers.common import gather, seed_everything
-    from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, build_planner, cache_rows, init_heads, prepare_data
+    from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, build_planner, init_heads, prepare_data
 
     cfg = OmegaConf.create(json.loads((run / "config.json").read_text()))
     data = prepare_data(cfg)
     seed_everything(int(cfg.seed))
     planner = build_planner(cfg, data["anchors"])
     scenes = load_scenes(data["train"])
-    rows = cache_rows(scenes, data["cache"], data["anchors"], planner.metrics)
+    rows = data["cache"]  # the metric cache's rows: what the run's buffer held
     init_heads(planner, rows, cfg)
     batch = gather(scenes, data["train_features"], rows, FEATURE_KEYS, SCENE_KEYS)
     loss = IDOLLoss.from_config(cfg.loss)
@@ -326,21 +325,25 @@ def test_runs_started_together_build_the_anchors_once(tmp_path, monkeypatch):
     assert not errors and len(built) == 1 and anchor_file.is_file()
 
 
-def test_a_metric_cache_of_older_scorer_rules_is_rebuilt(data_root, pretrained, capsys):
-    """pretrain on a data root whose metric cache an older idol-rl scored: rebuilt, said so."""
+@pytest.mark.parametrize(("change", "said"), [
+    ({"rules": SCORER_RULES - 1}, f"was scored under scorer rules {SCORER_RULES - 1}, this idol-rl scores under rules {SCORER_RULES}"),
+    ({"format_version": 2}, "is of format 2, this idol-rl reads format 3"),
+])
+def test_a_metric_cache_of_older_scorer_rules_or_format_is_rebuilt(data_root, pretrained, capsys, change, said):
+    """pretrain on a data root whose metric cache an older idol-rl scored or laid out: rebuilt, said so."""
     from omegaconf import OmegaConf
 
-    from idol_rl.sim.cache import META, cache_rules
+    from idol_rl.collectors.metric_cache import CACHE_FORMAT_VERSION, META, cache_outdated, load_metric_cache
     from idol_rl.trainers.pretrain import prepare_data
 
     (cache,) = data_root.glob("*/metric_cache_*")
-    want = torch.from_numpy(np.load(cache / "labels.npy"))
+    want = load_metric_cache(cache)["candidates", "score"].clone()
     meta = json.loads((cache / META).read_text())
-    (cache / META).write_text(json.dumps({**meta, "rules": SCORER_RULES - 1}))
+    (cache / META).write_text(json.dumps({**meta, **change}))
     data = prepare_data(OmegaConf.create(json.loads((pretrained / "config.json").read_text())))
-    assert "rebuilding it" in capsys.readouterr().out
-    assert cache_rules(cache) == SCORER_RULES
-    assert torch.equal(data["cache"]["candidates", "score"], want[..., -2])
+    assert f"metric cache '{cache}' {said}: rebuilding it" in capsys.readouterr().out
+    assert cache_outdated(cache) is None and json.loads((cache / META).read_text())["format_version"] == CACHE_FORMAT_VERSION
+    assert torch.equal(data["cache"]["candidates", "score"], want)
 
 
 def test_pdm_closed_cache_is_checked_and_named_by_the_scorer_rules(small_dataset, tmp_path):
@@ -391,10 +394,15 @@ def test_v2_pretraining_against_reactive_traffic_end_to_end(data_root, tmp_path)
     cache it trains on is the reactive one (refused as log traffic), the report names the
     traffic, and the test split's per-scene EPDMS of the chosen plans is what PDMScorer('v2',
     traffic='reactive') gives them."""
+    from idol_rl.collectors.metric_cache import (
+        MetricCacheError,
+        build_metric_cache,
+        default_cache_dir,
+        load_metric_cache,
+    )
     from idol_rl.data import load_scenes
     from idol_rl.evaluation.agents import score_scenes
     from idol_rl.sim import PDMScorer
-    from idol_rl.sim.cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.trainers.pretrain import PLANNER_AGENT, prepare_data
 

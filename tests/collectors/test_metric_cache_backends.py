@@ -13,10 +13,10 @@ import pytest
 import torch
 
 from idol_rl.cli import compose, main
+from idol_rl.collectors.metric_cache import META, build_metric_cache, load_metric_cache
 from idol_rl.data.dataset import save_scenes
 from idol_rl.data.distributed import Backend, ShardError
 from idol_rl.sim import PDMScorer
-from idol_rl.sim.cache import META, build_metric_cache, load_metric_cache
 from tests.sim.builders import random_plans, random_scene, stack_scenes
 
 pytestmark = pytest.mark.timeout(300)
@@ -44,6 +44,9 @@ def assert_same_cache(got: Path, want: Path) -> None:
     a, b = load_metric_cache(got, verify=True), load_metric_cache(want, verify=True)
     for key in KEYS:
         assert torch.equal(a["candidates", key], b["candidates", key]), key
+    assert set(a.keys(True, True)) == set(b.keys(True, True))
+    for key in a.keys(True, True):  # every entry of the rows, the trajectories and indices too
+        assert torch.equal(a[key], b[key]), key
 
 
 class KillOnceScorer(PDMScorer):
@@ -65,7 +68,7 @@ def test_local_pool_gives_the_same_cache(dataset, tmp_path):
     ds, anchors, reference = dataset
     out = build_metric_cache(ds, anchors, batch_size=3, out=tmp_path / "c", backend=Backend("local", workers=2), threads=1)
     assert_same_cache(out, reference)
-    assert files(reference)["entries"] == ["done.npy", "labels.npy", "meta.json"]  # no shard left in a finished cache
+    assert files(reference)["entries"] == ["meta.json", "rows"]  # no shard left in a finished cache
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -1,4 +1,6 @@
-"""The metric cache: contents, atomicity, resumption after an interruption, the CLI."""
+"""The metric cache: the anchor vocabulary's collector rows in a torchrl storage (contents against
+the scorer, the storage and a replay buffer over it), atomicity, resumption after an
+interruption, older formats, the CLI."""
 
 from __future__ import annotations
 
@@ -9,9 +11,9 @@ import pytest
 import torch
 
 from idol_rl.cli import main
+from idol_rl.collectors.metric_cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
 from idol_rl.data.dataset import save_scenes
 from idol_rl.sim import PDMScorer
-from idol_rl.sim.cache import MetricCacheError, build_metric_cache, default_cache_dir, load_metric_cache
 from tests.sim.builders import random_plans, random_scene, stack_scenes
 from tests.sim.test_scorer_traffic import busy_scenes as traffic_scenes
 from tests.sim.test_scorer_traffic import candidates as traffic_candidates
@@ -81,8 +83,110 @@ def test_cache_matches_the_scorer_and_refuses_foreign_partials(dataset, tmp_path
     torch.save(k_anchors + 1.0, other)
     with pytest.raises(KeyboardInterrupt):
         build_metric_cache(ds, anchors, batch_size=2, out=tmp_path / "x", scorer=CountingScorer("v2", fail_at=2))
-    with pytest.raises(MetricCacheError, match="other inputs"):
+    with pytest.raises(MetricCacheError, match=r"other inputs \(differing: \['anchors_file', 'anchors_sha256'\]\)"):
         build_metric_cache(ds, other, batch_size=2, out=tmp_path / "x")
+
+
+def batches(n: int, size: int) -> list[torch.Tensor]:
+    return [torch.arange(a, min(a + size, n)) for a in range(0, n, size)]
+
+
+def test_the_cache_is_the_collectors_rows_in_a_torchrl_storage(dataset, tmp_path):
+    """Every row is what CandidateCollector yields for the anchor vocabulary, and its labels are
+    the scorer's, bit for bit, scored in the same batches (the build's shards); the folder is a
+    torchrl storage dump, and a replay buffer sampling it in place gives the scorer's labels."""
+    from tensordict import TensorDict
+    from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
+    from torchrl.data.replay_buffers import RandomSampler
+
+    from idol_rl.collectors import AnchorVocabularyPolicy, CandidateCollector, make_replay_buffer, nearest_candidate
+    from idol_rl.collectors.metric_cache import ROWS, metric_cache_storage
+    from idol_rl.data.dataset import load_scenes
+
+    ds, anchors = dataset
+    out = build_metric_cache(ds, anchors, version="v2", batch_size=2, out=tmp_path / "c")
+    rows = load_metric_cache(out, verify=True)
+    scenes, vocabulary = load_scenes(ds), torch.load(anchors, weights_only=True)  # [5], [6, 8, 3]
+    scorer = PDMScorer("v2")
+    metrics = [*scorer.metric_keys, "score", "progress"]
+    want = {("scene_index",): (torch.int64, (5,)), ("expert", "trajectory"): (torch.float32, (5, 8, 3)),
+            ("plan", "future_index"): (torch.int64, (5,)), ("candidates", "trajectory"): (torch.float32, (5, 6, 8, 3)),
+            ("candidates", "label_valid"): (torch.bool, (5, 6)), **{("candidates", m): (torch.float32, (5, 6)) for m in metrics}}
+    got = {(k,) if isinstance(k, str) else k: (v.dtype, tuple(v.shape)) for k, v in rows.items(True, True)}
+    assert got == want
+    # the labels: the scorer called directly on the batches of the build, bit for bit
+    for idx in batches(5, 2):
+        direct = scorer(scenes[idx].to_tensordict(), vocabulary[None].expand(len(idx), -1, -1, -1))
+        for m in metrics:
+            assert torch.equal(rows["candidates", m][idx], direct["epdms" if m == "score" else m]), m
+    assert torch.equal(rows["scene_index"], torch.arange(5))
+    assert torch.equal(rows["expert", "trajectory"], scenes["expert", "trajectory"])
+    assert torch.equal(rows["candidates", "trajectory"], vocabulary[None].expand(5, -1, -1, -1))
+    assert torch.equal(rows["plan", "future_index"], nearest_candidate(scenes["expert", "trajectory"], vocabulary))
+    assert bool(rows["candidates", "label_valid"].all())
+    # ... and every entry is the collector's, run over the dataset in order
+    collector = CandidateCollector(scenes, AnchorVocabularyPolicy(vocabulary), scorer, batch_size=2, shuffle=False,
+                                   total_scenes=5, extra_labels=("progress",))
+    collected = torch.cat(list(collector))
+    assert set(collected.keys(True, True)) == set(rows.keys(True, True))
+    for key in collected.keys(True, True):
+        assert torch.equal(collected[key], rows[key]), key
+    # a torchrl storage on disk: torchrl's own loader reads the same rows
+    assert json.loads((out / ROWS / "storage_metadata.json").read_text())["len"] == 5
+    storage = LazyMemmapStorage(5)
+    storage.loads(out / ROWS)
+    assert (storage.get(slice(None)) == rows).all()
+    # a replay buffer over the cache's storage samples the scorer's labels of the sampled scenes
+    in_place = metric_cache_storage(out)
+    assert isinstance(in_place, TensorStorage) and len(in_place) == 5
+    torch.manual_seed(0)
+    rb = TensorDictReplayBuffer(storage=in_place, sampler=RandomSampler(), batch_size=16)
+    sample = rb.sample()
+    assert torch.equal(sample["index"], sample["scene_index"]) and len(set(sample["scene_index"].tolist())) > 1
+    # and so does the pretraining buffer extended with the rows (a copy in its own memmap storage)
+    buffer = make_replay_buffer({"storage": "memmap", "capacity": 5, "sampler": "uniform", "alpha": 0.6, "beta": 0.4,
+                                 "batch_size": 16, "dir": None}, run_dir=tmp_path / "run")
+    buffer.extend(rows)
+    for batch in (sample, buffer.sample()):
+        idx = batch["scene_index"]
+        direct = scorer(scenes[idx].to_tensordict(), vocabulary[None].expand(len(idx), -1, -1, -1))
+        for m in scorer.metric_keys:
+            torch.testing.assert_close(batch["candidates", m], direct[m], rtol=0, atol=1e-6)
+        assert torch.equal(batch["candidates", "score"], rows["candidates", "score"][idx])
+    # the rows are mapped copy-on-write: an in-place edit never reaches the cache
+    rows["candidates", "score"][0, 0] = 42.0
+    assert float(load_metric_cache(out, verify=True)["candidates", "score"][0, 0]) != 42.0
+    assert isinstance(TensorDict.load_memmap(out / ROWS), TensorDict)
+
+
+def test_a_cache_of_the_older_format_is_refused_naming_it_and_replaced_by_a_rebuild(dataset, tmp_path):
+    """A format-2 cache (labels.npy [N, K, M]) is not read: the load names its folder and says to
+    rebuild; overwrite=true replaces it; rows that do not fit meta.json are refused by key."""
+    from idol_rl.collectors.metric_cache import cache_outdated
+
+    ds, anchors = dataset
+    out = tmp_path / "old"
+    out.mkdir()
+    np.save(out / "labels.npy", np.zeros((5, 6, 8), np.float32))
+    np.save(out / "done.npy", np.ones(5, np.uint8))
+    from idol_rl.data.dataset import write_manifest
+
+    write_manifest(out, {"format_version": 2, "version": "v1", "rules": 1, "num_scenes": 5, "num_anchors": 6}, ["labels.npy", "done.npy"],
+                   name="meta.json")
+    assert cache_outdated(out) == "is of format 2, this idol-rl reads format 3"
+    with pytest.raises(MetricCacheError, match=rf"format_version 2, this idol-rl reads 3; '{out}' is a metric cache of an older "
+                                               r"idol-rl .* rebuild it \(`idol-rl cache ... overwrite=true`\)"):
+        load_metric_cache(out)
+    with pytest.raises(FileExistsError, match="overwrite=true"):
+        build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out)
+    build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out, overwrite=True)
+    assert cache_outdated(out) is None and sorted(p.name for p in out.iterdir()) == ["meta.json", "rows"]
+    assert load_metric_cache(out)["candidates", "score"].shape == (5, 6)
+    meta = json.loads((out / "meta.json").read_text())
+    (out / "meta.json").write_text(json.dumps({**meta, "num_anchors": 7}))
+    with pytest.raises(MetricCacheError, match=r"\('candidates', 'trajectory'\) is torch.float32 \[5, 6, 8, 3\], expected "
+                                               r"torch.float32 \[5, 7, 8, 3\]"):
+        load_metric_cache(out)
 
 
 def test_cli_cache(dataset, capsys):
@@ -99,7 +203,7 @@ def test_cache_of_other_scorer_rules_is_refused_until_rebuilt(dataset, tmp_path)
     recorded) are not read as today's: the load names both revisions; a rebuild replaces them."""
     import json
 
-    from idol_rl.sim.cache import META, cache_rules
+    from idol_rl.collectors.metric_cache import META, cache_rules
     from idol_rl.sim.scorer import SCORER_RULES
 
     ds, anchors = dataset
@@ -117,8 +221,7 @@ def test_cache_of_other_scorer_rules_is_refused_until_rebuilt(dataset, tmp_path)
 
 
 def test_cache_records_the_traffic_and_refuses_the_other(tmp_path):
-    from idol_rl.data.dataset import save_scenes
-    from idol_rl.sim.cache import (
+    from idol_rl.collectors.metric_cache import (
         META,
         MetricCacheError,
         build_metric_cache,
@@ -126,6 +229,7 @@ def test_cache_records_the_traffic_and_refuses_the_other(tmp_path):
         default_cache_dir,
         load_metric_cache,
     )
+    from idol_rl.data.dataset import save_scenes
 
     scenes = traffic_scenes()
     save_scenes(scenes, tmp_path / "ds", {"world": "test", "split": "train"})
@@ -154,8 +258,8 @@ def test_cache_records_the_traffic_and_refuses_the_other(tmp_path):
 
 def test_cli_cache_traffic(tmp_path, capsys):
     from idol_rl.cli import main
+    from idol_rl.collectors.metric_cache import cache_traffic, default_cache_dir
     from idol_rl.data.dataset import save_scenes
-    from idol_rl.sim.cache import cache_traffic, default_cache_dir
 
     save_scenes(traffic_scenes(), tmp_path / "ds", {"world": "test", "split": "train"})
     torch.save(traffic_candidates()[0], tmp_path / "anchors.pt")
