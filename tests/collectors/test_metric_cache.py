@@ -189,6 +189,27 @@ def test_a_cache_of_the_older_format_is_refused_naming_it_and_replaced_by_a_rebu
         load_metric_cache(out)
 
 
+class NaNScorer(PDMScorer):
+    """Scores scene ``victim``'s NC as NaN."""
+
+    def __init__(self, *a, victim: int, **kw):
+        super().__init__(*a, **kw)
+        self.victim = victim
+
+    def __call__(self, scenes, trajectories, **kw):
+        out = super().__call__(scenes, trajectories, **kw)
+        hit = scenes["meta", "scene_id"] == self.victim
+        out["nc"][hit] = float("nan")
+        return out
+
+
+def test_non_finite_labels_are_refused_naming_the_entry_and_scene(dataset, tmp_path):
+    ds, anchors = dataset
+    with pytest.raises(MetricCacheError, match=r"non-finite \('candidates', 'nc'\) for scenes \[3\]: refusing to cache them"):
+        build_metric_cache(ds, anchors, batch_size=2, out=tmp_path / "c", scorer=NaNScorer("v1", victim=3))
+    assert not (tmp_path / "c").exists()
+
+
 def test_cli_cache(dataset, capsys):
     ds, anchors = dataset
     assert main(["cache", f"dataset={ds}", f"anchors={anchors}", "version=v1", "batch_size=5", "progress=false"]) == 0
