@@ -34,9 +34,10 @@ logger: wandb                    # wandb (offline unless WANDB_MODE=online) | cs
 reward_candidates: anchor
 
 data:
-  train_scenes: 400              # scenes the collector drives: N = the first N of the pretraining world's train split (a superset of the
+  train_scenes: 800              # scenes the collector drives: N = the first N of the pretraining world's train split (a superset of the
                                  #   pretraining scenes when N >= theirs; generated with its features if missing; no metric cache needed);
-                                 #   null = the pretraining run's train split. Why 400: README "Reward fine-tuning" and docs/experiments.md
+                                 #   null = the pretraining run's train split. Why 800: the selection learns on scenes the reward heads
+                                 #   were not fitted on (on the 400 pretraining scenes alone it lowered test PDMS; docs/experiments.md)
 
 collector:
   workers: 1                     # collector processes (MultiCandidateCollector, batches sharded round-robin); 0: in the training process (1 is faster on 2 cores: docs/experiments.md)
@@ -46,7 +47,7 @@ collector:
     address: null                # null: start a local Ray with `workers` CPUs; auto: join the running cluster (`ray start --head`); or ray://HOST:10001
     max_retries: 3               # restarts of a collector actor that died (killed, out of memory), its batches redone; 0: an error naming the worker
   batch_size: 8                  # scenes per collection (x K candidates scored)
-  collect_every: 2               # training steps per collected batch
+  collect_every: 4               # training steps per collected batch (1000 steps: 2,000 scored rows, 2.5 visits of each of 800 scenes)
   update_every: 5                # training steps between weight pushes to the collector
   noise_std: 0.0                 # Gaussian perturbation of candidate poses (m, rad); > 0 needs loss.sim.match_atol null
   exploration:                   # G samples around each explored candidate, scored with the candidates (idol_rl/modules/exploration.py)
@@ -56,10 +57,10 @@ collector:
     degree: 2                    # the samples are smooth polynomial bends of this degree in time (0 at t = 0)
 
 train:
-  steps: 150
+  steps: 1000
   lr: 0.0                        # the trunk (everything but the two heads below); 0 freezes it
   offset_lr: 0.0                 # the offset head (planning.offset_head); 0 freezes it
-  selection_lr: 3.0e-3           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
+  selection_lr: 1.0e-3           # the selection head (modules/selection.py, zero output at step 0); 0 freezes it
   freeze_batchnorm: true         # BatchNorm in eval mode (running statistics frozen) while the rest trains
   reuse_frozen: true             # when only the selection head trains (lr and offset_lr 0): the planner's outputs upstream of it are
                                  #   computed once per collector scene and each step runs the selection head alone (FrozenUpstream in
@@ -72,6 +73,10 @@ train:
   grad_clip: 1.0
   log_every: 5
   checkpoint_every: 20
+
+buffer:
+  batch_size: 64                 # rows per step: the group-relative gradient of 8 rows was mostly noise (the head did not fit even its
+                                 #   own scenes: docs/experiments.md, "The selection on a fixed table"); configs/buffer/memmap.yaml has the rest
 
 eval:
   batch_size: 16
