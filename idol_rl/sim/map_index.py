@@ -221,16 +221,19 @@ class MapIndex:
         keep = fvalid
         e_feat = torch.cat([feat[keep], torch.zeros(1, _NF, dtype=dtype, device=device)])  # [E + 1, 11]
         pair_cell, pair_edge = self._cell_edge_pairs(e_feat[:-1], scene_of[keep])  # [N], [N]
+        pair_holds = self._rectangle_holds_cell(e_feat[:-1], scene_of[keep], pair_cell, pair_edge)  # [N]
         pad = lambda x, v: torch.cat([x[keep], torch.tensor([v], device=device)])  # noqa: E731
         lane_of_edge = pad(self_lane, num_lanes)
         # One layer per question, each listing only the edges that can answer it: the
-        # corners' drivability never tests the route corridor, and so on.
+        # corners' drivability never tests the route corridor, and so on. The layers asked
+        # only "covered by any edge?" answer the cells that one edge's rectangle holds
+        # without a test; the lane layer names every lane of a point, so it tests them all.
         edges = _EdgeTable(e_feat, lane_of_edge)
-        layer = lambda flag: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
-        self.drivable_layer = layer(fl_lane)  # LANE corridors (connectors alone are not drivable)
-        self.lane_layer = layer(fl_lanepoly)  # every lane polygon, for the multiple-lanes test
-        self.on_route_layer = layer(fl_onroute)
-        self.route_layer = layer(fl_route)  # the route centreline corridor (lane keeping)
+        layer = lambda flag, holds: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge], holds)  # noqa: E731
+        self.drivable_layer = layer(fl_lane, pair_holds)  # LANE corridors (connectors alone are not drivable)
+        self.lane_layer = layer(fl_lanepoly, None)  # every lane polygon, for the multiple-lanes test
+        self.on_route_layer = layer(fl_onroute, pair_holds)
+        self.route_layer = layer(fl_route, pair_holds)  # the route centreline corridor (lane keeping)
 
         # polygon edges
         p_keep = pe_valid
@@ -328,11 +331,7 @@ class MapIndex:
         dims = self.dims[scene[seg]]
         key = torch.unique((self.cell_offset[scene[seg]] + iy * dims[:, 0] + ix) * (n + 1) + seg)
         seg = key % (n + 1)
-        local = key // (n + 1) - self.cell_offset[scene[seg]]
-        dims = self.dims[scene[seg]]
-        ix, iy = local % dims[:, 0], local // dims[:, 0]
-        org = self.origin[scene[seg]]
-        centre = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + org
+        centre = self._cell_centre(key // (n + 1), scene[seg], self.dtype)
         f = feat[seg]
         rel = centre - f[:, [_AX, _AY]]
         along = (rel * f[:, [_UX, _UY]]).sum(-1)
@@ -344,6 +343,34 @@ class MapIndex:
         ok |= (f[:, _DISC_B] > 0) & (torch.linalg.vector_norm(end, dim=-1) <= rr)
         key = key[ok]  # sorted by (cell, edge) already
         return key // (n + 1), key % (n + 1)
+
+    def _cell_centre(self, cell: torch.Tensor, scene: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """Centres [N, 2] (in ``dtype``) of the grid cells ``cell`` [N] of scenes ``scene`` [N]."""
+        local = cell - self.cell_offset[scene]
+        dims = self.dims[scene]
+        ix, iy = local % dims[:, 0], local // dims[:, 0]
+        return torch.stack([ix, iy], -1).to(dtype) * self.cell + self.cell / 2 + self.origin[scene].to(dtype)
+
+    def _rectangle_holds_cell(self, feat: torch.Tensor, scene: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
+        """[N] bool per (cell, edge) pair: the edge's rectangle holds every point that
+        :meth:`query` assigns to the cell, with a margin far above float32 rounding, so that
+        :meth:`_Block.covered` answers True for the edge at any such point.
+
+        Why a margin: a point of the cell is tested in float32 (its cell found by a rounded
+        floor, then the rectangle test on rounded differences and products), which errs by
+        a few units in the last place of the coordinates (2e-7 relative); the margin, 0.1 mm
+        plus 1e-5 of the coordinates' size (1 cm at 1 km), is a hundredfold that. The test
+        runs in float64 on the edges' float32 features, the very numbers the query reads.
+        Over a square cell the along / across coordinates are extreme at its corners:
+        half the cell times (|u_x| + |u_y|) from their values at its centre."""
+        f = feat.index_select(0, edge).double()  # [N, 11]
+        centre = self._cell_centre(cell, scene.index_select(0, edge), torch.float64)
+        rel = centre - f[:, [_AX, _AY]]
+        along = rel[:, 0] * f[:, _UX] + rel[:, 1] * f[:, _UY]
+        perp = (rel[:, 0] * f[:, _UY] - rel[:, 1] * f[:, _UX]).abs()
+        reach = self.cell / 2 * (f[:, _UX].abs() + f[:, _UY].abs())
+        margin = 1e-4 + 1e-5 * (centre.abs().sum(-1) + f[:, _AX].abs() + f[:, _AY].abs() + f[:, _LEN])
+        return (f[:, _LEN] > 0) & (along - reach >= margin) & (along + reach <= f[:, _LEN] - margin) & (perp + reach <= f[:, _R] - margin)
 
     def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded lists of the edges (rows of ``feat``) whose covered region can reach a
@@ -460,10 +487,21 @@ class _Layer:
 
     Most cells of a merged straight road list two or three edges while curve and junction
     cells list dozens, so cells are grouped by how many edges they list (tiers of width 2,
-    4, 8, ...) and a point is tested against its cell's row in its tier only."""
+    4, 8, ...) and a point is tested against its cell's row in its tier only.
 
-    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
+    With ``holds`` ([N] per pair: the edge's rectangle holds the whole cell,
+    :meth:`MapIndex._rectangle_holds_cell`) the cells some listed edge holds are ``full``:
+    :meth:`covered_any` answers True there without a test (most points of a lane's interior)
+    and they get no row. A layer built so cannot answer :meth:`covered_lanes`."""
+
+    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor,
+                 holds: torch.Tensor | None = None):
         device = edges.lane.device
+        self.full = torch.zeros(num_cells + 1, dtype=torch.bool, device=device)  # the sentinel cell is never full
+        if holds is not None:
+            self.full[cell[use & holds]] = True
+            use = use & ~self.full[cell]
+        self.answers_full = holds is not None
         cell, edge = cell[use], edge[use]  # sorted by (cell, edge)
         pad_edge = edges.lane.shape[0] - 1
         self.tier = torch.full((num_cells + 1,), -1, dtype=torch.long, device=device)  # the sentinel cell stays empty
@@ -501,13 +539,15 @@ class _Layer:
 
     def covered_any(self, points: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
         """[Q] bool: covered by some edge of the layer."""
-        out = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        out = self.full.index_select(0, cell)
         for sel, _, _, covered in self._visit(points, cell):
             out[sel] = covered.any(-1)
         return out
 
     def covered_lanes(self, points: torch.Tensor, cell: torch.Tensor, num_lanes: int) -> torch.Tensor:
         """[Q, L + 1] bool: covered by lane l (the last column collects padding)."""
+        if self.answers_full:
+            raise RuntimeError("a layer that answers full cells without a test lists no edges there: it cannot name lanes")
         out = torch.zeros(points.shape[0], num_lanes + 1, dtype=torch.bool, device=points.device)
         for sel, block, row, covered in self._visit(points, cell):
             # uint8: scatter reductions on bool tensors are not available on every device

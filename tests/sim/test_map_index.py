@@ -92,3 +92,25 @@ def test_points_outside_the_region_are_refused(family_scenes):
     index.query(torch.tensor([[9.0, -9.0]]), torch.tensor([0]))
     with pytest.raises(ValueError, match=r"outside the index region.*scene 3"):
         index.query(torch.tensor([[0.0, 0.0], [10.5, 0.0]]), torch.tensor([0, 3]))
+
+
+def test_cells_a_rectangle_holds_answer_as_the_edge_tests(family_scenes, monkeypatch):
+    """The drivable / on-route / route layers answer the cells one edge's rectangle holds
+    without testing (MapIndex._rectangle_holds_cell); at points next to the corridors' edges
+    and anywhere in the region the answers equal those of the edge tests, bit for bit."""
+    b = family_scenes.batch_size[0]
+    region = (torch.full((b, 2), -81.0), torch.full((b, 2), 81.0))
+    points, scene = _boundary_points(family_scenes, 60_000, seed=1)
+    g = torch.Generator().manual_seed(2)
+    spread = torch.rand(60_000, 2, generator=g) * 160 - 80
+    points, scene = torch.cat([points, spread]), torch.cat([scene, torch.randint(0, b, (60_000,), generator=g)])
+    fast = MapIndex(family_scenes, region=region)
+    assert float(fast.drivable_layer.full[fast._cell_of(points, scene)[0]].float().mean()) > 0.05  # not a vacuous test
+    monkeypatch.setattr(MapIndex, "_rectangle_holds_cell", lambda self, feat, scene, cell, edge: torch.zeros_like(cell, dtype=torch.bool))
+    tested = MapIndex(family_scenes, region=region)
+    assert not tested.drivable_layer.full.any()
+    a, f = tested.query(points, scene, route=True), fast.query(points, scene, route=True)
+    for name in ("drivable", "on_route", "near_route"):
+        assert torch.equal(getattr(a, name), getattr(f, name)), name
+    with pytest.raises(RuntimeError, match="cannot name lanes"):
+        fast.drivable_layer.covered_lanes(points, fast._cell_of(points, scene)[0], fast.num_lanes)
