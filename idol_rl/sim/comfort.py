@@ -68,17 +68,28 @@ def comfort_v1(states: torch.Tensor) -> torch.Tensor:
     return _within_bounds(lon, lat, jerk, lon_jerk, yaw_acc, yaw_rate)
 
 
-def history_comfort(states: torch.Tensor) -> torch.Tensor:
+def history_comfort(states: torch.Tensor, past: torch.Tensor | None = None) -> torch.Tensor:
     """NAVSIM v2 HC of the logged past + simulated states [..., 55, 11] -> bool [...].
+
+    ``past`` (optional, [..., S, 11], broadcast over the leading dimensions of ``states``) is
+    prepended to ``states``: HC then reads the 55 samples of the past [..., 14, 11] followed
+    by the 41 simulated states. Only the five fields HC reads are joined (a join of all 11
+    fields of every proposal would copy twice as much; the series are the same).
 
     Longitudinal acceleration is shifted to the box centre as nuPlan does
     (``a_x + d (w^2 + alpha)``, d = rear axle -> centre); the jerk magnitude uses the
     rear-axle accelerations.
     """
-    ax, ay = states[..., StateIndex.ACCELERATION_X], states[..., StateIndex.ACCELERATION_Y]
-    w, alpha = states[..., StateIndex.YAW_RATE], states[..., StateIndex.YAW_ACCELERATION]
+
+    def series(i: int) -> torch.Tensor:
+        if past is None:
+            return states[..., i]
+        return torch.cat([past[..., i].expand(*states.shape[:-2], -1), states[..., i]], -1)
+
+    ax, ay = series(StateIndex.ACCELERATION_X), series(StateIndex.ACCELERATION_Y)
+    w, alpha = series(StateIndex.YAW_RATE), series(StateIndex.YAW_ACCELERATION)
     ax_c = ax + EGO_REAR_AXLE_TO_CENTER * (w * w + alpha)
-    heading = phase_unwrap(states[..., StateIndex.HEADING])
+    heading = phase_unwrap(series(StateIndex.HEADING))
     lon = _sg(ax_c, 8, 2)
     lat = _sg(ay, 8, 2)
     jerk = _sg(_sg(torch.hypot(ax, ay), 8, 2), 15, 2, 1)

@@ -574,9 +574,8 @@ def lane_keeping(geo: EgoGeometry) -> torch.Tensor:
 def history_comfort(scenes: TensorDictBase, states: torch.Tensor) -> torch.Tensor:
     """HC [B, P] (bool, v2): comfort of the human's past (:func:`past_states`) followed by the
     simulated states [B, P, 41, 11] (:func:`idol_rl.sim.comfort.history_comfort`)."""
-    b, p = states.shape[:2]
-    past = past_states(scenes, states.dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11] (NAVSIM's interpolated 2 Hz past)
-    return comfort.history_comfort(torch.cat([past, states], dim=2))
+    past = past_states(scenes, states.dtype)[:, None]  # [B, 1, 14, 11] (NAVSIM's interpolated 2 Hz past)
+    return comfort.history_comfort(states, past)
 
 
 def extended_comfort(states: torch.Tensor, previous_states: torch.Tensor) -> torch.Tensor:
