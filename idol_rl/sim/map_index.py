@@ -424,9 +424,10 @@ class MapIndex:
 
         ``drivable`` and ``intersection`` are always answered; ``lanes`` adds the per-lane
         membership and ``route`` the route relations (``on_route``, ``near_route``; False
-        otherwise). Without ``corridors`` only the polygon answers (``intersection``, the
-        area part of ``drivable``) are computed. With a ``region``, every point must lie in
-        its scene's box."""
+        otherwise). Without ``corridors`` the lane corridors are not tested for
+        ``drivable``, which then holds the area polygons' part only (the polygon answers and,
+        with ``route``, the route relations are still computed). With a ``region``, every
+        point must lie in its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
             if scene is None:  # per scene, the points' bounding box (a NaN propagates into it and fails)

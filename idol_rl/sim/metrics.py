@@ -213,8 +213,8 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
         speed=torch.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y]),
         non_drivable=qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4,
     )
-    if version == "v2":  # DDC and LK need the centre's route relations
-        qp = index.query(centre.reshape(b, -1, 2), None, route=True)
+    if version == "v2":  # DDC and LK need the centre's route relations (not its drivability)
+        qp = index.query(centre.reshape(b, -1, 2), None, route=True, corridors=False)
         geo.on_route = qp.on_route.reshape(b, p, t_len)
         geo.near_route = qp.near_route.reshape(b, p, t_len)
         geo.centre_in_intersection = qp.intersection.reshape(b, p, t_len)
