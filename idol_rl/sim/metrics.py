@@ -373,7 +373,11 @@ def object_pairs(
     ttc_pairs = []
     for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
         shift = geo.centre[:, :, :n_ttc] + direction * (geo.speed[:, :, :n_ttc, None] * (k * 0.1))
-        ttc_pairs.append((k, shift, candidate_pairs(shift, k, n_ttc)))
+        if k == 0:  # unmoved boxes against the objects of their own step: NC's pairs of TTC's steps, in the same order
+            pairs_k = tuple(x[nc_pairs[2] < n_ttc] for x in nc_pairs)
+        else:
+            pairs_k = candidate_pairs(shift, k, n_ttc)
+        ttc_pairs.append((k, shift, pairs_k))
     # The lane / intersection flags at every ego step some pair needs, looked up once.
     needed = torch.unique(torch.cat([geo.step_index(*nc_pairs[:3])] + [geo.step_index(*pairs[:3]) for _, _, pairs in ttc_pairs]))
     multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
