@@ -344,13 +344,6 @@ class MapIndex:
         key = key[ok]  # sorted by (cell, edge) already
         return key // (n + 1), key % (n + 1)
 
-    def _cell_centre(self, cell: torch.Tensor, scene: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
-        """Centres [N, 2] (in ``dtype``) of the grid cells ``cell`` [N] of scenes ``scene`` [N]."""
-        local = cell - self.cell_offset[scene]
-        dims = self.dims[scene]
-        ix, iy = local % dims[:, 0], local // dims[:, 0]
-        return torch.stack([ix, iy], -1).to(dtype) * self.cell + self.cell / 2 + self.origin[scene].to(dtype)
-
     def _rectangle_holds_cell(self, feat: torch.Tensor, scene: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
         """[N] bool per (cell, edge) pair: the edge's rectangle holds every point that
         :meth:`query` assigns to the cell, with a margin far above float32 rounding, so that
@@ -390,10 +383,11 @@ class MapIndex:
         table[row, rank] = seg
         return row_of, table
 
-    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cells [Q] and integer cell coordinates [Q, 2] of points [Q, 2] of scenes ``scene``
-        [Q], or of points [B, N, 2] grouped by scene (``scene`` None; Q = B x N): per-scene
-        values broadcast then instead of being copied per point."""
+    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
+        """Cells [Q] of points [Q, 2] of scenes ``scene`` [Q], or of points [B, N, 2] grouped
+        by scene (``scene`` None; Q = B x N): per-scene values broadcast then instead of being
+        copied per point. Points outside the grid (NaN and infinite coordinates too) get the
+        empty sentinel cell."""
         if scene is None:
             origin, dims, offset = self.origin[:, None], self.dims[:, None], self.cell_offset[:, None]
         else:
@@ -401,17 +395,33 @@ class MapIndex:
         idx = torch.floor((points - origin) / self.cell)
         # x and y apart (reductions over a dimension of 2 cost more than the tests); a point
         # with a NaN or infinite coordinate fails one of the range tests.
+        ix, iy = idx[..., 0], idx[..., 1]
         grid = dims.to(idx.dtype)
-        inside = (idx[..., 0] >= 0) & (idx[..., 1] >= 0) & (idx[..., 0] < grid[..., 0]) & (idx[..., 1] < grid[..., 1])
-        idx = torch.where(inside[..., None], idx, torch.zeros_like(idx)).long()
-        cell = offset + idx[..., 1] * dims[..., 0] + idx[..., 0]
-        cell = torch.where(inside, cell, torch.full_like(cell, self.num_cells))
-        return cell.reshape(-1), idx.reshape(-1, 2)
+        inside = (ix >= 0) & (iy >= 0) & (ix < grid[..., 0]) & (iy < grid[..., 1])
+        # The cell id in floating point, exact for integers up to 2 / eps (2^24 in float32;
+        # float64 beyond), converted once: int64 arithmetic would first convert both
+        # coordinates and then move twice the bytes per point.
+        exact = idx.dtype if self.num_cells < 2.0 / torch.finfo(idx.dtype).eps else torch.float64
+        ix, iy, grid = ix.to(exact), iy.to(exact), grid.to(exact)
+        cell = torch.where(inside, iy * grid[..., 0] + ix + offset.to(exact), torch.full_like(ix, self.num_cells))
+        return cell.long().reshape(-1)
 
-    def _cell_reference(self, idx: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        """Polygon reference points [Q, 2] of the cells at integer coordinates ``idx`` [Q, 2]
-        of scenes ``scene`` [Q] (see ``REF_POINT``)."""
+    def _cell_coords(self, cell: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Integer coordinates [N, 2] (column, row) of the grid cells ``cell`` [N] of scenes
+        ``scene`` [N]."""
+        local = cell - self.cell_offset[scene]
+        nx = self.dims[scene, 0]
+        return torch.stack([local % nx, local // nx], -1)
+
+    def _cell_centre(self, cell: torch.Tensor, scene: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """Centres [N, 2] (in ``dtype``) of the grid cells ``cell`` [N] of scenes ``scene`` [N]."""
+        return self._cell_coords(cell, scene).to(dtype) * self.cell + self.cell / 2 + self.origin[scene].to(dtype)
+
+    def _cell_reference(self, cell: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Polygon reference points [Q, 2] of the grid cells ``cell`` [Q] of scenes ``scene``
+        [Q] (see ``REF_POINT``)."""
         origin = self.origin.index_select(0, scene)
+        idx = self._cell_coords(cell, scene)
         return origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
 
     # ------------------------------------------------------------------------------
@@ -432,7 +442,8 @@ class MapIndex:
         if self.region is not None and points.numel():
             if scene is None:  # per scene, the points' bounding box (a NaN propagates into it and fails)
                 lo, hi = self.region[0][:, None], self.region[1][:, None]
-                fits = bool(((points.amin(1, keepdim=True) >= lo) & (points.amax(1, keepdim=True) <= hi)).all())
+                p_lo, p_hi = torch.aminmax(points, dim=1, keepdim=True)  # one pass (amin and amax: two slower ones)
+                fits = bool(((p_lo >= lo) & (p_hi <= hi)).all())
             else:
                 lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
                 fits = bool(((points >= lo) & (points <= hi)).all())
@@ -446,7 +457,7 @@ class MapIndex:
                     f"first {points[first].tolist()} of scene {where} (region {lo[first].tolist()} .. {hi[first].tolist()})"
                 )
         per_scene = None if scene is not None else points.shape[1]
-        cell, cell_idx = self._cell_of(points, scene)  # [Q], [Q, 2]
+        cell = self._cell_of(points, scene)  # [Q]
         points = points.reshape(-1, 2)
         # corridors
         q = points.shape[0]
@@ -469,14 +480,15 @@ class MapIndex:
             edgy = (prow != self.pedge_cells.shape[0] - 1).nonzero()[:, 0]  # points whose cell an edge crosses
             if edgy.numel():
                 scene_e = edgy // per_scene if scene is None else scene.index_select(0, edgy)
-                cell_ref = self._cell_reference(cell_idx.index_select(0, edgy), scene_e)  # [q', 2]
+                cell_e = cell.index_select(0, edgy)
+                cell_ref = self._cell_reference(cell_e, scene_e)  # [q', 2]
                 points_e = points.index_select(0, edgy)
                 pe = self.pedge_cells.index_select(0, prow.index_select(0, edgy))  # [q', W2]
                 s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [q', W2, 2]
                 flip = _crosses(cell_ref[:, None, :], points_e[:, None, :], s0, s1) & self.pedge_real[pe]
                 parity = torch.zeros(edgy.numel(), self.num_polygons, dtype=torch.long, device=self.device)
                 parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-                in_poly = (self.cell_in_poly[cell.index_select(0, edgy)] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
+                in_poly = (self.cell_in_poly[cell_e] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
                 in_area[edgy] = in_poly.any(-1)
                 intersection[edgy] = (in_poly & self.poly_intersection[scene_e]).any(-1)
             drivable = drivable | in_area

@@ -105,7 +105,7 @@ def test_cells_a_rectangle_holds_answer_as_the_edge_tests(family_scenes, monkeyp
     spread = torch.rand(60_000, 2, generator=g) * 160 - 80
     points, scene = torch.cat([points, spread]), torch.cat([scene, torch.randint(0, b, (60_000,), generator=g)])
     fast = MapIndex(family_scenes, region=region)
-    assert float(fast.drivable_layer.full[fast._cell_of(points, scene)[0]].float().mean()) > 0.05  # not a vacuous test
+    assert float(fast.drivable_layer.full[fast._cell_of(points, scene)].float().mean()) > 0.05  # not a vacuous test
     monkeypatch.setattr(MapIndex, "_rectangle_holds_cell", lambda self, feat, scene, cell, edge: torch.zeros_like(cell, dtype=torch.bool))
     tested = MapIndex(family_scenes, region=region)
     assert not tested.drivable_layer.full.any()
@@ -113,4 +113,4 @@ def test_cells_a_rectangle_holds_answer_as_the_edge_tests(family_scenes, monkeyp
     for name in ("drivable", "on_route", "near_route"):
         assert torch.equal(getattr(a, name), getattr(f, name)), name
     with pytest.raises(RuntimeError, match="cannot name lanes"):
-        fast.drivable_layer.covered_lanes(points, fast._cell_of(points, scene)[0], fast.num_lanes)
+        fast.drivable_layer.covered_lanes(points, fast._cell_of(points, scene), fast.num_lanes)
