@@ -80,9 +80,10 @@ def query_region(states: torch.Tensor, margin: float = 0.5) -> tuple[torch.Tenso
     """Per-scene box (lo [B, 2], hi [B, 2]) holding every map query :func:`measure` makes
     for states [B, P, T, 11]: corners, centre and rear axle all lie within the ego box's
     circumscribed circle around its centre."""
-    centre = box_centre(states.float()).flatten(1, 2)  # [B, P x T, 2]
+    centre = box_centre(states[..., :3].float()).flatten(1, 2)  # [B, P x T, 2] (x, y, heading converted, not all 11 fields)
     reach = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) + margin
-    return centre.amin(1) - reach, centre.amax(1) + reach
+    lo, hi = torch.aminmax(centre, dim=1)  # one pass
+    return lo - reach, hi + reach
 
 
 def route_polyline(scenes: TensorDictBase, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
@@ -199,7 +200,7 @@ class EgoGeometry:
 def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeometry:
     """:class:`EgoGeometry` of states [B, P, T, 11] (v2: with the centre's route relations)."""
     b, p, t_len, _ = states.shape
-    states = states.float()
+    states = states[..., : StateIndex.VELOCITY_Y + 1].float()  # the fields read here: pose and velocity
     centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
     # DAC needs every corner's drivability; the lane and intersection flags matter only at
     # the steps where NC or TTC meets an object, so they are looked up there (area_flags).
