@@ -221,16 +221,19 @@ class MapIndex:
         keep = fvalid
         e_feat = torch.cat([feat[keep], torch.zeros(1, _NF, dtype=dtype, device=device)])  # [E + 1, 11]
         pair_cell, pair_edge = self._cell_edge_pairs(e_feat[:-1], scene_of[keep])  # [N], [N]
+        pair_holds = self._rectangle_holds_cell(e_feat[:-1], scene_of[keep], pair_cell, pair_edge)  # [N]
         pad = lambda x, v: torch.cat([x[keep], torch.tensor([v], device=device)])  # noqa: E731
         lane_of_edge = pad(self_lane, num_lanes)
         # One layer per question, each listing only the edges that can answer it: the
-        # corners' drivability never tests the route corridor, and so on.
+        # corners' drivability never tests the route corridor, and so on. The layers asked
+        # only "covered by any edge?" answer the cells that one edge's rectangle holds
+        # without a test; the lane layer names every lane of a point, so it tests them all.
         edges = _EdgeTable(e_feat, lane_of_edge)
-        layer = lambda flag: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge])  # noqa: E731
-        self.drivable_layer = layer(fl_lane)  # LANE corridors (connectors alone are not drivable)
-        self.lane_layer = layer(fl_lanepoly)  # every lane polygon, for the multiple-lanes test
-        self.on_route_layer = layer(fl_onroute)
-        self.route_layer = layer(fl_route)  # the route centreline corridor (lane keeping)
+        layer = lambda flag, holds: _Layer(self.num_cells, edges, pair_cell, pair_edge, flag[keep][pair_edge], holds)  # noqa: E731
+        self.drivable_layer = layer(fl_lane, pair_holds)  # LANE corridors (connectors alone are not drivable)
+        self.lane_layer = layer(fl_lanepoly, None)  # every lane polygon, for the multiple-lanes test
+        self.on_route_layer = layer(fl_onroute, pair_holds)
+        self.route_layer = layer(fl_route, pair_holds)  # the route centreline corridor (lane keeping)
 
         # polygon edges
         p_keep = pe_valid
@@ -328,11 +331,7 @@ class MapIndex:
         dims = self.dims[scene[seg]]
         key = torch.unique((self.cell_offset[scene[seg]] + iy * dims[:, 0] + ix) * (n + 1) + seg)
         seg = key % (n + 1)
-        local = key // (n + 1) - self.cell_offset[scene[seg]]
-        dims = self.dims[scene[seg]]
-        ix, iy = local % dims[:, 0], local // dims[:, 0]
-        org = self.origin[scene[seg]]
-        centre = torch.stack([ix, iy], -1).to(self.dtype) * self.cell + self.cell / 2 + org
+        centre = self._cell_centre(key // (n + 1), scene[seg], self.dtype)
         f = feat[seg]
         rel = centre - f[:, [_AX, _AY]]
         along = (rel * f[:, [_UX, _UY]]).sum(-1)
@@ -344,6 +343,27 @@ class MapIndex:
         ok |= (f[:, _DISC_B] > 0) & (torch.linalg.vector_norm(end, dim=-1) <= rr)
         key = key[ok]  # sorted by (cell, edge) already
         return key // (n + 1), key % (n + 1)
+
+    def _rectangle_holds_cell(self, feat: torch.Tensor, scene: torch.Tensor, cell: torch.Tensor, edge: torch.Tensor) -> torch.Tensor:
+        """[N] bool per (cell, edge) pair: the edge's rectangle holds every point that
+        :meth:`query` assigns to the cell, with a margin far above float32 rounding, so that
+        :meth:`_Block.covered` answers True for the edge at any such point.
+
+        Why a margin: a point of the cell is tested in float32 (its cell found by a rounded
+        floor, then the rectangle test on rounded differences and products), which errs by
+        a few units in the last place of the coordinates (2e-7 relative); the margin, 0.1 mm
+        plus 1e-5 of the coordinates' size (1 cm at 1 km), is a hundredfold that. The test
+        runs in float64 on the edges' float32 features, the very numbers the query reads.
+        Over a square cell the along / across coordinates are extreme at its corners:
+        half the cell times (|u_x| + |u_y|) from their values at its centre."""
+        f = feat.index_select(0, edge).double()  # [N, 11]
+        centre = self._cell_centre(cell, scene.index_select(0, edge), torch.float64)
+        rel = centre - f[:, [_AX, _AY]]
+        along = rel[:, 0] * f[:, _UX] + rel[:, 1] * f[:, _UY]
+        perp = (rel[:, 0] * f[:, _UY] - rel[:, 1] * f[:, _UX]).abs()
+        reach = self.cell / 2 * (f[:, _UX].abs() + f[:, _UY].abs())
+        margin = 1e-4 + 1e-5 * (centre.abs().sum(-1) + f[:, _AX].abs() + f[:, _AY].abs() + f[:, _LEN])
+        return (f[:, _LEN] > 0) & (along - reach >= margin) & (along + reach <= f[:, _LEN] - margin) & (perp + reach <= f[:, _R] - margin)
 
     def _cells_near_edges(self, feat: torch.Tensor, scene: torch.Tensor, pad_value: int) -> tuple[torch.Tensor, torch.Tensor]:
         """Padded lists of the edges (rows of ``feat``) whose covered region can reach a
@@ -363,10 +383,11 @@ class MapIndex:
         table[row, rank] = seg
         return row_of, table
 
-    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Cells [Q] and integer cell coordinates [Q, 2] of points [Q, 2] of scenes ``scene``
-        [Q], or of points [B, N, 2] grouped by scene (``scene`` None; Q = B x N): per-scene
-        values broadcast then instead of being copied per point."""
+    def _cell_of(self, points: torch.Tensor, scene: torch.Tensor | None) -> torch.Tensor:
+        """Cells [Q] of points [Q, 2] of scenes ``scene`` [Q], or of points [B, N, 2] grouped
+        by scene (``scene`` None; Q = B x N): per-scene values broadcast then instead of being
+        copied per point. Points outside the grid (NaN and infinite coordinates too) get the
+        empty sentinel cell."""
         if scene is None:
             origin, dims, offset = self.origin[:, None], self.dims[:, None], self.cell_offset[:, None]
         else:
@@ -374,17 +395,33 @@ class MapIndex:
         idx = torch.floor((points - origin) / self.cell)
         # x and y apart (reductions over a dimension of 2 cost more than the tests); a point
         # with a NaN or infinite coordinate fails one of the range tests.
+        ix, iy = idx[..., 0], idx[..., 1]
         grid = dims.to(idx.dtype)
-        inside = (idx[..., 0] >= 0) & (idx[..., 1] >= 0) & (idx[..., 0] < grid[..., 0]) & (idx[..., 1] < grid[..., 1])
-        idx = torch.where(inside[..., None], idx, torch.zeros_like(idx)).long()
-        cell = offset + idx[..., 1] * dims[..., 0] + idx[..., 0]
-        cell = torch.where(inside, cell, torch.full_like(cell, self.num_cells))
-        return cell.reshape(-1), idx.reshape(-1, 2)
+        inside = (ix >= 0) & (iy >= 0) & (ix < grid[..., 0]) & (iy < grid[..., 1])
+        # The cell id in floating point, exact for integers up to 2 / eps (2^24 in float32;
+        # float64 beyond), converted once: int64 arithmetic would first convert both
+        # coordinates and then move twice the bytes per point.
+        exact = idx.dtype if self.num_cells < 2.0 / torch.finfo(idx.dtype).eps else torch.float64
+        ix, iy, grid = ix.to(exact), iy.to(exact), grid.to(exact)
+        cell = torch.where(inside, iy * grid[..., 0] + ix + offset.to(exact), torch.full_like(ix, self.num_cells))
+        return cell.long().reshape(-1)
 
-    def _cell_reference(self, idx: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
-        """Polygon reference points [Q, 2] of the cells at integer coordinates ``idx`` [Q, 2]
-        of scenes ``scene`` [Q] (see ``REF_POINT``)."""
+    def _cell_coords(self, cell: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Integer coordinates [N, 2] (column, row) of the grid cells ``cell`` [N] of scenes
+        ``scene`` [N]."""
+        local = cell - self.cell_offset[scene]
+        nx = self.dims[scene, 0]
+        return torch.stack([local % nx, local // nx], -1)
+
+    def _cell_centre(self, cell: torch.Tensor, scene: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
+        """Centres [N, 2] (in ``dtype``) of the grid cells ``cell`` [N] of scenes ``scene`` [N]."""
+        return self._cell_coords(cell, scene).to(dtype) * self.cell + self.cell / 2 + self.origin[scene].to(dtype)
+
+    def _cell_reference(self, cell: torch.Tensor, scene: torch.Tensor) -> torch.Tensor:
+        """Polygon reference points [Q, 2] of the grid cells ``cell`` [Q] of scenes ``scene``
+        [Q] (see ``REF_POINT``)."""
         origin = self.origin.index_select(0, scene)
+        idx = self._cell_coords(cell, scene)
         return origin + (idx.to(self.dtype) + torch.tensor(REF_POINT, dtype=self.dtype, device=self.device)) * self.cell
 
     # ------------------------------------------------------------------------------
@@ -397,14 +434,16 @@ class MapIndex:
 
         ``drivable`` and ``intersection`` are always answered; ``lanes`` adds the per-lane
         membership and ``route`` the route relations (``on_route``, ``near_route``; False
-        otherwise). Without ``corridors`` only the polygon answers (``intersection``, the
-        area part of ``drivable``) are computed. With a ``region``, every point must lie in
-        its scene's box."""
+        otherwise). Without ``corridors`` the lane corridors are not tested for
+        ``drivable``, which then holds the area polygons' part only (the polygon answers and,
+        with ``route``, the route relations are still computed). With a ``region``, every
+        point must lie in its scene's box."""
         points = points.to(self.dtype)
         if self.region is not None and points.numel():
             if scene is None:  # per scene, the points' bounding box (a NaN propagates into it and fails)
                 lo, hi = self.region[0][:, None], self.region[1][:, None]
-                fits = bool(((points.amin(1, keepdim=True) >= lo) & (points.amax(1, keepdim=True) <= hi)).all())
+                p_lo, p_hi = torch.aminmax(points, dim=1, keepdim=True)  # one pass (amin and amax: two slower ones)
+                fits = bool(((p_lo >= lo) & (p_hi <= hi)).all())
             else:
                 lo, hi = self.region[0].index_select(0, scene), self.region[1].index_select(0, scene)
                 fits = bool(((points >= lo) & (points <= hi)).all())
@@ -418,7 +457,7 @@ class MapIndex:
                     f"first {points[first].tolist()} of scene {where} (region {lo[first].tolist()} .. {hi[first].tolist()})"
                 )
         per_scene = None if scene is not None else points.shape[1]
-        cell, cell_idx = self._cell_of(points, scene)  # [Q], [Q, 2]
+        cell = self._cell_of(points, scene)  # [Q]
         points = points.reshape(-1, 2)
         # corridors
         q = points.shape[0]
@@ -441,14 +480,15 @@ class MapIndex:
             edgy = (prow != self.pedge_cells.shape[0] - 1).nonzero()[:, 0]  # points whose cell an edge crosses
             if edgy.numel():
                 scene_e = edgy // per_scene if scene is None else scene.index_select(0, edgy)
-                cell_ref = self._cell_reference(cell_idx.index_select(0, edgy), scene_e)  # [q', 2]
+                cell_e = cell.index_select(0, edgy)
+                cell_ref = self._cell_reference(cell_e, scene_e)  # [q', 2]
                 points_e = points.index_select(0, edgy)
                 pe = self.pedge_cells.index_select(0, prow.index_select(0, edgy))  # [q', W2]
                 s0, s1 = self.pedge_start[pe], self.pedge_end[pe]  # [q', W2, 2]
                 flip = _crosses(cell_ref[:, None, :], points_e[:, None, :], s0, s1) & self.pedge_real[pe]
                 parity = torch.zeros(edgy.numel(), self.num_polygons, dtype=torch.long, device=self.device)
                 parity.scatter_add_(1, self.pedge_poly[pe], flip.long())
-                in_poly = (self.cell_in_poly[cell.index_select(0, edgy)] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
+                in_poly = (self.cell_in_poly[cell_e] ^ (parity % 2 == 1)) & self.poly_valid[scene_e]  # [q', G]
                 in_area[edgy] = in_poly.any(-1)
                 intersection[edgy] = (in_poly & self.poly_intersection[scene_e]).any(-1)
             drivable = drivable | in_area
@@ -460,10 +500,21 @@ class _Layer:
 
     Most cells of a merged straight road list two or three edges while curve and junction
     cells list dozens, so cells are grouped by how many edges they list (tiers of width 2,
-    4, 8, ...) and a point is tested against its cell's row in its tier only."""
+    4, 8, ...) and a point is tested against its cell's row in its tier only.
 
-    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor):
+    With ``holds`` ([N] per pair: the edge's rectangle holds the whole cell,
+    :meth:`MapIndex._rectangle_holds_cell`) the cells some listed edge holds are ``full``:
+    :meth:`covered_any` answers True there without a test (most points of a lane's interior)
+    and they get no row. A layer built so cannot answer :meth:`covered_lanes`."""
+
+    def __init__(self, num_cells: int, edges: _EdgeTable, cell: torch.Tensor, edge: torch.Tensor, use: torch.Tensor,
+                 holds: torch.Tensor | None = None):
         device = edges.lane.device
+        self.full = torch.zeros(num_cells + 1, dtype=torch.bool, device=device)  # the sentinel cell is never full
+        if holds is not None:
+            self.full[cell[use & holds]] = True
+            use = use & ~self.full[cell]
+        self.answers_full = holds is not None
         cell, edge = cell[use], edge[use]  # sorted by (cell, edge)
         pad_edge = edges.lane.shape[0] - 1
         self.tier = torch.full((num_cells + 1,), -1, dtype=torch.long, device=device)  # the sentinel cell stays empty
@@ -501,13 +552,15 @@ class _Layer:
 
     def covered_any(self, points: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
         """[Q] bool: covered by some edge of the layer."""
-        out = torch.zeros(points.shape[0], dtype=torch.bool, device=points.device)
+        out = self.full.index_select(0, cell)
         for sel, _, _, covered in self._visit(points, cell):
             out[sel] = covered.any(-1)
         return out
 
     def covered_lanes(self, points: torch.Tensor, cell: torch.Tensor, num_lanes: int) -> torch.Tensor:
         """[Q, L + 1] bool: covered by lane l (the last column collects padding)."""
+        if self.answers_full:
+            raise RuntimeError("a layer that answers full cells without a test lists no edges there: it cannot name lanes")
         out = torch.zeros(points.shape[0], num_lanes + 1, dtype=torch.bool, device=points.device)
         for sel, block, row, covered in self._visit(points, cell):
             # uint8: scatter reductions on bool tensors are not available on every device

@@ -80,9 +80,10 @@ def query_region(states: torch.Tensor, margin: float = 0.5) -> tuple[torch.Tenso
     """Per-scene box (lo [B, 2], hi [B, 2]) holding every map query :func:`measure` makes
     for states [B, P, T, 11]: corners, centre and rear axle all lie within the ego box's
     circumscribed circle around its centre."""
-    centre = box_centre(states.float()).flatten(1, 2)  # [B, P x T, 2]
+    centre = box_centre(states[..., :3].float()).flatten(1, 2)  # [B, P x T, 2] (x, y, heading converted, not all 11 fields)
     reach = math.hypot(EGO_LENGTH / 2, EGO_WIDTH / 2) + margin
-    return centre.amin(1) - reach, centre.amax(1) + reach
+    lo, hi = torch.aminmax(centre, dim=1)  # one pass
+    return lo - reach, hi + reach
 
 
 def route_polyline(scenes: TensorDictBase, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
@@ -199,7 +200,7 @@ class EgoGeometry:
 def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeometry:
     """:class:`EgoGeometry` of states [B, P, T, 11] (v2: with the centre's route relations)."""
     b, p, t_len, _ = states.shape
-    states = states.float()
+    states = states[..., : StateIndex.VELOCITY_Y + 1].float()  # the fields read here: pose and velocity
     centre, heading, corners = ego_boxes(states)  # [B, P, T, 2], [B, P, T], [B, P, T, 4, 2]
     # DAC needs every corner's drivability; the lane and intersection flags matter only at
     # the steps where NC or TTC meets an object, so they are looked up there (area_flags).
@@ -213,8 +214,8 @@ def ego_geometry(version: str, index: MapIndex, states: torch.Tensor) -> EgoGeom
         speed=torch.hypot(states[..., StateIndex.VELOCITY_X], states[..., StateIndex.VELOCITY_Y]),
         non_drivable=qc.drivable.reshape(b, p, t_len, 4).sum(-1) < 4,
     )
-    if version == "v2":  # DDC and LK need the centre's route relations
-        qp = index.query(centre.reshape(b, -1, 2), None, route=True)
+    if version == "v2":  # DDC and LK need the centre's route relations (not its drivability)
+        qp = index.query(centre.reshape(b, -1, 2), None, route=True, corridors=False)
         geo.on_route = qp.on_route.reshape(b, p, t_len)
         geo.near_route = qp.near_route.reshape(b, p, t_len)
         geo.centre_in_intersection = qp.intersection.reshape(b, p, t_len)
@@ -373,7 +374,11 @@ def object_pairs(
     ttc_pairs = []
     for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
         shift = geo.centre[:, :, :n_ttc] + direction * (geo.speed[:, :, :n_ttc, None] * (k * 0.1))
-        ttc_pairs.append((k, shift, candidate_pairs(shift, k, n_ttc)))
+        if k == 0:  # unmoved boxes against the objects of their own step: NC's pairs of TTC's steps, in the same order
+            pairs_k = tuple(x[nc_pairs[2] < n_ttc] for x in nc_pairs)
+        else:
+            pairs_k = candidate_pairs(shift, k, n_ttc)
+        ttc_pairs.append((k, shift, pairs_k))
     # The lane / intersection flags at every ego step some pair needs, looked up once.
     needed = torch.unique(torch.cat([geo.step_index(*nc_pairs[:3])] + [geo.step_index(*pairs[:3]) for _, _, pairs in ttc_pairs]))
     multiple_lanes = torch.zeros(b * p * t_len, dtype=torch.bool, device=device)
@@ -574,9 +579,8 @@ def lane_keeping(geo: EgoGeometry) -> torch.Tensor:
 def history_comfort(scenes: TensorDictBase, states: torch.Tensor) -> torch.Tensor:
     """HC [B, P] (bool, v2): comfort of the human's past (:func:`past_states`) followed by the
     simulated states [B, P, 41, 11] (:func:`idol_rl.sim.comfort.history_comfort`)."""
-    b, p = states.shape[:2]
-    past = past_states(scenes, states.dtype)[:, None].expand(b, p, -1, -1)  # [B, P, 14, 11] (NAVSIM's interpolated 2 Hz past)
-    return comfort.history_comfort(torch.cat([past, states], dim=2))
+    past = past_states(scenes, states.dtype)[:, None]  # [B, 1, 14, 11] (NAVSIM's interpolated 2 Hz past)
+    return comfort.history_comfort(states, past)
 
 
 def extended_comfort(states: torch.Tensor, previous_states: torch.Tensor) -> torch.Tensor:
