@@ -6,18 +6,23 @@ candidates are the K anchors), over the scenes of a dataset in order, written in
 storage on disk. Its rows are the rows of the pretraining replay buffer, which reads them in
 as they are (``rb.extend(load_metric_cache(...))``), and :func:`metric_cache_storage` is the
 same rows as a :class:`torchrl.data.TensorStorage` a replay buffer can sample from in place.
+Every row's candidates are the same K anchors, so the storage keeps the vocabulary once
+(``anchors.pt``) instead of in every row (it would be twice the labels' size: 96 bytes an
+anchor beside ~45 of labels); a load puts it back as a view.
 
 Layout next to the dataset (``DATASET/metric_cache_<anchors>_<version>/`` by default,
 ``..._<version>_reactive/`` for labels scored against reactive traffic)::
 
     meta.json   format 3: the inputs (scorer, anchors' SHA-256, dataset), the metric names, N, K,
-                and the size and SHA-256 of every file under rows/
+                and the size and SHA-256 of anchors.pt and of every file under rows/
+    anchors.pt  float32 [K, 8, 3] the anchor vocabulary (m, m, rad; rear-axle frame), a
+                ``torch.save``d tensor (read with weights_only=True): every row's candidates
     rows/       a torchrl LazyMemmapStorage of N rows in torchrl's dump layout
                 (storage_metadata.json, and the memory-mapped TensorDict [N]: tensordict's
-                meta.json and one .memmap file per entry):
+                meta.json and one .memmap file per entry), the collector's rows but for
+                candidates/trajectory (the anchors, anchors.pt):
         scene_index              int64 [N]            row of the scene in the dataset (its feature-cache row)
         expert/trajectory        float32 [N, 8, 3]    the logged future
-        candidates/trajectory    float32 [N, K, 8, 3] the anchors (m, m, rad; rear-axle frame)
         candidates/<metric>      float32 [N, K]       every sub-metric of the scorer
         candidates/score         float32 [N, K]       PDMS (v1) or EPDMS (v2)
         candidates/progress      float32 [N, K]       route progress (m) that EP is normalised from
@@ -37,8 +42,9 @@ the partial folder behind; the next run with the same dataset, anchors and versi
 only the shards not finished yet (a finished shard is never scored again), anything else is
 refused, naming the inputs that differ. The rows do not depend on the backend or the number
 of workers: each shard is the same collector batch. A load checks the sizes (``verify=True``
-the checksums too) and maps the rows copy-on-write. A lock on the cache folder makes two
-builds of one cache run one after the other.
+the checksums too) and the vocabulary against ``anchors_sha256``, maps the rows copy-on-write
+and adds ``candidates/trajectory`` [N, K, 8, 3] as the vocabulary expanded over the rows (a
+view: no copy). A lock on the cache folder makes two builds of one cache run one after the other.
 """
 
 from __future__ import annotations
@@ -56,7 +62,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyMemmapStorage, TensorStorage
 
-from idol_rl.collectors.candidate import INDEX_KEY, AnchorVocabularyPolicy, CandidateCollector
+from idol_rl.collectors.candidate import CANDIDATES_KEY, INDEX_KEY, AnchorVocabularyPolicy, CandidateCollector
 from idol_rl.data.anchors import anchor_tensor
 from idol_rl.data.dataset import (
     FILES,
@@ -74,9 +80,11 @@ from idol_rl.data.distributed import Backend, Shard, make_shards, run_shards
 from idol_rl.data.keys import PLAN_STEPS
 from idol_rl.sim.scorer import SCORER_RULES, TRAFFIC, PDMScorer
 
-#: 2: meta.json records the arrays' sizes and SHA-256; 3: the rows of the collector in a torchrl storage (rows/)
+#: 2: meta.json records the arrays' sizes and SHA-256; 3: the rows of the collector in a torchrl storage (rows/),
+#: their anchors once (anchors.pt)
 CACHE_FORMAT_VERSION = 3
-META, ROWS, SHARDS = "meta.json", "rows", "shards"
+#: ANCHORS: the vocabulary, every row's CANDIDATES_KEY, stored once and not in rows/
+META, ROWS, SHARDS, ANCHORS = "meta.json", "rows", "shards", "anchors.pt"
 #: the files of a format-1/2 cache (labels.npy [N, K, M], done.npy): an overwrite may replace them
 LEGACY_FILES = ("labels.npy", "done.npy")
 #: scorer outputs the cache keeps beside the sub-metrics and the score
@@ -171,7 +179,8 @@ class CollectShard:
     """The rows of one shard of scenes (a worker's task): a :class:`CandidateCollector` running
     the :class:`AnchorVocabularyPolicy` of ``anchors`` [K, 8, 3] over the shard's scenes in
     order, in batches of ``batch_size`` scenes, the scenes read from the memory-mapped dataset
-    ``dataset`` by the worker itself; the rows [b] written to ``FOLDER/rows`` (TensorDict.memmap)."""
+    ``dataset`` by the worker itself; the rows [b] written to ``FOLDER/rows`` (TensorDict.memmap)
+    without their candidates' trajectories, which are the anchors (the cache stores them once)."""
 
     dataset: str
     anchors: torch.Tensor
@@ -192,6 +201,10 @@ class CollectShard:
             if value.is_floating_point() and not torch.isfinite(value).all():
                 bad = rows[INDEX_KEY][~torch.isfinite(value).flatten(1).all(1)]
                 raise MetricCacheError(f"non-finite ('candidates', '{key}') for scenes {bad.tolist()}: refusing to cache them")
+        # the load puts the anchors back in place of this entry: it must be them, in every row
+        if not torch.equal(rows.get(CANDIDATES_KEY), self.anchors.expand(rows.shape[0], *self.anchors.shape)):
+            raise MetricCacheError(f"shard {shard}: the collector's candidates are not the anchor vocabulary: refusing to cache them")
+        del rows[CANDIDATES_KEY]
         rows.memmap(folder / ROWS)
 
 
@@ -201,7 +214,7 @@ def _build(final: Path, meta: dict[str, Any], work: CollectShard, n: int, *, bac
     if final.exists():
         if not overwrite:
             raise FileExistsError(f"metric cache '{final}' exists; pass overwrite=true to rebuild it")
-        check_replaceable(final, META, (ROWS, *LEGACY_FILES), "metric cache")
+        check_replaceable(final, META, (ANCHORS, ROWS, *LEGACY_FILES), "metric cache")
     partial = final.with_name(f".{final.name}.partial")
     created = not partial.exists()
     if partial.exists():
@@ -243,7 +256,8 @@ def _build(final: Path, meta: dict[str, Any], work: CollectShard, n: int, *, bac
         storage.set(torch.arange(shard.start, shard.stop), TensorDict.load_memmap(folder / ROWS, mode="r"))
     storage.dumps(partial / ROWS)  # torchrl's dump layout: the memory-mapped rows and storage_metadata.json
     del storage
-    write_manifest(partial, meta, [ROWS], name=META)  # the finished files' sizes and checksums
+    torch.save(work.anchors.contiguous().clone(), partial / ANCHORS)  # [K, 8, 3], its own storage only
+    write_manifest(partial, meta, [ANCHORS, ROWS], name=META)  # the finished files' sizes and checksums
     _publish(partial, final)
 
 
@@ -287,6 +301,8 @@ def cache_outdated(meta_or_path: dict | str | os.PathLike) -> str | None:
         return f"is of format {version}, this idol-rl reads format {CACHE_FORMAT_VERSION}"
     if (rules := cache_rules(meta)) != SCORER_RULES:
         return f"was scored under scorer rules {rules}, this idol-rl scores under rules {SCORER_RULES}"
+    if ANCHORS not in (meta.get(FILES) or {}):
+        return f"stores the anchors in every row (an early format 3), this idol-rl once ({ANCHORS})"
     return None
 
 
@@ -296,11 +312,15 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False, traffic:
     candidate collector yielded (module docstring): ``scene_index``, ``("expert", "trajectory")``,
     ``("candidates", m)`` [N, K] for every sub-metric, ``score`` (the aggregate), ``progress``,
     ``label_valid``, ``trajectory`` [N, K, 8, 3] and ``("plan", "future_index")``; what a
-    pretraining replay buffer is extended with.
+    pretraining replay buffer is extended with. ``("candidates", "trajectory")`` is the
+    vocabulary of ``anchors.pt`` expanded over the N rows, a view of one [K, 8, 3] tensor in
+    memory: indexing gathers a copy, but an in-place write through one row writes every row's
+    (a write to the whole entry raises); the files are never written.
 
-    The files' sizes (with ``verify`` their SHA-256 too) are checked against ``meta.json``, and
-    the rows' keys, shapes and dtypes against the cache's N, K and metrics. With ``traffic``
-    ("log" or "reactive"), a cache scored against the other traffic is refused."""
+    The files' sizes (with ``verify`` their SHA-256 too) are checked against ``meta.json``, the
+    vocabulary against its ``anchors_sha256``, and the rows' keys, shapes and dtypes against the
+    cache's N, K and metrics. With ``traffic`` ("log" or "reactive"), a cache scored against the
+    other traffic is refused."""
     path = Path(path)
     if not (path / META).is_file():
         partial = path.with_name(f".{path.name}.partial")
@@ -317,9 +337,31 @@ def load_metric_cache(path: str | os.PathLike, *, verify: bool = False, traffic:
         raise MetricCacheError(f"'{path}' holds labels scored against {cache_traffic(meta)} traffic, this run scores against "
                                f"{traffic} traffic: use a cache of {traffic} traffic (`idol-rl cache ... traffic={traffic}`)")
     check_files(path, meta, path / META, checksums=verify, error=MetricCacheError)
+    if ANCHORS not in meta[FILES]:  # built between format 3 and anchors.pt: the same labels, rows 3x the size
+        raise MetricCacheError(f"'{path}' {cache_outdated(meta)}: {REBUILD}")
     rows = TensorDict.load_memmap(path / ROWS, mode="r")
     _check_rows(rows, meta, path / ROWS)
+    anchors = _load_anchors(path / ANCHORS, meta)  # [K, 8, 3]
+    rows.set(CANDIDATES_KEY, anchors.expand(rows.shape[0], *anchors.shape))  # [N, K, 8, 3], a view: no copy
     return rows
+
+
+def _load_anchors(file: Path, meta: dict[str, Any]) -> torch.Tensor:
+    """The vocabulary [K, 8, 3] of a cache's ``anchors.pt``, refused (naming the file) unless it
+    is a float32 [K, 8, 3] tensor with the SHA-256 meta.json's ``anchors_sha256`` records."""
+    try:
+        anchors = torch.load(file, weights_only=True, map_location="cpu")
+    except Exception as err:  # noqa: BLE001 - any unreadable file is the same refusal
+        raise MetricCacheError(f"'{file}' is not a readable tensor file ({type(err).__name__}: {err}): {REBUILD}") from err
+    shape = (int(meta["num_anchors"]), PLAN_STEPS, 3)
+    if not isinstance(anchors, torch.Tensor) or anchors.dtype != torch.float32 or tuple(anchors.shape) != shape:
+        got = f"{anchors.dtype} {list(anchors.shape)}" if isinstance(anchors, torch.Tensor) else type(anchors).__name__
+        raise MetricCacheError(f"'{file}' holds {got}, expected torch.float32 {list(shape)}: {REBUILD}")
+    if (digest := _digest(anchors)) != meta.get("anchors_sha256"):
+        raise MetricCacheError(f"'{file}': the anchors' SHA-256 {digest[:16]}... differs from the anchors_sha256 "
+                               f"{str(meta.get('anchors_sha256'))[:16]}... recorded in meta.json: the file changed after it "
+                               f"was written; {REBUILD}")
+    return anchors
 
 
 def metric_cache_storage(path: str | os.PathLike, *, verify: bool = False, traffic: str | None = None) -> TensorStorage:
@@ -330,11 +372,12 @@ def metric_cache_storage(path: str | os.PathLike, *, verify: bool = False, traff
 
 
 def row_spec(meta: dict[str, Any]) -> dict[tuple[str, ...], tuple[tuple[int, ...], torch.dtype]]:
-    """``{key: (shape, dtype)}`` of the rows of a cache with this ``meta.json``."""
+    """``{key: (shape, dtype)}`` of the rows stored in ``rows/`` of a cache with this
+    ``meta.json``: every entry of the loaded rows but ``("candidates", "trajectory")``, which
+    is ``anchors.pt`` [K, 8, 3] expanded to [N, K, 8, 3]."""
     n, k = int(meta["num_scenes"]), int(meta["num_anchors"])
     aggregate = "pdms" if meta["version"] == "v1" else "epdms"
     spec = {(INDEX_KEY,): ((n,), torch.int64), ("expert", "trajectory"): ((n, PLAN_STEPS, 3), torch.float32),
-            ("candidates", "trajectory"): ((n, k, PLAN_STEPS, 3), torch.float32),
             ("candidates", "label_valid"): ((n, k), torch.bool), ("plan", "future_index"): ((n,), torch.int64)}
     spec.update({("candidates", "score" if m == aggregate else m): ((n, k), torch.float32) for m in meta["metrics"]})
     return spec

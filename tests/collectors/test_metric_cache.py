@@ -94,13 +94,15 @@ def batches(n: int, size: int) -> list[torch.Tensor]:
 def test_the_cache_is_the_collectors_rows_in_a_torchrl_storage(dataset, tmp_path):
     """Every row is what CandidateCollector yields for the anchor vocabulary, and its labels are
     the scorer's, bit for bit, scored in the same batches (the build's shards); the folder is a
-    torchrl storage dump, and a replay buffer sampling it in place gives the scorer's labels."""
-    from tensordict import TensorDict
+    torchrl storage dump of the rows without their trajectories (the vocabulary, stored once),
+    and a replay buffer sampling it in place gives the scorer's labels and the anchors."""
+    from tensordict import MemoryMappedTensor, TensorDict
     from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer, TensorStorage
     from torchrl.data.replay_buffers import RandomSampler
 
     from idol_rl.collectors import AnchorVocabularyPolicy, CandidateCollector, make_replay_buffer, nearest_candidate
-    from idol_rl.collectors.metric_cache import ROWS, metric_cache_storage
+    from idol_rl.collectors.candidate import CANDIDATES_KEY
+    from idol_rl.collectors.metric_cache import ANCHORS, ROWS, metric_cache_storage
     from idol_rl.data.dataset import load_scenes
 
     ds, anchors = dataset
@@ -122,6 +124,17 @@ def test_the_cache_is_the_collectors_rows_in_a_torchrl_storage(dataset, tmp_path
     assert torch.equal(rows["scene_index"], torch.arange(5))
     assert torch.equal(rows["expert", "trajectory"], scenes["expert", "trajectory"])
     assert torch.equal(rows["candidates", "trajectory"], vocabulary[None].expand(5, -1, -1, -1))
+    # the vocabulary is on disk once, beside rows without it; the loaded rows' trajectories are
+    # a view of that one [6, 8, 3] tensor (no copy), the other entries stay memory-mapped
+    stored = TensorDict.load_memmap(out / ROWS)
+    assert CANDIDATES_KEY not in stored.keys(True)
+    assert [p.parent.name for p in (out / ROWS).rglob("trajectory.memmap")] == ["expert"]
+    assert torch.equal(torch.load(out / ANCHORS, weights_only=True), vocabulary)
+    trajectory = rows["candidates", "trajectory"]  # [5, 6, 8, 3]
+    assert trajectory.stride(0) == 0 and trajectory.untyped_storage().nbytes() == vocabulary.numel() * 4
+    assert all(trajectory[i].data_ptr() == trajectory[0].data_ptr() for i in range(5))
+    assert set(rows.keys(True, True)) == set(stored.keys(True, True)) | {CANDIDATES_KEY}
+    assert all(isinstance(rows[key], MemoryMappedTensor) for key in stored.keys(True, True))
     assert torch.equal(rows["plan", "future_index"], nearest_candidate(scenes["expert", "trajectory"], vocabulary))
     assert bool(rows["candidates", "label_valid"].all())
     # ... and every entry is the collector's, run over the dataset in order
@@ -135,7 +148,7 @@ def test_the_cache_is_the_collectors_rows_in_a_torchrl_storage(dataset, tmp_path
     assert json.loads((out / ROWS / "storage_metadata.json").read_text())["len"] == 5
     storage = LazyMemmapStorage(5)
     storage.loads(out / ROWS)
-    assert (storage.get(slice(None)) == rows).all()
+    assert (storage.get(slice(None)) == rows.exclude(CANDIDATES_KEY)).all()
     # a replay buffer over the cache's storage samples the scorer's labels of the sampled scenes
     in_place = metric_cache_storage(out)
     assert isinstance(in_place, TensorStorage) and len(in_place) == 5
@@ -153,6 +166,8 @@ def test_the_cache_is_the_collectors_rows_in_a_torchrl_storage(dataset, tmp_path
         for m in scorer.metric_keys:
             torch.testing.assert_close(batch["candidates", m], direct[m], rtol=0, atol=1e-6)
         assert torch.equal(batch["candidates", "score"], rows["candidates", "score"][idx])
+        assert torch.equal(batch["candidates", "trajectory"], vocabulary[None].expand(len(idx), -1, -1, -1))
+        assert torch.equal(batch["plan", "future_index"], rows["plan", "future_index"][idx])
     # the rows are mapped copy-on-write: an in-place edit never reaches the cache
     rows["candidates", "score"][0, 0] = 42.0
     assert float(load_metric_cache(out, verify=True)["candidates", "score"][0, 0]) != 42.0
@@ -180,12 +195,48 @@ def test_a_cache_of_the_older_format_is_refused_naming_it_and_replaced_by_a_rebu
     with pytest.raises(FileExistsError, match="overwrite=true"):
         build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out)
     build_metric_cache(ds, anchors, version="v1", batch_size=5, out=out, overwrite=True)
-    assert cache_outdated(out) is None and sorted(p.name for p in out.iterdir()) == ["meta.json", "rows"]
+    assert cache_outdated(out) is None and sorted(p.name for p in out.iterdir()) == ["anchors.pt", "meta.json", "rows"]
     assert load_metric_cache(out)["candidates", "score"].shape == (5, 6)
     meta = json.loads((out / "meta.json").read_text())
     (out / "meta.json").write_text(json.dumps({**meta, "num_anchors": 7}))
-    with pytest.raises(MetricCacheError, match=r"\('candidates', 'trajectory'\) is torch.float32 \[5, 6, 8, 3\], expected "
-                                               r"torch.float32 \[5, 7, 8, 3\]"):
+    with pytest.raises(MetricCacheError, match=r"\('candidates', 'label_valid'\) is torch.bool \[5, 6\], expected "
+                                               r"torch.bool \[5, 7\]"):
+        load_metric_cache(out)
+
+
+def test_the_anchors_file_is_checked_on_load(dataset, tmp_path):
+    """anchors.pt (the rows' trajectories) is refused, naming it, when it is truncated, when its
+    content changed (its SHA-256 with verify=true, the anchors' anchors_sha256 always) or when it
+    is not the [K, 8, 3] float32 tensor; a format-3 cache of before anchors.pt (the anchors in
+    every row, no anchors.pt in its table) is outdated: pretrain rebuilds it, a load refuses it."""
+    from idol_rl.collectors.metric_cache import ANCHORS, META, cache_outdated
+    from idol_rl.data.dataset import write_manifest
+
+    ds, anchors = dataset
+    out = build_metric_cache(ds, anchors, version="v1", batch_size=5, out=tmp_path / "c")
+    file, vocabulary = out / ANCHORS, torch.load(anchors, weights_only=True)
+    original = file.read_bytes()
+    torch.save(vocabulary.flip(0).contiguous(), file)  # other anchors, the same size
+    assert file.stat().st_size == len(original)
+    with pytest.raises(MetricCacheError, match=rf"'{file}': SHA-256 .* differs"):
+        load_metric_cache(out, verify=True)
+    with pytest.raises(MetricCacheError, match=rf"'{file}': the anchors' SHA-256 .* differs from the anchors_sha256"):
+        load_metric_cache(out)
+    torch.save(vocabulary[:, :, :2].contiguous(), file)  # not [K, 8, 3], listed at its size
+    meta = json.loads((out / META).read_text())
+    meta.pop("files")
+    write_manifest(out, meta, [ANCHORS, "rows"], name=META)
+    with pytest.raises(MetricCacheError, match=rf"'{file}' holds torch.float32 \[6, 8, 2\], expected torch.float32 \[6, 8, 3\]"):
+        load_metric_cache(out)
+    file.write_bytes(original[:100])
+    with pytest.raises(MetricCacheError, match=rf"'{file}' is 100 bytes"):
+        load_metric_cache(out)
+    file.unlink()
+    with pytest.raises(MetricCacheError, match=rf"'{file}' is missing"):
+        load_metric_cache(out)
+    write_manifest(out, meta, ["rows"], name=META)  # as a cache of before anchors.pt lists its files
+    assert cache_outdated(out) == "stores the anchors in every row (an early format 3), this idol-rl once (anchors.pt)"
+    with pytest.raises(MetricCacheError, match=rf"'{out}' stores the anchors in every row .* rebuild it"):
         load_metric_cache(out)
 
 

@@ -68,7 +68,7 @@ def test_local_pool_gives_the_same_cache(dataset, tmp_path):
     ds, anchors, reference = dataset
     out = build_metric_cache(ds, anchors, batch_size=3, out=tmp_path / "c", backend=Backend("local", workers=2), threads=1)
     assert_same_cache(out, reference)
-    assert files(reference)["entries"] == ["meta.json", "rows"]  # no shard left in a finished cache
+    assert files(reference)["entries"] == ["anchors.pt", "meta.json", "rows"]  # no shard left in a finished cache
 
 
 @pytest.mark.parametrize("workers", [1, 2])
