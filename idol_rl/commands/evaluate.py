@@ -18,6 +18,7 @@ def eval_command(cfg: DictConfig) -> int:
     from idol_rl.data.distributed import Backend
     from idol_rl.device import on_cpu, resolve_device
     from idol_rl.trainers.common import (
+        checkpoint_file,
         dump_json,
         load_checkpoint,
         run_scorer,
@@ -27,7 +28,7 @@ def eval_command(cfg: DictConfig) -> int:
     )
     from idol_rl.trainers.finetune import planner_from_checkpoint
     from idol_rl.trainers.pretrain import PLANNER_AGENT, evaluation_report, fit_ego_mlp, prepare_data
-    from idol_rl.trainers.sharded_eval import EvalShard, checkpoint_file, remove_store, score_test_shards
+    from idol_rl.trainers.sharded_eval import EvalShard, remove_store, score_test_shards
 
     check_config(cfg, Eval)
     if int(cfg.shard_size) % int(cfg.batch_size):
@@ -50,7 +51,7 @@ def eval_command(cfg: DictConfig) -> int:
     candidates = str(cfg.reward_candidates or state["model_config"]["reward"]["eval_candidates"] or state["model_config"]["reward"]["candidates"])
     planner = planner_from_checkpoint(state, candidates).to(device)  # the checkpoint's CPU tensors, on the device
     data = prepare_data(run_cfg, build=False)
-    run_dir = Path(cfg.checkpoint) if Path(cfg.checkpoint).is_dir() else Path(cfg.checkpoint).parent
+    run_dir = checkpoint_file(cfg.checkpoint).parent
     out = Path(cfg.out) if cfg.out else run_dir / "eval"
     out.mkdir(parents=True, exist_ok=True)
     # the test scenes in shards, each scored by a worker that loads the checkpoint itself; the

@@ -464,10 +464,14 @@ def save_checkpoint(run_dir: Path, state: dict[str, Any]) -> Path:
     return atomic_write(run_dir / CHECKPOINT, lambda f: torch.save(state, f))
 
 
-def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+def checkpoint_file(path: str | os.PathLike) -> Path:
+    """The checkpoint file of a run folder (``RUN/checkpoint.pt``) or of a checkpoint path."""
     path = Path(path)
-    if path.is_dir():
-        path = path / CHECKPOINT
+    return path / CHECKPOINT if path.is_dir() else path
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    path = checkpoint_file(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at '{path}'")
     try:

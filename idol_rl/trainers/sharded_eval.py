@@ -29,12 +29,11 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from idol_rl.data import load_scenes
-from idol_rl.data.dataset import MANIFEST, folder_lock, sha256_file
+from idol_rl.data.dataset import MANIFEST, atomic_write, folder_lock, sha256_file
 from idol_rl.data.distributed import Backend, Shard, make_shards, open_store, run_shards
 from idol_rl.evaluation import EgoStatusMLP, score_scenes
 from idol_rl.sensors.features import features_path
 from idol_rl.sim import PDMScorer
-from idol_rl.trainers.common import CHECKPOINT
 
 #: a shard's per-scene scores: [(agent, {key: tensor [b, ...]})] in report order
 SCORES = "scores.pt"
@@ -86,12 +85,6 @@ class EvalShard:
         torch.save([(name, td.to_dict()) for name, td in scores.items()], folder / SCORES)
 
 
-def checkpoint_file(path: str | os.PathLike) -> Path:
-    """The checkpoint file of a run folder or checkpoint path."""
-    path = Path(path)
-    return path / CHECKPOINT if path.is_dir() else path
-
-
 @functools.lru_cache(maxsize=1)
 def _cached_planner(checkpoint: str, reward_candidates: str, device: str, stamp: tuple[int, int]):
     from idol_rl.trainers.common import load_checkpoint
@@ -127,9 +120,7 @@ def ego_mlp_digest(mlp: EgoStatusMLP) -> str:
 
 def save_ego_mlp(mlp: EgoStatusMLP, path: Path) -> None:
     """The MLP's state_dict to ``path``, written to a temporary name and renamed."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    torch.save(mlp.state_dict(), tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda f: torch.save(mlp.state_dict(), f))
 
 
 def eval_inputs(work: EvalShard, *, shard_size: int, ego_mlp: str | None) -> dict[str, Any]:
