@@ -195,18 +195,25 @@ def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
     return out
 
 
+def planner_batches(scenes, features, batch_size: int):
+    """The planner's inputs (the sensor features and ego status) of every scene of a split, in
+    order: TensorDicts [b] of ``batch_size`` scenes (the last one shorter)."""
+    for start in range(0, int(scenes.shape[0]), batch_size):
+        idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
+        batch = features[idx].select(*FEATURE_KEYS[:2]).to_tensordict()
+        batch.update(scenes[idx].select(*SCENE_KEYS).to_tensordict())
+        yield batch
+
+
 @torch.no_grad()
 def reference_outputs(planner: IDOLPlanner, scenes, features, batch_size: int) -> TensorDict:
     """The pretrained planner's offsets [N, K, 8, 3] and selection scores [N, K] on every scene
     (eval mode), computed once: the frozen copy the reference term (``loss.ref``) compares to."""
     planner.eval()
     rows = []
-    for start in range(0, int(scenes.shape[0]), batch_size):
-        idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
-        batch = features[idx].select(*FEATURE_KEYS[:2]).to_tensordict()
-        batch.update(scenes[idx].select(*SCENE_KEYS).to_tensordict())
+    for batch in planner_batches(scenes, features, batch_size):
         out = planner(batch)
-        rows.append(TensorDict({"offset": out.get(("plan", "offset")), "score": out.get(("plan", "score"))}, batch_size=[idx.numel()]))
+        rows.append(TensorDict({"offset": out.get(("plan", "offset")), "score": out.get(("plan", "score"))}, batch_size=batch.batch_size))
     return torch.cat(rows)
 
 
@@ -242,15 +249,13 @@ class FrozenUpstream:
         freeze_batchnorm(planner)  # as the learner's steps run it
         try:
             with torch.no_grad():
-                for start in range(0, int(scenes.shape[0]), batch_size):
-                    idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
-                    batch = gather(scenes, features, TensorDict({INDEX_KEY: idx}, batch_size=[idx.numel()]), FEATURE_KEYS, SCENE_KEYS)
+                for batch in planner_batches(scenes, features, batch_size):
                     planner(to_device(batch, device))
                     work = seen.pop("work")
                     missing = [k for k in self.keys if k not in work.keys(include_nested=True)]
                     if missing:
                         raise ValueError(f"train.reuse_frozen: the planner has not computed {missing} when its selection head runs")
-                    n = idx.numel()  # entries shared by the batch ([1, ...]) are stored per scene
+                    n = batch.batch_size[0]  # entries shared by the batch ([1, ...]) are stored per scene
                     rows.append(TensorDict({k: work.get(k).expand(n, *work.get(k).shape[1:]).cpu() for k in self.keys}, batch_size=[n]))
         finally:
             hook.remove()
