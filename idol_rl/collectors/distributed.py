@@ -85,14 +85,16 @@ class RayCandidateCollector(MultiCandidateCollector):
             0: a dead actor is an error.
         num_threads: torch threads of each actor; None: this process's count.
         start_timeout: seconds to wait for the actors to build their collectors.
+        config_keys: the prefix of the configuration keys these options come from, which the
+            errors name (fine-tuning passes "collector.": ``collector.ray.address=...``).
 
     Ray is started (or joined) here; a bad address or a missing Ray raises
     :class:`~idol_rl.data.distributed.ShardError` (a ValueError) before any worker starts.
     """
 
     def __init__(self, create_collector_fn: Callable[[], CandidateCollector], *, num_workers: int, address: str | None = None,
-                 max_retries: int = 3, num_threads: int | None = None, start_timeout: float = 300.0):
-        self.backend = Backend("ray", int(num_workers), address, int(max_retries))
+                 max_retries: int = 3, num_threads: int | None = None, start_timeout: float = 300.0, config_keys: str = ""):
+        self.backend = Backend("ray", int(num_workers), address, int(max_retries), config_keys)
         self._session = contextlib.ExitStack()
         self._actors: list = []
         self._weights = None  # (version, [ObjectRef]) of the weights the next batch is collected with
@@ -145,5 +147,6 @@ class RayCandidateCollector(MultiCandidateCollector):
             raise RuntimeError(f"RayCandidateCollector: worker {w} failed:\n{err}") from None
         except RayActorError as err:
             retries = self.backend.max_retries
-            raise RuntimeError(f"RayCandidateCollector: worker {w} died and was not restarted (max_retries={retries}"
+            option = f"{self.backend.keys}ray.max_retries" if self.backend.keys else "max_retries"  # a config key, or this argument
+            raise RuntimeError(f"RayCandidateCollector: worker {w} died and was not restarted ({option}={retries}"
                                f"{': every restart used' if retries else ''}):\n{err}") from None

@@ -100,26 +100,31 @@ class Backend:
             remote one. A Ray already initialised in this process is used as it is.
         max_retries: times Ray reruns a shard whose worker died (an exception in the stage's
             code is not retried: it is reported).
+        keys: the prefix of the configuration keys these come from, which every error names
+            ("" for a stage command's own ``backend`` / ``workers`` / ``ray.*``; "collector." for
+            fine-tuning's ``collector.backend``, ...).
     """
 
     name: str = "local"
     workers: int = 1
     address: str | None = None
     max_retries: int = 3
+    keys: str = ""
 
     def __post_init__(self) -> None:
         if self.name not in BACKENDS:
-            raise ValueError(f"backend must be one of {list(BACKENDS)}, got {self.name!r}")
+            raise ValueError(f"{self.keys}backend must be one of {list(BACKENDS)}, got {self.name!r}")
         if self.workers < 1:
-            raise ValueError(f"workers must be >= 1, got {self.workers}")
+            raise ValueError(f"{self.keys}workers must be >= 1, got {self.workers}")
         if self.max_retries < 0:
-            raise ValueError(f"ray.max_retries must be >= 0, got {self.max_retries}")
+            raise ValueError(f"{self.keys}ray.max_retries must be >= 0, got {self.max_retries}")
 
     @classmethod
-    def from_config(cls, cfg: Any) -> Backend:
-        """From a stage command's ``backend``, ``workers`` and ``ray.{address,max_retries}`` keys."""
+    def from_config(cls, cfg: Any, keys: str = "") -> Backend:
+        """From the ``backend``, ``workers`` and ``ray.{address,max_retries}`` keys of ``cfg``, the
+        node at ``keys`` of a run's configuration (the command's root by default)."""
         address = cfg.ray.address
-        return cls(str(cfg.backend), int(cfg.workers), None if address is None else str(address), int(cfg.ray.max_retries))
+        return cls(str(cfg.backend), int(cfg.workers), None if address is None else str(address), int(cfg.ray.max_retries), keys)
 
 
 def shard_finished(store: Path, shard: Shard, *, checksums: bool = True) -> bool:
@@ -259,7 +264,7 @@ def ray_session(backend: Backend) -> Iterator[Any]:
     try:
         import ray
     except ImportError:
-        raise ShardError("backend=ray needs Ray: pip install 'idol-rl[ray]'") from None
+        raise ShardError(f"{backend.keys}backend=ray needs Ray: pip install 'idol-rl[ray]'") from None
     started = not ray.is_initialized()
     if started:
         # "local": a new Ray of our own, even where RAY_ADDRESS or a `ray start` of this machine
@@ -270,8 +275,8 @@ def ray_session(backend: Backend) -> Iterator[Any]:
             try:
                 ray.init(address=backend.address, include_dashboard=False, log_to_driver=False)
             except (ConnectionError, ValueError) as err:
-                raise ShardError(f"ray.address={backend.address!r}: {str(err).splitlines()[0]} (start the cluster with "
-                                 "`ray start --head`, or ray.address=null for a local Ray)") from None
+                raise ShardError(f"{backend.keys}ray.address={backend.address!r}: {str(err).splitlines()[0]} (start the cluster "
+                                 f"with `ray start --head`, or {backend.keys}ray.address=null for a local Ray)") from None
     try:
         yield ray
     finally:
@@ -304,7 +309,7 @@ def _ray_map(run: Callable[[Shard], Shard], shards: Sequence[Shard], backend: Ba
                         raise cause from None
                     raise
                 except WorkerCrashedError as err:
-                    raise ShardError(f"{shard}: its worker died {backend.max_retries + 1} times (ray.max_retries="
+                    raise ShardError(f"{shard}: its worker died {backend.max_retries + 1} times ({backend.keys}ray.max_retries="
                                      f"{backend.max_retries}): {str(err).splitlines()[0]}") from None
                 yield done
         finally:

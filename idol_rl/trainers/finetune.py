@@ -80,7 +80,7 @@ from idol_rl.collectors import (
     reward_head_error,
 )
 from idol_rl.data import load_scenes
-from idol_rl.data.distributed import Backend, ShardError
+from idol_rl.data.distributed import Backend
 from idol_rl.data.keys import Split
 from idol_rl.device import on_cpu, resolve_device, to_device
 from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
@@ -164,13 +164,11 @@ def make_collector(train: Path, sensors, planner: IDOLPlanner, pdm_closed: torch
 def worker_collector(create, cfg: DictConfig) -> MultiCandidateCollector:
     """``collector.workers`` worker processes (``collector.backend`` local) or Ray actors (ray, on
     ``collector.ray.address`` with ``collector.ray.max_retries`` restarts), each running ``create()``."""
-    backend = Backend.from_config(cfg)
+    backend = Backend.from_config(cfg, keys="collector.")
     if backend.name == "local":
         return MultiCandidateCollector(create, num_workers=backend.workers)
-    try:
-        return RayCandidateCollector(create, num_workers=backend.workers, address=backend.address, max_retries=backend.max_retries)
-    except ShardError as err:  # "backend=ray needs Ray ...", "ray.address=...: ...": here the keys are collector.*
-        raise ShardError(f"collector.{err}") from None
+    return RayCandidateCollector(create, num_workers=backend.workers, address=backend.address, max_retries=backend.max_retries,
+                                 config_keys=backend.keys)
 
 
 def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
@@ -475,10 +473,7 @@ def finetune(cfg: DictConfig) -> int:
                      version=version, traffic=scorer_traffic(pre_cfg), noise_std=float(cfg.collector.noise_std), batch_size=int(cfg.collector.batch_size),
                      seed=int(cfg.seed), exploration=OmegaConf.to_container(cfg.collector.exploration, resolve=True))
     timing = {"collect_s": 0.0, "model_s": 0.0}
-    workers = int(cfg.collector.workers)
-    if workers < 0:
-        raise ValueError(f"collector.workers must be >= 0, got {workers}")
-    collector = worker_collector(create, cfg.collector) if workers > 0 else create()
+    collector = worker_collector(create, cfg.collector) if int(cfg.collector.workers) > 0 else create()  # >= 0 (schema)
     rb = make_replay_buffer(OmegaConf.to_container(cfg.buffer, resolve=True), run_dir=run_dir)
     val = Validation(load_scenes(data["val"]) if "val" in data else None, data.get("val_features"), scorer,
                      every=int(cfg.eval.val_every), keep=str(cfg.eval.keep), batch_size=int(cfg.eval.batch_size))

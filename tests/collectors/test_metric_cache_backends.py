@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +146,14 @@ def test_backend_keys_are_read_from_the_config():
     cfg = compose("cache", ["backend=ray", "workers=4", "ray.address=auto", "ray.max_retries=0"])
     assert Backend.from_config(cfg) == Backend("ray", 4, "auto", 0)
     assert Backend.from_config(compose("generate", ["ray.address=ray://head:10001"])).address == "ray://head:10001"
+    # the keys' prefix reaches every error the backend raises
+    collector = compose("finetune", ["checkpoint=x", "collector.backend=ray", "collector.workers=2"]).collector
+    assert Backend.from_config(collector, keys="collector.") == Backend("ray", 2, None, 3, "collector.")
+    for bad, named in [({"workers": 0}, "collector.workers must be >= 1, got 0"),
+                       ({"max_retries": -1}, "collector.ray.max_retries must be >= 0, got -1"),
+                       ({"name": "spark"}, "collector.backend must be one of ['local', 'ray'], got 'spark'")]:
+        with pytest.raises(ValueError, match=re.escape(named)):
+            Backend(**{"name": "ray", "keys": "collector.", **bad})
 
 
 def test_ray_address_reaches_ray_init(monkeypatch):

@@ -174,15 +174,22 @@ def test_finetune_collector_keys_reach_the_ray_collector_and_bad_ones_are_named(
     cfg = compose("finetune", ["checkpoint=x", "collector.workers=2", "collector.backend=ray", "collector.ray.address=auto",
                                "collector.ray.max_retries=0"])
     assert F.worker_collector("create", cfg.collector) == "ray"
-    assert calls.pop() == ("create", {"num_workers": 2, "address": "auto", "max_retries": 0})
+    assert calls.pop() == ("create", {"num_workers": 2, "address": "auto", "max_retries": 0, "config_keys": "collector."})
     assert F.worker_collector("create", compose("finetune", ["checkpoint=x"]).collector) == "local"
     assert calls.pop() == ("create", {"num_workers": 1})
 
-    def no_cluster(create, **kw):
-        raise ShardError("ray.address='auto': Could not find any running Ray instance. (start the cluster with `ray start --head`)")
+    # Ray's own errors name the collector.* keys: the collector's Backend carries the prefix into ray_session
+    ray = pytest.importorskip("ray")
+    from idol_rl.collectors import RayCandidateCollector
 
-    monkeypatch.setattr(F, "RayCandidateCollector", no_cluster)
-    with pytest.raises(ShardError, match=r"^collector\.ray\.address='auto': Could not find"):
+    def no_cluster(**kw):
+        raise ConnectionError("Could not find any running Ray instance.\nmore")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", no_cluster)
+    monkeypatch.setattr(F, "RayCandidateCollector", RayCandidateCollector)
+    with pytest.raises(ShardError, match=r"^collector\.ray\.address='auto': Could not find any running Ray instance\. "
+                                         r"\(start the cluster with `ray start --head`, or collector\.ray\.address=null"):
         F.worker_collector("create", cfg.collector)
     for override, message in [("collector.backend=foo", "key 'collector.backend' must be one of ['local', 'ray'], got 'foo'"),
                               ("collector.ray.max_retries=-1", "key 'collector.ray.max_retries' must be >= 0, got -1"),
