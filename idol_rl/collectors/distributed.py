@@ -99,8 +99,13 @@ class RayCandidateCollector(MultiCandidateCollector):
         self._actors: list = []
         self._weights = None  # (version, [ObjectRef]) of the weights the next batch is collected with
         self._create_ref = None  # the ObjectRef of create_collector_fn the actors were built from
-        super().__init__(create_collector_fn, num_workers=num_workers, num_threads=num_threads, start_timeout=start_timeout)
+        # Ray first: a missing Ray or a bad address is refused before the reference collector is built
         self._ray = self._session.enter_context(ray_session(self.backend))
+        try:
+            super().__init__(create_collector_fn, num_workers=num_workers, num_threads=num_threads, start_timeout=start_timeout)
+        except BaseException:
+            self._session.close()  # a Ray started here is shut down
+            raise
 
     # -- workers: Ray actors ------------------------------------------------------------------
     def _running(self) -> bool:

@@ -68,7 +68,6 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
 from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-from tqdm import tqdm
 
 from idol_rl.collectors import (
     INDEX_KEY,
@@ -89,11 +88,10 @@ from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.modules.planning import TRAJECTORY_KEY
 from idol_rl.modules.reward import SCORE_KEY, SELECTED_KEY
 from idol_rl.modules.selection import SELECTION_LOGIT_KEY
-from idol_rl.objectives import IDOLLoss, total_loss
+from idol_rl.objectives import IDOLLoss
 from idol_rl.sim import PDMScorer
 from idol_rl.trainers.common import (
     CHECKPOINT,
-    Throughput,
     check_resume,
     check_sim_metrics,
     close_logger,
@@ -119,6 +117,7 @@ from idol_rl.trainers.common import (
     split_parameters,
     write_report_html,
 )
+from idol_rl.trainers.loop import StepLog, optimizer_step
 from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, label_priors, prepare_data
 
 #: the planner's names in the before / after tables
@@ -516,9 +515,8 @@ def finetune(cfg: DictConfig) -> int:
     logger = make_logger(str(cfg.logger), run_dir, "finetune")
     collect_iter = iter(collector)
     metrics = planner.metrics
-    meter = Throughput()
-    bar = tqdm(total=steps, initial=step, disable=not bool(cfg.progress), desc="finetune")
-    running: dict[str, float] = {}
+    log = StepLog(history, steps=steps, start=step, logger=logger, log_every=int(cfg.train.log_every), sched=sched,
+                  progress=bool(cfg.progress), desc="finetune")
     prioritized = str(cfg.buffer.sampler) == "prioritized"
 
     def averaged() -> nn.Module:
@@ -557,13 +555,7 @@ def finetune(cfg: DictConfig) -> int:
                 freeze_batchnorm(planner)
             out = planner(batch) if upstream is None else upstream.step_batch(planner, batch)
             losses = loss_fn(out)
-            total = total_loss(losses)
-            opt.zero_grad(set_to_none=True)
-            total.backward()
-            if float(cfg.train.grad_clip) > 0:
-                torch.nn.utils.clip_grad_norm_([p for p in planner.parameters() if p.requires_grad], float(cfg.train.grad_clip))
-            opt.step()
-            sched.step()
+            total = optimizer_step(losses, opt, sched, planner.parameters(), grad_clip=float(cfg.train.grad_clip))
             if ema is not None:
                 ema.update_parameters(planner)
             if prioritized:
@@ -571,28 +563,15 @@ def finetune(cfg: DictConfig) -> int:
                 rb.update_tensordict_priority(sample)
             timing["model_s"] += time.perf_counter() - t
             step += 1
-            meter.add(batch.batch_size[0])
             if step % int(cfg.collector.update_every) == 0:
                 collector.update_policy_weights_(planner)
-            terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
-            terms["loss_total"] = float(total.detach())
-            history.append(terms)
-            for k, v in terms.items():
-                running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
-            bar.update()
-            bar.set_postfix({k.removeprefix("loss_"): f"{v:.3f}" for k, v in running.items()})
-            if step % int(cfg.train.log_every) == 0 or step == steps:
-                # the terms' scalar diagnostics too (e.g. group_offset_gain, group_selection_selected_score)
-                diagnostics = {f"train/{k}": float(v) for k, v in losses.items() if not k.startswith(("loss_", "unweighted_"))
-                               and v.numel() == 1 and v.is_floating_point()}
-                log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, **diagnostics, "train/lr": sched.get_last_lr()[0],
-                                     "train/scenes_per_s": meter.read(), "train/buffer_rows": len(rb)}, step)
+            log.record(step, losses, total, batch.batch_size[0], scalars=lambda: {"buffer_rows": len(rb)})
             validate()
             if step % int(cfg.train.checkpoint_every) == 0 or step == steps:
                 rb.dumps(run_dir / "buffer_state")
                 save_checkpoint(run_dir, checkpoint_state())
     finally:
-        bar.close()
+        log.close()
         collector.shutdown()
     dump_json(run_dir / "losses.json", history)
     kept = val.best() if val.keep == "best_val" else None

@@ -17,7 +17,6 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict
-from tqdm import tqdm
 
 from idol_rl.collectors import make_replay_buffer
 from idol_rl.collectors.metric_cache import META as CACHE_META
@@ -39,13 +38,12 @@ from idol_rl.evaluation import (
     train_ego_mlp,
 )
 from idol_rl.modules import IDOLPlanner
-from idol_rl.objectives import IDOLLoss, total_loss
+from idol_rl.objectives import IDOLLoss
 from idol_rl.objectives.common import flat_distance
 from idol_rl.trainers.common import (
     CHECKPOINT,
     SPLIT_KEYS,
     Distributed,
-    Throughput,
     check_given_dataset,
     check_resume,
     check_sim_metrics,
@@ -72,6 +70,7 @@ from idol_rl.trainers.common import (
     split_parameters,
     write_report_html,
 )
+from idol_rl.trainers.loop import StepLog, optimizer_step
 from idol_rl.trainers.reward_stage import train_reward_stage
 
 #: the loss terms whose gradient reaches the selection head (they read the fused score it adds to)
@@ -423,37 +422,20 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
                                   "history": history})
 
     planner.train()
-    meter, running = Throughput(), {}
     train_s = time.perf_counter()
-    bar = tqdm(total=steps, initial=step, disable=not (bool(cfg.progress) and ddp.main), desc="pretrain")
+    log = StepLog(history, steps=steps, start=step, logger=logger, log_every=int(cfg.train.log_every), sched=sched,
+                  progress=bool(cfg.progress) and ddp.main, desc="pretrain")
     while step < steps:
         sample = rb.sample()
         batch = to_device(gather(train_scenes, data["train_features"], sample, FEATURE_KEYS, SCENE_KEYS), device)
-        out = planner(batch)
-        losses = loss_fn(out)
-        total = total_loss(losses)
-        opt.zero_grad(set_to_none=True)
-        total.backward()
-        ddp.average_gradients(planner)
-        if float(cfg.train.grad_clip) > 0:
-            torch.nn.utils.clip_grad_norm_(planner.parameters(), float(cfg.train.grad_clip))
-        opt.step()
-        sched.step()
+        losses = loss_fn(planner(batch))
+        total = optimizer_step(losses, opt, sched, planner.parameters(), grad_clip=float(cfg.train.grad_clip),
+                               reduce_gradients=lambda: ddp.average_gradients(planner))
         step += 1
-        meter.add(batch.batch_size[0])
-        terms = {k: float(v.detach()) for k, v in losses.items() if k.startswith("loss_")}
-        terms["loss_total"] = float(total.detach())
-        history.append(terms)
-        for k, v in terms.items():
-            running[k] = v if k not in running else 0.9 * running[k] + 0.1 * v
-        bar.update()
-        bar.set_postfix({k.removeprefix("loss_"): f"{v:.3f}" for k, v in running.items()})
-        if step % int(cfg.train.log_every) == 0 or step == steps:
-            log_scalars(logger, {**{f"train/{k}": v for k, v in terms.items()}, "train/lr": sched.get_last_lr()[0],
-                                 "train/scenes_per_s": meter.read()}, step)
+        log.record(step, losses, total, batch.batch_size[0])
         if step % int(cfg.train.checkpoint_every) == 0 or step == steps:
             checkpoint()
-    bar.close()
+    log.close()
     train_s = time.perf_counter() - train_s
     # the reward model alone on the frozen trunk. Every rank runs it on the same data with the same
     # seed; BatchNorm running statistics differ by rank (each saw its own batches), so every rank

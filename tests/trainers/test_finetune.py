@@ -13,7 +13,7 @@ from idol_rl.objectives import IDOLLoss
 from idol_rl.objectives.idol import TERMS
 from idol_rl.trainers.finetune import FrozenUpstream, freeze_batchnorm, parameter_groups
 from tests.modules.helpers import build, make_obs
-from tests.trainers.test_pretrain import FINETUNE, kill_in_step
+from tests.trainers.test_pretrain import FINETUNE, kill_in_step, revive
 
 BN_STATS = ("running_mean", "running_var")
 
@@ -122,7 +122,6 @@ def test_finetune_validation_checks_leave_training_unchanged_and_best_val_keeps_
 def test_finetune_weight_average_is_what_the_checks_score_and_the_run_keeps_and_resumes_exactly(pretrained, tmp_path, monkeypatch):
     """train.ema_decay: the run ends with the averaged weights (the live ones in last_model), the
     val checks score the average, and a run killed after a checkpoint resumes to the same end."""
-    import idol_rl.trainers.finetune as F
     from idol_rl.data import load_scenes
     from idol_rl.data.keys import Split
     from idol_rl.evaluation import evaluate_agents, planner_agent
@@ -150,10 +149,10 @@ def test_finetune_weight_average_is_what_the_checks_score_and_the_run_keeps_and_
                              batch_size=2)
     assert checks[-1]["step"] == 4 and scores["idol"]["pdms"] == pytest.approx(checks[-1]["pdms"], abs=1e-12)
 
-    real = kill_in_step(monkeypatch, F, 3)  # killed in step 3, after the step-2 checkpoint
+    real = kill_in_step(monkeypatch, 3)  # killed in step 3, after the step-2 checkpoint
     with pytest.raises(KeyboardInterrupt):
         main([*args, f"run_dir={tmp_path / 'cut'}", "train.ema_decay=0.5"])
-    monkeypatch.setattr(F, "total_loss", real)
+    revive(monkeypatch, real)
     assert main([*args, f"run_dir={tmp_path / 'cut'}", "train.ema_decay=0.5", "resume=true"]) == 0
     cut = load("cut")
     for part in ("model", "last_model"):
@@ -178,7 +177,8 @@ def test_finetune_collector_keys_reach_the_ray_collector_and_bad_ones_are_named(
     assert F.worker_collector("create", compose("finetune", ["checkpoint=x"]).collector) == "local"
     assert calls.pop() == ("create", {"num_workers": 1})
 
-    # Ray's own errors name the collector.* keys: the collector's Backend carries the prefix into ray_session
+    # Ray's own errors name the collector.* keys (the collector's Backend carries the prefix into ray_session),
+    # before any collector is built ("create" is not callable)
     ray = pytest.importorskip("ray")
     from idol_rl.collectors import RayCandidateCollector
 

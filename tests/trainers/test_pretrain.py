@@ -9,6 +9,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
+import idol_rl.trainers.loop as loop
 from idol_rl.cli import compose, main
 from idol_rl.data import DatasetError
 from idol_rl.sim.scorer import SCORER_RULES
@@ -178,10 +179,11 @@ def test_finetune_drives_a_larger_train_split_that_contains_the_pretraining_one(
     assert "key 'data.train_scenes' must be >= 1, got 0" in capsys.readouterr().err
 
 
-def kill_in_step(monkeypatch, trainer_module, step: int):
-    """Make ``trainer_module.total_loss`` raise KeyboardInterrupt in the given training step (a
-    killed run); returns the real function, to be set back before the resume."""
-    real, calls = trainer_module.total_loss, {"n": 0}
+def kill_in_step(monkeypatch, step: int):
+    """Make the training loops' ``total_loss`` (idol_rl/trainers/loop.py, which every step's update
+    calls) raise KeyboardInterrupt in the given training step (a killed run); returns the real
+    function, to be set back (:func:`revive`) before the resume."""
+    real, calls = loop.total_loss, {"n": 0}
 
     def dying(losses):
         calls["n"] += 1
@@ -189,8 +191,12 @@ def kill_in_step(monkeypatch, trainer_module, step: int):
             raise KeyboardInterrupt
         return real(losses)
 
-    monkeypatch.setattr(trainer_module, "total_loss", dying)
+    monkeypatch.setattr(loop, "total_loss", dying)
     return real
+
+
+def revive(monkeypatch, real) -> None:
+    monkeypatch.setattr(loop, "total_loss", real)
 
 
 def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
@@ -198,11 +204,11 @@ def test_kill_and_resume_equals_uninterrupted(data_root, tmp_path, monkeypatch):
     assert main(["pretrain", *tiny(data_root, tmp_path / "full", *args)]) == 0
     import idol_rl.trainers.pretrain as P
 
-    real = kill_in_step(monkeypatch, P, 5)  # killed in step 5, after the step-3 checkpoint
+    real = kill_in_step(monkeypatch, 5)  # killed in step 5, after the step-3 checkpoint
     with pytest.raises(KeyboardInterrupt):
         main(["pretrain", *tiny(data_root, tmp_path / "cut", *args)])
     assert torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)["step"] == 3
-    monkeypatch.setattr(P, "total_loss", real)
+    revive(monkeypatch, real)
     assert main(["pretrain", *tiny(data_root, tmp_path / "cut", *args, "resume=true")]) == 0
     a = torch.load(tmp_path / "full" / "checkpoint.pt", weights_only=True)
     b = torch.load(tmp_path / "cut" / "checkpoint.pt", weights_only=True)
