@@ -6,8 +6,9 @@ overrides of ``configs/model`` switches) is run over the same seeds on the same 
 equal overrides share one run: IDM + 2 iterations, dual branch and MLN fusion are all the
 default planner). One table in the paper's layout follows (rows = variant): the planner's
 aggregate score and sub-metrics as mean ± half-width of the 95% Student-t interval over
-the seeds, its difference to the default planner paired over the seeds (same seed, same
-data), and the training and wall time of each variant.
+the seeds, its selection diagnostics (oracle best-of-K, top-1 regret, the share of scenes
+whose pick is an oracle one), its difference to the default planner paired over the seeds
+(same seed, same data), and the training and wall time of each variant.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from idol_rl.commands.sweep import (
     CONFIDENCE,
+    DIAGNOSTICS,
     PLANNER,
     aggregate_metric,
     check_overrides,
@@ -34,6 +36,16 @@ from idol_rl.commands.sweep import (
 )
 
 ROW_KEYS = ("label", "paper_pdms", "overrides")
+#: the planner's selection diagnostics the table shows beside the metrics (diagnostics.json,
+#: idol_rl.evaluation.diagnostics): column -> its entry in the sweep's "other" numbers
+SELECTION_COLUMNS = {"oracle": "oracle", "top-1 regret": "regret", "oracle picked %": "oracle_pick"}
+
+
+def selection_entries(other: Mapping[str, Any]) -> dict[str, Any]:
+    """The :data:`SELECTION_COLUMNS` intervals of a sweep stage's ``other`` numbers (a run
+    without diagnostics.json has none: its cells read n/a)."""
+    prefix = f"{DIAGNOSTICS}/planners/{PLANNER}/selection/"
+    return {col: other[prefix + key] for col, key in SELECTION_COLUMNS.items() if prefix + key in other}
 
 
 def select_rows(rows: Mapping[str, Any], variants: Sequence[str] | None) -> dict[str, dict[str, Any]]:
@@ -69,15 +81,16 @@ def ablation_table(rows: Mapping[str, Mapping[str, Any]], reference: str | None)
     agg = aggregate_metric(list(first))
     metrics = [agg, *(m for m in first if m != agg)]
     ref = f"Δ {agg} vs {reference}" if reference else f"Δ {agg} vs default (not run)"
-    lines = [f"| variant | paper {agg} (navtest) | " + " | ".join(metrics) + f" | {ref} | train s / seed | wall s |",
-             "|---|" + "---:|" * (len(metrics) + 4)]
+    lines = [f"| variant | paper {agg} (navtest) | " + " | ".join([*metrics, *SELECTION_COLUMNS]) + f" | {ref} | train s / seed | wall s |",
+             "|---|" + "---:|" * (len(metrics) + len(SELECTION_COLUMNS) + 4)]
     for row in rows.values():
         paper = "" if row["paper_pdms"] is None else f"{row['paper_pdms']:.1f}"
         if row["delta"] is not None:
             delta = format_interval(row["delta"], signed=True)
         else:
             delta = "(reference)" if reference and not row["overrides"] else ""
-        cells = [paper, *(format_interval(row["metrics"][m]) for m in metrics), delta,
+        selection = [format_interval(row["selection"][c]) if c in row["selection"] else "n/a" for c in SELECTION_COLUMNS]
+        cells = [paper, *(format_interval(row["metrics"][m]) for m in metrics), *selection, delta,
                  f"{row['train_s_per_seed']:.0f}", f"{row['wall_s']:.0f}"]
         lines.append(f"| {row['label']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
@@ -109,7 +122,8 @@ def ablate(cfg: DictConfig) -> int:
             base = results[()]["pretrain"]["agents"][PLANNER][agg]["values"]
             delta = t_interval(paired_differences(metrics[agg]["values"], base)).to_json()
         timing = stage["timing"]
-        report_rows[name] = {"name": name, **row, "run_dir": str(run_dir / "variants" / runs[key]), "metrics": metrics, "delta": delta,
+        report_rows[name] = {"name": name, **row, "run_dir": str(run_dir / "variants" / runs[key]), "metrics": metrics,
+                             "selection": selection_entries(stage["other"]), "delta": delta,
                              "train_s_per_seed": sum(timing.get("train_s", [0.0])) / len(seeds),
                              "wall_s": sum(timing.get("total_s", [0.0]))}
     caption = (f"Ablations of the IDOL planner ({PLANNER}, values x 100): {interval_caption(seeds)}; every variant on the "

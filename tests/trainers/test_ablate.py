@@ -65,8 +65,17 @@ def test_ablate_writes_one_row_per_variant(tmp_path_factory, tmp_path, capsys):
         assert rows[name]["wall_s"] > 0 and rows[name]["train_s_per_seed"] > 0
     delta = t_interval(paired_differences([seed_report["idm.enabled=false+refinement.iterations=0"]["pdms"]], [seed_report["default"]["pdms"]]))
     assert rows["no_idm"]["delta"] == delta.to_json() and rows["iterations_2"]["delta"] is None
+    # the selection diagnostics of each seed's diagnostics.json
+    selection = json.loads((run / "variants" / "default" / "seed_0" / "pretrain" / "diagnostics.json").read_text())
+    selection = selection["planners"]["idol (ours)"]["selection"]
+    assert {c: e["values"] for c, e in rows["iterations_2"]["selection"].items()} == {
+        "oracle": [selection["oracle"]], "top-1 regret": [selection["regret"]], "oracle picked %": [selection["oracle_pick"]]}
+    assert selection["regret"] == pytest.approx(selection["oracle"] - seed_report["default"]["pdms"])
     md = (run / "report.md").read_text()
     table = [ln for ln in md.splitlines() if ln.startswith("| ") and not ln.startswith("| variant")]
     assert [ln.split(" | ")[0] for ln in table] == ["| no IDM", "| IDM + 2 iterations", "| dual branch"]
     assert "Student-t" not in md and "one seed ([0])" in md  # one seed: means only
     assert "| 87.3 |" in table[0] and "(reference)" in table[1]
+    header = next(ln for ln in md.splitlines() if ln.startswith("| variant"))
+    assert header.split(" | ")[-6:-3] == ["oracle", "top-1 regret", "oracle picked %"]
+    assert f"| {100 * selection['regret']:.1f} | {100 * selection['oracle_pick']:.1f} |" in table[1]
