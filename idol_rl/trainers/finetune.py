@@ -106,7 +106,6 @@ from idol_rl.trainers.common import (
     prepare_features,
     prepare_pdm_closed,
     prepare_split,
-    reapply_hyperparameters,
     rng_state,
     run_scorer,
     save_checkpoint,
@@ -117,7 +116,7 @@ from idol_rl.trainers.common import (
     split_parameters,
     write_report_html,
 )
-from idol_rl.trainers.loop import StepLog, optimizer_step
+from idol_rl.trainers.loop import StepLog, optimizer_step, restore_training
 from idol_rl.trainers.pretrain import FEATURE_KEYS, SCENE_KEYS, label_priors, prepare_data
 
 #: the planner's names in the before / after tables
@@ -482,18 +481,12 @@ def finetune(cfg: DictConfig) -> int:
     step = 0
     history = []  # per-step loss terms (losses.json: the report's curves whatever the logger), kept across resumes
     if state is not None:
-        fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
         # a finished best_val run keeps its last weights apart from the kept ones ("model")
-        planner.load_state_dict(state.get("last_model", state["model"]), strict=True)
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        if bool(cfg.resume_changes):  # accepted changes apply from here on (the same values: no change)
-            reapply_hyperparameters(opt, sched, fresh)
+        step, history = restore_training(state, planner, opt, sched, resume_changes=bool(cfg.resume_changes),
+                                         weights="last_model" if "last_model" in state else "model")
         collector.load_state_dict(state["collector"])
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
-        step = int(state["step"])
-        history = list(state.get("history", []))
         if "validation" in state:
             val.load_state_dict(state["validation"])
         if ema is not None:

@@ -16,7 +16,7 @@ from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from idol_rl.objectives import total_loss
-from idol_rl.trainers.common import Throughput, log_scalars
+from idol_rl.trainers.common import Throughput, log_scalars, reapply_hyperparameters
 
 
 def optimizer_step(losses: TensorDictBase, opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LRScheduler,
@@ -36,6 +36,22 @@ def optimizer_step(losses: TensorDictBase, opt: torch.optim.Optimizer, sched: to
     opt.step()
     sched.step()
     return total
+
+
+def restore_training(state: dict, model: torch.nn.Module, opt: torch.optim.Optimizer, sched: torch.optim.lr_scheduler.LambdaLR,
+                     *, resume_changes: bool, weights: str = "model") -> tuple[int, list[dict[str, float]]]:
+    """A checkpoint's training state put back: the weights ``state[weights]`` (strict), the
+    optimiser's and the schedule's states, then, with ``resume_changes``, the hyper-parameters
+    of the optimiser as built now (the configuration's accepted changes; the same values: no
+    change). Returns the step and the loss history to continue from. The RNG state is the
+    caller's to restore, after whatever else it loads."""
+    fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
+    model.load_state_dict(state[weights], strict=True)
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    if resume_changes:
+        reapply_hyperparameters(opt, sched, fresh)
+    return int(state["step"]), list(state.get("history", []))
 
 
 def scalar_diagnostics(losses: TensorDictBase) -> dict[str, float]:

@@ -57,7 +57,6 @@ from idol_rl.trainers.common import (
     make_optimizer,
     prepare_features,
     prepare_split,
-    reapply_hyperparameters,
     rng_state,
     run_scorer,
     run_split,
@@ -70,7 +69,7 @@ from idol_rl.trainers.common import (
     split_parameters,
     write_report_html,
 )
-from idol_rl.trainers.loop import StepLog, optimizer_step
+from idol_rl.trainers.loop import StepLog, optimizer_step, restore_training
 from idol_rl.trainers.reward_stage import train_reward_stage
 
 #: the loss terms whose gradient reaches the selection head (they read the fused score it adds to)
@@ -396,19 +395,12 @@ def _pretrain(cfg: DictConfig, run_dir: Path, ckpt_path: Path, ddp: Distributed,
     stage_done = False  # the reward stage (after the end-to-end steps) has run
     history = []  # per-step loss terms, kept whole across resumes (in the checkpoint)
     if state is not None:
-        fresh = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
-        planner.load_state_dict(state["model"], strict=True)
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        if bool(cfg.resume_changes):  # accepted changes apply from here on (the same values: no change)
-            reapply_hyperparameters(opt, sched, fresh)
+        step, history = restore_training(state, planner, opt, sched, resume_changes=bool(cfg.resume_changes))
         rb.loads(run_dir / "buffer_state")
         set_rng_state(state["rng"])
-        step = int(state["step"])
         if ddp.world > 1:
             torch.manual_seed(int(cfg.seed) + 7919 * ddp.rank + step)
         stage_done = bool(state.get("reward_stage_done", False))
-        history = list(state.get("history", []))
         print(f"resumed {ckpt_path} at step {step}", flush=True)
     logger = make_logger(str(cfg.logger), run_dir, "pretrain") if ddp.main else None
 

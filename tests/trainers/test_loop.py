@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 
 import pytest
@@ -10,7 +11,7 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from idol_rl.trainers.common import make_optimizer
-from idol_rl.trainers.loop import StepLog, optimizer_step, scalar_diagnostics
+from idol_rl.trainers.loop import StepLog, optimizer_step, restore_training, scalar_diagnostics
 
 
 class RecordingLogger:
@@ -121,3 +122,39 @@ def test_step_log_running_average_and_no_logger():
         expected = 0.9 * expected + 0.1 * v
     assert log.running["loss_total"] == pytest.approx(expected)
     assert [h["loss_total"] for h in history] == pytest.approx(values)
+
+
+def test_restore_training_continues_as_if_uninterrupted_and_applies_accepted_changes():
+    cfg = OmegaConf.create({"lr": 0.1, "weight_decay": 0.01, "warmup_steps": 1, "min_lr_ratio": 0.1})
+    x = torch.randn(4, 3)
+
+    def fresh(lr=0.1):
+        torch.manual_seed(0)
+        model = torch.nn.Linear(3, 2)
+        return (model, *make_optimizer(model, OmegaConf.merge(cfg, {"lr": lr}), 6))
+
+    model, opt, sched = fresh()
+    for _ in range(3):
+        optimizer_step(_losses(model, x), opt, sched, model.parameters(), grad_clip=0.0)
+    # a copy, as a checkpoint on disk is: the optimiser's state tensors change in place at each step
+    state = copy.deepcopy({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                           "step": 3, "history": [{"loss_total": 1.0}]})
+    for _ in range(3):
+        optimizer_step(_losses(model, x), opt, sched, model.parameters(), grad_clip=0.0)
+
+    again, opt2, sched2 = fresh()
+    step, history = restore_training(state, again, opt2, sched2, resume_changes=False)
+    assert step == 3 and history == [{"loss_total": 1.0}] and history is not state["history"]
+    for _ in range(3):
+        optimizer_step(_losses(again, x), opt2, sched2, again.parameters(), grad_clip=0.0)
+    for a, b in zip(model.parameters(), again.parameters(), strict=True):
+        assert torch.equal(a, b)
+
+    # resume_changes: the optimiser as built now (lr 0.2) replaces the checkpoint's hyper-parameters
+    changed, opt3, sched3 = fresh(lr=0.2)
+    restore_training({**state, "last": state["model"]}, changed, opt3, sched3, resume_changes=True, weights="last")
+    assert opt3.param_groups[0]["initial_lr"] == pytest.approx(0.2)
+    assert opt3.param_groups[0]["lr"] == sched3.get_last_lr()[0] == pytest.approx(0.2 * sched3.lr_lambdas[0](3))
+    unchanged, opt4, sched4 = fresh(lr=0.2)
+    restore_training(state, unchanged, opt4, sched4, resume_changes=False)  # the checkpoint's lr stays
+    assert opt4.param_groups[0]["lr"] == pytest.approx(0.1 * sched4.lr_lambdas[0](3))
