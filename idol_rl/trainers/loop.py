@@ -1,10 +1,11 @@
 """The step bookkeeping the training loops share (``pretrain``, ``finetune``).
 
 Each loop keeps what is its own (where a batch comes from, what runs after a step: an EMA,
-the buffer's priorities, the collector's weights, val checks) and hands the rest to these
-two: :func:`optimizer_step` (one update from a TensorDict of ``loss_*`` terms) and
-:class:`StepLog` (the per-step history, the progress bar's running averages and the logger's
-scalars), as TorchRL's sota-implementations keep one ``update(batch)`` beside their loop.
+the buffer's priorities, the collector's weights, val checks) and hands the rest to these:
+:func:`optimizer_step` (one update from a TensorDict of ``loss_*`` terms), :class:`StepLog`
+(the per-step history, the progress bar's running averages and the logger's scalars) and
+:func:`restore_training` (a resumed run's weights, optimiser, schedule, step and history), as
+TorchRL's sota-implementations keep one ``update(batch)`` beside their loop.
 """
 
 from __future__ import annotations
