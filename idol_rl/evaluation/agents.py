@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Callable, Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 
 import torch
@@ -95,9 +95,15 @@ def planner_agent(planner: nn.Module) -> PlannerAgent:
     return PlannerAgent(planner)
 
 
-def scene_batches(scenes: TensorDictBase, features: TensorDictBase | None, batch_size: int) -> Iterator[TensorDict]:
+def scene_batches(scenes: TensorDictBase, features: TensorDictBase | None, batch_size: int,
+                  keys: Sequence | None = None) -> Iterator[TensorDict]:
     """Yield batch TensorDicts [B] (the last one shorter) over the scenes in order: the scenes
-    joined with their features, in memory."""
+    joined with their features, in memory. ``keys``: only these entries (of the scenes or of
+    their features), chosen before anything is read (e.g. a planner's ``in_keys``: not the
+    world and the BEV targets it never reads)."""
+    if keys is not None:
+        scenes = scenes.select(*keys, strict=False)
+        features = None if features is None else features.select(*keys, strict=False)
     n = int(scenes.shape[0])
     for start in range(0, n, batch_size):
         idx = torch.arange(start, min(start + batch_size, n), device="cpu")  # rows of the (CPU, memory-mapped) split

@@ -375,7 +375,8 @@ def object_pairs(
     for k in TTC_OFFSETS:  # TTC: ego box at t moved by speed x dt along its heading vs objects at t + k
         shift = geo.centre[:, :, :n_ttc] + direction * (geo.speed[:, :, :n_ttc, None] * (k * 0.1))
         if k == 0:  # unmoved boxes against the objects of their own step: NC's pairs of TTC's steps, in the same order
-            pairs_k = tuple(x[nc_pairs[2] < n_ttc] for x in nc_pairs)
+            keep = (nc_pairs[2] < n_ttc).nonzero()[:, 0]  # found once for the four index lists
+            pairs_k = tuple(x.index_select(0, keep) for x in nc_pairs)
         else:
             pairs_k = candidate_pairs(shift, k, n_ttc)
         ttc_pairs.append((k, shift, pairs_k))

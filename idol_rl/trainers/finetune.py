@@ -82,7 +82,7 @@ from idol_rl.data import load_scenes
 from idol_rl.data.distributed import Backend
 from idol_rl.data.keys import Split
 from idol_rl.device import on_cpu, resolve_device, to_device
-from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, score_scenes
+from idol_rl.evaluation import diagnose, evaluate_agents, planner_agent, scene_batches, score_scenes
 from idol_rl.modules import BEV_FUTURE_LOGITS_KEY, DECODED_FUTURE_INDEX_KEY, IDOLPlanner
 from idol_rl.modules.exploration import TrajectoryGaussian
 from idol_rl.modules.planning import TRAJECTORY_KEY
@@ -191,23 +191,13 @@ def parameter_groups(planner: IDOLPlanner, cfg: DictConfig) -> list[dict]:
     return out
 
 
-def planner_batches(scenes, features, batch_size: int):
-    """The planner's inputs (the sensor features and ego status) of every scene of a split, in
-    order: TensorDicts [b] of ``batch_size`` scenes (the last one shorter)."""
-    for start in range(0, int(scenes.shape[0]), batch_size):
-        idx = torch.arange(start, min(start + batch_size, int(scenes.shape[0])))
-        batch = features[idx].select(*FEATURE_KEYS[:2]).to_tensordict()
-        batch.update(scenes[idx].select(*SCENE_KEYS).to_tensordict())
-        yield batch
-
-
 @torch.no_grad()
 def reference_outputs(planner: IDOLPlanner, scenes, features, batch_size: int) -> TensorDict:
     """The pretrained planner's offsets [N, K, 8, 3] and selection scores [N, K] on every scene
     (eval mode), computed once: the frozen copy the reference term (``loss.ref``) compares to."""
     planner.eval()
     rows = []
-    for batch in planner_batches(scenes, features, batch_size):
+    for batch in scene_batches(scenes, features, batch_size, keys=planner.in_keys):
         out = planner(batch)
         rows.append(TensorDict({"offset": out.get(("plan", "offset")), "score": out.get(("plan", "score"))}, batch_size=batch.batch_size))
     return torch.cat(rows)
@@ -245,7 +235,7 @@ class FrozenUpstream:
         freeze_batchnorm(planner)  # as the learner's steps run it
         try:
             with torch.no_grad():
-                for batch in planner_batches(scenes, features, batch_size):
+                for batch in scene_batches(scenes, features, batch_size, keys=planner.in_keys):
                     planner(to_device(batch, device))
                     work = seen.pop("work")
                     missing = [k for k in self.keys if k not in work.keys(include_nested=True)]

@@ -49,9 +49,9 @@ def reward_inputs(planner: IDOLPlanner, scenes: TensorDictBase, features: Tensor
     was_training = planner.training
     planner.eval()
     try:
-        for batch in scene_batches(scenes, features, batch_size):
+        for batch in scene_batches(scenes, features, batch_size, keys=planner.in_keys):
             sizes.append(int(batch.batch_size[0]))
-            planner(to_device(batch.select(*planner.in_keys).clone(), module_device(planner)))
+            planner(to_device(batch, module_device(planner)))
     finally:
         hook.remove()
         planner.train(was_training)
